@@ -1,0 +1,1 @@
+//! safeauto-db: a multimodal retrieval database for driving experiences.
