@@ -1,1 +1,8 @@
-//! safeauto-db: a multimodal retrieval database for driving experiences.
+//! safeauto-db: a multimodal retrieval database for driving experiences, and the safety layer
+//! around it (SafeAuto, ICML 2025).
+//!
+//! Data flows one way: [`schema`] -> [`store`] -> [`embedder`] -> [`query`] -> HTTP/CLI.
+
+pub mod experience;
+pub mod schema;
+pub mod store;
