@@ -6,3 +6,7 @@
 pub mod experience;
 pub mod schema;
 pub mod store;
+pub mod embedder;
+pub mod query;
+pub mod http;
+pub mod service;
