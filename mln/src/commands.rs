@@ -433,3 +433,45 @@ pub fn bddx_report(
 /// L2 strength for the improved rule set (a Gaussian prior with σ = 1 on each weight): it has
 /// many rare conjunction formulas, which would otherwise take extreme weights.
 pub const IMPROVED_LAMBDA: f64 = 1.0;
+
+/// Runs the structure search from `schemas/bddx.mln` on `train_predicates.csv` and, if `out` is
+/// given, writes the improved rule file there (`schemas/bddx-improved.mln`).
+pub fn improve_bddx_rules(
+    schemas: &Path,
+    data: &Path,
+    config: &crate::structure::StructureConfig,
+    out: Option<&Path>,
+    progress: &mut dyn FnMut(LearnProgress),
+) -> Result<crate::structure::StructureReport, MlnError> {
+    let rules_path = schemas.join("bddx.mln");
+    let worlds_path = schemas.join("bddx.worlds");
+    let read = |p: &Path| std::fs::read_to_string(p).map_err(|e| io_err(p, e));
+    let rules = read(&rules_path)?;
+    let worlds = read(&worlds_path)?;
+    let (engine, _) = Engine::from_sources(
+        &rules,
+        &rules_path.display().to_string(),
+        Some((&worlds, &worlds_path.display().to_string())),
+        None,
+        false,
+    )?;
+    let examples = load_all(&engine, &[data.join("train_predicates.csv")])?;
+    let header = "// BDD-X improved rule set: the paper's 35 formulas (bddx.mln, copied below unchanged)\n\
+                  // plus formulas found by greedy structure search on bddx-real/train_predicates.csv\n\
+                  // (safeauto_mln::structure: readable priors and `context => action` formulas).\n\
+                  // Generated; regenerate with\n\
+                  //   cargo run --release -p safeauto-mln --example bddx_report -- --write-rules --write-weights\n\n";
+    let report = crate::structure::learn_structure(
+        &rules,
+        "bddx-improved.mln",
+        (&worlds, &worlds_path.display().to_string()),
+        &examples,
+        config,
+        progress,
+    )?;
+    if let Some(out) = out {
+        let text = format!("{header}{}", report.rules_text);
+        std::fs::write(out, text).map_err(|e| io_err(out, e))?;
+    }
+    Ok(report)
+}

@@ -237,6 +237,8 @@ pub(crate) fn prepare(engine: &Engine, examples: &[Example]) -> Result<Prepared,
 struct Eval {
     objective: f64,
     grad: Vec<f64>,
+    /// Diagonal of the negated Hessian (Σ_t Var_t(n_j) + λ), always computed.
+    curvature: Vec<f64>,
     neg_hessian: Option<Vec<f64>>,
     correct: f64,
 }
@@ -249,6 +251,7 @@ fn evaluate(engine: &Engine, prep: &Prepared, soft_w: &[f64], lambda: f64, hessi
     }
     let mut objective = -0.5 * lambda * soft_w.iter().map(|w| w * w).sum::<f64>();
     let mut grad: Vec<f64> = soft_w.iter().map(|w| -lambda * w).collect();
+    let mut curvature = vec![lambda; m];
     let mut h = hessian.then(|| {
         let mut h = vec![0.0; m * m];
         (0..m).for_each(|j| h[j * m + j] = lambda);
@@ -287,6 +290,7 @@ fn evaluate(engine: &Engine, prep: &Prepared, soft_w: &[f64], lambda: f64, hessi
                 .map(|(_, c)| c)
                 .sum();
             grad[j] += observed - g.total * mean[a];
+            curvature[j] += g.total * mean[a] * (1.0 - mean[a]);
         }
         if let Some(h) = h.as_mut() {
             let v = g.varying.len();
@@ -311,9 +315,23 @@ fn evaluate(engine: &Engine, prep: &Prepared, soft_w: &[f64], lambda: f64, hessi
     Eval {
         objective,
         grad,
+        curvature,
         neg_hessian: h,
         correct,
     }
+}
+
+/// Gradient and curvature (negated Hessian diagonal) at `soft_weights`: what feature induction
+/// needs to rank candidate formulas by their one-step Newton gain g²/(2c).
+pub(crate) fn gradient_and_curvature(
+    engine: &Engine,
+    examples: &[Example],
+    soft_weights: &[f64],
+    lambda: f64,
+) -> Result<(Vec<f64>, Vec<f64>), MlnError> {
+    let prep = prepare(engine, examples)?;
+    let e = evaluate(engine, &prep, soft_weights, lambda, false);
+    Ok((e.grad, e.curvature))
 }
 
 /// Objective and gradient at the given soft weights (exposed for finite-difference checks).
@@ -420,7 +438,7 @@ pub fn learn(
                 let mut accepted = None;
                 for _ in 0..40 {
                     let trial: Vec<f64> = w.iter().zip(&step).map(|(w, s)| w + t * s).collect();
-                    let e = evaluate(engine, &prep, &trial, config.lambda, true);
+                    let e = evaluate(engine, &prep, &trial, config.lambda, false);
                     if e.objective >= cur.objective {
                         accepted = Some((trial, e));
                         break;
@@ -430,7 +448,10 @@ pub fn learn(
                 let Some((trial, e)) = accepted else { break };
                 let gain = e.objective - cur.objective;
                 w = trial;
-                cur = e;
+                cur = evaluate(engine, &prep, &w, config.lambda, true);
+                debug_assert!(
+                    (cur.objective - e.objective).abs() <= 1e-9 * e.objective.abs().max(1.0)
+                );
                 if gain <= 1e-12 * cur.objective.abs().max(1.0) {
                     best_w.clone_from(&w);
                     best_acc = cur.correct / total;

@@ -15,6 +15,7 @@ pub mod evidence;
 pub mod learn;
 pub mod program;
 pub mod simulate;
+pub mod structure;
 pub mod suggestion;
 pub mod syntax;
 pub mod verify;
