@@ -1,0 +1,196 @@
+//! Best-first HNSW search (greedy descent through the upper levels, beam search of width `ef` on
+//! the level that is asked for), with an optional row filter applied during traversal: denied rows
+//! are still walked through (they keep the graph connected) but never enter the results.
+
+use super::Neighbors;
+use crate::filter::RowFilter;
+use crate::kernel::DotFn;
+use crate::topk::{Hit, Worst};
+use std::cell::RefCell;
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+/// Visited marks with an epoch counter, so clearing between searches is O(1).
+#[derive(Default)]
+pub(crate) struct Visited {
+    tags: Vec<u32>,
+    epoch: u32,
+}
+
+impl Visited {
+    pub(crate) fn reset(&mut self, n: usize) {
+        self.epoch = self.epoch.wrapping_add(1);
+        if self.epoch == 0 || self.tags.len() < n {
+            self.tags.clear();
+            self.tags.resize(n, 0);
+            self.epoch = 1;
+        }
+    }
+    /// Marks `i`; returns true if it was not marked yet in this epoch.
+    #[inline]
+    pub(crate) fn insert(&mut self, i: u32) -> bool {
+        let t = &mut self.tags[i as usize];
+        if *t == self.epoch {
+            false
+        } else {
+            *t = self.epoch;
+            true
+        }
+    }
+}
+
+thread_local! {
+    /// One visited set per thread, reused across searches of any index on that thread.
+    pub(crate) static VISITED: RefCell<Visited> = RefCell::new(Visited::default());
+}
+
+/// Candidate ordered best-first (max-heap by score).
+#[derive(Clone, Copy)]
+struct Best(Hit);
+impl PartialEq for Best {
+    fn eq(&self, o: &Self) -> bool {
+        self.cmp(o) == Ordering::Equal
+    }
+}
+impl Eq for Best {}
+impl PartialOrd for Best {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Best {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.0
+            .score
+            .total_cmp(&o.0.score)
+            .then(o.0.row.cmp(&self.0.row))
+    }
+}
+
+/// What a search needs besides the graph: the vectors and the kernel.
+pub(crate) struct Space<'a> {
+    pub data: &'a [f32],
+    pub dim: usize,
+    pub n: usize,
+    pub dot: DotFn,
+}
+
+impl Space<'_> {
+    #[inline]
+    pub(crate) fn score(&self, row: u32, q: &[f32]) -> f32 {
+        let r = row as usize;
+        (self.dot)(&self.data[r * self.dim..(r + 1) * self.dim], q)
+    }
+}
+
+/// Greedy walk on `level` from `start` towards `q`; returns the local best.
+pub(crate) fn greedy<G: Neighbors + ?Sized>(
+    g: &G,
+    sp: &Space,
+    q: &[f32],
+    start: Hit,
+    level: usize,
+) -> Hit {
+    let mut cur = start;
+    loop {
+        let mut next = cur;
+        g.for_each(cur.row, level, &mut |nb| {
+            if (nb as usize) < sp.n {
+                let s = sp.score(nb, q);
+                if s > next.score {
+                    next = Hit { row: nb, score: s };
+                }
+            }
+        });
+        if next.row == cur.row {
+            return cur;
+        }
+        cur = next;
+    }
+}
+
+/// Beam search of width `ef` on `level` from the entry points `eps`. Returns up to `ef` allowed
+/// hits, best first. `vis` must have been reset for this graph size.
+pub(crate) fn beam<G: Neighbors + ?Sized>(
+    g: &G,
+    sp: &Space,
+    q: &[f32],
+    eps: &[Hit],
+    ef: usize,
+    level: usize,
+    filter: Option<&RowFilter>,
+    vis: &mut Visited,
+) -> Vec<Hit> {
+    let ef = ef.max(1);
+    let allowed = |r: u32| filter.is_none_or(|f| f.contains(r));
+    let mut cand: BinaryHeap<Best> = BinaryHeap::with_capacity(ef * 4);
+    let mut res: BinaryHeap<Worst> = BinaryHeap::with_capacity(ef + 1);
+    for &e in eps {
+        if vis.insert(e.row) {
+            cand.push(Best(e));
+            if allowed(e.row) {
+                res.push(Worst(e));
+            }
+        }
+    }
+    while res.len() > ef {
+        res.pop();
+    }
+    while let Some(Best(c)) = cand.pop() {
+        let worst = res.peek().map_or(f32::NEG_INFINITY, |w| w.0.score);
+        if res.len() >= ef && c.score < worst {
+            break;
+        }
+        g.for_each(c.row, level, &mut |nb| {
+            if (nb as usize) >= sp.n || !vis.insert(nb) {
+                return;
+            }
+            let s = sp.score(nb, q);
+            let worst = res.peek().map_or(f32::NEG_INFINITY, |w| w.0.score);
+            if res.len() < ef || s > worst {
+                let h = Hit { row: nb, score: s };
+                cand.push(Best(h));
+                if allowed(nb) {
+                    res.push(Worst(h));
+                    if res.len() > ef {
+                        res.pop();
+                    }
+                }
+            }
+        });
+    }
+    let mut out: Vec<Hit> = res.into_iter().map(|w| w.0).collect();
+    crate::topk::sort_hits(&mut out);
+    out
+}
+
+/// Full HNSW query: descend from `entry` (at `max_level`) to level 0, then beam search there.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn knn<G: Neighbors + ?Sized>(
+    g: &G,
+    sp: &Space,
+    q: &[f32],
+    entry: u32,
+    max_level: usize,
+    k: usize,
+    ef: usize,
+    filter: Option<&RowFilter>,
+) -> Vec<Hit> {
+    if sp.n == 0 || entry as usize >= sp.n {
+        return Vec::new();
+    }
+    let mut ep = Hit {
+        row: entry,
+        score: sp.score(entry, q),
+    };
+    for level in (1..=max_level).rev() {
+        ep = greedy(g, sp, q, ep, level);
+    }
+    let mut hits = VISITED.with(|v| {
+        let mut v = v.borrow_mut();
+        v.reset(sp.n);
+        beam(g, sp, q, &[ep], ef.max(k), 0, filter, &mut v)
+    });
+    hits.truncate(k);
+    hits
+}
