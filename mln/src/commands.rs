@@ -350,20 +350,22 @@ pub fn bddx_report(
     let dev_path = args.data.join("dev.jsonl");
     let worlds = args.schemas.join("bddx.worlds");
     let mut runs = Vec::new();
+    // The paper's early stopping keeps the initial weights (training accuracy never beats them),
+    // so the shipped bddx.weights are Newton's optimum of the same objective.
     let plans: [(&str, &str, LearnConfig, bool, Option<&str>); 4] = [
         (
             "paper rules, paper optimiser",
             "bddx.mln",
             LearnConfig::paper(),
             false,
-            Some("bddx.weights"),
+            None,
         ),
         (
             "paper rules, Newton",
             "bddx.mln",
             LearnConfig::newton(1e-5),
             false,
-            None,
+            Some("bddx.weights"),
         ),
         (
             "improved rules, Newton",
