@@ -10,3 +10,6 @@ pub mod embedder;
 pub mod query;
 pub mod http;
 pub mod service;
+pub mod cli;
+pub mod import;
+pub mod synth;

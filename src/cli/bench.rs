@@ -1,0 +1,340 @@
+//! `safeauto-db bench ...`: measurements anyone can rerun. Servers run in-process on a loopback
+//! port over a temporary database; request loops are bounded in count.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use clap::Subcommand;
+use serde_json::{json, Value};
+
+use super::{emit, CliError, Progress};
+use crate::schema::Schema;
+use crate::service::{Service, ServiceError};
+use crate::synth::{Synth, SynthConfig};
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCmd {
+    /// Ingest throughput (NDJSON over HTTP, BDD-X-shaped with video) and exact-query latency.
+    Ingest {
+        #[arg(long, default_value_t = 100_000)]
+        n: usize,
+        /// Experiences per request.
+        #[arg(long, default_value_t = 1000)]
+        batch: usize,
+        /// Concurrent ingest connections.
+        #[arg(long, default_value_t = 1)]
+        concurrency: usize,
+        /// Exact queries to time after ingest.
+        #[arg(long, default_value_t = 200)]
+        queries: usize,
+        #[arg(long)]
+        no_video: bool,
+        #[arg(long, default_value_t = 42)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// REST top-K query throughput and latency at several concurrency levels.
+    Http {
+        #[arg(long, default_value_t = 100_000)]
+        n: usize,
+        #[arg(long, value_delimiter = ',', default_value = "1,8,32")]
+        concurrency: Vec<usize>,
+        /// Requests per concurrency level.
+        #[arg(long, default_value_t = 2000)]
+        requests: usize,
+        #[arg(long, default_value_t = 10)]
+        k: usize,
+        #[arg(long)]
+        no_video: bool,
+        /// Send `exact: true`.
+        #[arg(long)]
+        exact: bool,
+        #[arg(long, default_value_t = 42)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
+    rt.block_on(async move {
+        match cmd {
+            BenchCmd::Ingest { n, batch, concurrency, queries, no_video, seed, json } => {
+                bench_ingest(n, batch, concurrency, queries, !no_video, seed, json).await
+            }
+            BenchCmd::Http { n, concurrency, requests, k, no_video, exact, seed, json } => {
+                bench_http(n, &concurrency, requests, k, !no_video, exact, seed, json).await
+            }
+        }
+    })
+}
+
+/// Percentile of sorted samples (nearest rank).
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+    sorted[i.clamp(1, sorted.len()) - 1]
+}
+
+struct Server {
+    base: String,
+    svc: Arc<Service>,
+    _dir: tempfile::TempDir,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+}
+
+async fn start_server() -> Result<Server, CliError> {
+    let dir = tempfile::tempdir().map_err(|e| CliError::Other(format!("temporary directory: {e}")))?;
+    let svc = Arc::new(Service::open(dir.path())?);
+    svc.create("bench", Schema::builtin("bddx").map_err(ServiceError::from)?)?;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .map_err(|e| CliError::Other(format!("bind: {e}")))?;
+    let addr = listener.local_addr().map_err(|e| CliError::Other(e.to_string()))?;
+    let state = crate::http::AppState {
+        svc: svc.clone(),
+        metrics: Arc::new(crate::http::metrics::Metrics::new()),
+    };
+    let app = crate::http::router(state, 256 << 20);
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    tokio::spawn(async move {
+        let _ = axum::serve(listener, app)
+            .with_graceful_shutdown(async {
+                let _ = rx.await;
+            })
+            .await;
+    });
+    Ok(Server {
+        base: format!("http://{addr}/v1/collections/bench"),
+        svc,
+        _dir: dir,
+        stop: Some(tx),
+    })
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+    }
+}
+
+fn ndjson_batches(n: usize, batch: usize, video: bool, seed: u64) -> Vec<String> {
+    let bar = Progress::new(n as u64, "generate");
+    let mut out = Vec::new();
+    let mut cur = String::new();
+    let mut in_batch = 0;
+    for row in Synth::new(SynthConfig { n, seed, video, id_prefix: "b".into() }) {
+        cur.push_str(&row.to_json().to_string());
+        cur.push('\n');
+        in_batch += 1;
+        if in_batch == batch {
+            out.push(std::mem::take(&mut cur));
+            in_batch = 0;
+        }
+        bar.inc(1);
+    }
+    if !cur.is_empty() {
+        out.push(cur);
+    }
+    bar.finish();
+    out
+}
+
+async fn post(client: &reqwest::Client, url: &str, body: String, ndjson: bool) -> Result<Value, CliError> {
+    let ct = if ndjson { "application/x-ndjson" } else { "application/json" };
+    let r = client
+        .post(url)
+        .header("content-type", ct)
+        .body(body)
+        .send()
+        .await
+        .map_err(|e| CliError::Other(format!("POST {url}: {e}")))?;
+    let status = r.status();
+    let v: Value = r.json().await.map_err(|e| CliError::Other(format!("POST {url}: bad JSON answer: {e}")))?;
+    if !status.is_success() {
+        return Err(CliError::Other(format!("POST {url}: {status}: {v}")));
+    }
+    Ok(v)
+}
+
+async fn bench_ingest(n: usize, batch: usize, concurrency: usize, queries: usize, video: bool, seed: u64, json: bool) -> Result<(), CliError> {
+    let server = start_server().await?;
+    let batches = ndjson_batches(n, batch, video, seed);
+    let bytes: usize = batches.iter().map(String::len).sum();
+    let client = reqwest::Client::new();
+    let url = format!("{}/experiences", server.base);
+    let bar = Progress::new(n as u64, "ingest");
+    let t0 = Instant::now();
+    let queue = Arc::new(parking_lot::Mutex::new(batches.into_iter()));
+    let mut tasks = Vec::new();
+    for _ in 0..concurrency.max(1) {
+        let (queue, client, url) = (queue.clone(), client.clone(), url.clone());
+        let bar_inc = bar.clone_handle();
+        tasks.push(tokio::spawn(async move {
+            let mut accepted = 0u64;
+            loop {
+                let Some(body) = queue.lock().next() else { break };
+                let v = post(&client, &url, body, true).await?;
+                let a = v["accepted"].as_u64().unwrap_or(0);
+                accepted += a;
+                bar_inc.inc(a);
+            }
+            Ok::<u64, CliError>(accepted)
+        }));
+    }
+    let mut accepted = 0;
+    for t in tasks {
+        accepted += t.await.map_err(|e| CliError::Other(e.to_string()))??;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    bar.finish();
+    // Exact-query latency over the same data, through HTTP and in-process.
+    let qrows: Vec<Value> = Synth::new(SynthConfig { n: queries, seed: seed + 1, video, id_prefix: "q".into() })
+        .map(|r| {
+            let j = r.to_json();
+            let mut b = json!({"control": j["control"], "predicates": j["predicates"], "k": 10, "exact": true});
+            if video {
+                b["video"] = j["video"].clone();
+            }
+            b
+        })
+        .collect();
+    // The first query fits the embedder and fills the embedding cache: time it on its own.
+    let tw = Instant::now();
+    server.svc.query("bench", &qrows[0])?;
+    let warmup_ms = tw.elapsed().as_secs_f64() * 1e3;
+    let qurl = format!("{}/query", server.base);
+    let mut http_ms = Vec::new();
+    let mut engine_ms = Vec::new();
+    for q in &qrows {
+        let t = Instant::now();
+        let v = post(&client, &qurl, q.to_string(), false).await?;
+        http_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        engine_ms.push(v["took_ms"].as_f64().unwrap_or(f64::NAN));
+    }
+    http_ms.sort_by(f64::total_cmp);
+    engine_ms.sort_by(f64::total_cmp);
+    let report = json!({
+        "experiences": accepted,
+        "video": video,
+        "batch": batch,
+        "concurrency": concurrency,
+        "ingest_seconds": secs,
+        "ingest_per_second": accepted as f64 / secs,
+        "ingest_mb_per_second": bytes as f64 / secs / 1e6,
+        "exact_query": {
+            "queries": qrows.len(),
+            "first_query_ms_fit_and_cache": warmup_ms,
+            "http_p50_ms": percentile(&http_ms, 50.0),
+            "http_p99_ms": percentile(&http_ms, 99.0),
+            "engine_p50_ms": percentile(&engine_ms, 50.0),
+            "engine_p99_ms": percentile(&engine_ms, 99.0),
+        },
+        "collection": server.svc.info("bench")?.stats,
+    });
+    emit(json, &report, || {
+        format!(
+            "ingest: {accepted} experiences ({}) in {secs:.1} s = {:.0} experiences/s ({:.1} MB/s NDJSON over HTTP, batch {batch}, {concurrency} connection(s))\n\
+             exact top-10 query at {accepted}: p50 {:.2} ms / p99 {:.2} ms over HTTP; engine p50 {:.2} ms (first query, which fits the embedder: {warmup_ms:.0} ms)",
+            if video { "with 1024-d video" } else { "no video" },
+            accepted as f64 / secs,
+            bytes as f64 / secs / 1e6,
+            percentile(&http_ms, 50.0),
+            percentile(&http_ms, 99.0),
+            percentile(&engine_ms, 50.0),
+        )
+    });
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn bench_http(n: usize, levels: &[usize], requests: usize, k: usize, video: bool, exact: bool, seed: u64, json: bool) -> Result<(), CliError> {
+    let server = start_server().await?;
+    let bar = Progress::new(n as u64, "load data");
+    let mut batch = Vec::with_capacity(2000);
+    for row in Synth::new(SynthConfig { n, seed, video, id_prefix: "b".into() }) {
+        batch.push(row.to_json());
+        if batch.len() == 2000 {
+            server.svc.ingest("bench", &batch)?;
+            bar.inc(batch.len() as u64);
+            batch.clear();
+        }
+    }
+    server.svc.ingest("bench", &batch)?;
+    bar.finish();
+    let bodies: Arc<Vec<String>> = Arc::new(
+        Synth::new(SynthConfig { n: 256, seed: seed + 1, video, id_prefix: "q".into() })
+            .map(|r| {
+                let j = r.to_json();
+                let mut b = json!({"control": j["control"], "predicates": j["predicates"], "k": k, "exact": exact});
+                if video {
+                    b["video"] = j["video"].clone();
+                }
+                b.to_string()
+            })
+            .collect(),
+    );
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(64)
+        .timeout(Duration::from_secs(30))
+        .build()
+        .map_err(|e| CliError::Other(e.to_string()))?;
+    let url = format!("{}/query", server.base);
+    post(&client, &url, bodies[0].clone(), false).await?; // warm-up: fit + cache
+    let mut results = Vec::new();
+    for &c in levels {
+        let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let t0 = Instant::now();
+        let mut tasks = Vec::new();
+        for _ in 0..c.max(1) {
+            let (client, url, bodies, next) = (client.clone(), url.clone(), bodies.clone(), next.clone());
+            tasks.push(tokio::spawn(async move {
+                let mut lat = Vec::new();
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if i >= requests {
+                        break;
+                    }
+                    let t = Instant::now();
+                    post(&client, &url, bodies[i % bodies.len()].clone(), false).await?;
+                    lat.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                Ok::<Vec<f64>, CliError>(lat)
+            }));
+        }
+        let mut lat = Vec::new();
+        for t in tasks {
+            lat.extend(t.await.map_err(|e| CliError::Other(e.to_string()))??);
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        lat.sort_by(f64::total_cmp);
+        results.push(json!({
+            "concurrency": c,
+            "requests": lat.len(),
+            "requests_per_second": lat.len() as f64 / secs,
+            "p50_ms": percentile(&lat, 50.0),
+            "p99_ms": percentile(&lat, 99.0),
+        }));
+    }
+    let report = json!({"experiences": n, "video": video, "k": k, "exact": exact, "levels": results});
+    emit(json, &report, || {
+        let mut s = format!("REST top-{k} queries over {n} experiences ({}):\n", if exact { "exact" } else { "default plan" });
+        for r in &results {
+            s.push_str(&format!(
+                "  concurrency {:>3}: {:>7.0} req/s, p50 {:.2} ms, p99 {:.2} ms\n",
+                r["concurrency"], r["requests_per_second"].as_f64().unwrap_or(0.0), r["p50_ms"].as_f64().unwrap_or(0.0), r["p99_ms"].as_f64().unwrap_or(0.0)
+            ));
+        }
+        s.trim_end().to_string()
+    });
+    Ok(())
+}

@@ -1,0 +1,162 @@
+//! `safeauto-db demo`: the main job on an embedded default. It builds a database (temporary
+//! unless `--dir`), ingests seeded synthetic experiences with video and the committed bddx-real
+//! excerpt, runs held-out queries and prints what was retrieved for a few scenarios.
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+
+use clap::Args;
+use serde_json::{json, Value};
+
+use super::{emit, CliError, JsonFlag, Progress};
+use crate::import::bddx_real_row;
+use crate::schema::Schema;
+use crate::service::{Service, ServiceError};
+use crate::synth::{Synth, SynthConfig};
+
+const EXCERPT_TRAIN: &str = include_str!("../../examples/data/bddx-real-excerpt-train.jsonl");
+const EXCERPT_DEV: &str = include_str!("../../examples/data/bddx-real-excerpt-dev.jsonl");
+
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    /// Keep the database here instead of a temporary directory.
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Synthetic experiences to ingest.
+    #[arg(long, default_value_t = 4000)]
+    n: usize,
+    /// Held-out synthetic queries.
+    #[arg(long, default_value_t = 200)]
+    queries: usize,
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    #[command(flatten)]
+    json: JsonFlag,
+}
+
+fn labels(payload: &Value) -> BTreeSet<String> {
+    payload
+        .get("action_predicates")
+        .and_then(Value::as_array)
+        .map(|a| a.iter().filter_map(|x| x.as_str().map(str::to_string)).collect())
+        .unwrap_or_default()
+}
+
+fn text(payload: &Value) -> String {
+    format!(
+        "{} {}",
+        payload.get("action").and_then(Value::as_str).unwrap_or(""),
+        payload.get("justification").and_then(Value::as_str).unwrap_or("")
+    )
+}
+
+struct Section {
+    report: Value,
+    human: String,
+}
+
+/// Query with each (body, truth payload); measure act@1 and keep a few examples to show.
+fn evaluate(svc: &Service, coll: &str, queries: &[(Value, Value)], show: usize, title: &str) -> Result<Section, CliError> {
+    let mut hits1 = 0usize;
+    let mut examples = Vec::new();
+    let mut human = format!("== {title}\n");
+    let mut lat = Vec::new();
+    let bar = Progress::new(queries.len() as u64, "queries");
+    for (i, (body, truth)) in queries.iter().enumerate() {
+        let r = svc.query(coll, body)?;
+        lat.push(r.took_ms);
+        let top_ok = r.hits.first().is_some_and(|h| labels(&h.payload) == labels(truth));
+        hits1 += top_ok as usize;
+        if i < show {
+            human.push_str(&format!("query: {}\n", text(truth)));
+            for h in r.hits.iter().take(3) {
+                let mark = if labels(&h.payload) == labels(truth) { "same action" } else { "other action" };
+                human.push_str(&format!("   {:.3}  [{mark}]  {}\n", h.score, text(&h.payload)));
+            }
+            examples.push(json!({"query": text(truth), "hits": r.hits.iter().take(3).map(|h| json!({"id": h.id, "score": h.score, "text": text(&h.payload)})).collect::<Vec<_>>()}));
+        }
+        bar.inc(1);
+    }
+    bar.finish();
+    lat.sort_by(f64::total_cmp);
+    let act1 = hits1 as f64 / queries.len().max(1) as f64;
+    let p50 = lat.get(lat.len() / 2).copied().unwrap_or(0.0);
+    human.push_str(&format!(
+        "act@1 (top hit has the query's ground-truth action set): {act1:.3} over {} queries; median query {p50:.2} ms\n",
+        queries.len()
+    ));
+    Ok(Section {
+        report: json!({"queries": queries.len(), "act_at_1": act1, "median_ms": p50, "examples": examples}),
+        human,
+    })
+}
+
+pub fn run(a: DemoArgs) -> Result<(), CliError> {
+    let tmp;
+    let dir = match &a.dir {
+        Some(d) => d.clone(),
+        None => {
+            tmp = tempfile::tempdir().map_err(|e| CliError::Other(format!("temporary directory: {e}")))?;
+            tmp.path().to_path_buf()
+        }
+    };
+    let svc = Service::open(&dir)?;
+    let bddx = || Schema::builtin("bddx").map_err(ServiceError::from);
+
+    // 1. Synthetic experiences with video.
+    svc.create("synth", bddx()?)?;
+    let bar = Progress::new(a.n as u64, "ingest synth");
+    let rows: Vec<Value> = Synth::new(SynthConfig { n: a.n, seed: a.seed, video: true, id_prefix: "synth".into() })
+        .map(|r| r.to_json())
+        .collect();
+    for chunk in rows.chunks(1000) {
+        svc.ingest("synth", chunk)?;
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish();
+    let synth_queries: Vec<(Value, Value)> =
+        Synth::new(SynthConfig { n: a.queries, seed: a.seed + 1000, video: true, id_prefix: "query".into() })
+            .map(|r| {
+                let j = r.to_json();
+                (json!({"video": j["video"], "control": j["control"], "predicates": j["predicates"], "k": 3}), j["payload"].clone())
+            })
+            .collect();
+    let synth = evaluate(&svc, "synth", &synth_queries, 3, "synthetic BDD-X-shaped experiences (video + control + predicates)")?;
+
+    // 2. The committed real excerpt: database = train rows, queries = dev rows (other videos).
+    svc.create("bddx-real", bddx()?)?;
+    let parse = |text: &str| -> Result<Vec<Value>, CliError> {
+        text.lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+            .map(|(i, l)| {
+                let v: Value = serde_json::from_str(l).map_err(|e| CliError::Input(format!("excerpt line {}: {e}", i + 1)))?;
+                Ok(bddx_real_row(&v, i + 1)?)
+            })
+            .collect()
+    };
+    let train = parse(EXCERPT_TRAIN)?;
+    svc.ingest("bddx-real", &train)?;
+    let real_queries: Vec<(Value, Value)> = parse(EXCERPT_DEV)?
+        .into_iter()
+        .map(|e| (json!({"control": e["control"], "predicates": e["predicates"], "k": 3}), e["payload"].clone()))
+        .collect();
+    let real = evaluate(&svc, "bddx-real", &real_queries, 3, "real BDD-X excerpt (no video: control + predicates)")?;
+
+    let report = json!({
+        "database": dir.display().to_string(),
+        "embedder": "baseline",
+        "synthetic": synth.report,
+        "bddx_real_excerpt": real.report,
+    });
+    emit(a.json.json, &report, || {
+        format!(
+            "safeauto-db demo: database at {} ({})\n\n{}\n{}",
+            dir.display(),
+            if a.dir.is_some() { "kept" } else { "temporary" },
+            synth.human,
+            real.human
+        )
+    });
+    Ok(())
+}

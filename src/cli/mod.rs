@@ -1,0 +1,210 @@
+//! The `safeauto-db` command line. Each subcommand is a thin layer over the service and library
+//! crates: parse flags, call, print a human report or (`--json`) the machine-readable one.
+
+mod bench;
+mod data;
+mod demo;
+mod progress;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+pub use progress::Progress;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CliError {
+    #[error(transparent)]
+    Service(#[from] crate::service::ServiceError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Input(String),
+    #[error("{0}")]
+    Other(String),
+}
+
+impl CliError {
+    pub fn io(path: &std::path::Path, source: std::io::Error) -> CliError {
+        CliError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+}
+
+impl From<crate::store::StoreError> for CliError {
+    fn from(e: crate::store::StoreError) -> Self {
+        CliError::Service(e.into())
+    }
+}
+
+impl From<crate::experience::FieldError> for CliError {
+    fn from(e: crate::experience::FieldError) -> Self {
+        CliError::Service(e.into())
+    }
+}
+
+#[derive(Parser, Debug)]
+#[command(name = "safeauto-db", version, about = "Multimodal retrieval database for driving experiences, with MLN safety verification (SafeAuto)")]
+pub struct Cli {
+    /// Log filter (tracing EnvFilter syntax), e.g. `info`, `safeauto_db=debug`.
+    #[arg(long, global = true, env = "SAFEAUTO_LOG", default_value = "warn")]
+    pub log: String,
+    #[command(subcommand)]
+    pub cmd: Cmd,
+}
+
+/// Where the database lives.
+#[derive(Args, Debug, Clone)]
+pub struct DataDir {
+    /// Database directory (created if missing).
+    #[arg(long, env = "SAFEAUTO_DATA", default_value = "./safeauto-data")]
+    pub data: PathBuf,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct JsonFlag {
+    /// Print the machine-readable report (JSON) instead of the human one.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Cmd {
+    /// Run the REST API server.
+    Serve {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long, default_value = "127.0.0.1:7878")]
+        addr: SocketAddr,
+        /// Largest accepted request body, in MiB.
+        #[arg(long, default_value_t = 64)]
+        max_body_mb: usize,
+    },
+    /// Create a collection.
+    Create {
+        #[command(flatten)]
+        data: DataDir,
+        /// Collection name.
+        #[arg(long)]
+        collection: String,
+        /// A built-in schema (`bddx`, `drivelm`) or the path of a schema JSON file.
+        #[arg(long, default_value = "bddx")]
+        schema: String,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+    /// Ingest experiences from a JSONL file (one ingest-API experience per line). The whole file
+    /// is validated before anything is written.
+    Ingest {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long)]
+        collection: String,
+        file: PathBuf,
+        /// Experiences per durable batch.
+        #[arg(long, default_value_t = 2000)]
+        batch: usize,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+    /// Import a published dataset format.
+    Import {
+        #[command(subcommand)]
+        format: ImportFormat,
+    },
+    /// Query a collection.
+    Query(data::QueryArgs),
+    /// Generate seeded synthetic BDD-X-shaped experiences (JSONL to a file, or straight into a collection).
+    Synth(data::SynthArgs),
+    /// Compact a collection's log into a segment.
+    Compact {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long)]
+        collection: String,
+    },
+    /// The main job on an embedded default: build a database, ingest, query, print a report.
+    Demo(demo::DemoArgs),
+    /// Measurements (all report JSON with --json).
+    Bench {
+        #[command(subcommand)]
+        what: bench::BenchCmd,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+pub enum ImportFormat {
+    /// The bddx-real JSONL format (see DEVELOPERS.md).
+    BddxReal {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long)]
+        collection: String,
+        file: PathBuf,
+        /// Create the collection (schema bddx) if it does not exist.
+        #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+        create: bool,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+}
+
+fn init_tracing(filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_new(filter).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Print a report: JSON when asked, else its human rendering.
+pub fn emit(json: bool, value: &serde_json::Value, human: impl FnOnce() -> String) {
+    if json {
+        println!("{}", serde_json::to_string_pretty(value).unwrap_or_else(|_| value.to_string()));
+    } else {
+        println!("{}", human());
+    }
+}
+
+pub fn run(cli: Cli) -> Result<(), CliError> {
+    init_tracing(&cli.log);
+    match cli.cmd {
+        Cmd::Serve { data, addr, max_body_mb } => {
+            if cli.log == "warn" {
+                init_tracing("info");
+            }
+            let svc = std::sync::Arc::new(crate::service::Service::open(&data.data)?);
+            let rt = tokio::runtime::Runtime::new().map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
+            rt.block_on(async move {
+                let shutdown = async {
+                    let _ = tokio::signal::ctrl_c().await;
+                    tracing::info!("shutting down");
+                };
+                crate::http::serve(svc, addr, max_body_mb << 20, shutdown).await
+            })
+            .map_err(|e| CliError::Other(format!("server on {addr}: {e}")))
+        }
+        Cmd::Create { data, collection, schema, json } => data::create(&data.data, &collection, &schema, json.json),
+        Cmd::Ingest { data, collection, file, batch, json } => data::ingest(&data.data, &collection, &file, batch, json.json),
+        Cmd::Import {
+            format: ImportFormat::BddxReal { data, collection, file, create, json },
+        } => data::import_bddx_real(&data.data, &collection, &file, create, json.json),
+        Cmd::Query(a) => data::query(a),
+        Cmd::Synth(a) => data::synth(a),
+        Cmd::Compact { data, collection } => {
+            let svc = crate::service::Service::open(&data.data)?;
+            let did = svc.compact(&collection)?;
+            println!("{}", if did { "compacted" } else { "nothing to compact" });
+            Ok(())
+        }
+        Cmd::Demo(a) => demo::run(a),
+        Cmd::Bench { what } => bench::run(what),
+    }
+}

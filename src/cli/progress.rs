@@ -1,0 +1,38 @@
+//! Progress bars for long CLI work (hidden when stderr is not a terminal, so logs stay clean).
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+pub struct Progress(ProgressBar);
+
+impl Progress {
+    pub fn new(total: u64, what: &str) -> Progress {
+        let bar = ProgressBar::new(total);
+        let style = ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} ({per_sec}, eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> ");
+        bar.set_style(style);
+        bar.set_message(what.to_string());
+        Progress(bar)
+    }
+
+    /// Another handle to the same bar (for concurrent workers).
+    pub fn clone_handle(&self) -> Progress {
+        Progress(self.0.clone())
+    }
+
+    pub fn inc(&self, n: u64) {
+        self.0.inc(n);
+    }
+
+    pub fn set(&self, pos: u64) {
+        self.0.set_position(pos);
+    }
+
+    pub fn message(&self, m: String) {
+        self.0.set_message(m);
+    }
+
+    pub fn finish(&self) {
+        self.0.finish_and_clear();
+    }
+}
