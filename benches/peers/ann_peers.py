@@ -1,0 +1,91 @@
+#!/usr/bin/env python3
+"""Peer ANN libraries on the exact vectors/queries/ground truth written by safeauto-index's
+bench harness (`bench::recall` with a Python given): hnswlib and FAISS HNSW, inner product on
+unit vectors, same M / ef_construction, build on all cores, search one query at a time on one
+thread (ann-benchmarks' rule). Prints nothing but progress to stderr; writes JSON to --out.
+
+Inputs in --dir: base.f32 (n x dim), queries.f32 (nq x dim), gt.u32 (nq x k), raw little-endian.
+"""
+import argparse, json, os, sys, time
+
+import numpy as np
+
+
+def recall(found, gt, k):
+    return sum(len(set(f[:k]) & set(g)) for f, g in zip(found, gt)) / (k * len(gt))
+
+
+def run_hnswlib(base, queries, gt, a, out):
+    import hnswlib
+
+    n, dim = base.shape
+    p = hnswlib.Index(space="ip", dim=dim)
+    p.init_index(max_elements=n, M=a.m, ef_construction=a.ef_construction, random_seed=1)
+    p.set_num_threads(os.cpu_count() or 1)
+    t = time.perf_counter()
+    p.add_items(base, np.arange(n))
+    out["build_seconds"]["hnswlib"] = time.perf_counter() - t
+    p.set_num_threads(1)
+    for ef in a.ef:
+        p.set_ef(max(ef, a.k))
+        found = []
+        t = time.perf_counter()
+        for q in queries:
+            labels, _ = p.knn_query(q, k=a.k)
+            found.append(labels[0])
+        dt = time.perf_counter() - t
+        out["points"].append({"library": "hnswlib", "ef": ef, "recall": recall(found, gt, a.k),
+                              "qps": len(queries) / dt})
+        print(f"hnswlib ef={ef} {out['points'][-1]}", file=sys.stderr)
+
+
+def run_faiss(base, queries, gt, a, out):
+    import faiss
+
+    n, dim = base.shape
+    idx = faiss.IndexHNSWFlat(dim, a.m, faiss.METRIC_INNER_PRODUCT)
+    idx.hnsw.efConstruction = a.ef_construction
+    faiss.omp_set_num_threads(os.cpu_count() or 1)
+    t = time.perf_counter()
+    idx.add(base)
+    out["build_seconds"]["faiss-hnsw"] = time.perf_counter() - t
+    faiss.omp_set_num_threads(1)
+    for ef in a.ef:
+        idx.hnsw.efSearch = max(ef, a.k)
+        found = []
+        t = time.perf_counter()
+        for q in queries:
+            _, labels = idx.search(q.reshape(1, -1), a.k)
+            found.append(labels[0])
+        dt = time.perf_counter() - t
+        out["points"].append({"library": "faiss-hnsw", "ef": ef, "recall": recall(found, gt, a.k),
+                              "qps": len(queries) / dt})
+        print(f"faiss ef={ef} {out['points'][-1]}", file=sys.stderr)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dir", required=True)
+    ap.add_argument("--dim", type=int, required=True)
+    ap.add_argument("--k", type=int, default=10)
+    ap.add_argument("--m", type=int, default=16)
+    ap.add_argument("--ef-construction", type=int, default=200)
+    ap.add_argument("--ef", type=lambda s: [int(x) for x in s.split(",")], default=[16, 32, 64, 128])
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args()
+    base = np.fromfile(os.path.join(a.dir, "base.f32"), dtype="<f4").reshape(-1, a.dim)
+    queries = np.fromfile(os.path.join(a.dir, "queries.f32"), dtype="<f4").reshape(-1, a.dim)
+    gt = np.fromfile(os.path.join(a.dir, "gt.u32"), dtype="<u4").reshape(len(queries), a.k).tolist()
+    out = {"build_seconds": {}, "points": [], "missing": []}
+    for name, fn in (("hnswlib", run_hnswlib), ("faiss", run_faiss)):
+        try:
+            fn(base, queries, gt, a, out)
+        except ImportError as e:
+            out["missing"].append(name)
+            print(f"skipping {name}: {e}", file=sys.stderr)
+    with open(a.out, "w") as f:
+        json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
