@@ -47,7 +47,7 @@ impl SimConfig {
 }
 
 /// SplitMix64 (Steele et al. 2014): tiny, seedable, identical output everywhere.
-pub(crate) struct SplitMix64(u64);
+pub struct SplitMix64(u64);
 
 impl SplitMix64 {
     pub fn new(seed: u64) -> Self {
