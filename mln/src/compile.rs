@@ -106,18 +106,6 @@ pub(crate) fn eval_worlds(
     out.copy_from_slice(&stack[..nwords]);
 }
 
-/// Truth value of a formula in one fully specified assignment (used for reports, not hot paths).
-pub(crate) fn eval_one(f: &Formula, truth: &dyn Fn(&str) -> bool) -> bool {
-    match f {
-        Formula::Atom { name, .. } => truth(name),
-        Formula::Not(a) => !eval_one(a, truth),
-        Formula::And(v) => v.iter().all(|g| eval_one(g, truth)),
-        Formula::Or(v) => v.iter().any(|g| eval_one(g, truth)),
-        Formula::Imp(a, b) => !eval_one(a, truth) || eval_one(b, truth),
-        Formula::Iff(a, b) => eval_one(a, truth) == eval_one(b, truth),
-    }
-}
-
 pub(crate) fn bit(words: &[u64], k: usize) -> bool {
     words[k / 64] >> (k % 64) & 1 == 1
 }

@@ -496,27 +496,21 @@ impl Engine {
         })
     }
 
-    /// Text, weight (`None` = hard) of the formulas false in one full assignment.
+    /// (formula index, is hard) of the formulas false in one full assignment: the compiled ops
+    /// run on a one-world "set" whose action bits are the given actions.
     pub(crate) fn violated(&self, actions: &[usize], obs: &[bool]) -> Vec<(usize, bool)> {
-        let truth = |name: &str| {
-            let Some(i) = self.program.predicate_index(name) else {
-                return false;
-            };
-            if let Some(a) = self.actions.iter().position(|&x| x == i) {
-                actions.contains(&a)
-            } else {
-                self.observed
-                    .iter()
-                    .position(|&x| x == i)
-                    .is_some_and(|o| obs[o])
-            }
-        };
-        self.program
-            .formulas
+        let bits: Vec<Vec<u64>> = (0..self.actions.len())
+            .map(|a| vec![u64::from(actions.contains(&a))])
+            .collect();
+        let mut stack = Vec::with_capacity(8);
+        let mut out = [0u64];
+        self.compiled
             .iter()
             .enumerate()
-            .filter(|(_, f)| !crate::compile::eval_one(&f.formula, &truth))
-            .map(|(i, f)| (i, f.is_hard()))
+            .filter_map(|(i, ops)| {
+                eval_worlds(ops, &bits, obs, 1, &mut stack, &mut out);
+                (out[0] & 1 == 0).then(|| (i, self.program.formulas[i].is_hard()))
+            })
             .collect()
     }
 
