@@ -1,0 +1,160 @@
+//! The binary end to end: crash safety under kill -9, importing and querying bddx-real through
+//! the CLI and REST, and the demo.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+use serde_json::{json, Value};
+
+const BIN: &str = env!("CARGO_BIN_EXE_safeauto-db");
+
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The full bddx-real data if this checkout sits next to `shared/`, else the committed excerpt.
+fn bddx_files() -> (PathBuf, PathBuf, bool) {
+    let full = repo().join("../shared/data/bddx-real");
+    if full.join("train.jsonl").exists() {
+        (full.join("train.jsonl"), full.join("dev.jsonl"), true)
+    } else {
+        eprintln!("note: ../shared/data/bddx-real is absent; using the committed excerpt instead");
+        let ex = repo().join("examples/data");
+        (ex.join("bddx-real-excerpt-train.jsonl"), ex.join("bddx-real-excerpt-dev.jsonl"), false)
+    }
+}
+
+fn run(args: &[&str]) -> Value {
+    let out = Command::new(BIN).args(args).output().expect("run binary");
+    assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{args:?}: not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+fn serve(data: &Path) -> (Child, String) {
+    let mut child = Command::new(BIN)
+        .args(["serve", "--addr", "127.0.0.1:0", "--data"])
+        .arg(data)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn server");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line).expect("read listening line");
+    let base = line.trim().strip_prefix("listening on ").expect("listening line").to_string();
+    (child, base)
+}
+
+fn exp(id: &str, speed: f64) -> Value {
+    json!({"id": id, "control": (0..28).map(|i| speed + i as f64 * 0.01).collect::<Vec<_>>(), "predicates": ["HCSKeep"]})
+}
+
+#[test]
+fn acknowledged_writes_survive_kill_9() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut child, base) = serve(dir.path());
+    let client = reqwest::blocking::Client::new();
+    let r = client
+        .post(format!("{base}/v1/collections"))
+        .json(&json!({"name": "bx", "schema": "bddx"}))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let mut acked = Vec::new();
+    for b in 0..20 {
+        let batch: Vec<Value> = (0..50).map(|i| exp(&format!("e{b}-{i}"), b as f64)).collect();
+        let r = client
+            .post(format!("{base}/v1/collections/bx/experiences"))
+            .json(&json!({"experiences": batch}))
+            .send()
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        acked.extend((0..50).map(|i| format!("e{b}-{i}")));
+    }
+    child.kill().unwrap(); // SIGKILL: no shutdown hooks run
+    child.wait().unwrap();
+    let (mut child, base) = serve(dir.path());
+    let info: Value = client.get(format!("{base}/v1/collections/bx")).send().unwrap().json().unwrap();
+    assert_eq!(info["experiences"], acked.len());
+    for id in acked.iter().step_by(97) {
+        let r = client.get(format!("{base}/v1/collections/bx/experiences/{id}")).send().unwrap();
+        assert_eq!(r.status(), 200, "{id} lost");
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+}
+
+#[test]
+fn import_bddx_real_and_query_it_through_cli_and_rest() {
+    let (train, dev, full) = bddx_files();
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().to_str().unwrap();
+    let r = run(&["import", "bddx-real", "--data", data, "--collection", "bx", train.to_str().unwrap(), "--json"]);
+    let n_train = std::fs::read_to_string(&train).unwrap().lines().filter(|l| !l.trim().is_empty()).count();
+    assert_eq!(r["imported"], n_train);
+    if full {
+        assert_eq!(n_train, 1919);
+    }
+    let r = run(&[
+        "query", "--data", data, "--collection", "bx", "--bddx-real", dev.to_str().unwrap(), "--limit", "4", "--k", "2",
+        "--exclude-same-video", "--json",
+    ]);
+    let results = r.as_array().unwrap();
+    assert_eq!(results.len(), 4);
+    for q in results {
+        let hits = q["result"]["hits"].as_array().unwrap();
+        assert_eq!(hits.len(), 2);
+        assert!(hits[0]["payload"]["action"].is_string());
+        assert!(hits[0]["payload"]["action_predicates"].is_array(), "labels stay in the payload");
+    }
+    // The same collection over REST, queried with a dev row's control and predicates.
+    let (mut child, base) = serve(dir.path());
+    let row: Value = serde_json::from_str(std::fs::read_to_string(&dev).unwrap().lines().next().unwrap()).unwrap();
+    let e = safeauto_db::import::bddx_real_row(&row, 1).unwrap();
+    let body = json!({"control": e["control"], "predicates": e["predicates"], "k": 3,
+                      "filter": {"exclude_payload": {"video_id": row["video_id"]}}});
+    let resp: Value = reqwest::blocking::Client::new()
+        .post(format!("{base}/v1/collections/bx/query"))
+        .json(&body)
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let hits = resp["hits"].as_array().unwrap();
+    assert_eq!(hits.len(), 3);
+    assert!(hits.iter().all(|h| h["payload"]["video_id"] != row["video_id"]));
+    assert_eq!(resp["hits"][0]["id"], results[0]["result"]["hits"][0]["id"], "CLI and REST agree on the first dev row");
+}
+
+#[test]
+fn a_bad_line_in_a_cli_ingest_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().to_str().unwrap();
+    run(&["create", "--data", data, "--collection", "bx", "--json"]);
+    let file = dir.path().join("in.jsonl");
+    let mut bad = exp("b", 1.0);
+    bad["control"] = json!([1]);
+    std::fs::write(&file, format!("{}\n{}\n", exp("a", 1.0), bad)).unwrap();
+    let out = Command::new(BIN)
+        .args(["ingest", "--data", data, "--collection", "bx", file.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("experiences[1].control") && err.contains("nothing written"), "{err}");
+    let out = Command::new(BIN).args(["synth", "--n", "0", "--out"]).arg(dir.path().join("x")).output().unwrap();
+    assert!(out.status.success());
+    let info = run(&["create", "--data", data, "--collection", "other", "--json"]);
+    assert_eq!(info["experiences"], 0);
+}
+
+#[test]
+fn demo_runs_offline_and_retrieves_same_action_experiences() {
+    let r = run(&["demo", "--n", "600", "--queries", "40", "--json"]);
+    assert!(r["synthetic"]["act_at_1"].as_f64().unwrap() > 0.5, "{r}");
+    assert_eq!(r["bddx_real_excerpt"]["queries"], 140);
+    assert!(r["bddx_real_excerpt"]["act_at_1"].as_f64().unwrap() > 0.2);
+}

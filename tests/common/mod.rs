@@ -1,0 +1,109 @@
+//! Shared helpers for the end-to-end tests: an in-process server on a loopback port.
+
+#![allow(dead_code)]
+
+use std::path::Path;
+use std::sync::Arc;
+
+use safeauto_db::http::{metrics::Metrics, router, AppState};
+use safeauto_db::service::Service;
+use serde_json::{json, Value};
+
+pub struct TestServer {
+    pub base: String,
+    pub svc: Arc<Service>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<()>>,
+}
+
+impl TestServer {
+    pub async fn start(dir: &Path) -> TestServer {
+        Self::start_with_limit(dir, 64 << 20).await
+    }
+
+    pub async fn start_with_limit(dir: &Path, max_body: usize) -> TestServer {
+        let svc = Arc::new(Service::open(dir).expect("open service"));
+        let state = AppState {
+            svc: svc.clone(),
+            metrics: Arc::new(Metrics::new()),
+        };
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let app = router(state, max_body);
+        let task = tokio::spawn(async move {
+            let _ = axum::serve(listener, app)
+                .with_graceful_shutdown(async {
+                    let _ = rx.await;
+                })
+                .await;
+        });
+        TestServer {
+            base: format!("http://{addr}"),
+            svc,
+            stop: Some(tx),
+            task: Some(task),
+        }
+    }
+
+    /// Stop serving and release the collections (so the directory can be reopened).
+    pub async fn stop(mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        if let Some(t) = self.task.take() {
+            let _ = t.await;
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+}
+
+pub async fn post(url: &str, body: &Value) -> (u16, Value) {
+    let r = reqwest::Client::new().post(url).json(body).send().await.expect("send");
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+pub async fn post_raw(url: &str, body: Vec<u8>, content_type: &str) -> (u16, Value) {
+    let r = reqwest::Client::new()
+        .post(url)
+        .header("content-type", content_type)
+        .body(body)
+        .send()
+        .await
+        .expect("send");
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+pub async fn get(url: &str) -> (u16, Value) {
+    let r = reqwest::get(url).await.expect("send");
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+pub async fn delete(url: &str) -> (u16, Value) {
+    let r = reqwest::Client::new().delete(url).send().await.expect("send");
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+/// A valid bddx experience: control ramps from `speed`, payload carries a video id.
+pub fn exp(id: &str, speed: f64, preds: &[&str], video_id: &str) -> Value {
+    let control: Vec<f64> = (0..28).map(|i| speed + 0.1 * i as f64).collect();
+    json!({"id": id, "control": control, "predicates": preds, "text": format!("text of {id}"),
+           "payload": {"video_id": video_id, "action": format!("action {id}")}})
+}
+
+/// Assert an error envelope with this status, code and field.
+pub fn assert_error(resp: &(u16, Value), status: u16, code: &str, field: Option<&str>) {
+    assert_eq!(resp.0, status, "status of {}", resp.1);
+    assert_eq!(resp.1["error"]["code"], code, "code of {}", resp.1);
+    if let Some(f) = field {
+        assert_eq!(resp.1["error"]["field"], f, "field of {}", resp.1);
+    }
+    assert!(resp.1["error"]["message"].as_str().is_some_and(|m| !m.is_empty()));
+}
