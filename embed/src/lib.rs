@@ -1,1 +1,28 @@
-//! placeholder: filled by the embed work
+//! SafeAuto's multimodal ranking projectors ("Multimodal RAG", ICML 2025) on candle, CPU.
+//!
+//! The crate knows matrices, not the store: callers hand over [`Inputs`] (video, control,
+//! predicates as row-major `f32` matrices, each with a per-row presence mask) and unit-norm text
+//! embeddings, and get back a [`Projector`] whose unified embeddings rank experiences the way their
+//! texts rank each other. Text encoders ([`text`]) produce those targets; [`quality`] measures how
+//! well an embedding retrieves.
+
+pub mod config;
+pub mod error;
+pub mod features;
+pub mod inputs;
+pub mod loss;
+mod model;
+pub mod projector;
+pub mod quality;
+pub mod rng;
+pub mod synth;
+pub mod text;
+pub mod train;
+
+pub use config::{ControlFeatures, ControlNorm, ModalityWeights, ProjectorConfig, TrainConfig};
+pub use error::EmbedError;
+pub use inputs::{stack_rows, Inputs, ModalityInput};
+pub use projector::{Projector, FORMAT_VERSION, SCHEMA_NAME};
+pub use quality::{evaluate, EvalSet, QualityAtK, QualityReport};
+pub use text::{minilm::MiniLm, provided::Provided, tfidf::TfIdf, TextEncoder};
+pub use train::{train, EpochProgress, TrainSummary, TrainTargets};

@@ -1,0 +1,446 @@
+//! Retrieval quality on real BDD-X (issue 5): database = `train.jsonl`, queries = `dev.jsonl`, no
+//! video. Prints act@1 / sim@k / gain@k for the z-scored baseline, the paper's projector, its
+//! ablations and our improvements; `--json` prints the same as JSON.
+//!
+//! ```text
+//! cargo run --release -p safeauto-embed --example bddx_retrieval -- [--json] [--seeds 3]
+//!     [--data DIR] [--minilm DIR | env SAFEAUTO_MINILM_DIR] [--only NAME,NAME]
+//! ```
+//! Train and dev share no source video, so nothing is excluded (`--exclude-same-video` turns the
+//! same-video filter on anyway).
+
+use std::collections::BTreeSet;
+use std::error::Error;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+use serde::{Deserialize, Serialize};
+
+use safeauto_embed::{
+    evaluate, train, ControlFeatures, ControlNorm, EvalSet, Inputs, MiniLm, ModalityInput,
+    ProjectorConfig, QualityReport, TextEncoder, TfIdf, TrainConfig, TrainTargets,
+};
+
+#[derive(Deserialize)]
+struct Control {
+    speed: Vec<f32>,
+    curvature: Vec<f32>,
+    acceleration: Vec<f32>,
+    course: Vec<f32>,
+}
+
+#[derive(Deserialize)]
+struct Row {
+    video_id: String,
+    control: Control,
+    action: String,
+    justification: String,
+    action_predicates: BTreeSet<String>,
+    env_predicates: Vec<String>,
+    cs_predicates: Vec<String>,
+}
+
+struct Split {
+    inputs: Inputs,
+    texts: Vec<String>,
+    labels: Vec<BTreeSet<String>>,
+    videos: Vec<String>,
+}
+
+fn load(path: &Path, predicates: &[String]) -> Result<Split, Box<dyn Error>> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let (mut control, mut preds) = (Vec::new(), Vec::new());
+    let mut s = Split {
+        inputs: Inputs::default(),
+        texts: vec![],
+        labels: vec![],
+        videos: vec![],
+    };
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let r: Row =
+            serde_json::from_str(line).map_err(|e| format!("{}:{}: {e}", path.display(), i + 1))?;
+        let c = &r.control;
+        for ch in [&c.speed, &c.curvature, &c.acceleration, &c.course] {
+            if ch.len() != 7 {
+                return Err(format!(
+                    "{}:{}: control channel of length {}",
+                    path.display(),
+                    i + 1,
+                    ch.len()
+                )
+                .into());
+            }
+            control.extend_from_slice(ch);
+        }
+        let on: BTreeSet<&String> = r.env_predicates.iter().chain(&r.cs_predicates).collect();
+        preds.extend(predicates.iter().map(|p| on.contains(p) as u8 as f32));
+        s.texts
+            .push(format!("{} {}", r.action, r.justification.to_lowercase()));
+        s.labels.push(r.action_predicates);
+        s.videos.push(r.video_id);
+    }
+    s.inputs = Inputs {
+        n: s.texts.len(),
+        video: None,
+        control: Some(ModalityInput::dense(control)),
+        predicates: Some(ModalityInput::dense(preds)),
+    };
+    Ok(s)
+}
+
+/// The reference baseline: z-scored control (train statistics) concatenated with the predicate
+/// bits, L2-normalised.
+fn baseline(train: &Split, split: &Split) -> Vec<f32> {
+    let c = &train
+        .inputs
+        .control
+        .as_ref()
+        .map(|c| c.values.clone())
+        .unwrap_or_default();
+    let n = train.inputs.n as f32;
+    let mean: Vec<f32> = (0..28)
+        .map(|j| c.chunks(28).map(|r| r[j]).sum::<f32>() / n)
+        .collect();
+    let std: Vec<f32> = (0..28)
+        .map(|j| {
+            let v = c.chunks(28).map(|r| (r[j] - mean[j]).powi(2)).sum::<f32>() / n;
+            if v > 1e-12 {
+                v.sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let sc = split
+        .inputs
+        .control
+        .as_ref()
+        .map(|c| c.values.as_slice())
+        .unwrap_or(&[]);
+    let sp = split
+        .inputs
+        .predicates
+        .as_ref()
+        .map(|p| p.values.as_slice())
+        .unwrap_or(&[]);
+    let mut out = Vec::new();
+    for (cr, pr) in sc.chunks(28).zip(sp.chunks(20)) {
+        let mut v: Vec<f32> = cr
+            .iter()
+            .enumerate()
+            .map(|(j, x)| (x - mean[j]) / std[j])
+            .collect();
+        v.extend_from_slice(pr);
+        let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        out.extend(v.iter().map(|x| x / norm));
+    }
+    out
+}
+
+#[derive(Serialize)]
+struct Result1 {
+    variant: String,
+    note: String,
+    seeds: usize,
+    act_at_1: f64,
+    act_at_1_sd: f64,
+    gain_at_1: f64,
+    gain_at_1_sd: f64,
+    reports: Vec<QualityReport>,
+    train_seconds: f64,
+}
+
+struct Variant {
+    name: &'static str,
+    note: &'static str,
+    pcfg: ProjectorConfig,
+    tcfg: TrainConfig,
+    minilm_targets: bool,
+}
+
+fn variants(epochs: usize) -> Vec<Variant> {
+    let paper = ProjectorConfig {
+        use_video: false,
+        ..ProjectorConfig::bddx()
+    };
+    let t = TrainConfig {
+        epochs,
+        ..TrainConfig::default()
+    };
+    let small = TrainConfig {
+        batch_size: 128,
+        ..t.clone()
+    };
+    let kin = ProjectorConfig {
+        control_features: ControlFeatures::Kinematic,
+        ..paper.clone()
+    };
+    let v = |name, note, pcfg: &ProjectorConfig, tcfg: &TrainConfig, minilm_targets| Variant {
+        name,
+        note,
+        pcfg: pcfg.clone(),
+        tcfg: tcfg.clone(),
+        minilm_targets,
+    };
+    vec![
+        v(
+            "paper",
+            "control + predicates, standardised, batch 2048 (= 1 step/epoch)",
+            &paper,
+            &t,
+            false,
+        ),
+        v(
+            "paper-raw",
+            "as paper, raw control (released code)",
+            &ProjectorConfig {
+                control_norm: ControlNorm::Raw,
+                ..paper.clone()
+            },
+            &t,
+            false,
+        ),
+        v(
+            "no-predicates",
+            "control only (RAG w/o EP; no video here)",
+            &ProjectorConfig {
+                use_predicates: false,
+                ..paper.clone()
+            },
+            &t,
+            false,
+        ),
+        v(
+            "predicates-only",
+            "predicates only",
+            &ProjectorConfig {
+                use_control: false,
+                ..paper.clone()
+            },
+            &t,
+            false,
+        ),
+        v(
+            "small-batch",
+            "paper, batch 128 (15 steps/epoch)",
+            &paper,
+            &small,
+            false,
+        ),
+        v(
+            "kinematic",
+            "small-batch + kinematic control features",
+            &kin,
+            &small,
+            false,
+        ),
+        v(
+            "label-target",
+            "small-batch + target = 0.5 text cos + 0.5 same action set (train only)",
+            &paper,
+            &TrainConfig {
+                label_weight: 0.5,
+                ..small.clone()
+            },
+            false,
+        ),
+        v(
+            "kinematic+label",
+            "kinematic + label-target",
+            &kin,
+            &TrainConfig {
+                label_weight: 0.5,
+                ..small.clone()
+            },
+            false,
+        ),
+        v(
+            "kinematic+label-0.8",
+            "kinematic + label weight 0.8",
+            &kin,
+            &TrainConfig {
+                label_weight: 0.8,
+                ..small.clone()
+            },
+            false,
+        ),
+        v(
+            "minilm-target",
+            "kinematic+label with MiniLM text targets (eval still TF-IDF)",
+            &kin,
+            &TrainConfig {
+                label_weight: 0.5,
+                ..small.clone()
+            },
+            true,
+        ),
+    ]
+}
+
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let m = v.iter().sum::<f64>() / v.len() as f64;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len().max(2) - 1) as f64;
+    (m, var.sqrt())
+}
+
+fn main() -> Result<(), Box<dyn Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let opt = |name: &str| {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+    };
+    let json = args.iter().any(|a| a == "--json");
+    let exclude_video = args.iter().any(|a| a == "--exclude-same-video");
+    let seeds: usize = opt("--seeds").map(|s| s.parse()).transpose()?.unwrap_or(1);
+    let epochs: usize = opt("--epochs")
+        .map(|s| s.parse())
+        .transpose()?
+        .unwrap_or(100);
+    let only: Option<Vec<String>> = opt("--only").map(|s| s.split(',').map(String::from).collect());
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let data = opt("--data")
+        .map(PathBuf::from)
+        .unwrap_or(root.join("../shared/data/bddx-real"));
+    let minilm_dir = opt("--minilm").or_else(|| std::env::var("SAFEAUTO_MINILM_DIR").ok());
+    if !data.join("train.jsonl").is_file() {
+        eprintln!("skipping: {} has no train.jsonl", data.display());
+        return Ok(());
+    }
+    let schema: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("schemas/bddx.json"))?)?;
+    let predicates: Vec<String> = serde_json::from_value(schema["predicates"].clone())?;
+    let tr = load(&data.join("train.jsonl"), &predicates)?;
+    let dev = load(&data.join("dev.jsonl"), &predicates)?;
+    let tr_texts: Vec<&str> = tr.texts.iter().map(String::as_str).collect();
+    let dev_texts: Vec<&str> = dev.texts.iter().map(String::as_str).collect();
+    let tfidf = TfIdf::fit(&tr_texts)?;
+    let (tr_t, dev_t) = (tfidf.encode(&tr_texts)?, tfidf.encode(&dev_texts)?);
+    let minilm_t = match &minilm_dir {
+        Some(d) => Some(MiniLm::load(Path::new(d))?.encode(&tr_texts)?),
+        None => None,
+    };
+    let exclude = |q: usize, d: usize| exclude_video && dev.videos[q] == tr.videos[d];
+    let eval = |qe: &[f32], de: &[f32], dim: usize| {
+        evaluate(
+            &EvalSet {
+                emb: qe,
+                text: &dev_t,
+                labels: &dev.labels,
+            },
+            &EvalSet {
+                emb: de,
+                text: &tr_t,
+                labels: &tr.labels,
+            },
+            dim,
+            2,
+            &exclude,
+        )
+    };
+    let mut results = Vec::new();
+    let summarise = |variant: &str, note: &str, reports: Vec<QualityReport>, secs: f64| {
+        let (a, asd) = mean_sd(&reports.iter().map(|r| r.act_at_1).collect::<Vec<_>>());
+        let (g, gsd) = mean_sd(&reports.iter().map(|r| r.at[0].gain).collect::<Vec<_>>());
+        Result1 {
+            variant: variant.into(),
+            note: note.into(),
+            seeds: reports.len(),
+            act_at_1: a,
+            act_at_1_sd: asd,
+            gain_at_1: g,
+            gain_at_1_sd: gsd,
+            reports,
+            train_seconds: secs,
+        }
+    };
+    results.push(summarise(
+        "baseline",
+        "z-scored control + predicate bits, no training",
+        vec![eval(&baseline(&tr, &dev), &baseline(&tr, &tr), 48)?],
+        0.0,
+    ));
+    for v in variants(epochs) {
+        if only
+            .as_ref()
+            .is_some_and(|o| !o.iter().any(|x| x == v.name))
+        {
+            continue;
+        }
+        let text = match (v.minilm_targets, &minilm_t) {
+            (false, _) => &tr_t,
+            (true, Some(m)) => m,
+            (true, None) => {
+                eprintln!("{}: skipped (no --minilm / SAFEAUTO_MINILM_DIR)", v.name);
+                continue;
+            }
+        };
+        let mut reports = Vec::new();
+        let mut secs = 0.0;
+        for seed in 0..seeds as u64 {
+            let tcfg = TrainConfig {
+                seed,
+                ..v.tcfg.clone()
+            };
+            let targets = TrainTargets {
+                text,
+                text_encoder: if v.minilm_targets { "minilm" } else { "tfidf" },
+                labels: Some(&tr.labels),
+            };
+            let (p, s) = train(
+                &tr.inputs,
+                &targets,
+                &v.pcfg,
+                &tcfg,
+                &mut |_| {},
+                &AtomicBool::new(false),
+            )?;
+            secs += s.seconds;
+            reports.push(eval(
+                &p.embed(&dev.inputs)?,
+                &p.embed(&tr.inputs)?,
+                p.dim(),
+            )?);
+        }
+        results.push(summarise(v.name, v.note, reports, secs / seeds as f64));
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&results)?);
+        return Ok(());
+    }
+    println!("bddx-real: db = train ({}), queries = dev ({}), exclude same video: {exclude_video}, TF-IDF eval texts", tr.inputs.n, dev.inputs.n);
+    println!(
+        "{:<20} {:>13} {:>7} {:>13} {:>7} {:>7} {:>6}  note",
+        "variant", "act@1", "sim@1", "gain@1", "sim@2", "gain@2", "sec"
+    );
+    for r in &results {
+        let m = |f: &dyn Fn(&QualityReport) -> f64| {
+            r.reports.iter().map(f).sum::<f64>() / r.reports.len() as f64
+        };
+        println!(
+            "{:<20} {:.3} ±{:.3} {:>7.3} {:.3} ±{:.3} {:>7.3} {:>7.3} {:>6.1}  {}",
+            r.variant,
+            r.act_at_1,
+            r.act_at_1_sd,
+            m(&|q| q.at[0].sim),
+            r.gain_at_1,
+            r.gain_at_1_sd,
+            m(&|q| q.at[1].sim),
+            m(&|q| q.at[1].gain),
+            r.train_seconds,
+            r.note
+        );
+    }
+    if let Some(r) = results.first().and_then(|r| r.reports.first()) {
+        println!(
+            "random {:.3}, oracle@1 {:.3}, oracle@2 {:.3}",
+            r.random, r.at[0].oracle, r.at[1].oracle
+        );
+    }
+    Ok(())
+}

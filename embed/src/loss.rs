@@ -1,0 +1,74 @@
+//! The ranking loss and its analytic gradient.
+//!
+//! loss = mean over rows i of KL(q_i || p_i), q_i = softmax(S_t[i] / tau), p_i = softmax(S_u[i]),
+//! S_u = Z Z^T (fused cosine), S_t = the target similarity (text cosine, optionally blended with
+//! label agreement). With G = (P - Q) / b the gradient is dL/dS_u = G and dL/dZ = (G + G^T) Z.
+//! We compute it by hand: candle's autograd over a b x b softmax is 4-6x slower than torch, and its
+//! fast `softmax_last_dim` has no backward at all.
+
+use rayon::prelude::*;
+
+/// Row-wise softmax of `logits * scale` (`b x b` row-major).
+pub fn softmax_rows(logits: &[f32], b: usize, scale: f32) -> Vec<f32> {
+    let mut out = vec![0f32; b * b];
+    out.par_chunks_mut(b)
+        .zip(logits.par_chunks(b))
+        .for_each(|(o, l)| {
+            let m = l.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v)) * scale;
+            let mut s = 0f64;
+            for (o, &v) in o.iter_mut().zip(l) {
+                *o = (v * scale - m).exp();
+                s += *o as f64;
+            }
+            let inv = (1.0 / s) as f32;
+            o.iter_mut().for_each(|v| *v *= inv);
+        });
+    out
+}
+
+/// KL(q || softmax(logits)) averaged over the `b` rows, and its gradient with respect to the
+/// logits, `(softmax(logits) - q) / b`.
+pub fn kl_rows(q: &[f32], logits: &[f32], b: usize) -> (f32, Vec<f32>) {
+    let mut grad = vec![0f32; b * b];
+    let total: f64 = grad
+        .par_chunks_mut(b)
+        .zip(q.par_chunks(b).zip(logits.par_chunks(b)))
+        .map(|(g, (q, l))| {
+            let m = l.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
+            let s: f64 = l.iter().map(|&v| ((v - m) as f64).exp()).sum();
+            let lse = m as f64 + s.ln();
+            let mut kl = 0f64;
+            for ((g, &q), &l) in g.iter_mut().zip(q).zip(l) {
+                let logp = l as f64 - lse;
+                if q > 0.0 {
+                    kl += q as f64 * ((q as f64).ln() - logp);
+                }
+                *g = ((logp.exp() - q as f64) / b as f64) as f32;
+            }
+            kl
+        })
+        .sum();
+    ((total / b as f64) as f32, grad)
+}
+
+/// Dense `a (r x k) * b^T (c x k)` in f32 with f64 accumulation; for the small matrices of tests
+/// and of the target similarities built outside candle.
+pub fn gram(a: &[f32], b: &[f32], k: usize) -> Vec<f32> {
+    a.par_chunks(k)
+        .flat_map_iter(|ra| {
+            b.chunks(k).map(move |rb| {
+                ra.iter()
+                    .zip(rb)
+                    .map(|(&x, &y)| x as f64 * y as f64)
+                    .sum::<f64>() as f32
+            })
+        })
+        .collect()
+}
+
+/// The loss of `b` embeddings `z` (`b x h`) against target similarities `s_t` (`b x b`).
+pub fn ranking_loss(z: &[f32], h: usize, s_t: &[f32], tau: f32) -> f32 {
+    let b = z.len() / h;
+    let q = softmax_rows(s_t, b, 1.0 / tau);
+    kl_rows(&q, &gram(z, z, h), b).0
+}

@@ -1,0 +1,114 @@
+//! A seeded synthetic data set with known latent structure, for tests, examples and benches.
+//!
+//! Each row draws three independent latent factors: an action class (drives the control profile
+//! and two HCS-like predicate bits), a scene (drives environment predicate bits) and a view (drives
+//! the video vector, a noisy random projection of all three). The text names all three, so every
+//! modality carries information about the text that the others lack.
+
+use std::collections::BTreeSet;
+
+use crate::config::ProjectorConfig;
+use crate::inputs::{Inputs, ModalityInput};
+use crate::rng::SplitMix64;
+
+#[derive(Clone, Debug)]
+pub struct SynthConfig {
+    pub n: usize,
+    pub actions: usize,
+    pub scenes: usize,
+    pub views: usize,
+    /// Standard deviation of the noise on control and video.
+    pub noise: f32,
+    pub seed: u64,
+}
+
+impl Default for SynthConfig {
+    fn default() -> Self {
+        SynthConfig {
+            n: 1024,
+            actions: 6,
+            scenes: 5,
+            views: 4,
+            noise: 0.5,
+            seed: 7,
+        }
+    }
+}
+
+pub struct SynthData {
+    pub inputs: Inputs,
+    /// Texts naming the latents, plus a random filler word.
+    pub texts: Vec<String>,
+    /// Label set per row: the action class name.
+    pub labels: Vec<BTreeSet<String>>,
+}
+
+/// Generates `cfg.n` rows shaped like `shape` (video, control, predicate dims).
+pub fn generate(cfg: &SynthConfig, shape: &ProjectorConfig) -> SynthData {
+    let mut rng = SplitMix64::new(cfg.seed);
+    let (vd, cd, pd) = (shape.video_dim, shape.control_dim, shape.predicate_dim);
+    let latent = cfg.actions + cfg.scenes + cfg.views;
+    let profiles: Vec<Vec<f32>> = (0..cfg.actions)
+        .map(|_| (0..cd).map(|_| rng.normal() * 2.0).collect())
+        .collect();
+    // Video: the view dominates, action and scene leak in weakly.
+    let proj: Vec<f32> = (0..vd * latent).map(|_| rng.normal()).collect();
+    let weight = |j: usize| {
+        if j >= cfg.actions + cfg.scenes {
+            1.0
+        } else {
+            0.3
+        }
+    };
+    let (mut video, mut control, mut preds) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut texts, mut labels) = (Vec::new(), Vec::new());
+    for _ in 0..cfg.n {
+        let a = rng.below(cfg.actions);
+        let s = rng.below(cfg.scenes);
+        let v = rng.below(cfg.views);
+        control.extend(profiles[a].iter().map(|&m| m + cfg.noise * rng.normal()));
+        let mut p = vec![0f32; pd];
+        for (bit, on) in [
+            ((2 * s) % pd, 0.9),
+            ((2 * s + 1) % pd, 0.9),
+            ((pd - 1 - a % pd) % pd, 0.6),
+        ] {
+            if rng.uniform() < on {
+                p[bit] = 1.0;
+            }
+        }
+        for b in p.iter_mut() {
+            if rng.uniform() < 0.03 {
+                *b = 1.0 - *b;
+            }
+        }
+        preds.extend(p);
+        let hot = [a, cfg.actions + s, cfg.actions + cfg.scenes + v];
+        let mut x: Vec<f32> = (0..vd)
+            .map(|i| {
+                hot.iter()
+                    .map(|&j| weight(j) * proj[i * latent + j])
+                    .sum::<f32>()
+                    + cfg.noise * 2.0 * rng.normal()
+            })
+            .collect();
+        let norm = x.iter().map(|t| t * t).sum::<f32>().sqrt().max(1e-12);
+        x.iter_mut().for_each(|t| *t /= norm);
+        video.extend(x);
+        texts.push(format!(
+            "action{a} because scene{s} seen from view{v} filler{}",
+            rng.below(20)
+        ));
+        labels.push(BTreeSet::from([format!("action{a}")]));
+    }
+    SynthData {
+        inputs: Inputs {
+            n: cfg.n,
+            video: Some(ModalityInput::dense(video)),
+            control: Some(ModalityInput::dense(control)),
+            predicates: Some(ModalityInput::dense(preds)),
+        },
+        texts,
+        labels,
+    }
+}

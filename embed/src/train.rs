@@ -1,0 +1,343 @@
+//! Training: the paper's KL ranking objective with Adam, seeded, cancellable, with progress.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ProjectorConfig, TrainConfig};
+use crate::error::EmbedError;
+use crate::features::{control_feature_dim, control_features, ControlStats};
+use crate::inputs::Inputs;
+use crate::loss::{kl_rows, softmax_rows};
+use crate::model::Net;
+use crate::projector::{Prepared, Projector, ProjectorMeta, FORMAT_VERSION, SCHEMA_NAME};
+use crate::rng::SplitMix64;
+
+/// Fewer rows than this make a similarity distribution too coarse to learn from.
+pub const MIN_ROWS: usize = 8;
+
+/// What the fused embedding should reproduce.
+#[derive(Clone, Copy, Debug)]
+pub struct TrainTargets<'a> {
+    /// `n x dim` unit-norm text embeddings, row-major (see [`crate::stack_rows`]).
+    pub text: &'a [f32],
+    /// Name of the encoder that made them, recorded in the model.
+    pub text_encoder: &'a str,
+    /// Ground-truth label sets per row; read only when `TrainConfig::label_weight > 0`, and only
+    /// to shape the training target.
+    pub labels: Option<&'a [BTreeSet<String>]>,
+}
+
+/// Reported after every epoch.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpochProgress {
+    pub epoch: usize,
+    pub epochs: usize,
+    /// Mean batch loss of the epoch.
+    pub loss: f32,
+    pub examples_per_s: f64,
+}
+
+/// Saved in the model and returned by [`train`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainSummary {
+    pub rows: usize,
+    pub text_dim: usize,
+    /// Effective batch size (`min(batch_size, rows)`).
+    pub batch_size: usize,
+    pub epochs: usize,
+    pub steps: usize,
+    pub loss_per_epoch: Vec<f32>,
+    pub final_loss: f32,
+    pub seconds: f64,
+    pub examples_per_s: f64,
+    pub parameters: usize,
+    pub train_config: TrainConfig,
+}
+
+fn validate_targets(n: usize, t: &TrainTargets) -> Result<usize, EmbedError> {
+    if t.text.is_empty() {
+        return Err(EmbedError::NoText(
+            "the text embedding matrix is empty".into(),
+        ));
+    }
+    if t.text.len() % n != 0 {
+        return Err(EmbedError::Shape {
+            field: "text embeddings",
+            rows: n,
+            dim: t.text.len() / n,
+            expected: n * (t.text.len() / n).max(1),
+            got: t.text.len(),
+        });
+    }
+    let dim = t.text.len() / n;
+    if let Some(i) = t.text.iter().position(|v| !v.is_finite()) {
+        return Err(EmbedError::NonFinite {
+            field: "text embeddings",
+            row: i / dim,
+            col: i % dim,
+        });
+    }
+    if t.text.iter().all(|&v| v == 0.0) {
+        return Err(EmbedError::NoText("every text embedding is zero".into()));
+    }
+    if let Some(l) = t.labels {
+        if l.len() != n {
+            return Err(EmbedError::Shape {
+                field: "labels",
+                rows: n,
+                dim: 1,
+                expected: n,
+                got: l.len(),
+            });
+        }
+    }
+    Ok(dim)
+}
+
+/// Target similarity of the rows `idx`: text cosine, blended with label agreement when asked.
+fn target_probs(
+    text: &[f32],
+    dim: usize,
+    labels: Option<&[u32]>,
+    idx: &[usize],
+    cfg: &TrainConfig,
+    dev: &Device,
+) -> Result<Vec<f32>, EmbedError> {
+    let b = idx.len();
+    let rows: Vec<f32> = idx
+        .iter()
+        .flat_map(|&r| text[r * dim..(r + 1) * dim].iter().copied())
+        .collect();
+    let t = Tensor::from_vec(rows, (b, dim), dev)?;
+    let mut s = t.matmul(&t.t()?)?.flatten_all()?.to_vec1::<f32>()?;
+    if let (Some(l), a) = (labels, cfg.label_weight) {
+        if a > 0.0 {
+            for (i, row) in s.chunks_exact_mut(b).enumerate() {
+                for (j, v) in row.iter_mut().enumerate() {
+                    let same = (l[idx[i]] == l[idx[j]]) as u8 as f32;
+                    *v = (1.0 - a) * *v + a * same;
+                }
+            }
+        }
+    }
+    Ok(softmax_rows(&s, b, 1.0 / cfg.tau))
+}
+
+/// Trains a projector on `inputs` to reproduce the similarity structure of `targets`.
+///
+/// All input checks run before any work. `progress` is called after every epoch; setting `cancel`
+/// stops at the next batch with [`EmbedError::Cancelled`] (the caller keeps its old model).
+pub fn train(
+    inputs: &Inputs,
+    targets: &TrainTargets,
+    pcfg: &ProjectorConfig,
+    tcfg: &TrainConfig,
+    progress: &mut dyn FnMut(EpochProgress),
+    cancel: &AtomicBool,
+) -> Result<(Projector, TrainSummary), EmbedError> {
+    pcfg.validate()?;
+    tcfg.validate()?;
+    let n = inputs.n;
+    if n < MIN_ROWS {
+        return Err(EmbedError::TooFewRows { n, min: MIN_ROWS });
+    }
+    let text_dim = validate_targets(n, targets)?;
+    let presence = inputs.validate(pcfg)?;
+    let start = Instant::now();
+    let dev = Device::Cpu;
+
+    let control_stats = pcfg.use_control.then(|| {
+        let dim = control_feature_dim(pcfg);
+        let feats = inputs
+            .control
+            .as_ref()
+            .map(|c| control_features(pcfg, &c.values, n))
+            .unwrap_or_default();
+        ControlStats::fit(pcfg.control_norm, &feats, dim, &presence[1])
+    });
+    let prep = Prepared::new(pcfg, control_stats.as_ref(), inputs, &presence);
+    let label_ids: Option<Vec<u32>> = targets.labels.map(|ls| {
+        let mut ids = BTreeMap::new();
+        ls.iter()
+            .map(|l| {
+                let next = ids.len() as u32;
+                *ids.entry(l.clone()).or_insert(next)
+            })
+            .collect()
+    });
+
+    let mut rng = SplitMix64::new(tcfg.seed);
+    let net = Net::init(pcfg, &mut rng, &dev)?;
+    let mut opt = AdamW::new(
+        net.vars(),
+        ParamsAdamW {
+            lr: tcfg.lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.0,
+        },
+    )?;
+    let b = tcfg.batch_size.min(n);
+    let full_batch = b == n;
+    let mut order: Vec<usize> = (0..n).collect();
+    // With one batch holding every row the target never changes: compute it once.
+    let fixed_q = if full_batch {
+        Some(target_probs(
+            targets.text,
+            text_dim,
+            label_ids.as_deref(),
+            &order,
+            tcfg,
+            &dev,
+        )?)
+    } else {
+        None
+    };
+    let mut losses = Vec::with_capacity(tcfg.epochs);
+    let mut steps = 0;
+    for epoch in 1..=tcfg.epochs {
+        let t0 = Instant::now();
+        if !full_batch {
+            rng.shuffle(&mut order);
+        }
+        let mut sum = 0f64;
+        let batches = n / b;
+        for idx in order.chunks_exact(b) {
+            if cancel.load(Ordering::Relaxed) {
+                return Err(EmbedError::Cancelled {
+                    epochs_done: epoch - 1,
+                });
+            }
+            let q_owned;
+            let q = match &fixed_q {
+                Some(q) => q,
+                None => {
+                    q_owned = target_probs(
+                        targets.text,
+                        text_dim,
+                        label_ids.as_deref(),
+                        idx,
+                        tcfg,
+                        &dev,
+                    )?;
+                    &q_owned
+                }
+            };
+            let batch = prep.batch(idx, &dev)?;
+            let drop = (pcfg.dropout > 0.0).then_some((pcfg.dropout, &mut rng));
+            let z = net.forward(&batch, drop)?;
+            let zd = z.detach();
+            let su = zd.matmul(&zd.t()?)?.flatten_all()?.to_vec1::<f32>()?;
+            let (loss, g) = kl_rows(q, &su, b);
+            let g = Tensor::from_vec(g, (b, b), &dev)?;
+            let grad_z = g.add(&g.t()?)?.matmul(&zd)?;
+            // d/dtheta sum(Z * stop_grad(dL/dZ)) = dL/dtheta: candle backpropagates only the MLPs.
+            let surrogate = z.mul(&grad_z)?.sum_all()?;
+            opt.backward_step(&surrogate)?;
+            sum += loss as f64;
+            steps += 1;
+        }
+        let loss = (sum / batches as f64) as f32;
+        if !loss.is_finite() {
+            return Err(EmbedError::Diverged { epoch, loss });
+        }
+        losses.push(loss);
+        tracing::debug!(epoch, loss, "epoch done");
+        progress(EpochProgress {
+            epoch,
+            epochs: tcfg.epochs,
+            loss,
+            examples_per_s: (batches * b) as f64 / t0.elapsed().as_secs_f64(),
+        });
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    let mut projector = Projector {
+        meta: ProjectorMeta {
+            schema: SCHEMA_NAME.into(),
+            format_version: FORMAT_VERSION,
+            config: pcfg.clone(),
+            control_stats,
+            text_encoder: targets.text_encoder.to_string(),
+            summary: None,
+        },
+        net,
+    };
+    let summary = TrainSummary {
+        rows: n,
+        text_dim,
+        batch_size: b,
+        epochs: tcfg.epochs,
+        steps,
+        final_loss: losses.last().copied().unwrap_or(f32::NAN),
+        loss_per_epoch: losses,
+        seconds,
+        examples_per_s: (steps * b) as f64 / seconds,
+        parameters: projector.parameter_count(),
+        train_config: tcfg.clone(),
+    };
+    projector.meta.summary = Some(summary.clone());
+    Ok((projector, summary))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::{generate, SynthConfig};
+
+    /// The surrogate backward reaches every layer of every tower and of the fusion MLP.
+    #[test]
+    fn gradients_reach_every_projector() {
+        let cfg = ProjectorConfig::bddx();
+        let d = generate(
+            &SynthConfig {
+                n: 16,
+                ..SynthConfig::default()
+            },
+            &cfg,
+        );
+        let presence = d.inputs.validate(&cfg).unwrap();
+        let stats = ControlStats::fit(
+            cfg.control_norm,
+            &control_features(&cfg, &d.inputs.control.as_ref().unwrap().values, 16),
+            control_feature_dim(&cfg),
+            &presence[1],
+        );
+        let prep = Prepared::new(&cfg, Some(&stats), &d.inputs, &presence);
+        let dev = Device::Cpu;
+        let net = Net::init(&cfg, &mut SplitMix64::new(1), &dev).unwrap();
+        let idx: Vec<usize> = (0..16).collect();
+        let z = net.forward(&prep.batch(&idx, &dev).unwrap(), None).unwrap();
+        let zd = z.detach();
+        let su = zd.matmul(&zd.t().unwrap()).unwrap();
+        let su = su.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let q = softmax_rows(&vec![0.0; 256], 16, 2.0);
+        let (_, g) = kl_rows(&q, &su, 16);
+        let g = Tensor::from_vec(g, (16, 16), &dev).unwrap();
+        let gz = g.add(&g.t().unwrap()).unwrap().matmul(&zd).unwrap();
+        let grads = z.mul(&gz).unwrap().sum_all().unwrap().backward().unwrap();
+        let named = net.named();
+        assert_eq!(named.len(), 4 * 8);
+        for (name, var) in named {
+            if name.ends_with("bias") {
+                continue; // zero-init biases of dead units may legitimately get 0
+            }
+            let gr = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no grad"));
+            let mag = gr
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(mag > 0.0 && mag.is_finite(), "{name}: |grad| = {mag}");
+        }
+    }
+}
