@@ -1,1 +1,21 @@
-//! placeholder: filled by the pipeline work
+//! SafeAuto's downstream stages (paper Figure 1) as plain library code: the retrieval-augmented
+//! prompt, MLLM clients, action-text parsing, MLN post-verification with re-prompt, evaluators and
+//! the PDCE loss. The crate knows nothing of the store or the MLN engine: retrieved experiences
+//! arrive as [`view::ExperienceView`]s and verification goes through [`verify::ActionVerifier`].
+
+pub mod drive;
+pub mod eval;
+pub mod format;
+pub mod mllm;
+pub mod parser;
+pub mod pdce;
+pub mod pdce_experiment;
+pub mod prompt;
+pub mod verify;
+pub mod view;
+
+pub use drive::{DriveConfig, DriveError, DriveOutcome, Stage, Trace};
+pub use mllm::{Mllm, MllmError, MllmRequest, OpenAiClient, OpenAiConfig, RetrievalPolicy};
+pub use prompt::{Conversation, Role, Turn};
+pub use verify::{ActionVerifier, Verification, VerifyError};
+pub use view::{DriveLmExperienceView, DriveLmQueryView, ExperienceView, QueryView, ViewError};

@@ -1,0 +1,12 @@
+//! Evaluators as library functions returning serialisable reports (the CLI prints them, `--json`
+//! included). Failures (unparsable answers, missing predictions) are counted, never dropped.
+
+mod control;
+mod drive;
+mod metrics;
+mod parser;
+
+pub use control::{control, control_values, ControlReport, EvalError};
+pub use drive::{drive, DriveEvalItem, DriveReport};
+pub use metrics::{signal_metrics, SignalMetrics, DELTAS};
+pub use parser::{parser, Confusion, ParserReport, ParserRow};
