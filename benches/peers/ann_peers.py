@@ -2,13 +2,16 @@
 """Peer ANN libraries on the exact vectors/queries/ground truth written by safeauto-index's
 bench harness (`bench::recall` with a Python given): hnswlib and FAISS HNSW, inner product on
 unit vectors, same M / ef_construction, build on all cores, search one query at a time on one
-thread (ann-benchmarks' rule). Prints nothing but progress to stderr; writes JSON to --out.
+thread (ann-benchmarks' rule), best of 3 passes per ef. Prints nothing but progress to stderr; writes JSON to --out.
 
 Inputs in --dir: base.f32 (n x dim), queries.f32 (nq x dim), gt.u32 (nq x k), raw little-endian.
 """
 import argparse, json, os, sys, time
 
 import numpy as np
+
+# Passes per ef point; the fastest counts (the Rust harness does the same).
+RUNS = 3
 
 
 def recall(found, gt, k):
@@ -28,12 +31,16 @@ def run_hnswlib(base, queries, gt, a, out):
     p.set_num_threads(1)
     for ef in a.ef:
         p.set_ef(max(ef, a.k))
-        found = []
-        t = time.perf_counter()
-        for q in queries:
-            labels, _ = p.knn_query(q, k=a.k)
-            found.append(labels[0])
-        dt = time.perf_counter() - t
+        dt = float("inf")
+        for _ in range(RUNS):
+            f = []
+            t = time.perf_counter()
+            for q in queries:
+                labels, _ = p.knn_query(q, k=a.k)
+                f.append(labels[0])
+            el = time.perf_counter() - t
+            if el < dt:
+                dt, found = el, f
         out["points"].append({"library": "hnswlib", "ef": ef, "recall": recall(found, gt, a.k),
                               "qps": len(queries) / dt})
         print(f"hnswlib ef={ef} {out['points'][-1]}", file=sys.stderr)
@@ -52,12 +59,16 @@ def run_faiss(base, queries, gt, a, out):
     faiss.omp_set_num_threads(1)
     for ef in a.ef:
         idx.hnsw.efSearch = max(ef, a.k)
-        found = []
-        t = time.perf_counter()
-        for q in queries:
-            _, labels = idx.search(q.reshape(1, -1), a.k)
-            found.append(labels[0])
-        dt = time.perf_counter() - t
+        dt = float("inf")
+        for _ in range(RUNS):
+            f = []
+            t = time.perf_counter()
+            for q in queries:
+                _, labels = idx.search(q.reshape(1, -1), a.k)
+                f.append(labels[0])
+            el = time.perf_counter() - t
+            if el < dt:
+                dt, found = el, f
         out["points"].append({"library": "faiss-hnsw", "ef": ef, "recall": recall(found, gt, a.k),
                               "qps": len(queries) / dt})
         print(f"faiss ef={ef} {out['points'][-1]}", file=sys.stderr)

@@ -66,7 +66,7 @@ fn validate(
     if dim == 0 {
         return Err(IndexError::invalid("dim", "must be > 0"));
     }
-    if vectors.len() % dim != 0 {
+    if !vectors.len().is_multiple_of(dim) {
         return Err(IndexError::invalid(
             "vectors",
             format!("length {} is not a multiple of dim {dim}", vectors.len()),
@@ -107,7 +107,10 @@ fn validate(
 }
 
 /// Sorted id table; rejects duplicates (row_of must be a function).
-fn id_sections(ids: &[String]) -> Result<(Vec<u64>, Vec<u8>, Vec<u32>), IndexError> {
+/// (offsets, UTF-8 blob, rows sorted by id).
+type IdTables = (Vec<u64>, Vec<u8>, Vec<u32>);
+
+fn id_sections(ids: &[String]) -> Result<IdTables, IndexError> {
     let mut off = Vec::with_capacity(ids.len() + 1);
     let mut blob = Vec::new();
     off.push(0u64);

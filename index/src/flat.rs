@@ -13,7 +13,7 @@ const BLOCK: usize = 1024;
 const GEMM_BLOCK: usize = 8192;
 
 fn check_shape(matrix: &[f32], dim: usize, q: &[f32], nq: usize) -> Result<usize, IndexError> {
-    if dim == 0 || matrix.len() % dim != 0 {
+    if dim == 0 || !matrix.len().is_multiple_of(dim) {
         return Err(IndexError::invalid(
             "matrix",
             format!("length {} is not a multiple of dim {dim}", matrix.len()),
@@ -61,9 +61,14 @@ pub(crate) fn top_k_unchecked(
         }
         _ => {
             let mut buf = vec![0f32; BLOCK];
+            let q = MatRef::from_column_major_slice(query, dim, 1);
             for (b, block) in matrix.chunks(BLOCK * dim).enumerate() {
                 let rows = block.len() / dim;
-                kernel::scores_into(block, dim, query, &mut buf[..rows]);
+                // faer's matrix-vector kernel measured faster than our dot loop here
+                // (benches/index_kernels.rs: scores_100k_x128/*).
+                let v = MatRef::from_row_major_slice(block, rows, dim);
+                let out = MatMut::from_column_major_slice_mut(&mut buf[..rows], rows, 1);
+                faer::linalg::matmul::matmul(out, Accum::Replace, v, q, 1.0f32, Par::Seq);
                 let base = (b * BLOCK) as u32;
                 let th = top.threshold();
                 for (i, &s) in buf[..rows].iter().enumerate() {

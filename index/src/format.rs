@@ -249,7 +249,7 @@ pub(crate) fn parse_table(path: &Path, b: &[u8]) -> Result<[Option<Section>; KIN
         if end > file_len {
             return Err(trunc(kind.name(), s.offset, end));
         }
-        if s.offset % ALIGN != 0 {
+        if !s.offset.is_multiple_of(ALIGN) {
             return Err(corrupt(
                 kind.name(),
                 format!("offset {} not 64-byte aligned", s.offset),

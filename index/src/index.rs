@@ -14,7 +14,6 @@ use crate::filter::RowFilter;
 use crate::format::{self, Kind, Section, KINDS};
 use crate::graph::layout::FlatGraph;
 use crate::graph::search::{knn, Space};
-use crate::kernel::{self, DotFn};
 use crate::params::{IndexMeta, Quantization};
 use crate::quant::{self, QuantView};
 use crate::topk::Hit;
@@ -42,7 +41,6 @@ pub struct Index {
     map: Mmap,
     meta: IndexMeta,
     sections: [Option<Section>; KINDS],
-    dot: DotFn,
     verified: AtomicBool,
 }
 
@@ -97,7 +95,6 @@ impl Index {
             map,
             meta,
             sections,
-            dot: kernel::dot_fn(),
             verified: AtomicBool::new(false),
         };
         idx.check_sizes()?;
@@ -148,7 +145,7 @@ impl Index {
             (Kind::UpperAdjacency, 4),
         ] {
             let len = self.sections[kind as usize].map_or(0, |s| s.len);
-            if len % unit != 0 {
+            if !len.is_multiple_of(unit) {
                 return Err(corrupt(
                     kind,
                     format!("length {len} not a multiple of {unit}"),
@@ -261,7 +258,6 @@ impl Index {
             data: self.vectors(),
             dim: self.meta.dim,
             n: self.meta.count,
-            dot: self.dot,
         }
     }
 

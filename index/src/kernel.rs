@@ -9,8 +9,9 @@
 /// A dot-product kernel `(a, b) -> a·b` over equal-length slices.
 pub type DotFn = fn(&[f32], &[f32]) -> f32;
 
+/// The dot loop itself, for callers compiled inside their own `#[target_feature]` function.
 #[inline(always)]
-fn dot_body(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn dot_body(a: &[f32], b: &[f32]) -> f32 {
     let n = a.len().min(b.len());
     let (a, b) = (&a[..n], &b[..n]);
     let mut acc = [0f32; 16];
@@ -77,8 +78,9 @@ mod avx2 {
     }
 }
 
+/// Whether the AVX2+FMA code paths may be used on this CPU.
 #[cfg(target_arch = "x86_64")]
-fn has_avx2() -> bool {
+pub(crate) fn has_avx2() -> bool {
     // std caches the CPUID result; this is an atomic load.
     std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
 }

@@ -5,6 +5,7 @@
 
 use super::search::{beam, greedy, Space, Visited, VISITED};
 use super::Neighbors;
+use crate::kernel::dot_body;
 use crate::topk::Hit;
 use parking_lot::{Mutex, RwLock};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -49,7 +50,8 @@ struct Building<'a> {
 }
 
 impl Neighbors for Building<'_> {
-    fn for_each(&self, node: u32, level: usize, f: &mut dyn FnMut(u32)) {
+    #[inline(always)]
+    fn with<R>(&self, node: u32, level: usize, f: impl FnOnce(&[u32]) -> R) -> R {
         // Copy under the lock, call outside it: `f` may score vectors for a while.
         let mut buf = [0u32; 128];
         let mut len = 0;
@@ -60,13 +62,12 @@ impl Neighbors for Building<'_> {
                 buf[..len].copy_from_slice(&list[..len]);
             }
         }
-        for &nb in &buf[..len] {
-            f(nb);
-        }
+        f(&buf[..len])
     }
 }
 
 impl Building<'_> {
+    #[inline(always)]
     fn vec(&self, r: u32) -> &[f32] {
         let d = self.sp.dim;
         &self.sp.data[r as usize * d..(r as usize + 1) * d]
@@ -74,6 +75,7 @@ impl Building<'_> {
 
     /// Heuristic selection: keep a candidate only if it is closer to the base than to every
     /// neighbour already kept (this spreads links across directions and keeps clusters bridged).
+    #[inline(always)]
     fn select(&self, cands: &[Hit], m: usize) -> Vec<u32> {
         let mut kept: Vec<u32> = Vec::with_capacity(m);
         for c in cands {
@@ -81,16 +83,14 @@ impl Building<'_> {
                 break;
             }
             let cv = self.vec(c.row);
-            if kept
-                .iter()
-                .all(|&k| (self.sp.dot)(cv, self.vec(k)) <= c.score)
-            {
+            if kept.iter().all(|&k| dot_body(cv, self.vec(k)) <= c.score) {
                 kept.push(c.row);
             }
         }
         kept
     }
 
+    #[inline(always)]
     fn insert(&self, q: u32, level: usize, vis: &mut Visited) {
         let qv = self.vec(q);
         let (entry, top) = *self.entry.read();
@@ -136,6 +136,7 @@ impl Building<'_> {
     }
 
     /// Adds `q` to `nb`'s list on `level`, re-selecting with the heuristic when it overflows.
+    #[inline(always)]
     fn link_back(&self, nb: u32, q: u32, level: usize, cap: usize) {
         let mut guard = self.links[nb as usize].lock();
         let Some(list) = guard.get_mut(level) else {
@@ -154,12 +155,29 @@ impl Building<'_> {
             .chain(std::iter::once(&q))
             .map(|&r| Hit {
                 row: r,
-                score: (self.sp.dot)(nv, self.vec(r)),
+                score: dot_body(nv, self.vec(r)),
             })
             .collect();
         crate::topk::sort_hits(&mut cands);
         *list = self.select(&cands, cap);
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn insert_avx2(b: &Building, q: u32, level: usize, vis: &mut Visited) {
+    b.insert(q, level, vis)
+}
+
+/// `b.insert` compiled with the best kernel this CPU has (`avx2` from `kernel::has_avx2`).
+fn insert_best(b: &Building, q: u32, level: usize, vis: &mut Visited, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: the caller checked AVX2+FMA support.
+        return unsafe { insert_avx2(b, q, level, vis) };
+    }
+    let _ = avx2;
+    b.insert(q, level, vis)
 }
 
 /// Builds the graph over the `n x dim` unit vectors in `data`. `done` counts inserted points (for
@@ -174,12 +192,7 @@ pub(crate) fn build(
     let n = data.len() / dim;
     let levels: Vec<usize> = (0..n).map(|i| level_of(i, cfg.seed, cfg.m)).collect();
     let b = Building {
-        sp: Space {
-            data,
-            dim,
-            n,
-            dot: crate::kernel::dot_fn(),
-        },
+        sp: Space { data, dim, n },
         cfg,
         links: levels
             .iter()
@@ -188,8 +201,12 @@ pub(crate) fn build(
         entry: RwLock::new((0, levels.first().copied().unwrap_or(0))),
     };
     if n > 1 {
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = crate::kernel::has_avx2();
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx2 = false;
         let work = |i: usize| {
-            VISITED.with(|v| b.insert(i as u32, levels[i], &mut v.borrow_mut()));
+            VISITED.with(|v| insert_best(&b, i as u32, levels[i], &mut v.borrow_mut(), avx2));
             done.fetch_add(1, Ordering::Relaxed);
         };
         if threads == 1 {
@@ -222,12 +239,7 @@ pub(crate) fn repair(g: &mut Graph, data: &[f32], dim: usize, ef: usize) -> usiz
     let mut stack = vec![g.entry];
     seen[g.entry as usize] = true;
     flood(&g.links, &mut seen, &mut stack);
-    let sp = Space {
-        data,
-        dim,
-        n,
-        dot: crate::kernel::dot_fn(),
-    };
+    let sp = Space { data, dim, n };
     let mut repaired = 0;
     let mut vis = Visited::default();
     for u in 0..n as u32 {
@@ -270,11 +282,11 @@ fn flood(links: &Links, seen: &mut [bool], stack: &mut Vec<u32>) {
 pub(crate) struct LinksView<'a>(pub &'a Links);
 
 impl Neighbors for LinksView<'_> {
-    fn for_each(&self, node: u32, level: usize, f: &mut dyn FnMut(u32)) {
-        if let Some(list) = self.0.get(node as usize).and_then(|l| l.get(level)) {
-            for &nb in list {
-                f(nb);
-            }
-        }
+    fn with<R>(&self, node: u32, level: usize, f: impl FnOnce(&[u32]) -> R) -> R {
+        f(self
+            .0
+            .get(node as usize)
+            .and_then(|l| l.get(level))
+            .map_or(&[], |v| v.as_slice()))
     }
 }

@@ -55,6 +55,7 @@ pub(crate) struct FlatGraph<'a> {
     pub up_adj: &'a [u32],
 }
 
+#[inline(always)]
 fn list<'a>(off: &[u64], adj: &'a [u32], i: usize) -> &'a [u32] {
     match (off.get(i), off.get(i + 1)) {
         (Some(&a), Some(&b)) if a <= b => adj.get(a as usize..b as usize).unwrap_or(&[]),
@@ -63,7 +64,7 @@ fn list<'a>(off: &[u64], adj: &'a [u32], i: usize) -> &'a [u32] {
 }
 
 impl FlatGraph<'_> {
-    #[inline]
+    #[inline(always)]
     pub(crate) fn neighbors(&self, node: u32, level: usize) -> &[u32] {
         if level == 0 {
             return list(self.l0_off, self.l0_adj, node as usize);
@@ -76,10 +77,8 @@ impl FlatGraph<'_> {
 }
 
 impl Neighbors for FlatGraph<'_> {
-    #[inline]
-    fn for_each(&self, node: u32, level: usize, f: &mut dyn FnMut(u32)) {
-        for &nb in self.neighbors(node, level) {
-            f(nb);
-        }
+    #[inline(always)]
+    fn with<R>(&self, node: u32, level: usize, f: impl FnOnce(&[u32]) -> R) -> R {
+        f(self.neighbors(node, level))
     }
 }

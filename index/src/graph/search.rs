@@ -1,10 +1,15 @@
 //! Best-first HNSW search (greedy descent through the upper levels, beam search of width `ef` on
 //! the level that is asked for), with an optional row filter applied during traversal: denied rows
 //! are still walked through (they keep the graph connected) but never enter the results.
+//!
+//! Everything here is `#[inline(always)]` so that the entry points, compiled once more inside an
+//! AVX2 `#[target_feature]` wrapper, get a vectorised, inlined dot product (no call per distance).
+//! Neighbour vectors are prefetched before they are scored, which hides most of the memory
+//! latency of the random accesses (the same trick hnswlib uses).
 
 use super::Neighbors;
 use crate::filter::RowFilter;
-use crate::kernel::DotFn;
+use crate::kernel::dot_body;
 use crate::topk::{Hit, Worst};
 use std::cell::RefCell;
 use std::cmp::Ordering;
@@ -27,7 +32,7 @@ impl Visited {
         }
     }
     /// Marks `i`; returns true if it was not marked yet in this epoch.
-    #[inline]
+    #[inline(always)]
     pub(crate) fn insert(&mut self, i: u32) -> bool {
         let t = &mut self.tags[i as usize];
         if *t == self.epoch {
@@ -67,40 +72,57 @@ impl Ord for Best {
     }
 }
 
-/// What a search needs besides the graph: the vectors and the kernel.
+/// The vectors a search scores against.
 pub(crate) struct Space<'a> {
     pub data: &'a [f32],
     pub dim: usize,
     pub n: usize,
-    pub dot: DotFn,
 }
 
 impl Space<'_> {
-    #[inline]
-    pub(crate) fn score(&self, row: u32, q: &[f32]) -> f32 {
+    #[inline(always)]
+    pub(crate) fn vec(&self, row: u32) -> &[f32] {
         let r = row as usize;
-        (self.dot)(&self.data[r * self.dim..(r + 1) * self.dim], q)
+        &self.data[r * self.dim..(r + 1) * self.dim]
+    }
+
+    #[inline(always)]
+    pub(crate) fn score(&self, row: u32, q: &[f32]) -> f32 {
+        dot_body(self.vec(row), q)
+    }
+
+    #[inline(always)]
+    fn prefetch(&self, row: u32) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let v = self.vec(row);
+            for line in (0..v.len()).step_by(16) {
+                // SAFETY: prefetch is a hint; the address is inside `v`.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(v.as_ptr().add(line).cast()) };
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = row;
     }
 }
 
 /// Greedy walk on `level` from `start` towards `q`; returns the local best.
-pub(crate) fn greedy<G: Neighbors + ?Sized>(
-    g: &G,
-    sp: &Space,
-    q: &[f32],
-    start: Hit,
-    level: usize,
-) -> Hit {
+#[inline(always)]
+pub(crate) fn greedy<G: Neighbors>(g: &G, sp: &Space, q: &[f32], start: Hit, level: usize) -> Hit {
     let mut cur = start;
     loop {
-        let mut next = cur;
-        g.for_each(cur.row, level, &mut |nb| {
-            if (nb as usize) < sp.n {
-                let s = sp.score(nb, q);
-                if s > next.score {
-                    next = Hit { row: nb, score: s };
+        let next = g.with(cur.row, level, |nbs| {
+            let mut next = cur;
+            for &nb in nbs {
+                if (nb as usize) < sp.n {
+                    let s = sp.score(nb, q);
+                    if s > next.score {
+                        next = Hit { row: nb, score: s };
+                    }
                 }
             }
+            next
         });
         if next.row == cur.row {
             return cur;
@@ -111,7 +133,9 @@ pub(crate) fn greedy<G: Neighbors + ?Sized>(
 
 /// Beam search of width `ef` on `level` from the entry points `eps`. Returns up to `ef` allowed
 /// hits, best first. `vis` must have been reset for this graph size.
-pub(crate) fn beam<G: Neighbors + ?Sized>(
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub(crate) fn beam<G: Neighbors>(
     g: &G,
     sp: &Space,
     q: &[f32],
@@ -136,18 +160,28 @@ pub(crate) fn beam<G: Neighbors + ?Sized>(
     while res.len() > ef {
         res.pop();
     }
+    let mut fresh: Vec<u32> = Vec::with_capacity(256);
+    let mut worst = if res.len() >= ef {
+        res.peek().map_or(f32::NEG_INFINITY, |w| w.0.score)
+    } else {
+        f32::NEG_INFINITY
+    };
     while let Some(Best(c)) = cand.pop() {
-        let worst = res.peek().map_or(f32::NEG_INFINITY, |w| w.0.score);
-        if res.len() >= ef && c.score < worst {
+        if c.score < worst {
             break;
         }
-        g.for_each(c.row, level, &mut |nb| {
-            if (nb as usize) >= sp.n || !vis.insert(nb) {
-                return;
+        fresh.clear();
+        g.with(c.row, level, |nbs| {
+            for &nb in nbs {
+                if (nb as usize) < sp.n && vis.insert(nb) {
+                    sp.prefetch(nb);
+                    fresh.push(nb);
+                }
             }
+        });
+        for &nb in &fresh {
             let s = sp.score(nb, q);
-            let worst = res.peek().map_or(f32::NEG_INFINITY, |w| w.0.score);
-            if res.len() < ef || s > worst {
+            if s > worst {
                 let h = Hit { row: nb, score: s };
                 cand.push(Best(h));
                 if allowed(nb) {
@@ -155,9 +189,12 @@ pub(crate) fn beam<G: Neighbors + ?Sized>(
                     if res.len() > ef {
                         res.pop();
                     }
+                    if res.len() >= ef {
+                        worst = res.peek().map_or(f32::NEG_INFINITY, |w| w.0.score);
+                    }
                 }
             }
-        });
+        }
     }
     let mut out: Vec<Hit> = res.into_iter().map(|w| w.0).collect();
     crate::topk::sort_hits(&mut out);
@@ -166,7 +203,8 @@ pub(crate) fn beam<G: Neighbors + ?Sized>(
 
 /// Full HNSW query: descend from `entry` (at `max_level`) to level 0, then beam search there.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn knn<G: Neighbors + ?Sized>(
+#[inline(always)]
+fn knn_body<G: Neighbors>(
     g: &G,
     sp: &Space,
     q: &[f32],
@@ -193,4 +231,40 @@ pub(crate) fn knn<G: Neighbors + ?Sized>(
     });
     hits.truncate(k);
     hits
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn knn_avx2<G: Neighbors>(
+    g: &G,
+    sp: &Space,
+    q: &[f32],
+    entry: u32,
+    max_level: usize,
+    k: usize,
+    ef: usize,
+    filter: Option<&RowFilter>,
+) -> Vec<Hit> {
+    knn_body(g, sp, q, entry, max_level, k, ef, filter)
+}
+
+/// [`knn_body`] with the best kernel this CPU has.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn knn<G: Neighbors>(
+    g: &G,
+    sp: &Space,
+    q: &[f32],
+    entry: u32,
+    max_level: usize,
+    k: usize,
+    ef: usize,
+    filter: Option<&RowFilter>,
+) -> Vec<Hit> {
+    #[cfg(target_arch = "x86_64")]
+    if crate::kernel::has_avx2() {
+        // SAFETY: the CPU supports AVX2+FMA (checked just above).
+        return unsafe { knn_avx2(g, sp, q, entry, max_level, k, ef, filter) };
+    }
+    knn_body(g, sp, q, entry, max_level, k, ef, filter)
 }
