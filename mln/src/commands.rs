@@ -112,10 +112,10 @@ pub struct LearnArgs {
     pub weights: Option<PathBuf>,
     /// Training files: predicate CSV or bddx-real JSONL.
     pub data: Vec<PathBuf>,
-    /// Simulate this many examples and mix them in at `sim_fraction` of the real rows.
+    /// Simulate this many examples and add them (all, or `sim_fraction` × the real rows).
     pub simulate: Option<usize>,
     pub sim_seed: u64,
-    pub sim_fraction: f64,
+    pub sim_fraction: Option<f64>,
     pub config: LearnConfig,
     /// Where to write the weights file.
     pub out: Option<PathBuf>,
@@ -191,10 +191,9 @@ pub fn learn(
         Some(n) => simulate(&engine, &SimConfig::new(n, args.sim_seed))?,
         None => (Vec::new(), 0),
     };
-    let examples = if sim.is_empty() {
-        real.clone()
-    } else {
-        mix(&real, &sim, args.sim_fraction)
+    let examples = match args.sim_fraction {
+        Some(f) => mix(&real, &sim, f),
+        None => real.iter().chain(&sim).cloned().collect(),
     };
     let report = learn_weights(&engine, &examples, &args.config, progress)?;
     if let Some(out) = &args.out {
@@ -316,11 +315,27 @@ pub struct BddxReport {
     pub train_file: String,
     pub dev_file: String,
     pub runs: Vec<BddxRun>,
+    /// The peer: a lookup table over the exact 20-bit evidence vector, restricted to the worlds
+    /// the hard rules allow (the same ones every run uses).
+    pub lookup_baseline: crate::eval::BaselineReport,
+    /// The same lookup table ignoring the hard rules (what the 0.49 / 0.62 measured).
+    pub lookup_baseline_without_hard_rules: crate::eval::BaselineReport,
 }
 
 impl fmt::Display for BddxReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(f, "train {}  dev {}", self.train_file, self.dev_file)?;
+        writeln!(
+            f,
+            "peer: lookup table over the evidence vector (hard rules applied): exact world {:.4}  MAP action in set {:.4}",
+            self.lookup_baseline.exact_world_accuracy, self.lookup_baseline.in_set_accuracy
+        )?;
+        writeln!(
+            f,
+            "peer: the same lookup table ignoring the hard rules:                 exact world {:.4}  MAP action in set {:.4}",
+            self.lookup_baseline_without_hard_rules.exact_world_accuracy,
+            self.lookup_baseline_without_hard_rules.in_set_accuracy
+        )?;
         for r in &self.runs {
             writeln!(
                 f,
@@ -425,7 +440,15 @@ pub fn bddx_report(
             dev: evaluate(&engine, &dev)?,
         });
     }
+    let (paper, _) =
+        Engine::from_files(&args.schemas.join("bddx.mln"), Some(&worlds), None, false)?;
+    let train = load_all(&paper, std::slice::from_ref(&train_path))?;
+    let dev = load_all(&paper, std::slice::from_ref(&dev_path))?;
     Ok(BddxReport {
+        lookup_baseline: crate::eval::evaluate_lookup_baseline(&paper, &train, &dev, true)?,
+        lookup_baseline_without_hard_rules: crate::eval::evaluate_lookup_baseline(
+            &paper, &train, &dev, false,
+        )?,
         train_file: train_path.display().to_string(),
         dev_file: dev_path.display().to_string(),
         runs,

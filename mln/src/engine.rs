@@ -81,6 +81,8 @@ pub struct Engine {
     /// Worlds as sorted action indices (into `actions`).
     pub(crate) worlds: Vec<Vec<usize>>,
     action_bits: Vec<Vec<u64>>,
+    /// Bitset with one bit per allowed world (the admissible set before hard formulas).
+    all_worlds: Vec<u64>,
     pub(crate) nwords: usize,
     compiled: Vec<Vec<Op>>,
     /// One weight per formula; ignored (NaN) for hard ones.
@@ -177,7 +179,9 @@ impl Engine {
         };
         let nwords = worlds.len().div_ceil(64);
         let mut action_bits = vec![vec![0u64; nwords]; actions.len()];
+        let mut all_worlds = vec![0u64; nwords];
         for (k, w) in worlds.iter().enumerate() {
+            set_bit(&mut all_worlds, k);
             for &a in w {
                 set_bit(&mut action_bits[a], k);
             }
@@ -215,6 +219,7 @@ impl Engine {
             observed,
             worlds,
             action_bits,
+            all_worlds,
             nwords,
             compiled,
             weights,
@@ -385,10 +390,7 @@ impl Engine {
                 &mut bits[f * n..(f + 1) * n],
             );
         }
-        let mut admissible = vec![u64::MAX; n];
-        if self.worlds.len() % 64 != 0 {
-            admissible[n - 1] = (1u64 << (self.worlds.len() % 64)) - 1;
-        }
+        let mut admissible = self.all_worlds.clone();
         for &h in &self.hard {
             for i in 0..n {
                 admissible[i] &= bits[h * n + i];

@@ -75,3 +75,76 @@ pub fn evaluate(engine: &Engine, examples: &[Example]) -> Result<EvalReport, Mln
         mean_label_probability: prob / n,
     })
 }
+
+/// The peer baseline: a lookup table over the exact evidence vector. Predicts the most frequent
+/// training label world (among the worlds the hard rules allow under that evidence, if
+/// `apply_hard_rules`, training on the rows learning would use), falling back to the overall
+/// label frequencies, then to file order. It memorises every evidence pattern, so
+/// it bounds what formulas over these predicates can reach; scored like [`evaluate`].
+pub fn evaluate_lookup_baseline(
+    engine: &Engine,
+    train: &[Example],
+    test: &[Example],
+    apply_hard_rules: bool,
+) -> Result<BaselineReport, MlnError> {
+    use std::collections::HashMap;
+    let labels = |ex: &Example| -> Result<(Vec<bool>, Option<usize>), MlnError> {
+        let obs =
+            engine.resolve(&Evidence::from_true_names(&ex.evidence).with_field(&ex.source))?;
+        let acts = ex
+            .label
+            .iter()
+            .map(|a| engine.action_index(a, &ex.source))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((obs, engine.world_index(&acts)))
+    };
+    let k = engine.worlds.len();
+    let mut by_evidence: HashMap<Vec<bool>, Vec<f64>> = HashMap::new();
+    let mut overall = vec![0.0f64; k];
+    for ex in train {
+        if let (obs, Some(w)) = labels(ex)? {
+            if apply_hard_rules && !crate::compile::bit(&engine.features(&obs).admissible, w) {
+                continue;
+            }
+            by_evidence.entry(obs).or_insert_with(|| vec![0.0; k])[w] += 1.0;
+            overall[w] += 1.0;
+        }
+    }
+    // Ties: the larger overall count, then file order.
+    let (mut exact, mut in_set) = (0usize, 0usize);
+    for ex in test {
+        let (obs, label) = labels(ex)?;
+        let feats = engine.features(&obs);
+        let counts = by_evidence.get(&obs);
+        let best = (0..k)
+            .filter(|&w| !apply_hard_rules || crate::compile::bit(&feats.admissible, w))
+            .max_by(|&a, &b| {
+                let c = |w: usize| counts.map_or(0.0f64, |c| c[w]);
+                c(a).total_cmp(&c(b))
+                    .then(overall[a].total_cmp(&overall[b]))
+                    .then(b.cmp(&a))
+            });
+        let Some(best) = best else { continue };
+        exact += usize::from(label == Some(best));
+        let acts: Vec<usize> = ex
+            .label
+            .iter()
+            .filter_map(|a| engine.action_index(a, &ex.source).ok())
+            .collect();
+        in_set += usize::from(engine.worlds[best].iter().any(|a| acts.contains(a)));
+    }
+    let n = test.len().max(1) as f64;
+    Ok(BaselineReport {
+        rows: test.len(),
+        exact_world_accuracy: exact as f64 / n,
+        in_set_accuracy: in_set as f64 / n,
+    })
+}
+
+/// Accuracies of the lookup-table baseline (same definitions as [`EvalReport`]).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BaselineReport {
+    pub rows: usize,
+    pub exact_world_accuracy: f64,
+    pub in_set_accuracy: f64,
+}

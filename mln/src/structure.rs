@@ -5,7 +5,8 @@
 //! Candidates are kept readable on purpose, so the learned rule file can be reviewed:
 //! - priors: `A(x)` for each action, `A(x) ^ B(x)` for each multi-action world seen in the labels;
 //! - conditioned: `C(x) => H(x)` where the context `C` is one observed (non-MLLM) predicate, an
-//!   HCS velocity ∧ direction pair, or an environment predicate ∧ an HCS velocity predicate, and the
+//!   HCS velocity ∧ direction pair, or an environment predicate ∧ an HCS velocity predicate
+//!   (∧ optionally an HCS direction), and the
 //!   head `H` is an action or a multi-action world's conjunction.
 //!
 //! A candidate's gain is the one-step Newton estimate g²/(2c) (g = gradient, c = curvature at
@@ -107,6 +108,9 @@ fn candidates(engine: &Engine, examples: &[Example], min_support: usize) -> Vec<
     for e in &env {
         for v in &vel {
             contexts.push(vec![e, v]);
+            for d in dir.iter().filter(|d| base.contains(d)) {
+                contexts.push(vec![e, v, d]);
+            }
         }
     }
     contexts.retain(|c| support(c) >= min_support);

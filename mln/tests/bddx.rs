@@ -195,4 +195,12 @@ fn improved_rules_beat_the_paper_rules_on_dev() {
     );
     assert!(improved.in_set_accuracy >= 0.60, "{improved:?}");
     assert!(improved.exact_world_accuracy >= 0.47, "{improved:?}");
+    // ...and match the lookup-table peer under the same hard rules (it memorises every pattern).
+    let e = load("bddx.mln", "bddx.worlds", None);
+    let train = load_predicate_csv(&data.join("train_predicates.csv"), &e.action_names()).unwrap();
+    let lookup = safeauto_mln::eval::evaluate_lookup_baseline(&e, &train, &dev, true).unwrap();
+    assert!(
+        improved.exact_world_accuracy >= lookup.exact_world_accuracy - 0.01,
+        "{lookup:?}"
+    );
 }

@@ -69,7 +69,7 @@ fn check_infer_learn_eval_roundtrip() {
         data: vec![data.clone()],
         simulate: None,
         sim_seed: 1,
-        sim_fraction: 0.0,
+        sim_fraction: None,
         config: LearnConfig::newton(0.1),
         out: Some(out.clone()),
     };
