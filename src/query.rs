@@ -203,6 +203,9 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
+/// A row's modality vectors (schema order) and predicate bits.
+type RowInputs<'a> = (Vec<Option<&'a [f32]>>, &'a [u64]);
+
 /// Cached unified embeddings of a collection.
 struct Cache {
     embedder: Option<Arc<dyn Embedder>>,
@@ -234,7 +237,7 @@ impl Cache {
             self.fitted_rows == 0 || drift > REFIT_FRACTION * self.fitted_rows as f64
         };
         if self.embedder.is_none() || stale_fit {
-            let rows: Vec<(Vec<Option<&[f32]>>, &[u64])> = s
+            let rows: Vec<RowInputs<'_>> = s
                 .live()
                 .map(|(_, r)| {
                     let preds = match &r {
@@ -394,15 +397,18 @@ impl QueryEngine {
         let mut cands: Vec<(f32, Loc)> = Vec::new();
         for (si, seg) in s.segments.iter().enumerate() {
             let Some(m) = cache.segs.get(&seg.id) else { continue };
-            for r in 0..seg.rows() {
-                if !s.seg_row_live(si, r) || !passes_bits(seg.predicates(r)) {
+            cands.reserve(seg.rows());
+            // Score every row in one tight pass over the matrix, then apply the filters.
+            let scores: Vec<f32> = m.chunks_exact(dim.max(1)).map(|row| dot(&qe, row)).collect();
+            for (r, &score) in scores.iter().enumerate() {
+                if !s.seg_row_live(si, r) || (must.is_some() && !passes_bits(seg.predicates(r))) {
                     continue;
                 }
                 let loc = Loc::Seg { seg: si as u32, row: r as u32 };
-                if excluded.contains(&loc) {
+                if !excluded.is_empty() && excluded.contains(&loc) {
                     continue;
                 }
-                cands.push((dot(&qe, &m[r * dim..(r + 1) * dim]), loc));
+                cands.push((score, loc));
             }
         }
         for i in 0..s.mem_rows() {
