@@ -204,3 +204,44 @@ fn improved_rules_beat_the_paper_rules_on_dev() {
         "{lookup:?}"
     );
 }
+
+#[test]
+fn drivelm_rules_verify_speed_and_steering() {
+    let e = load("drivelm.mln", "drivelm.worlds", None);
+    let v = e
+        .verify(
+            &["Fast".into(), "Left".into()],
+            &[
+                "SolidRedLight".into(),
+                "HCSSlow".into(),
+                "HCSStraight".into(),
+            ],
+        )
+        .unwrap();
+    assert_eq!(v.mllm_world_status, MllmWorldStatus::ViolatesHardRule);
+    // Hard rules forbid Fast; HCS and MLLM rules (weight 1 each) pull toward Slow/Straight vs Left.
+    assert!(!v.map_world.contains(&"Fast".to_string()));
+    assert_eq!(v.map_world.len(), 2);
+    let p: f64 = v
+        .marginals
+        .0
+        .iter()
+        .filter(|(a, _)| ["Normal", "Fast", "Slow", "Stop"].contains(&a.as_str()))
+        .map(|(_, p)| p)
+        .sum();
+    assert!((p - 1.0).abs() < 1e-12, "exactly one speed per world");
+    assert!(
+        e.hard_violations(
+            &["Normal".into(), "Left".into()],
+            &["NoLeftTurnSign".into()]
+        )
+        .unwrap()
+            == ["NoLeftTurnSign(x) => !Left(x)"]
+    );
+}
+
+#[test]
+fn engine_is_shareable_across_threads() {
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<Engine>();
+}
