@@ -367,39 +367,71 @@ pub fn bddx_report(
     let mut runs = Vec::new();
     // The paper's early stopping keeps the initial weights (training accuracy never beats them),
     // so the shipped bddx.weights are Newton's optimum of the same objective.
-    let plans: [(&str, &str, LearnConfig, bool, Option<&str>); 4] = [
-        (
+    struct Plan {
+        name: &'static str,
+        rules: &'static str,
+        config: LearnConfig,
+        simulated: bool,
+        hard_as_soft: bool,
+        weights_out: Option<&'static str>,
+    }
+    let plan = |name, rules, config| Plan {
+        name,
+        rules,
+        config,
+        simulated: false,
+        hard_as_soft: false,
+        weights_out: None,
+    };
+    let plans = [
+        plan(
             "paper rules, paper optimiser",
             "bddx.mln",
             LearnConfig::paper(),
-            false,
-            None,
         ),
-        (
-            "paper rules, Newton",
-            "bddx.mln",
-            LearnConfig::newton(1e-5),
-            false,
-            Some("bddx.weights"),
-        ),
-        (
-            "improved rules, Newton",
-            "bddx-improved.mln",
-            LearnConfig::newton(IMPROVED_LAMBDA),
-            false,
-            Some("bddx-improved.weights"),
-        ),
-        (
-            "improved rules + simulated, Newton",
-            "bddx-improved.mln",
-            LearnConfig::newton(IMPROVED_LAMBDA),
-            true,
-            None,
-        ),
+        Plan {
+            weights_out: Some("bddx.weights"),
+            ..plan("paper rules, Newton", "bddx.mln", LearnConfig::newton(1e-5))
+        },
+        Plan {
+            hard_as_soft: true,
+            ..plan(
+                "paper rules, traffic rules soft (as SafeAuto's numpy code), Newton",
+                "bddx.mln",
+                LearnConfig::newton(1e-5),
+            )
+        },
+        Plan {
+            weights_out: Some("bddx-improved.weights"),
+            ..plan(
+                "improved rules, Newton",
+                "bddx-improved.mln",
+                LearnConfig::newton(IMPROVED_LAMBDA),
+            )
+        },
+        Plan {
+            simulated: true,
+            ..plan(
+                "improved rules + simulated, Newton",
+                "bddx-improved.mln",
+                LearnConfig::newton(IMPROVED_LAMBDA),
+            )
+        },
     ];
-    for (name, rules, config, with_sim, weights_out) in plans {
+    for Plan {
+        name,
+        rules,
+        config,
+        simulated: with_sim,
+        hard_as_soft,
+        weights_out,
+    } in plans
+    {
         let rules_path = args.schemas.join(rules);
         let (mut engine, _) = Engine::from_files(&rules_path, Some(&worlds), None, false)?;
+        if hard_as_soft {
+            engine = engine.with_hard_as_soft(1.0)?;
+        }
         let real = load_all(&engine, std::slice::from_ref(&train_path))?;
         let examples = if with_sim {
             let (sim, _) = simulate(&engine, &SimConfig::new(args.sim_n, args.sim_seed))?;

@@ -245,6 +245,24 @@ impl Engine {
         Ok(e)
     }
 
+    /// A copy in which every hard formula is soft with weight `weight` (for comparisons with
+    /// implementations that have no hard rules, such as SafeAuto's numpy code). Weights of the
+    /// already-soft formulas are kept.
+    pub fn with_hard_as_soft(&self, weight: f64) -> Result<Engine, MlnError> {
+        let mut program = self.program.clone();
+        for (f, w) in program.formulas.iter_mut().zip(&self.weights) {
+            f.weight = Some(if f.is_hard() { weight } else { *w });
+        }
+        let worlds = self
+            .worlds
+            .iter()
+            .map(|w| w.iter().map(|&a| self.actions[a]).collect())
+            .collect();
+        let mut e = Engine::build(program, Some(worlds))?;
+        e.violation_threshold = self.violation_threshold;
+        Ok(e)
+    }
+
     /// A copy restricted to the one-hot worlds (one action true), as in SafeAuto's released code.
     pub fn one_hot(&self) -> Result<Engine, MlnError> {
         let ws: Vec<Vec<String>> = self.action_names().into_iter().map(|a| vec![a]).collect();

@@ -145,6 +145,11 @@ fn unsatisfiable_hard_rules_are_an_error_not_nan() {
     let err = e.infer(&Evidence::from_true_names(&["E"])).unwrap_err();
     assert!(matches!(err, MlnError::Unsatisfiable { .. }), "{err}");
     assert!(e.infer(&Evidence::default()).is_ok());
+    // As soft formulas (weight 1 each) the two rules cancel: both worlds equally likely.
+    let soft = e.with_hard_as_soft(1.0).unwrap();
+    let inf = soft.infer(&Evidence::from_true_names(&["E"])).unwrap();
+    assert!((inf.marginals.get("A").unwrap() - 0.5).abs() < 1e-12);
+    assert_eq!(soft.soft_weights(), vec![1.0, 1.0]);
 }
 
 #[test]
