@@ -87,4 +87,18 @@ fn check_infer_learn_eval_roundtrip() {
         .is_some());
     let untrained = eval(&rules, Some(&worlds), None, &data).unwrap();
     assert!(untrained.report.exact_world_accuracy < 1.0);
+
+    // --simulate adds seeded simulated rows; a fraction caps them relative to the real rows.
+    let sim = LearnArgs {
+        simulate: Some(30),
+        out: None,
+        ..args.clone()
+    };
+    let r = learn(&sim, &mut |_| {}).unwrap();
+    assert_eq!((r.real_examples, r.simulated_examples), (40, 30));
+    let capped = LearnArgs {
+        sim_fraction: Some(0.25),
+        ..sim
+    };
+    assert_eq!(learn(&capped, &mut |_| {}).unwrap().simulated_examples, 10);
 }
