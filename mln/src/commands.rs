@@ -13,6 +13,7 @@ use crate::eval::{evaluate, EvalReport};
 use crate::evidence::Evidence;
 use crate::learn::{learn as learn_weights, LearnConfig, LearnProgress, LearnReport};
 use crate::simulate::{mix, simulate, SimConfig};
+use crate::structure::IMPROVED_LAMBDA;
 use crate::weights::format_weights;
 
 /// `mln check RULES [--worlds W] [--weights F] [--strict]`.
@@ -486,10 +487,6 @@ pub fn bddx_report(
         runs,
     })
 }
-
-/// L2 strength for the improved rule set (a Gaussian prior with σ = 1 on each weight): it has
-/// many rare conjunction formulas, which would otherwise take extreme weights.
-pub const IMPROVED_LAMBDA: f64 = 1.0;
 
 /// Runs the structure search from `schemas/bddx.mln` on `train_predicates.csv` and, if `out` is
 /// given, writes the improved rule file there (`schemas/bddx-improved.mln`).

@@ -19,6 +19,10 @@ use crate::engine::Engine;
 use crate::error::MlnError;
 use crate::learn::{gradient_and_curvature, learn, InitWeights, LearnConfig, LearnProgress};
 
+/// L2 strength for the improved rule set (a Gaussian prior with σ = 1 on each weight): it has
+/// many rare conjunction formulas, which would otherwise take extreme weights.
+pub const IMPROVED_LAMBDA: f64 = 1.0;
+
 #[derive(Debug, Clone, Serialize)]
 pub struct StructureConfig {
     pub rounds: usize,
@@ -41,7 +45,7 @@ impl Default for StructureConfig {
             per_round: 10,
             min_support: 30,
             min_gain: 5.0,
-            lambda: crate::commands::IMPROVED_LAMBDA,
+            lambda: IMPROVED_LAMBDA,
             validation_fraction: 0.2,
         }
     }
