@@ -3,6 +3,7 @@
 //! the PDCE loss. The crate knows nothing of the store or the MLN engine: retrieved experiences
 //! arrive as [`view::ExperienceView`]s and verification goes through [`verify::ActionVerifier`].
 
+pub mod dataset;
 pub mod drive;
 pub mod eval;
 pub mod format;

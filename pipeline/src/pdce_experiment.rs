@@ -25,17 +25,8 @@ const DIGITS: DigitVocab = DigitVocab {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExperimentError {
-    #[error("{file}: {source}")]
-    Io {
-        file: String,
-        source: std::io::Error,
-    },
-    #[error("{file} line {line}: {detail}")]
-    Row {
-        file: String,
-        line: usize,
-        detail: String,
-    },
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
     #[error("{0}")]
     Empty(String),
     #[error(transparent)]
@@ -55,69 +46,24 @@ pub struct Row {
     pub next_course: f32,
 }
 
-#[derive(Deserialize)]
-struct RawRow {
-    id: String,
-    control: RawControl,
-    next: RawNext,
-}
-#[derive(Deserialize)]
-struct RawControl {
-    speed: Vec<f32>,
-    curvature: Vec<f32>,
-    acceleration: Vec<f32>,
-    course: Vec<f32>,
-}
-#[derive(Deserialize)]
-struct RawNext {
-    speed: f32,
-    course: f32,
-}
-
-/// Reads a bddx-real JSONL file, naming file and line on any bad row.
+/// Reads a bddx-real JSONL file into experiment rows.
 pub fn load_rows(path: &Path) -> Result<Vec<Row>, ExperimentError> {
-    let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| ExperimentError::Io {
-        file: file.clone(),
-        source,
-    })?;
-    let mut rows = Vec::new();
-    for (i, line) in text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-    {
-        let bad = |detail: String| ExperimentError::Row {
-            file: file.clone(),
-            line: i + 1,
-            detail,
-        };
-        let raw: RawRow = serde_json::from_str(line).map_err(|e| bad(e.to_string()))?;
-        let c = &raw.control;
-        let mut control = [0f32; INPUT];
-        for (k, ch) in [&c.speed, &c.curvature, &c.acceleration, &c.course]
-            .iter()
-            .enumerate()
-        {
-            if ch.len() != 7 {
-                return Err(bad(format!(
-                    "control channel {k} has {} values, want 7",
-                    ch.len()
-                )));
+    Ok(crate::dataset::load_bddx(path)?
+        .into_iter()
+        .map(|r| {
+            let mut control = [0f32; INPUT];
+            control.copy_from_slice(&r.control_vec());
+            Row {
+                id: r.id,
+                control,
+                next_speed: r.next.speed,
+                next_course: r.next.course,
             }
-            control[k * 7..(k + 1) * 7].copy_from_slice(ch);
-        }
-        rows.push(Row {
-            id: raw.id,
-            control,
-            next_speed: raw.next.speed,
-            next_course: raw.next.course,
-        });
-    }
-    Ok(rows)
+        })
+        .collect())
 }
 
-/// Budget and seed; the defaults train both models in about a minute on 2 cores.
+/// Budget and seed; the defaults train both models in well under a minute on 2 idle cores.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ExperimentConfig {
     pub seed: u64,
@@ -137,7 +83,7 @@ impl Default for ExperimentConfig {
     fn default() -> Self {
         ExperimentConfig {
             seed: 7,
-            epochs: 60,
+            epochs: 100,
             batch: 64,
             lr: 2e-3,
             hidden: 128,
