@@ -130,7 +130,8 @@ impl ProjectorConfig {
                 return bad("control_dim must be > 0");
             }
             if self.control_features == ControlFeatures::Kinematic
-                && (self.control_channels == 0 || self.control_dim % self.control_channels != 0)
+                && (self.control_channels == 0
+                    || !self.control_dim.is_multiple_of(self.control_channels))
             {
                 return Err(EmbedError::Config(format!(
                     "control_dim {} is not a multiple of control_channels {}",

@@ -99,8 +99,8 @@ impl Prepared {
     pub(crate) fn batch(&self, idx: &[usize], dev: &Device) -> Result<Batch, EmbedError> {
         let b = idx.len();
         let mut parts = [None, None, None];
-        for m in 0..3 {
-            let Some((vals, d)) = &self.feats[m] else {
+        for (m, (part, feats)) in parts.iter_mut().zip(&self.feats).enumerate() {
+            let Some((vals, d)) = feats else {
                 continue;
             };
             let c: Vec<f32> = idx.iter().map(|&r| self.coeff[m][r]).collect();
@@ -111,7 +111,7 @@ impl Prepared {
                 .iter()
                 .flat_map(|&r| vals[r * d..(r + 1) * d].iter().copied())
                 .collect();
-            parts[m] = Some((
+            *part = Some((
                 Tensor::from_vec(x, (b, *d), dev)?,
                 Tensor::from_vec(c, (b, 1), dev)?,
             ));

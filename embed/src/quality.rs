@@ -47,8 +47,23 @@ impl QualityReport {
     }
 }
 
+/// Eight independent accumulators so the compiler vectorises (a plain float `sum` may not be
+/// reordered); dense TF-IDF texts have thousands of dimensions.
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    let mut acc = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// The `k` best database rows by `score`, highest first, ties to the lower index.
@@ -67,6 +82,15 @@ fn top_k(scores: &[(usize, f32)], k: usize) -> Vec<usize> {
     s.into_iter().map(|(i, _)| i).collect()
 }
 
+/// One query's outcome: top-1 label hit, mean text cosine to the database, and the running mean
+/// text cosine of its first 1..=k neighbours by embedding and by text (oracle).
+struct PerQuery {
+    act: f64,
+    random: f64,
+    sim: Vec<f64>,
+    oracle: Vec<f64>,
+}
+
 fn dims(field: &'static str, s: &EvalSet, dim: usize) -> Result<usize, EmbedError> {
     let n = s.labels.len();
     if n == 0 {
@@ -81,7 +105,7 @@ fn dims(field: &'static str, s: &EvalSet, dim: usize) -> Result<usize, EmbedErro
             got: s.emb.len(),
         });
     }
-    if s.text.is_empty() || s.text.len() % n != 0 {
+    if s.text.is_empty() || !s.text.len().is_multiple_of(n) {
         return Err(EmbedError::Shape {
             field: "text embeddings",
             rows: n,
@@ -114,8 +138,7 @@ pub fn evaluate(
     }
     let nq = query.labels.len();
     let nd = db.labels.len();
-    // Per query: act hit, random, sim@1..k, oracle@1..k.
-    let per: Vec<(f64, f64, Vec<f64>, Vec<f64>)> = (0..nq)
+    let per: Vec<PerQuery> = (0..nq)
         .into_par_iter()
         .map(|q| {
             let qe = &query.emb[q * dim..(q + 1) * dim];
@@ -149,17 +172,20 @@ pub fn evaluate(
             let hits = top_k(&esim, k);
             let act = (db.labels[hits[0]] == query.labels[q]) as u8 as f64;
             let random = tsim.iter().map(|x| x.1 as f64).sum::<f64>() / tsim.len() as f64;
-            Ok((act, random, cum(hits), cum(top_k(&tsim, k))))
+            Ok(PerQuery {
+                act,
+                random,
+                sim: cum(hits),
+                oracle: cum(top_k(&tsim, k)),
+            })
         })
         .collect::<Result<_, _>>()?;
-    let mean = |f: &dyn Fn(&(f64, f64, Vec<f64>, Vec<f64>)) -> f64| {
-        per.iter().map(f).sum::<f64>() / nq as f64
-    };
-    let random = mean(&|p| p.1);
+    let mean = |f: &dyn Fn(&PerQuery) -> f64| per.iter().map(f).sum::<f64>() / nq as f64;
+    let random = mean(&|p| p.random);
     let at = (0..k)
         .map(|i| {
-            let sim = mean(&|p| p.2[i]);
-            let oracle = mean(&|p| p.3[i]);
+            let sim = mean(&|p| p.sim[i]);
+            let oracle = mean(&|p| p.oracle[i]);
             QualityAtK {
                 k: i + 1,
                 sim,
@@ -171,7 +197,7 @@ pub fn evaluate(
     Ok(QualityReport {
         n: nq,
         db: nd,
-        act_at_1: mean(&|p| p.0),
+        act_at_1: mean(&|p| p.act),
         random,
         at,
     })

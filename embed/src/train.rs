@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ProjectorConfig, TrainConfig};
@@ -65,7 +66,7 @@ fn validate_targets(n: usize, t: &TrainTargets) -> Result<usize, EmbedError> {
             "the text embedding matrix is empty".into(),
         ));
     }
-    if t.text.len() % n != 0 {
+    if !t.text.len().is_multiple_of(n) {
         return Err(EmbedError::Shape {
             field: "text embeddings",
             rows: n,
@@ -126,6 +127,18 @@ fn target_probs(
         }
     }
     Ok(softmax_rows(&s, b, 1.0 / cfg.tau))
+}
+
+/// `g + g^T` for a `b x b` row-major matrix (`dL/dZ = (G + G^T) Z`); done here because candle's
+/// element-wise ops on a transposed view walk a strided index one element at a time.
+pub(crate) fn symmetrise(g: &[f32], b: usize) -> Vec<f32> {
+    let mut out = vec![0f32; b * b];
+    out.par_chunks_mut(b).enumerate().for_each(|(i, row)| {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = g[i * b + j] + g[j * b + i];
+        }
+    });
+    out
 }
 
 /// Trains a projector on `inputs` to reproduce the similarity structure of `targets`.
@@ -235,8 +248,7 @@ pub fn train(
             let zd = z.detach();
             let su = zd.matmul(&zd.t()?)?.flatten_all()?.to_vec1::<f32>()?;
             let (loss, g) = kl_rows(q, &su, b);
-            let g = Tensor::from_vec(g, (b, b), &dev)?;
-            let grad_z = g.add(&g.t()?)?.matmul(&zd)?;
+            let grad_z = Tensor::from_vec(symmetrise(&g, b), (b, b), &dev)?.matmul(&zd)?;
             // d/dtheta sum(Z * stop_grad(dL/dZ)) = dL/dtheta: candle backpropagates only the MLPs.
             let surrogate = z.mul(&grad_z)?.sum_all()?;
             opt.backward_step(&surrogate)?;
@@ -318,8 +330,10 @@ mod tests {
         let su = su.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let q = softmax_rows(&vec![0.0; 256], 16, 2.0);
         let (_, g) = kl_rows(&q, &su, 16);
-        let g = Tensor::from_vec(g, (16, 16), &dev).unwrap();
-        let gz = g.add(&g.t().unwrap()).unwrap().matmul(&zd).unwrap();
+        let gz = Tensor::from_vec(symmetrise(&g, 16), (16, 16), &dev)
+            .unwrap()
+            .matmul(&zd)
+            .unwrap();
         let grads = z.mul(&gz).unwrap().sum_all().unwrap().backward().unwrap();
         let named = net.named();
         assert_eq!(named.len(), 4 * 8);
