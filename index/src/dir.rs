@@ -163,9 +163,11 @@ impl IndexDir {
             detail: e.to_string(),
         })?;
         write_synced(&tmp, &json)?;
+        // From the rename on, the manifest may name this directory: never delete it on drop
+        // (if the rename fails, the next open sweeps it as stale).
+        gen.committed = true;
         std::fs::rename(&tmp, &mpath).map_err(|e| IndexError::io(&mpath, e))?;
         sync_parent(&mpath)?;
-        gen.committed = true;
         let old = self.current.swap(Some(index.clone()));
         if let (Some(old), Some(g)) = (old, book.current) {
             book.retired.push((g, Arc::downgrade(&old)));

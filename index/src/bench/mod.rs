@@ -120,11 +120,12 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-/// Single-thread read bandwidth over `data` (best of 3 summing passes), GB/s.
+/// Single-thread read bandwidth over `data` (best of 20 summing passes, as many tries as the
+/// exact scan gets, so both are best-case numbers), GB/s.
 pub fn read_bandwidth(data: &[f32]) -> f64 {
     let mut best = f64::INFINITY;
     let mut sink = 0f32;
-    for _ in 0..3 {
+    for _ in 0..20 {
         let t = Instant::now();
         let mut acc = [0f32; 16];
         for c in data.chunks_exact(16) {
@@ -220,7 +221,7 @@ pub fn recall(
     let truth = idx.exact_batch(queries, nq, k, None)?;
     let batch_ms_per_query = ms(t) / nq as f64;
     let bandwidth = read_bandwidth(idx.vectors());
-    // Best single-query time over up to 20 queries, matching the best-of-3 bandwidth pass.
+    // Best single-query time over up to 20 queries, matching the best-of-20 bandwidth pass.
     let mut single_ms = f64::INFINITY;
     for q in queries.chunks_exact(dim).take(20) {
         let t = Instant::now();
