@@ -58,9 +58,9 @@ pub(crate) fn compile(f: &Formula, slot: &dyn Fn(&str) -> Slot, out: &mut Vec<Op
 /// Evaluates `ops` into `out` (`nwords` words): bit k = formula true in world k.
 /// `action_bits[a]` is the world-bitset of action `a`; `obs[o]` the observed truth value.
 /// Bits past the last world may be garbage; callers mask with the admissible set.
-pub(crate) fn eval_worlds(
+pub(crate) fn eval_worlds<B: AsRef<[u64]>>(
     ops: &[Op],
-    action_bits: &[Vec<u64>],
+    action_bits: &[B],
     obs: &[bool],
     nwords: usize,
     stack: &mut Vec<u64>,
@@ -69,7 +69,7 @@ pub(crate) fn eval_worlds(
     stack.clear();
     for op in ops {
         match *op {
-            Op::Act(a) => stack.extend_from_slice(&action_bits[a]),
+            Op::Act(a) => stack.extend_from_slice(action_bits[a].as_ref()),
             Op::Obs(o) => {
                 let v = if obs[o] { u64::MAX } else { 0 };
                 stack.extend(std::iter::repeat_n(v, nwords));

@@ -519,8 +519,8 @@ impl Engine {
     /// (formula index, is hard) of the formulas false in one full assignment: the compiled ops
     /// run on a one-world "set" whose action bits are the given actions.
     pub(crate) fn violated(&self, actions: &[usize], obs: &[bool]) -> Vec<(usize, bool)> {
-        let bits: Vec<Vec<u64>> = (0..self.actions.len())
-            .map(|a| vec![u64::from(actions.contains(&a))])
+        let bits: Vec<[u64; 1]> = (0..self.actions.len())
+            .map(|a| [u64::from(actions.contains(&a))])
             .collect();
         let mut stack = Vec::with_capacity(8);
         let mut out = [0u64];

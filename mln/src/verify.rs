@@ -63,15 +63,13 @@ impl Engine {
             .collect::<Result<Vec<_>, _>>()?;
         acts.sort_unstable();
         acts.dedup();
-        let mut evidence = Evidence::from_true_names(predicates).with_field("predicates");
-        let mut obs = self.resolve(&evidence)?;
+        let mut obs =
+            self.resolve(&Evidence::from_true_names(predicates).with_field("predicates"))?;
         for a in mllm_actions {
-            let name = format!("MLLM{a}");
-            if self.observed_index(&name, "mllm_actions").is_ok() {
-                evidence.push(&name, true);
+            if let Ok(i) = self.observed_index(&format!("MLLM{a}"), "mllm_actions") {
+                obs[i] = true;
             }
         }
-        obs = self.resolve(&evidence).unwrap_or(obs);
         let (feats, post) = self.posterior_for(&obs)?;
         let (prob, status) = match self.world_index(&acts) {
             None => (None, MllmWorldStatus::NotAnAllowedWorld),
