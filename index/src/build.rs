@@ -246,6 +246,16 @@ pub fn build(
     }
     let file_bytes = format::write_file(out, &sections)?;
     let write_seconds = t2.elapsed().as_secs_f64();
+    tracing::info!(
+        path = %out.display(),
+        count = n,
+        insert_seconds,
+        repair_seconds,
+        write_seconds,
+        repaired,
+        file_bytes,
+        "index built"
+    );
     progress(BuildProgress {
         phase: Phase::Write,
         done: 1,

@@ -2,6 +2,13 @@
 //! (`latent` dims) projected to `dim` plus isotropic noise, then L2-normalised. Pure-iid vectors
 //! would be the worst case for any ANN (no neighbourhood structure); real embeddings are low-rank.
 
+/// The splitmix64 finaliser: a bijective 64-bit hash (also used to draw HNSW levels per node).
+pub fn mix64(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
 /// Small, fast, seedable generator (splitmix64) so the crate needs no RNG dependency.
 pub struct Rng(u64);
 
@@ -11,10 +18,7 @@ impl Rng {
     }
     pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        mix64(self.0)
     }
     /// Uniform in (0, 1].
     pub fn uniform(&mut self) -> f64 {

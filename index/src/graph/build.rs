@@ -28,11 +28,8 @@ pub(crate) struct BuildCfg {
     pub seed: u64,
 }
 
-fn splitmix(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
+fn splitmix(x: u64) -> u64 {
+    crate::bench::synth::mix64(x.wrapping_add(0x9E37_79B9_7F4A_7C15))
 }
 
 /// Level of `node`: floor(-ln(U) / ln(m)), U uniform in (0, 1].
