@@ -101,6 +101,8 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
             gt_action_predicates: row.action_predicates.clone(),
             gt_speed: f64::from(row.next.speed),
             gt_course: f64::from(row.next.course),
+            gt_action: Some(row.action.clone()),
+            gt_justification: Some(row.justification.clone()),
         });
     }
     let report = eval_drive(&items);

@@ -92,6 +92,8 @@ async fn red_light_violation_is_reprompted_with_the_suggestion() {
         gt_action_predicates: vec!["Stop".into(), "Decelerate".into()],
         gt_speed: 0.5,
         gt_course: 0.25,
+        gt_action: Some("The car slows down to a stop".into()),
+        gt_justification: None,
     }]);
     assert_eq!(report.action_accuracy_before, 0.0);
     assert_eq!(report.action_accuracy_after, 1.0);
@@ -104,6 +106,8 @@ async fn red_light_violation_is_reprompted_with_the_suggestion() {
         Some(0.5),
         "course compared x2: |1.0 - 0.5|"
     );
+    assert!((report.action_text.unwrap().bleu4 - 1.0).abs() < 1e-9);
+    assert!(report.justification_text.is_none());
 }
 
 #[tokio::test]
@@ -228,6 +232,8 @@ async fn unparsable_answers_are_reported_not_dropped() {
         gt_action_predicates: vec!["Keep".into()],
         gt_speed: 1.0,
         gt_course: 0.0,
+        gt_action: None,
+        gt_justification: Some("because it is clear".into()),
     }]);
     assert_eq!(
         (

@@ -5,6 +5,7 @@ use std::collections::BTreeSet;
 
 use serde::{Deserialize, Serialize};
 
+use super::caption::{captions, CaptionScores};
 use super::metrics::{signal_metrics, SignalMetrics};
 use crate::drive::{DriveError, DriveOutcome};
 
@@ -16,6 +17,9 @@ pub struct DriveEvalItem {
     pub gt_speed: f64,
     /// Halved, as stored; the report compares course x2.
     pub gt_course: f64,
+    /// Reference texts for BLEU-4 / CIDEr-D, when known.
+    pub gt_action: Option<String>,
+    pub gt_justification: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -36,6 +40,9 @@ pub struct DriveReport {
     pub speed: SignalMetrics,
     /// Compared after undoing the halving (x2).
     pub course: SignalMetrics,
+    /// Over items with a reference; a failed drive scores as an empty answer.
+    pub action_text: Option<CaptionScores>,
+    pub justification_text: Option<CaptionScores>,
 }
 
 fn same(a: &[String], b: &[String]) -> bool {
@@ -69,7 +76,20 @@ pub fn drive(items: &[DriveEvalItem]) -> DriveReport {
             )
         })
         .collect();
+    let text = |gt: &dyn Fn(&DriveEvalItem) -> Option<&String>,
+                hyp: &dyn Fn(&DriveOutcome) -> &String| {
+        let pairs: Vec<(&str, &str)> = items
+            .iter()
+            .filter_map(|i| {
+                let h = i.outcome.as_ref().map(|o| hyp(o).as_str()).unwrap_or("");
+                gt(i).map(|g| (h, g.as_str()))
+            })
+            .collect();
+        (!pairs.is_empty()).then(|| captions(&pairs))
+    };
     DriveReport {
+        action_text: text(&|i| i.gt_action.as_ref(), &|o| &o.action),
+        justification_text: text(&|i| i.gt_justification.as_ref(), &|o| &o.justification),
         n,
         failed: n - ok.len(),
         unparsable_actions: count(&|o, _| o.trace.predicates_after.is_empty()),

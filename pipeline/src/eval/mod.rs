@@ -1,11 +1,13 @@
 //! Evaluators as library functions returning serialisable reports (the CLI prints them, `--json`
 //! included). Failures (unparsable answers, missing predictions) are counted, never dropped.
 
+mod caption;
 mod control;
 mod drive;
 mod metrics;
 mod parser;
 
+pub use caption::{bleu4, captions, cider_d, CaptionScores};
 pub use control::{control, control_values, ControlReport, EvalError};
 pub use drive::{drive, DriveEvalItem, DriveReport};
 pub use metrics::{signal_metrics, SignalMetrics, DELTAS};
