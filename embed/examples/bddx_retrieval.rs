@@ -186,6 +186,18 @@ fn variants(epochs: usize) -> Vec<Variant> {
         tcfg: tcfg.clone(),
         minilm_targets,
     };
+    let sharp = TrainConfig {
+        fused_tau: 0.1,
+        ..t.clone()
+    };
+    let label = TrainConfig {
+        label_weight: 0.5,
+        ..sharp.clone()
+    };
+    let mid = TrainConfig {
+        batch_size: 512,
+        ..label.clone()
+    };
     vec![
         v(
             "paper",
@@ -259,23 +271,38 @@ fn variants(epochs: usize) -> Vec<Variant> {
             false,
         ),
         v(
-            "kinematic+label-0.8",
-            "kinematic + label weight 0.8",
+            "sharp",
+            "paper + fused-side temperature 0.1",
+            &paper,
+            &sharp,
+            false,
+        ),
+        v(
+            "sharp+label",
+            "sharp + label weight 0.5 (full batch)",
+            &paper,
+            &label,
+            false,
+        ),
+        v(
+            "sharp+label+kin",
+            "sharp+label + kinematic features",
             &kin,
-            &TrainConfig {
-                label_weight: 0.8,
-                ..small.clone()
-            },
+            &label,
+            false,
+        ),
+        v(
+            "sharp+label+kin-b512",
+            "sharp+label+kin, batch 512 (3 steps/epoch)",
+            &kin,
+            &mid,
             false,
         ),
         v(
             "minilm-target",
-            "kinematic+label with MiniLM text targets (eval still TF-IDF)",
+            "sharp+label+kin with MiniLM text targets (eval still TF-IDF)",
             &kin,
-            &TrainConfig {
-                label_weight: 0.5,
-                ..small.clone()
-            },
+            &label,
             true,
         ),
     ]

@@ -157,6 +157,9 @@ pub struct TrainConfig {
     /// Weight `a` of label similarity in the target logits: `(1 - a) * text_cos + a * [same label
     /// set]`. Labels shape the training target only; `embed` never sees them. 0 = the paper.
     pub label_weight: f32,
+    /// Temperature of the fused side. The paper uses 1, which caps how sharp p can get: cosines of
+    /// ReLU embeddings lie in [0, 1], so no neighbour can be more than e times likelier than another.
+    pub fused_tau: f32,
 }
 
 impl Default for TrainConfig {
@@ -168,6 +171,7 @@ impl Default for TrainConfig {
             tau: 0.5,
             seed: 0,
             label_weight: 0.0,
+            fused_tau: 1.0,
         }
     }
 }
@@ -179,8 +183,11 @@ impl TrainConfig {
                 "epochs must be >= 1 and batch_size >= 2".into(),
             ));
         }
-        if !(self.lr.is_finite() && self.lr > 0.0 && self.tau.is_finite() && self.tau > 0.0) {
-            return Err(EmbedError::Config("lr and tau must be > 0".into()));
+        let pos = |v: f32| v.is_finite() && v > 0.0;
+        if !(self.lr.is_finite() && self.lr > 0.0 && pos(self.tau) && pos(self.fused_tau)) {
+            return Err(EmbedError::Config(
+                "lr, tau and fused_tau must be > 0".into(),
+            ));
         }
         if !(0.0..=1.0).contains(&self.label_weight) {
             return Err(EmbedError::Config("label_weight must be in [0, 1]".into()));

@@ -246,9 +246,11 @@ pub fn train(
             let drop = (pcfg.dropout > 0.0).then_some((pcfg.dropout, &mut rng));
             let z = net.forward(&batch, drop)?;
             let zd = z.detach();
-            let su = zd.matmul(&zd.t()?)?.flatten_all()?.to_vec1::<f32>()?;
-            let (loss, g) = kl_rows(q, &su, b);
-            let grad_z = Tensor::from_vec(symmetrise(&g, b), (b, b), &dev)?.matmul(&zd)?;
+            let su = (zd.matmul(&zd.t()?)? / tcfg.fused_tau as f64)?;
+            let (loss, g) = kl_rows(q, &su.flatten_all()?.to_vec1::<f32>()?, b);
+            // Logits are S_u / fused_tau, so dL/dS_u = G / fused_tau.
+            let grad_z = (Tensor::from_vec(symmetrise(&g, b), (b, b), &dev)?.matmul(&zd)?
+                / tcfg.fused_tau as f64)?;
             // d/dtheta sum(Z * stop_grad(dL/dZ)) = dL/dtheta: candle backpropagates only the MLPs.
             let surrogate = z.mul(&grad_z)?.sum_all()?;
             opt.backward_step(&surrogate)?;
