@@ -3,7 +3,10 @@
 //! all 2^7 action assignments (pracmln's own), and the 12 allowed worlds (given to pracmln as one
 //! hard DNF formula).
 //!
-//! `cargo run --release -p safeauto-mln --example pracmln_cases -- OUT.json [CASES]`
+//! With `bddx` as third argument: the BDD-X rules with the shipped learned weights instead
+//! (2^16 assignments per query on pracmln's side: slow, use few cases).
+//!
+//! `cargo run --release -p safeauto-mln --example pracmln_cases -- OUT.json [CASES] [drivelm|bddx]`
 
 use std::path::PathBuf;
 
@@ -19,17 +22,25 @@ fn run() -> Result<(), MlnError> {
             .unwrap_or("pracmln_cases.json"),
     );
     let n: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(20);
+    let bddx = args.get(2).is_some_and(|a| a == "bddx");
     let schemas = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../schemas");
-    let rules = schemas.join("drivelm.mln");
-    let worlds = schemas.join("drivelm.worlds");
+    let name = if bddx { "bddx" } else { "drivelm" };
+    let rules = schemas.join(format!("{name}.mln"));
+    let worlds = schemas.join(format!("{name}.worlds"));
     let (all, _) = Engine::from_files(&rules, None, None, true)?;
     let (listed, _) = Engine::from_files(&rules, Some(&worlds), None, true)?;
     let mut rng = SplitMix64::new(2025);
-    let weights: Vec<f64> = all
-        .soft_weights()
-        .iter()
-        .map(|_| rng.unit() * 4.0 - 2.0)
-        .collect();
+    let weights: Vec<f64> = if bddx {
+        let shipped = schemas.join("bddx.weights");
+        Engine::from_files(&rules, Some(&worlds), Some(&shipped), true)?
+            .0
+            .soft_weights()
+    } else {
+        all.soft_weights()
+            .iter()
+            .map(|_| rng.unit() * 4.0 - 2.0)
+            .collect()
+    };
     let mut engines = [all, listed];
     for e in &mut engines {
         e.set_soft_weights(&weights)?;
