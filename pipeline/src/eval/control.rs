@@ -116,11 +116,6 @@ pub fn control(
     })
 }
 
-/// The same metrics for in-memory (gt, prediction) values (used by the PDCE experiment).
-pub fn control_values(pairs: &[(f64, Option<f64>)]) -> SignalMetrics {
-    signal_metrics(pairs)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

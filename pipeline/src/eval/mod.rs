@@ -9,7 +9,7 @@ mod metrics;
 mod parser;
 
 pub use caption::{bleu4, captions, cider_d, CaptionScores};
-pub use control::{control, control_values, ControlReport, EvalError};
+pub use control::{control, ControlReport, EvalError};
 pub use drive::{drive, DriveEvalItem, DriveReport};
 pub use drivelm::{drivelm, DriveLmEvalItem, DriveLmReport};
 pub use metrics::{signal_metrics, SignalMetrics, DELTAS};
