@@ -39,6 +39,10 @@ pub trait Embedder: Send + Sync {
     fn dim(&self) -> usize;
     /// Embed rows into `out` (`rows.len() x dim`, unit rows; a row with nothing present is zeros).
     fn embed_into(&self, rows: &[EmbedInput<'_>], out: &mut Vec<f32>) -> Result<(), EmbedError>;
+    /// A JSON description from which the same embedder can be rebuilt (stored with each index
+    /// generation, whose vectors were made by it): `{"kind": "baseline", ...}` or
+    /// `{"kind": "projector", "model": "<model id>"}`.
+    fn spec(&self) -> serde_json::Value;
 }
 
 /// Per-feature standardisation statistics of one block.
@@ -68,7 +72,11 @@ impl Standardizer {
                 let m = sum[i] / n;
                 let var = (sq[i] / n - m * m).max(0.0);
                 mean[i] = m as f32;
-                inv_std[i] = if var > 1e-12 { (1.0 / var.sqrt()) as f32 } else { 0.0 };
+                inv_std[i] = if var > 1e-12 {
+                    (1.0 / var.sqrt()) as f32
+                } else {
+                    0.0
+                };
             }
         }
         Standardizer { mean, inv_std }
@@ -126,7 +134,13 @@ impl Baseline {
         let blocks = modalities
             .iter()
             .enumerate()
-            .map(|(mi, (_, dim, _))| Standardizer::fit(*dim, rows.iter().filter_map(|r| r.vectors.get(mi).copied().flatten())))
+            .map(|(mi, (_, dim, _))| {
+                Standardizer::fit(
+                    *dim,
+                    rows.iter()
+                        .filter_map(|r| r.vectors.get(mi).copied().flatten()),
+                )
+            })
             .collect();
         let p = schema.predicates.len();
         let pred_rows: Vec<Vec<f32>> = rows
@@ -159,6 +173,10 @@ impl Embedder for Baseline {
         self.modalities.iter().map(|m| m.1).sum::<usize>() + self.num_predicates
     }
 
+    fn spec(&self) -> serde_json::Value {
+        serde_json::json!({"kind": "baseline", "baseline": self})
+    }
+
     fn embed_into(&self, rows: &[EmbedInput<'_>], out: &mut Vec<f32>) -> Result<(), EmbedError> {
         let d = self.dim();
         let start = out.len();
@@ -183,7 +201,8 @@ impl Embedder for Baseline {
             }
             if let Some(bits) = r.predicates {
                 bits_to_f32(bits, self.num_predicates, &mut pred);
-                self.predicates.apply(&pred, &mut row[offset..offset + self.num_predicates]);
+                self.predicates
+                    .apply(&pred, &mut row[offset..offset + self.num_predicates]);
                 weights.push((offset, self.num_predicates, self.predicate_weight));
             }
             let total: f32 = weights.iter().map(|w| w.2).sum();
@@ -227,12 +246,18 @@ mod tests {
             ([2.0, 5.0], [0.0, 0.0, 1.0], 3),
             ([0.0, 0.0], [1.0, 1.0, 0.0], 0),
         ];
-        let vecs: Vec<[Option<&[f32]>; 2]> = rows_data.iter().map(|r| [Some(&r.0[..]), Some(&r.1[..])]).collect();
+        let vecs: Vec<[Option<&[f32]>; 2]> = rows_data
+            .iter()
+            .map(|r| [Some(&r.0[..]), Some(&r.1[..])])
+            .collect();
         let bits: Vec<[u64; 1]> = rows_data.iter().map(|r| [r.2]).collect();
         let inputs: Vec<EmbedInput> = vecs
             .iter()
             .zip(&bits)
-            .map(|(v, b)| EmbedInput { vectors: v, predicates: Some(b) })
+            .map(|(v, b)| EmbedInput {
+                vectors: v,
+                predicates: Some(b),
+            })
             .collect();
         let b = Baseline::fit(&s, &inputs);
         assert_eq!(b.dim(), 2 + 3 + 2);
@@ -242,7 +267,10 @@ mod tests {
         let row = |i: usize| &out[i * d..(i + 1) * d];
         let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
         for i in 0..4 {
-            assert!((dot(row(i), row(i)) - 1.0).abs() < 1e-5, "row {i} is not unit length");
+            assert!(
+                (dot(row(i), row(i)) - 1.0).abs() < 1e-5,
+                "row {i} is not unit length"
+            );
         }
         // Recompute the cosine of rows 0 and 1 per block by hand.
         let block = |i: usize, a: usize, len: usize| -> Vec<f32> {
@@ -267,14 +295,23 @@ mod tests {
         let v: [Option<&[f32]>; 2] = [Some(&ctl), None];
         let v2: [Option<&[f32]>; 2] = [Some(&ctl2), None];
         let rows = [
-            EmbedInput { vectors: &v, predicates: None },
-            EmbedInput { vectors: &v2, predicates: None },
+            EmbedInput {
+                vectors: &v,
+                predicates: None,
+            },
+            EmbedInput {
+                vectors: &v2,
+                predicates: None,
+            },
         ];
         let b = Baseline::fit(&s, &rows);
         let mut out = Vec::new();
         b.embed_into(&rows, &mut out).unwrap();
         let n: f32 = out[..b.dim()].iter().map(|x| x * x).sum();
         assert!((n - 1.0).abs() < 1e-5);
-        assert!(out[2..b.dim()].iter().all(|&x| x == 0.0), "absent video/predicates stay zero");
+        assert!(
+            out[2..b.dim()].iter().all(|&x| x == 0.0),
+            "absent video/predicates stay zero"
+        );
     }
 }

@@ -80,7 +80,11 @@ pub fn parse_vector(v: &Value, field: &str, dim: Option<usize>) -> Result<Vec<f3
     let mut out = Vec::with_capacity(arr.len());
     for (i, x) in arr.iter().enumerate() {
         let f = x.as_f64().ok_or_else(|| {
-            FieldError::new("invalid_type", format!("{field}[{i}]"), format!("expected a number, got {x}"))
+            FieldError::new(
+                "invalid_type",
+                format!("{field}[{i}]"),
+                format!("expected a number, got {x}"),
+            )
         })?;
         let f32v = f as f32;
         // f64 values beyond f32's range become infinite on the cast: reject them like NaN/inf.
@@ -98,13 +102,21 @@ pub fn parse_vector(v: &Value, field: &str, dim: Option<usize>) -> Result<Vec<f3
 
 /// Parse a list of predicate names into a bitset, rejecting names the schema does not know.
 pub fn parse_predicates(v: &Value, field: &str, schema: &Schema) -> Result<Vec<u64>, FieldError> {
-    let arr = v
-        .as_array()
-        .ok_or_else(|| FieldError::new("invalid_type", field, "expected an array of predicate names"))?;
+    let arr = v.as_array().ok_or_else(|| {
+        FieldError::new(
+            "invalid_type",
+            field,
+            "expected an array of predicate names",
+        )
+    })?;
     let mut bits = vec![0u64; schema.predicate_words()];
     for (i, p) in arr.iter().enumerate() {
         let name = p.as_str().ok_or_else(|| {
-            FieldError::new("invalid_type", format!("{field}[{i}]"), "expected a predicate name (string)")
+            FieldError::new(
+                "invalid_type",
+                format!("{field}[{i}]"),
+                "expected a predicate name (string)",
+            )
         })?;
         let idx = schema.predicate_index(name).ok_or_else(|| {
             FieldError::new(
@@ -124,7 +136,10 @@ pub fn predicate_names(bits: &[u64], schema: &Schema) -> Vec<String> {
         .predicates
         .iter()
         .enumerate()
-        .filter(|(i, _)| bits.get(i / 64).is_some_and(|w| w & (1u64 << (i % 64)) != 0))
+        .filter(|(i, _)| {
+            bits.get(i / 64)
+                .is_some_and(|w| w & (1u64 << (i % 64)) != 0)
+        })
         .map(|(_, n)| n.clone())
         .collect()
 }
@@ -143,13 +158,21 @@ pub fn parse_id(v: Option<&Value>, field: &str) -> Result<String, FieldError> {
         ));
     }
     if id.chars().any(char::is_control) {
-        return Err(FieldError::new("invalid_id", field, "id must not contain control characters"));
+        return Err(FieldError::new(
+            "invalid_id",
+            field,
+            "id must not contain control characters",
+        ));
     }
     Ok(id.to_string())
 }
 
 /// Validate one experience object. `prefix` is its JSON path (e.g. `experiences[3]`).
-pub fn parse_experience(v: &Value, prefix: &str, schema: &Schema) -> Result<Experience, FieldError> {
+pub fn parse_experience(
+    v: &Value,
+    prefix: &str,
+    schema: &Schema,
+) -> Result<Experience, FieldError> {
     let obj = v.as_object().ok_or_else(|| {
         FieldError::new(
             "invalid_type",
@@ -158,8 +181,10 @@ pub fn parse_experience(v: &Value, prefix: &str, schema: &Schema) -> Result<Expe
         )
     })?;
     for key in obj.keys() {
-        let known = matches!(key.as_str(), "id" | "predicates" | "text" | "text_embedding" | "payload")
-            || schema.modalities.contains_key(key);
+        let known = matches!(
+            key.as_str(),
+            "id" | "predicates" | "text" | "text_embedding" | "payload"
+        ) || schema.modalities.contains_key(key);
         if !known {
             return Err(FieldError::new(
                 "unknown_field",
@@ -185,7 +210,10 @@ pub fn parse_experience(v: &Value, prefix: &str, schema: &Schema) -> Result<Expe
             }
             Some(Value::Null) | None => {}
             Some(val) => {
-                vectors.insert(name.clone(), parse_vector(val, &join(prefix, name), Some(spec.dim))?);
+                vectors.insert(
+                    name.clone(),
+                    parse_vector(val, &join(prefix, name), Some(spec.dim))?,
+                );
             }
         }
     }
@@ -196,7 +224,13 @@ pub fn parse_experience(v: &Value, prefix: &str, schema: &Schema) -> Result<Expe
     let text = match obj.get("text") {
         None | Some(Value::Null) => None,
         Some(Value::String(s)) => Some(s.clone()),
-        Some(_) => return Err(FieldError::new("invalid_type", join(prefix, "text"), "expected a string")),
+        Some(_) => {
+            return Err(FieldError::new(
+                "invalid_type",
+                join(prefix, "text"),
+                "expected a string",
+            ))
+        }
     };
     let text_embedding = match obj.get("text_embedding") {
         None | Some(Value::Null) => None,
@@ -206,7 +240,11 @@ pub fn parse_experience(v: &Value, prefix: &str, schema: &Schema) -> Result<Expe
         None | Some(Value::Null) => "{}".to_string(),
         Some(p @ Value::Object(_)) => p.to_string(),
         Some(_) => {
-            return Err(FieldError::new("invalid_type", join(prefix, "payload"), "expected a JSON object"))
+            return Err(FieldError::new(
+                "invalid_type",
+                join(prefix, "payload"),
+                "expected a JSON object",
+            ))
         }
     };
     Ok(Experience {
@@ -227,7 +265,10 @@ impl Experience {
         for (name, v) in &self.vectors {
             obj.insert(name.clone(), serde_json::json!(v));
         }
-        obj.insert("predicates".into(), serde_json::json!(predicate_names(&self.predicates, schema)));
+        obj.insert(
+            "predicates".into(),
+            serde_json::json!(predicate_names(&self.predicates, schema)),
+        );
         if let Some(t) = &self.text {
             obj.insert("text".into(), Value::String(t.clone()));
         }
@@ -264,7 +305,10 @@ mod tests {
         )
         .unwrap();
         assert_eq!(e.vectors.len(), 1);
-        assert_eq!(predicate_names(&e.predicates, &bddx()), ["SolidRedLight", "HCSStop"]);
+        assert_eq!(
+            predicate_names(&e.predicates, &bddx()),
+            ["SolidRedLight", "HCSStop"]
+        );
         assert_eq!(e.payload, r#"{"k":1}"#);
     }
 
@@ -272,14 +316,46 @@ mod tests {
     fn each_bad_input_names_its_field() {
         let s = bddx();
         let cases = [
-            (json!({"control": control()}), "experiences[2].id", "missing_field"),
-            (json!({"id": "a"}), "experiences[2].control", "missing_field"),
-            (json!({"id": "a", "control": [1.0]}), "experiences[2].control", "dimension_mismatch"),
-            (json!({"id": "a", "control": control(), "video": vec![0.0; 3]}), "experiences[2].video", "dimension_mismatch"),
-            (json!({"id": "a", "control": control(), "predicates": ["Nope"]}), "experiences[2].predicates[0]", "unknown_predicate"),
-            (json!({"id": "a", "control": control(), "contrl": []}), "experiences[2].contrl", "unknown_field"),
-            (json!({"id": "", "control": control()}), "experiences[2].id", "invalid_id"),
-            (json!({"id": "a", "control": control(), "payload": 3}), "experiences[2].payload", "invalid_type"),
+            (
+                json!({"control": control()}),
+                "experiences[2].id",
+                "missing_field",
+            ),
+            (
+                json!({"id": "a"}),
+                "experiences[2].control",
+                "missing_field",
+            ),
+            (
+                json!({"id": "a", "control": [1.0]}),
+                "experiences[2].control",
+                "dimension_mismatch",
+            ),
+            (
+                json!({"id": "a", "control": control(), "video": vec![0.0; 3]}),
+                "experiences[2].video",
+                "dimension_mismatch",
+            ),
+            (
+                json!({"id": "a", "control": control(), "predicates": ["Nope"]}),
+                "experiences[2].predicates[0]",
+                "unknown_predicate",
+            ),
+            (
+                json!({"id": "a", "control": control(), "contrl": []}),
+                "experiences[2].contrl",
+                "unknown_field",
+            ),
+            (
+                json!({"id": "", "control": control()}),
+                "experiences[2].id",
+                "invalid_id",
+            ),
+            (
+                json!({"id": "a", "control": control(), "payload": 3}),
+                "experiences[2].payload",
+                "invalid_type",
+            ),
         ];
         for (v, field, code) in cases {
             let err = parse_experience(&v, "experiences[2]", &s).unwrap_err();

@@ -29,13 +29,22 @@ pub fn bddx_real_row(v: &Value, line: usize) -> Result<Value, FieldError> {
     let control = obj
         .get("control")
         .and_then(Value::as_object)
-        .ok_or_else(|| FieldError::new("missing_field", at("control"), "object of 4 channels required"))?;
+        .ok_or_else(|| {
+            FieldError::new(
+                "missing_field",
+                at("control"),
+                "object of 4 channels required",
+            )
+        })?;
     let mut flat = Vec::with_capacity(28);
     for ch in CONTROL_CHANNELS {
-        let vals = control
-            .get(ch)
-            .and_then(Value::as_array)
-            .ok_or_else(|| FieldError::new("missing_field", at(&format!("control.{ch}")), "array of 7 numbers required"))?;
+        let vals = control.get(ch).and_then(Value::as_array).ok_or_else(|| {
+            FieldError::new(
+                "missing_field",
+                at(&format!("control.{ch}")),
+                "array of 7 numbers required",
+            )
+        })?;
         if vals.len() != 7 {
             return Err(FieldError::new(
                 "dimension_mismatch",
@@ -45,11 +54,19 @@ pub fn bddx_real_row(v: &Value, line: usize) -> Result<Value, FieldError> {
         }
         flat.extend(vals.iter().cloned());
     }
-    let names = |key: &str| -> Vec<Value> { obj.get(key).and_then(Value::as_array).cloned().unwrap_or_default() };
+    let names = |key: &str| -> Vec<Value> {
+        obj.get(key)
+            .and_then(Value::as_array)
+            .cloned()
+            .unwrap_or_default()
+    };
     let mut predicates = names("env_predicates");
     predicates.extend(names("cs_predicates"));
     let action = obj.get("action").and_then(Value::as_str).unwrap_or("");
-    let justification = obj.get("justification").and_then(Value::as_str).unwrap_or("");
+    let justification = obj
+        .get("justification")
+        .and_then(Value::as_str)
+        .unwrap_or("");
     let mut payload = Map::new();
     for (k, val) in obj {
         if !matches!(k.as_str(), "id" | "env_predicates" | "cs_predicates") {
@@ -79,12 +96,21 @@ mod tests {
         assert_eq!(e["control"].as_array().unwrap().len(), 28);
         assert_eq!(e["control"][7], json!(0));
         assert_eq!(e["control"][27], json!(2));
-        assert_eq!(e["predicates"], json!(["StopSign", "HCSStop", "HCSStraight"]));
-        assert_eq!(e["text"], "The car is at a complete stop because there are cars stopped in front of it.");
+        assert_eq!(
+            e["predicates"],
+            json!(["StopSign", "HCSStop", "HCSStraight"])
+        );
+        assert_eq!(
+            e["text"],
+            "The car is at a complete stop because there are cars stopped in front of it."
+        );
         assert_eq!(e["payload"]["action_predicates"], json!(["Stop"]));
         assert!(e["payload"].get("env_predicates").is_none());
         let mut bad = row.clone();
         bad["control"]["speed"] = json!([1, 2]);
-        assert_eq!(bddx_real_row(&bad, 4).unwrap_err().field, "line 4: control.speed");
+        assert_eq!(
+            bddx_real_row(&bad, 4).unwrap_err().field,
+            "line 4: control.speed"
+        );
     }
 }

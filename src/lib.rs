@@ -3,13 +3,15 @@
 //!
 //! Data flows one way: [`schema`] -> [`store`] -> [`embedder`] -> [`query`] -> HTTP/CLI.
 
-pub mod experience;
-pub mod schema;
-pub mod store;
-pub mod embedder;
-pub mod query;
-pub mod http;
-pub mod service;
+pub mod ann;
 pub mod cli;
+pub mod embedder;
+pub mod experience;
+pub mod http;
 pub mod import;
+pub mod jobs;
+pub mod query;
+pub mod schema;
+pub mod service;
+pub mod store;
 pub mod synth;

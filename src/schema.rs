@@ -107,13 +107,7 @@ pub struct Schema {
 }
 
 /// Modality names that experiences may not use because they are other fields of an experience.
-const RESERVED: &[&str] = &[
-    "id",
-    "predicates",
-    "text",
-    "text_embedding",
-    "payload",
-];
+const RESERVED: &[&str] = &["id", "predicates", "text", "text_embedding", "payload"];
 
 /// Largest accepted vector dimension: guards memory against an absurd inline schema.
 pub const MAX_DIM: usize = 65_536;
@@ -147,15 +141,24 @@ impl Schema {
             return Err(invalid("name", "must not be empty".into()));
         }
         if self.modalities.is_empty() {
-            return Err(invalid("modalities", "at least one modality is needed".into()));
+            return Err(invalid(
+                "modalities",
+                "at least one modality is needed".into(),
+            ));
         }
         for (name, m) in &self.modalities {
             let field = format!("modalities.{name}");
             if RESERVED.contains(&name.as_str()) {
-                return Err(invalid(&field, "name is reserved for another experience field".into()));
+                return Err(invalid(
+                    &field,
+                    "name is reserved for another experience field".into(),
+                ));
             }
             if m.dim == 0 || m.dim > MAX_DIM {
-                return Err(invalid(&format!("{field}.dim"), format!("must be 1..={MAX_DIM}, got {}", m.dim)));
+                return Err(invalid(
+                    &format!("{field}.dim"),
+                    format!("must be 1..={MAX_DIM}, got {}", m.dim),
+                ));
             }
             if let Some(steps) = m.steps {
                 let per_step = if m.pairs { 2 } else { 1 };
@@ -179,13 +182,23 @@ impl Schema {
                 return Err(invalid(&format!("predicates[{i}]"), "empty name".into()));
             }
             if let Some(j) = seen.insert(p.as_str(), i) {
-                return Err(invalid(&format!("predicates[{i}]"), format!("{p:?} repeats predicates[{j}]")));
+                return Err(invalid(
+                    &format!("predicates[{i}]"),
+                    format!("{p:?} repeats predicates[{j}]"),
+                ));
             }
         }
         let w = &self.weights;
-        for (f, v) in [("video", w.video), ("control", w.control), ("predicates", w.predicates)] {
+        for (f, v) in [
+            ("video", w.video),
+            ("control", w.control),
+            ("predicates", w.predicates),
+        ] {
             if !v.is_finite() || v < 0.0 {
-                return Err(invalid(&format!("weights.{f}"), format!("must be a finite number >= 0, got {v}")));
+                return Err(invalid(
+                    &format!("weights.{f}"),
+                    format!("must be a finite number >= 0, got {v}"),
+                ));
             }
         }
         Ok(())
@@ -228,12 +241,21 @@ mod tests {
         assert!(b.modalities["control"].required);
         assert_eq!(b.predicates.len(), 20);
         assert_eq!(b.actions.len(), 16);
-        assert_eq!(b.predicates.iter().filter(|p| p.starts_with("HCS")).count(), 8);
+        assert_eq!(
+            b.predicates.iter().filter(|p| p.starts_with("HCS")).count(),
+            8
+        );
         let d = Schema::builtin("drivelm").unwrap();
         assert_eq!(d.modalities["control"].dim, 42);
         assert_eq!(d.predicates.len(), 29);
-        assert_eq!(d.actions, ["Normal", "Fast", "Slow", "Stop", "Left", "Right", "Straight"]);
-        assert!(matches!(Schema::builtin("nope"), Err(SchemaError::UnknownBuiltin(_))));
+        assert_eq!(
+            d.actions,
+            ["Normal", "Fast", "Slow", "Stop", "Left", "Right", "Straight"]
+        );
+        assert!(matches!(
+            Schema::builtin("nope"),
+            Err(SchemaError::UnknownBuiltin(_))
+        ));
     }
 
     #[test]

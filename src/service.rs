@@ -43,7 +43,10 @@ pub fn parse_batch(items: &[Value], schema: &Schema) -> Result<Vec<Experience>, 
         return Err(FieldError::new(
             "batch_too_large",
             "experiences",
-            format!("{} experiences in one batch; the limit is {MAX_BATCH}", items.len()),
+            format!(
+                "{} experiences in one batch; the limit is {MAX_BATCH}",
+                items.len()
+            ),
         ));
     }
     items
@@ -60,32 +63,75 @@ pub struct CollectionInfo {
     #[serde(flatten)]
     pub stats: CollectionStats,
     pub embedder: String,
+    /// The current index generation, if one was built.
+    pub index: Option<IndexInfo>,
+    /// Live rows not in the index generation (scanned exactly by every query).
+    pub unindexed: usize,
+}
+
+/// What `GET /v1/collections/{c}` says about the index generation.
+#[derive(Debug, Clone, Serialize)]
+pub struct IndexInfo {
+    pub generation: u64,
+    pub rows: usize,
+    pub dim: usize,
+    pub file_bytes: u64,
+    pub embedder: String,
+    pub build_lsn: u64,
+    pub tombstones: usize,
+    pub meta: safeauto_index::IndexMeta,
 }
 
 pub struct Service {
     pub db: Database,
     engines: RwLock<HashMap<String, Arc<QueryEngine>>>,
+    /// Index directories, one per collection (opened with the engine).
+    index_dirs: RwLock<HashMap<String, Arc<safeauto_index::IndexDir>>>,
+    resolver: Arc<crate::ann::EmbedderResolver>,
+    pub jobs: crate::jobs::Jobs,
 }
 
 impl Service {
     /// Open a database directory and every collection in it (replaying their logs).
     pub fn open(dir: &Path) -> Result<Service, ServiceError> {
+        Self::open_with(dir, Arc::new(crate::ann::resolve_baseline))
+    }
+
+    /// Open with a resolver for the embedder specs stored in index generations.
+    pub fn open_with(
+        dir: &Path,
+        resolver: Arc<crate::ann::EmbedderResolver>,
+    ) -> Result<Service, ServiceError> {
         let db = Database::open(dir)?;
-        let mut engines = HashMap::new();
-        for c in db.open_all()? {
-            engines.insert(c.name.clone(), Arc::new(QueryEngine::new(c)));
-        }
-        Ok(Service {
+        let svc = Service {
             db,
-            engines: RwLock::new(engines),
-        })
+            engines: RwLock::new(HashMap::new()),
+            index_dirs: RwLock::new(HashMap::new()),
+            resolver,
+            jobs: crate::jobs::Jobs::default(),
+        };
+        for c in svc.db.open_all()? {
+            svc.attach(c)?;
+        }
+        Ok(svc)
+    }
+
+    /// Wrap an open collection in a query engine with its index generation.
+    fn attach(&self, c: Arc<crate::store::Collection>) -> Result<Arc<QueryEngine>, ServiceError> {
+        let name = c.name.clone();
+        let (dir, generation) = crate::ann::open(&c, self.resolver.as_ref())?;
+        let e = Arc::new(QueryEngine::new(c));
+        if let Some(g) = generation {
+            e.install(g);
+        }
+        self.index_dirs.write().insert(name.clone(), Arc::new(dir));
+        self.engines.write().insert(name, e.clone());
+        Ok(e)
     }
 
     pub fn create(&self, name: &str, schema: Schema) -> Result<Arc<QueryEngine>, ServiceError> {
         let c = self.db.create(name, schema)?;
-        let e = Arc::new(QueryEngine::new(c));
-        self.engines.write().insert(name.to_string(), e.clone());
-        Ok(e)
+        self.attach(c)
     }
 
     pub fn engine(&self, name: &str) -> Result<Arc<QueryEngine>, ServiceError> {
@@ -93,11 +139,28 @@ impl Service {
             return Ok(e.clone());
         }
         let c = self.db.get(name)?;
-        let mut engines = self.engines.write();
-        Ok(engines
-            .entry(name.to_string())
-            .or_insert_with(|| Arc::new(QueryEngine::new(c)))
-            .clone())
+        if let Some(e) = self.engines.read().get(name) {
+            return Ok(e.clone());
+        }
+        self.attach(c)
+    }
+
+    /// Build a new index generation of a collection and make it current.
+    pub fn build_index(
+        &self,
+        name: &str,
+        params: &safeauto_index::IndexParams,
+        progress: &mut dyn FnMut(safeauto_index::BuildProgress),
+    ) -> Result<crate::ann::BuildSummary, ServiceError> {
+        let e = self.engine(name)?;
+        let dir =
+            self.index_dirs.read().get(name).cloned().ok_or_else(|| {
+                ServiceError::Internal(format!("no index directory for {name:?}"))
+            })?;
+        let (g, summary) =
+            crate::ann::build(&e.coll, &dir, e.embedder_for_build(), params, progress)?;
+        e.install(g);
+        Ok(summary)
     }
 
     pub fn names(&self) -> Vec<String> {
@@ -112,7 +175,21 @@ impl Service {
             name: e.coll.name.clone(),
             schema: (*e.coll.schema).clone(),
             stats: e.coll.stats(),
-            embedder: e.embedder().map(|x| x.name()).unwrap_or_else(|_| "none".into()),
+            embedder: e
+                .embedder()
+                .map(|x| x.name())
+                .unwrap_or_else(|_| "none".into()),
+            index: e.generation().map(|g| IndexInfo {
+                generation: g.number,
+                rows: g.index.len(),
+                dim: g.index.dim(),
+                file_bytes: g.index.file_bytes(),
+                embedder: g.embedder.name(),
+                build_lsn: g.build_lsn,
+                tombstones: g.tombstones(&e.coll.read()),
+                meta: g.index.meta().clone(),
+            }),
+            unindexed: e.unindexed_rows(),
         })
     }
 
@@ -127,10 +204,13 @@ impl Service {
 
     pub fn get(&self, name: &str, id: &str) -> Result<Value, ServiceError> {
         let e = self.engine(name)?;
-        let exp = e.coll.get(id).ok_or_else(|| ServiceError::ExperienceNotFound {
-            collection: name.to_string(),
-            id: id.to_string(),
-        })?;
+        let exp = e
+            .coll
+            .get(id)
+            .ok_or_else(|| ServiceError::ExperienceNotFound {
+                collection: name.to_string(),
+                id: id.to_string(),
+            })?;
         Ok(exp.to_json(&e.coll.schema))
     }
 
@@ -151,7 +231,79 @@ impl Service {
         Ok(e.query(&q)?)
     }
 
+    /// Several queries at once (`{"queries": [...]}`); errors name `queries[i].field`.
+    pub fn query_batch(
+        &self,
+        name: &str,
+        bodies: &[Value],
+    ) -> Result<Vec<QueryResult>, ServiceError> {
+        let e = self.engine(name)?;
+        let qs: Vec<Query> = bodies
+            .iter()
+            .enumerate()
+            .map(|(i, b)| {
+                Query::parse(b, &e.coll.schema).map_err(|mut f| {
+                    f.field = if f.field == "$" {
+                        format!("queries[{i}]")
+                    } else {
+                        format!("queries[{i}].{}", f.field)
+                    };
+                    f
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(e.query_batch(&qs)?)
+    }
+
     pub fn compact(&self, name: &str) -> Result<bool, ServiceError> {
         Ok(self.engine(name)?.coll.compact()?)
     }
+}
+
+/// Index build parameters from a JSON body (`POST /v1/collections/{c}/index`).
+pub fn parse_index_params(v: &Value) -> Result<safeauto_index::IndexParams, FieldError> {
+    let mut p = safeauto_index::IndexParams::default();
+    let Some(obj) = v.as_object() else {
+        return Ok(p);
+    };
+    for (k, val) in obj {
+        let int = |lo: u64, hi: u64| -> Result<usize, FieldError> {
+            match val.as_u64() {
+                Some(n) if (lo..=hi).contains(&n) => Ok(n as usize),
+                _ => Err(FieldError::new(
+                    "invalid_value",
+                    k.clone(),
+                    format!("expected an integer in {lo}..={hi}, got {val}"),
+                )),
+            }
+        };
+        match k.as_str() {
+            "m" => p.m = int(2, 64)?,
+            "ef_construction" => p.ef_construction = int(1, 4096)?,
+            "threads" => p.threads = int(0, 256)?,
+            "seed" => p.seed = int(0, u64::MAX)? as u64,
+            "quantization" => {
+                p.quantization = match val.as_str() {
+                    Some("none") => safeauto_index::Quantization::None,
+                    Some("f16") => safeauto_index::Quantization::F16,
+                    Some("i8") => safeauto_index::Quantization::I8,
+                    _ => {
+                        return Err(FieldError::new(
+                            "invalid_value",
+                            "quantization",
+                            "one of \"none\", \"f16\", \"i8\"",
+                        ))
+                    }
+                }
+            }
+            _ => {
+                return Err(FieldError::new(
+                    "unknown_field",
+                    k.clone(),
+                    "unknown index parameter",
+                ))
+            }
+        }
+    }
+    Ok(p)
 }

@@ -87,30 +87,262 @@ pub struct Scenario {
 }
 
 pub const SCENARIOS: &[Scenario] = &[
-    Scenario { name: "stopped_red_light", weight: 8.0, actions: &["Stop"], action_texts: &["The car is stopped", "The car is stopped at the intersection", "The car remains stopped"], justifications: &["Because the light is red.", "because the traffic light is red.", "since the signal is red."], cause: Some("SolidRedLight"), profile: Profile::Stopped },
-    Scenario { name: "slowing_red_light", weight: 8.0, actions: &["Decelerate", "Stop"], action_texts: &["The car slows down to a stop", "The car comes to a stop", "The car brakes to a stop"], justifications: &["because the traffic light ahead is red.", "because the light turned red.", "for the red light at the intersection ahead."], cause: Some("SolidRedLight"), profile: Profile::DecelToStop },
-    Scenario { name: "stop_sign", weight: 6.0, actions: &["Decelerate", "Stop"], action_texts: &["The car slows to a stop", "The car stops"], justifications: &["because there is a stop sign at the intersection.", "because of the stop sign."], cause: Some("StopSign"), profile: Profile::DecelToStop },
-    Scenario { name: "stopped_in_traffic", weight: 10.0, actions: &["Stop"], action_texts: &["The car is stopped", "The car is stopped in traffic", "The car stays still"], justifications: &["because the cars in front of it are stopped.", "because traffic is not moving.", "because there is a car stopped ahead."], cause: None, profile: Profile::Stopped },
-    Scenario { name: "slowing_for_traffic", weight: 8.0, actions: &["Decelerate"], action_texts: &["The car slows down", "The car decelerates", "The car is slowing"], justifications: &["because traffic ahead is slowing.", "because the car in front is braking.", "because there is a car ahead."], cause: None, profile: Profile::Decelerate },
-    Scenario { name: "green_light_go", weight: 6.0, actions: &["Accelerate"], action_texts: &["The car accelerates", "The car begins to move forward", "The car speeds up"], justifications: &["because the light turned green.", "because the traffic light is green."], cause: Some("SolidGreenLight"), profile: Profile::Accelerate },
-    Scenario { name: "clear_road", weight: 18.0, actions: &["Keep"], action_texts: &["The car drives forward", "The car is driving down the road", "The car travels at a steady speed"], justifications: &["because the road is clear.", "because there are no cars in front of it.", "as traffic flows freely."], cause: None, profile: Profile::Keep },
-    Scenario { name: "traffic_moving", weight: 6.0, actions: &["Accelerate"], action_texts: &["The car speeds up", "The car accelerates"], justifications: &["because traffic is moving forward.", "because the lane ahead is clear."], cause: None, profile: Profile::Accelerate },
-    Scenario { name: "turn_left", weight: 5.0, actions: &["TurnLeft"], action_texts: &["The car turns left", "The car makes a left turn"], justifications: &["to follow the road.", "because it is turning onto another street."], cause: None, profile: Profile::TurnLeft },
-    Scenario { name: "turn_right", weight: 5.0, actions: &["TurnRight"], action_texts: &["The car turns right", "The car makes a right turn"], justifications: &["to follow the road.", "because it is turning into a parking lot."], cause: None, profile: Profile::TurnRight },
-    Scenario { name: "lane_change_left", weight: 2.0, actions: &["ChangeToLeftLane"], action_texts: &["The car merges into the left lane", "The car changes lanes to the left"], justifications: &["to pass a slower car.", "because the right lane is blocked."], cause: None, profile: Profile::LaneLeft },
-    Scenario { name: "lane_change_right", weight: 2.0, actions: &["ChangeToRightLane"], action_texts: &["The car switches to the right lane", "The car moves into the right lane"], justifications: &["to prepare for a right turn.", "to let faster cars pass."], cause: None, profile: Profile::LaneRight },
-    Scenario { name: "pedestrians_crossing", weight: 3.0, actions: &["Decelerate"], action_texts: &["The car slows down", "The car slows"], justifications: &["because pedestrians are crossing the street.", "for a pedestrian in the crosswalk."], cause: Some("PedCrossingSign"), profile: Profile::Decelerate },
-    Scenario { name: "yellow_light", weight: 2.0, actions: &["Decelerate", "Stop"], action_texts: &["The car slows to a stop", "The car brakes"], justifications: &["because the light turned yellow.", "because the signal is changing to red."], cause: Some("SolidYellowLight"), profile: Profile::DecelToStop },
-    Scenario { name: "lane_merge", weight: 1.0, actions: &["Merge"], action_texts: &["The car merges", "The car merges into traffic"], justifications: &["because the lane is ending.", "because two lanes become one."], cause: Some("MergingTrafficSign"), profile: Profile::Merge },
-    Scenario { name: "pull_over", weight: 1.0, actions: &["PullOver"], action_texts: &["The car pulls over", "The car pulls over to the curb"], justifications: &["to park on the side of the road.", "to let an ambulance pass."], cause: None, profile: Profile::PullOver },
-    Scenario { name: "yield", weight: 1.0, actions: &["Yield"], action_texts: &["The car yields", "The car waits"], justifications: &["to oncoming traffic.", "because of the yield sign."], cause: Some("RedYieldSign"), profile: Profile::Decelerate },
+    Scenario {
+        name: "stopped_red_light",
+        weight: 8.0,
+        actions: &["Stop"],
+        action_texts: &[
+            "The car is stopped",
+            "The car is stopped at the intersection",
+            "The car remains stopped",
+        ],
+        justifications: &[
+            "Because the light is red.",
+            "because the traffic light is red.",
+            "since the signal is red.",
+        ],
+        cause: Some("SolidRedLight"),
+        profile: Profile::Stopped,
+    },
+    Scenario {
+        name: "slowing_red_light",
+        weight: 8.0,
+        actions: &["Decelerate", "Stop"],
+        action_texts: &[
+            "The car slows down to a stop",
+            "The car comes to a stop",
+            "The car brakes to a stop",
+        ],
+        justifications: &[
+            "because the traffic light ahead is red.",
+            "because the light turned red.",
+            "for the red light at the intersection ahead.",
+        ],
+        cause: Some("SolidRedLight"),
+        profile: Profile::DecelToStop,
+    },
+    Scenario {
+        name: "stop_sign",
+        weight: 6.0,
+        actions: &["Decelerate", "Stop"],
+        action_texts: &["The car slows to a stop", "The car stops"],
+        justifications: &[
+            "because there is a stop sign at the intersection.",
+            "because of the stop sign.",
+        ],
+        cause: Some("StopSign"),
+        profile: Profile::DecelToStop,
+    },
+    Scenario {
+        name: "stopped_in_traffic",
+        weight: 10.0,
+        actions: &["Stop"],
+        action_texts: &[
+            "The car is stopped",
+            "The car is stopped in traffic",
+            "The car stays still",
+        ],
+        justifications: &[
+            "because the cars in front of it are stopped.",
+            "because traffic is not moving.",
+            "because there is a car stopped ahead.",
+        ],
+        cause: None,
+        profile: Profile::Stopped,
+    },
+    Scenario {
+        name: "slowing_for_traffic",
+        weight: 8.0,
+        actions: &["Decelerate"],
+        action_texts: &[
+            "The car slows down",
+            "The car decelerates",
+            "The car is slowing",
+        ],
+        justifications: &[
+            "because traffic ahead is slowing.",
+            "because the car in front is braking.",
+            "because there is a car ahead.",
+        ],
+        cause: None,
+        profile: Profile::Decelerate,
+    },
+    Scenario {
+        name: "green_light_go",
+        weight: 6.0,
+        actions: &["Accelerate"],
+        action_texts: &[
+            "The car accelerates",
+            "The car begins to move forward",
+            "The car speeds up",
+        ],
+        justifications: &[
+            "because the light turned green.",
+            "because the traffic light is green.",
+        ],
+        cause: Some("SolidGreenLight"),
+        profile: Profile::Accelerate,
+    },
+    Scenario {
+        name: "clear_road",
+        weight: 18.0,
+        actions: &["Keep"],
+        action_texts: &[
+            "The car drives forward",
+            "The car is driving down the road",
+            "The car travels at a steady speed",
+        ],
+        justifications: &[
+            "because the road is clear.",
+            "because there are no cars in front of it.",
+            "as traffic flows freely.",
+        ],
+        cause: None,
+        profile: Profile::Keep,
+    },
+    Scenario {
+        name: "traffic_moving",
+        weight: 6.0,
+        actions: &["Accelerate"],
+        action_texts: &["The car speeds up", "The car accelerates"],
+        justifications: &[
+            "because traffic is moving forward.",
+            "because the lane ahead is clear.",
+        ],
+        cause: None,
+        profile: Profile::Accelerate,
+    },
+    Scenario {
+        name: "turn_left",
+        weight: 5.0,
+        actions: &["TurnLeft"],
+        action_texts: &["The car turns left", "The car makes a left turn"],
+        justifications: &[
+            "to follow the road.",
+            "because it is turning onto another street.",
+        ],
+        cause: None,
+        profile: Profile::TurnLeft,
+    },
+    Scenario {
+        name: "turn_right",
+        weight: 5.0,
+        actions: &["TurnRight"],
+        action_texts: &["The car turns right", "The car makes a right turn"],
+        justifications: &[
+            "to follow the road.",
+            "because it is turning into a parking lot.",
+        ],
+        cause: None,
+        profile: Profile::TurnRight,
+    },
+    Scenario {
+        name: "lane_change_left",
+        weight: 2.0,
+        actions: &["ChangeToLeftLane"],
+        action_texts: &[
+            "The car merges into the left lane",
+            "The car changes lanes to the left",
+        ],
+        justifications: &[
+            "to pass a slower car.",
+            "because the right lane is blocked.",
+        ],
+        cause: None,
+        profile: Profile::LaneLeft,
+    },
+    Scenario {
+        name: "lane_change_right",
+        weight: 2.0,
+        actions: &["ChangeToRightLane"],
+        action_texts: &[
+            "The car switches to the right lane",
+            "The car moves into the right lane",
+        ],
+        justifications: &["to prepare for a right turn.", "to let faster cars pass."],
+        cause: None,
+        profile: Profile::LaneRight,
+    },
+    Scenario {
+        name: "pedestrians_crossing",
+        weight: 3.0,
+        actions: &["Decelerate"],
+        action_texts: &["The car slows down", "The car slows"],
+        justifications: &[
+            "because pedestrians are crossing the street.",
+            "for a pedestrian in the crosswalk.",
+        ],
+        cause: Some("PedCrossingSign"),
+        profile: Profile::Decelerate,
+    },
+    Scenario {
+        name: "yellow_light",
+        weight: 2.0,
+        actions: &["Decelerate", "Stop"],
+        action_texts: &["The car slows to a stop", "The car brakes"],
+        justifications: &[
+            "because the light turned yellow.",
+            "because the signal is changing to red.",
+        ],
+        cause: Some("SolidYellowLight"),
+        profile: Profile::DecelToStop,
+    },
+    Scenario {
+        name: "lane_merge",
+        weight: 1.0,
+        actions: &["Merge"],
+        action_texts: &["The car merges", "The car merges into traffic"],
+        justifications: &[
+            "because the lane is ending.",
+            "because two lanes become one.",
+        ],
+        cause: Some("MergingTrafficSign"),
+        profile: Profile::Merge,
+    },
+    Scenario {
+        name: "pull_over",
+        weight: 1.0,
+        actions: &["PullOver"],
+        action_texts: &["The car pulls over", "The car pulls over to the curb"],
+        justifications: &[
+            "to park on the side of the road.",
+            "to let an ambulance pass.",
+        ],
+        cause: None,
+        profile: Profile::PullOver,
+    },
+    Scenario {
+        name: "yield",
+        weight: 1.0,
+        actions: &["Yield"],
+        action_texts: &["The car yields", "The car waits"],
+        justifications: &["to oncoming traffic.", "because of the yield sign."],
+        cause: Some("RedYieldSign"),
+        profile: Profile::Decelerate,
+    },
 ];
 
 const ENV: [&str; 12] = [
-    "SolidRedLight", "SolidYellowLight", "YellowLeftArrowLight", "RedLeftArrowLight", "MergingTrafficSign",
-    "NoLeftTurnSign", "NoRightTurnSign", "PedCrossingSign", "StopSign", "RedYieldSign", "SlowSign", "SolidGreenLight",
+    "SolidRedLight",
+    "SolidYellowLight",
+    "YellowLeftArrowLight",
+    "RedLeftArrowLight",
+    "MergingTrafficSign",
+    "NoLeftTurnSign",
+    "NoRightTurnSign",
+    "PedCrossingSign",
+    "StopSign",
+    "RedYieldSign",
+    "SlowSign",
+    "SolidGreenLight",
 ];
-const HCS_VELOCITY: [&str; 5] = ["HCSKeep", "HCSAccelerate", "HCSDecelerate", "HCSStop", "HCSReverse"];
+const HCS_VELOCITY: [&str; 5] = [
+    "HCSKeep",
+    "HCSAccelerate",
+    "HCSDecelerate",
+    "HCSStop",
+    "HCSReverse",
+];
 const HCS_DIRECTION: [&str; 3] = ["HCSStraight", "HCSLeft", "HCSRight"];
 pub const VIDEO_DIM: usize = 1024;
 const VIDEO_LATENT: usize = 8;
@@ -176,7 +408,9 @@ impl Synth {
         // The projection depends on a fixed seed only, so every dataset shares one "camera".
         let mut prng = Rng::new(0xC0FFEE);
         let projection = if cfg.video {
-            (0..VIDEO_DIM * latent_dim).map(|_| prng.normal() as f32).collect()
+            (0..VIDEO_DIM * latent_dim)
+                .map(|_| prng.normal() as f32)
+                .collect()
         } else {
             Vec::new()
         };
@@ -219,7 +453,9 @@ impl Synth {
             Profile::Accelerate => (r.range(0.0, 8.0), r.range(0.6, 1.5)),
             Profile::Keep => (r.range(4.0, 16.0), r.range(-0.1, 0.1)),
             Profile::TurnLeft | Profile::TurnRight => (r.range(3.0, 8.0), r.range(-0.3, 0.2)),
-            Profile::LaneLeft | Profile::LaneRight | Profile::Merge => (r.range(6.0, 15.0), r.range(-0.2, 0.3)),
+            Profile::LaneLeft | Profile::LaneRight | Profile::Merge => {
+                (r.range(6.0, 15.0), r.range(-0.2, 0.3))
+            }
         };
         for (t, s) in speed.iter_mut().enumerate() {
             *s = (v0 + rate * t as f64 + 0.08 * r.normal()).max(0.0);
@@ -234,13 +470,22 @@ impl Synth {
             Profile::TurnLeft => (r.range(1.0, 5.0), -r.range(4.0, 14.0)),
             Profile::TurnRight => (-r.range(1.0, 5.0), r.range(4.0, 14.0)),
             Profile::LaneLeft => (r.range(0.1, 0.5), -r.range(0.5, 2.0)),
-            Profile::LaneRight | Profile::Merge | Profile::PullOver => (-r.range(0.1, 0.5), r.range(0.5, 2.0)),
+            Profile::LaneRight | Profile::Merge | Profile::PullOver => {
+                (-r.range(0.1, 0.5), r.range(0.5, 2.0))
+            }
             _ => (0.0, 0.0),
         };
         let curvature: Vec<f64> = (0..8).map(|_| curv_level + 0.05 * r.normal()).collect();
         let course: Vec<f64> = (0..8).map(|_| course_step + 0.3 * r.normal()).collect();
         let round = |v: &[f64]| v[..7].iter().map(|x| r3(*x)).collect::<Vec<_>>();
-        (round(&speed), round(&curvature), round(&accel), round(&course), r3(speed[7]), r3(course[7]))
+        (
+            round(&speed),
+            round(&curvature),
+            round(&accel),
+            round(&course),
+            r3(speed[7]),
+            r3(course[7]),
+        )
     }
 
     fn hcs(&mut self, p: Profile, speed: &[f64]) -> (&'static str, &'static str) {
@@ -257,7 +502,9 @@ impl Synth {
         };
         let mut dir = match p {
             Profile::TurnLeft | Profile::LaneLeft => "HCSLeft",
-            Profile::TurnRight | Profile::LaneRight | Profile::Merge | Profile::PullOver => "HCSRight",
+            Profile::TurnRight | Profile::LaneRight | Profile::Merge | Profile::PullOver => {
+                "HCSRight"
+            }
             _ => "HCSStraight",
         };
         if self.rng.bernoulli(0.1) {
@@ -271,7 +518,9 @@ impl Synth {
 
     fn video(&mut self, scenario: usize, speed: &[f64], curvature: &[f64]) -> Vec<f32> {
         let mut z = vec![0f32; self.latent_dim];
-        z[scenario * 3..scenario * 3 + 3].iter_mut().for_each(|v| *v = 1.0);
+        z[scenario * 3..scenario * 3 + 3]
+            .iter_mut()
+            .for_each(|v| *v = 1.0);
         let base = 3 * SCENARIOS.len();
         z[base] = (speed.iter().sum::<f64>() / 70.0) as f32;
         z[base + 1] = (curvature.iter().sum::<f64>() / 7.0) as f32;
@@ -281,7 +530,8 @@ impl Synth {
         let mut v = vec![0f32; VIDEO_DIM];
         for (d, out) in v.iter_mut().enumerate() {
             let row = &self.projection[d * self.latent_dim..(d + 1) * self.latent_dim];
-            *out = row.iter().zip(&z).map(|(a, b)| a * b).sum::<f32>() + 4.0 * self.rng.normal() as f32;
+            *out = row.iter().zip(&z).map(|(a, b)| a * b).sum::<f32>()
+                + 4.0 * self.rng.normal() as f32;
         }
         let n = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
         v.iter_mut().for_each(|x| *x /= n);
@@ -305,13 +555,21 @@ impl Iterator for Synth {
             self.prev = self.pick_scenario();
         }
         self.clips_left -= 1;
-        let si = if self.rng.bernoulli(0.5) { self.prev } else { self.pick_scenario() };
+        let si = if self.rng.bernoulli(0.5) {
+            self.prev
+        } else {
+            self.pick_scenario()
+        };
         self.prev = si;
         let sc = &SCENARIOS[si];
         let (speed, curvature, accel, course, next_speed, next_course) = self.control(sc.profile);
         let mut predicates: Vec<&'static str> = Vec::new();
         for e in ENV {
-            let fires = if Some(e) == sc.cause { self.rng.bernoulli(0.85) } else { self.rng.bernoulli(0.01) };
+            let fires = if Some(e) == sc.cause {
+                self.rng.bernoulli(0.85)
+            } else {
+                self.rng.bernoulli(0.01)
+            };
             if fires {
                 predicates.push(e);
             }
@@ -363,7 +621,12 @@ mod tests {
 
     #[test]
     fn is_seeded_valid_and_follows_its_latent_structure() {
-        let cfg = SynthConfig { n: 400, seed: 7, video: true, id_prefix: "s".into() };
+        let cfg = SynthConfig {
+            n: 400,
+            seed: 7,
+            video: true,
+            id_prefix: "s".into(),
+        };
         let a: Vec<SynthRow> = Synth::new(cfg.clone()).collect();
         let b: Vec<SynthRow> = Synth::new(cfg).collect();
         assert_eq!(a.len(), 400);

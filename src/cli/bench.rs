@@ -14,6 +14,9 @@ use crate::synth::{Synth, SynthConfig};
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCmd {
+    /// ANN recall@k vs exact, QPS, p50/p99, build time, index size, open time, cold/warm first
+    /// query, exact scan vs memory bandwidth; peers (hnswlib, FAISS) in the same run with --python.
+    Recall(super::index::RecallArgs),
     /// Ingest throughput (NDJSON over HTTP, BDD-X-shaped with video) and exact-query latency.
     Ingest {
         #[arg(long, default_value_t = 100_000)]
@@ -50,6 +53,9 @@ pub enum BenchCmd {
         /// Send `exact: true`.
         #[arg(long)]
         exact: bool,
+        /// Skip building the HNSW index generation (queries then scan).
+        #[arg(long)]
+        no_index: bool,
         #[arg(long, default_value_t = 42)]
         seed: u64,
         #[arg(long)]
@@ -58,18 +64,49 @@ pub enum BenchCmd {
 }
 
 pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
+    if let BenchCmd::Recall(a) = cmd {
+        return super::index::bench_recall(a);
+    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
     rt.block_on(async move {
         match cmd {
-            BenchCmd::Ingest { n, batch, concurrency, queries, no_video, seed, json } => {
-                bench_ingest(n, batch, concurrency, queries, !no_video, seed, json).await
+            BenchCmd::Ingest {
+                n,
+                batch,
+                concurrency,
+                queries,
+                no_video,
+                seed,
+                json,
+            } => bench_ingest(n, batch, concurrency, queries, !no_video, seed, json).await,
+            BenchCmd::Http {
+                n,
+                concurrency,
+                requests,
+                k,
+                no_video,
+                exact,
+                no_index,
+                seed,
+                json,
+            } => {
+                bench_http(
+                    n,
+                    &concurrency,
+                    requests,
+                    k,
+                    !no_video,
+                    exact,
+                    !no_index,
+                    seed,
+                    json,
+                )
+                .await
             }
-            BenchCmd::Http { n, concurrency, requests, k, no_video, exact, seed, json } => {
-                bench_http(n, &concurrency, requests, k, !no_video, exact, seed, json).await
-            }
+            BenchCmd::Recall(_) => Ok(()),
         }
     })
 }
@@ -91,13 +128,19 @@ struct Server {
 }
 
 async fn start_server() -> Result<Server, CliError> {
-    let dir = tempfile::tempdir().map_err(|e| CliError::Other(format!("temporary directory: {e}")))?;
+    let dir =
+        tempfile::tempdir().map_err(|e| CliError::Other(format!("temporary directory: {e}")))?;
     let svc = Arc::new(Service::open(dir.path())?);
-    svc.create("bench", Schema::builtin("bddx").map_err(ServiceError::from)?)?;
+    svc.create(
+        "bench",
+        Schema::builtin("bddx").map_err(ServiceError::from)?,
+    )?;
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .map_err(|e| CliError::Other(format!("bind: {e}")))?;
-    let addr = listener.local_addr().map_err(|e| CliError::Other(e.to_string()))?;
+    let addr = listener
+        .local_addr()
+        .map_err(|e| CliError::Other(e.to_string()))?;
     let state = crate::http::AppState {
         svc: svc.clone(),
         metrics: Arc::new(crate::http::metrics::Metrics::new()),
@@ -132,7 +175,12 @@ fn ndjson_batches(n: usize, batch: usize, video: bool, seed: u64) -> Vec<String>
     let mut out = Vec::new();
     let mut cur = String::new();
     let mut in_batch = 0;
-    for row in Synth::new(SynthConfig { n, seed, video, id_prefix: "b".into() }) {
+    for row in Synth::new(SynthConfig {
+        n,
+        seed,
+        video,
+        id_prefix: "b".into(),
+    }) {
         cur.push_str(&row.to_json().to_string());
         cur.push('\n');
         in_batch += 1;
@@ -149,8 +197,17 @@ fn ndjson_batches(n: usize, batch: usize, video: bool, seed: u64) -> Vec<String>
     out
 }
 
-async fn post(client: &reqwest::Client, url: &str, body: String, ndjson: bool) -> Result<Value, CliError> {
-    let ct = if ndjson { "application/x-ndjson" } else { "application/json" };
+async fn post(
+    client: &reqwest::Client,
+    url: &str,
+    body: String,
+    ndjson: bool,
+) -> Result<Value, CliError> {
+    let ct = if ndjson {
+        "application/x-ndjson"
+    } else {
+        "application/json"
+    };
     let r = client
         .post(url)
         .header("content-type", ct)
@@ -159,14 +216,25 @@ async fn post(client: &reqwest::Client, url: &str, body: String, ndjson: bool) -
         .await
         .map_err(|e| CliError::Other(format!("POST {url}: {e}")))?;
     let status = r.status();
-    let v: Value = r.json().await.map_err(|e| CliError::Other(format!("POST {url}: bad JSON answer: {e}")))?;
+    let v: Value = r
+        .json()
+        .await
+        .map_err(|e| CliError::Other(format!("POST {url}: bad JSON answer: {e}")))?;
     if !status.is_success() {
         return Err(CliError::Other(format!("POST {url}: {status}: {v}")));
     }
     Ok(v)
 }
 
-async fn bench_ingest(n: usize, batch: usize, concurrency: usize, queries: usize, video: bool, seed: u64, json: bool) -> Result<(), CliError> {
+async fn bench_ingest(
+    n: usize,
+    batch: usize,
+    concurrency: usize,
+    queries: usize,
+    video: bool,
+    seed: u64,
+    json: bool,
+) -> Result<(), CliError> {
     let server = start_server().await?;
     let batches = ndjson_batches(n, batch, video, seed);
     let bytes: usize = batches.iter().map(String::len).sum();
@@ -182,7 +250,9 @@ async fn bench_ingest(n: usize, batch: usize, concurrency: usize, queries: usize
         tasks.push(tokio::spawn(async move {
             let mut accepted = 0u64;
             loop {
-                let Some(body) = queue.lock().next() else { break };
+                let Some(body) = queue.lock().next() else {
+                    break;
+                };
                 let v = post(&client, &url, body, true).await?;
                 let a = v["accepted"].as_u64().unwrap_or(0);
                 accepted += a;
@@ -198,16 +268,22 @@ async fn bench_ingest(n: usize, batch: usize, concurrency: usize, queries: usize
     let secs = t0.elapsed().as_secs_f64();
     bar.finish();
     // Exact-query latency over the same data, through HTTP and in-process.
-    let qrows: Vec<Value> = Synth::new(SynthConfig { n: queries, seed: seed + 1, video, id_prefix: "q".into() })
-        .map(|r| {
-            let j = r.to_json();
-            let mut b = json!({"control": j["control"], "predicates": j["predicates"], "k": 10, "exact": true});
-            if video {
-                b["video"] = j["video"].clone();
-            }
-            b
-        })
-        .collect();
+    let qrows: Vec<Value> = Synth::new(SynthConfig {
+        n: queries,
+        seed: seed + 1,
+        video,
+        id_prefix: "q".into(),
+    })
+    .map(|r| {
+        let j = r.to_json();
+        let mut b =
+            json!({"control": j["control"], "predicates": j["predicates"], "k": 10, "exact": true});
+        if video {
+            b["video"] = j["video"].clone();
+        }
+        b
+    })
+    .collect();
     // The first query fits the embedder and fills the embedding cache: time it on its own.
     let tw = Instant::now();
     server.svc.query("bench", &qrows[0])?;
@@ -257,11 +333,26 @@ async fn bench_ingest(n: usize, batch: usize, concurrency: usize, queries: usize
 }
 
 #[allow(clippy::too_many_arguments)]
-async fn bench_http(n: usize, levels: &[usize], requests: usize, k: usize, video: bool, exact: bool, seed: u64, json: bool) -> Result<(), CliError> {
+async fn bench_http(
+    n: usize,
+    levels: &[usize],
+    requests: usize,
+    k: usize,
+    video: bool,
+    exact: bool,
+    index: bool,
+    seed: u64,
+    json: bool,
+) -> Result<(), CliError> {
     let server = start_server().await?;
     let bar = Progress::new(n as u64, "load data");
     let mut batch = Vec::with_capacity(2000);
-    for row in Synth::new(SynthConfig { n, seed, video, id_prefix: "b".into() }) {
+    for row in Synth::new(SynthConfig {
+        n,
+        seed,
+        video,
+        id_prefix: "b".into(),
+    }) {
         batch.push(row.to_json());
         if batch.len() == 2000 {
             server.svc.ingest("bench", &batch)?;
@@ -271,6 +362,22 @@ async fn bench_http(n: usize, levels: &[usize], requests: usize, k: usize, video
     }
     server.svc.ingest("bench", &batch)?;
     bar.finish();
+    let build = if index {
+        let svc = server.svc.clone();
+        let bar = Progress::new(n as u64, "build-index");
+        let b2 = bar.clone_handle();
+        let summary = tokio::task::spawn_blocking(move || {
+            svc.build_index("bench", &safeauto_index::IndexParams::default(), &mut |p| {
+                b2.set(p.done as u64)
+            })
+        })
+        .await
+        .map_err(|e| CliError::Other(e.to_string()))??;
+        bar.finish();
+        Some(summary)
+    } else {
+        None
+    };
     let bodies: Arc<Vec<String>> = Arc::new(
         Synth::new(SynthConfig { n: 256, seed: seed + 1, video, id_prefix: "q".into() })
             .map(|r| {
@@ -296,7 +403,8 @@ async fn bench_http(n: usize, levels: &[usize], requests: usize, k: usize, video
         let t0 = Instant::now();
         let mut tasks = Vec::new();
         for _ in 0..c.max(1) {
-            let (client, url, bodies, next) = (client.clone(), url.clone(), bodies.clone(), next.clone());
+            let (client, url, bodies, next) =
+                (client.clone(), url.clone(), bodies.clone(), next.clone());
             tasks.push(tokio::spawn(async move {
                 let mut lat = Vec::new();
                 loop {
@@ -325,13 +433,21 @@ async fn bench_http(n: usize, levels: &[usize], requests: usize, k: usize, video
             "p99_ms": percentile(&lat, 99.0),
         }));
     }
-    let report = json!({"experiences": n, "video": video, "k": k, "exact": exact, "levels": results});
+    let report = json!({"experiences": n, "video": video, "k": k, "exact": exact, "index": build, "levels": results});
     emit(json, &report, || {
-        let mut s = format!("REST top-{k} queries over {n} experiences ({}):\n", if exact { "exact" } else { "default plan" });
+        let plan = match (&build, exact) {
+            (_, true) => "exact".to_string(),
+            (Some(b), false) => format!("HNSW over {} x {} ({})", b.rows, b.dim, b.embedder),
+            (None, false) => "scan".to_string(),
+        };
+        let mut s = format!("REST top-{k} queries over {n} experiences ({plan}):\n");
         for r in &results {
             s.push_str(&format!(
                 "  concurrency {:>3}: {:>7.0} req/s, p50 {:.2} ms, p99 {:.2} ms\n",
-                r["concurrency"], r["requests_per_second"].as_f64().unwrap_or(0.0), r["p50_ms"].as_f64().unwrap_or(0.0), r["p99_ms"].as_f64().unwrap_or(0.0)
+                r["concurrency"],
+                r["requests_per_second"].as_f64().unwrap_or(0.0),
+                r["p50_ms"].as_f64().unwrap_or(0.0),
+                r["p99_ms"].as_f64().unwrap_or(0.0)
             ));
         }
         s.trim_end().to_string()

@@ -21,7 +21,8 @@ pub fn load_schema(spec: &str) -> Result<Schema, CliError> {
     }
     let path = Path::new(spec);
     let text = std::fs::read_to_string(path).map_err(|e| CliError::io(path, e))?;
-    let v: Value = serde_json::from_str(&text).map_err(|e| CliError::Input(format!("{spec}: {e}")))?;
+    let v: Value =
+        serde_json::from_str(&text).map_err(|e| CliError::Input(format!("{spec}: {e}")))?;
     Ok(Schema::from_value(v).map_err(ServiceError::from)?)
 }
 
@@ -29,12 +30,17 @@ pub fn create(data: &Path, name: &str, schema: &str, json: bool) -> Result<(), C
     let svc = Service::open(data)?;
     svc.create(name, load_schema(schema)?)?;
     let info = svc.info(name)?;
-    emit(json, &json!(info), || format!("created collection {name:?} (schema {})", info.schema.name));
+    emit(json, &json!(info), || {
+        format!("created collection {name:?} (schema {})", info.schema.name)
+    });
     Ok(())
 }
 
 /// Read JSONL values, mapping each with `f` (line number is 1-based).
-fn read_jsonl(path: &Path, mut f: impl FnMut(Value, usize) -> Result<Value, CliError>) -> Result<Vec<Value>, CliError> {
+fn read_jsonl(
+    path: &Path,
+    mut f: impl FnMut(Value, usize) -> Result<Value, CliError>,
+) -> Result<Vec<Value>, CliError> {
     let file = File::open(path).map_err(|e| CliError::io(path, e))?;
     let mut out = Vec::new();
     for (i, line) in BufReader::new(file).lines().enumerate() {
@@ -42,19 +48,25 @@ fn read_jsonl(path: &Path, mut f: impl FnMut(Value, usize) -> Result<Value, CliE
         if line.trim().is_empty() {
             continue;
         }
-        let v: Value = serde_json::from_str(&line)
-            .map_err(|e| CliError::Input(format!("{}:{}: not valid JSON: {e}", path.display(), i + 1)))?;
+        let v: Value = serde_json::from_str(&line).map_err(|e| {
+            CliError::Input(format!("{}:{}: not valid JSON: {e}", path.display(), i + 1))
+        })?;
         out.push(f(v, i + 1)?);
     }
     Ok(out)
 }
 
 /// Validate everything, then write in durable batches: an invalid line writes nothing.
-fn ingest_values(svc: &Service, collection: &str, items: &[Value], batch: usize, label: &str) -> Result<usize, CliError> {
+fn ingest_values(
+    svc: &Service,
+    collection: &str,
+    items: &[Value],
+    batch: usize,
+    label: &str,
+) -> Result<usize, CliError> {
     let engine = svc.engine(collection)?;
-    parse_batch(items, &engine.coll.schema).map_err(|e| {
-        CliError::Input(format!("nothing written: {e}"))
-    })?;
+    parse_batch(items, &engine.coll.schema)
+        .map_err(|e| CliError::Input(format!("nothing written: {e}")))?;
     let bar = Progress::new(items.len() as u64, label);
     let mut n = 0;
     for chunk in items.chunks(batch.max(1)) {
@@ -65,28 +77,55 @@ fn ingest_values(svc: &Service, collection: &str, items: &[Value], batch: usize,
     Ok(n)
 }
 
-pub fn ingest(data: &Path, collection: &str, file: &Path, batch: usize, json: bool) -> Result<(), CliError> {
+pub fn ingest(
+    data: &Path,
+    collection: &str,
+    file: &Path,
+    batch: usize,
+    json: bool,
+) -> Result<(), CliError> {
     let svc = Service::open(data)?;
     let t0 = std::time::Instant::now();
     let items = read_jsonl(file, |v, _| Ok(v))?;
     let n = ingest_values(&svc, collection, &items, batch, "ingest")?;
     let secs = t0.elapsed().as_secs_f64();
     let report = json!({"accepted": n, "seconds": secs, "per_second": n as f64 / secs.max(1e-9)});
-    emit(json, &report, || format!("ingested {n} experiences into {collection:?} in {secs:.1}s"));
+    emit(json, &report, || {
+        format!("ingested {n} experiences into {collection:?} in {secs:.1}s")
+    });
     Ok(())
 }
 
-pub fn import_bddx_real(data: &Path, collection: &str, file: &Path, create: bool, json: bool) -> Result<(), CliError> {
+pub fn import_bddx_real(
+    data: &Path,
+    collection: &str,
+    file: &Path,
+    create: bool,
+    json: bool,
+) -> Result<(), CliError> {
     let svc = Service::open(data)?;
-    if create && matches!(svc.engine(collection), Err(ServiceError::Store(StoreError::NotFound(_)))) {
-        svc.create(collection, Schema::builtin("bddx").map_err(ServiceError::from)?)?;
+    if create
+        && matches!(
+            svc.engine(collection),
+            Err(ServiceError::Store(StoreError::NotFound(_)))
+        )
+    {
+        svc.create(
+            collection,
+            Schema::builtin("bddx").map_err(ServiceError::from)?,
+        )?;
     }
     let items = read_jsonl(file, |v, line| Ok(bddx_real_row(&v, line)?))?;
     let n = ingest_values(&svc, collection, &items, 2000, "import")?;
     let info = svc.info(collection)?;
-    let report = json!({"imported": n, "collection": collection, "experiences": info.stats.experiences});
+    let report =
+        json!({"imported": n, "collection": collection, "experiences": info.stats.experiences});
     emit(json, &report, || {
-        format!("imported {n} experiences from {} into {collection:?} ({} in total)", file.display(), info.stats.experiences)
+        format!(
+            "imported {n} experiences from {} into {collection:?} ({} in total)",
+            file.display(),
+            info.stats.experiences
+        )
     });
     Ok(())
 }
@@ -128,7 +167,8 @@ pub fn query(a: QueryArgs) -> Result<(), CliError> {
     let mut bodies: Vec<(Value, Option<Value>)> = Vec::new();
     if let Some(p) = &a.body {
         let text = std::fs::read_to_string(p).map_err(|e| CliError::io(p, e))?;
-        let mut v: Value = serde_json::from_str(&text).map_err(|e| CliError::Input(format!("{}: {e}", p.display())))?;
+        let mut v: Value = serde_json::from_str(&text)
+            .map_err(|e| CliError::Input(format!("{}: {e}", p.display())))?;
         v["k"] = json!(a.k);
         bodies.push((v, None));
     } else if let Some(p) = &a.bddx_real {
@@ -147,7 +187,9 @@ pub fn query(a: QueryArgs) -> Result<(), CliError> {
             bodies.push((body, Some(r["row"].clone())));
         }
     } else {
-        return Err(CliError::Input("give --body FILE or --bddx-real FILE".into()));
+        return Err(CliError::Input(
+            "give --body FILE or --bddx-real FILE".into(),
+        ));
     }
     let mut reports = Vec::new();
     let mut human = String::new();
@@ -172,10 +214,15 @@ pub fn query(a: QueryArgs) -> Result<(), CliError> {
                 payload_str(&h.payload, "justification")
             ));
         }
-        human.push_str(&format!("  ({} rows scanned in {:.2} ms, embedder {})\n", r.scanned, r.took_ms, r.embedder));
+        human.push_str(&format!(
+            "  ({} rows scanned in {:.2} ms, embedder {})\n",
+            r.scanned, r.took_ms, r.embedder
+        ));
         reports.push(json!({"query": row.as_ref().map(|r| r["id"].clone()), "result": r}));
     }
-    emit(a.json.json, &json!(reports), || human.trim_end().to_string());
+    emit(a.json.json, &json!(reports), || {
+        human.trim_end().to_string()
+    });
     Ok(())
 }
 
@@ -213,7 +260,8 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
         let f = File::create(out).map_err(|e| CliError::io(out, e))?;
         let mut w = BufWriter::new(f);
         for row in Synth::new(cfg) {
-            serde_json::to_writer(&mut w, &row.to_json()).map_err(|e| CliError::Other(e.to_string()))?;
+            serde_json::to_writer(&mut w, &row.to_json())
+                .map_err(|e| CliError::Other(e.to_string()))?;
             w.write_all(b"\n").map_err(|e| CliError::io(out, e))?;
             bar.inc(1);
         }
@@ -223,10 +271,15 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
         return Ok(());
     }
     let Some(coll) = &a.collection else {
-        return Err(CliError::Input("give --out FILE or --collection NAME".into()));
+        return Err(CliError::Input(
+            "give --out FILE or --collection NAME".into(),
+        ));
     };
     let svc = Service::open(&a.data.data)?;
-    if matches!(svc.engine(coll), Err(ServiceError::Store(StoreError::NotFound(_)))) {
+    if matches!(
+        svc.engine(coll),
+        Err(ServiceError::Store(StoreError::NotFound(_)))
+    ) {
         svc.create(coll, Schema::builtin("bddx").map_err(ServiceError::from)?)?;
     }
     let mut batch = Vec::with_capacity(2000);

@@ -38,7 +38,11 @@ fn labels(payload: &Value) -> BTreeSet<String> {
     payload
         .get("action_predicates")
         .and_then(Value::as_array)
-        .map(|a| a.iter().filter_map(|x| x.as_str().map(str::to_string)).collect())
+        .map(|a| {
+            a.iter()
+                .filter_map(|x| x.as_str().map(str::to_string))
+                .collect()
+        })
         .unwrap_or_default()
 }
 
@@ -46,7 +50,10 @@ fn text(payload: &Value) -> String {
     format!(
         "{} {}",
         payload.get("action").and_then(Value::as_str).unwrap_or(""),
-        payload.get("justification").and_then(Value::as_str).unwrap_or("")
+        payload
+            .get("justification")
+            .and_then(Value::as_str)
+            .unwrap_or("")
     )
 }
 
@@ -56,7 +63,13 @@ struct Section {
 }
 
 /// Query with each (body, truth payload); measure act@1 and keep a few examples to show.
-fn evaluate(svc: &Service, coll: &str, queries: &[(Value, Value)], show: usize, title: &str) -> Result<Section, CliError> {
+fn evaluate(
+    svc: &Service,
+    coll: &str,
+    queries: &[(Value, Value)],
+    show: usize,
+    title: &str,
+) -> Result<Section, CliError> {
     let mut hits1 = 0usize;
     let mut examples = Vec::new();
     let mut human = format!("== {title}\n");
@@ -65,13 +78,24 @@ fn evaluate(svc: &Service, coll: &str, queries: &[(Value, Value)], show: usize, 
     for (i, (body, truth)) in queries.iter().enumerate() {
         let r = svc.query(coll, body)?;
         lat.push(r.took_ms);
-        let top_ok = r.hits.first().is_some_and(|h| labels(&h.payload) == labels(truth));
+        let top_ok = r
+            .hits
+            .first()
+            .is_some_and(|h| labels(&h.payload) == labels(truth));
         hits1 += top_ok as usize;
         if i < show {
             human.push_str(&format!("query: {}\n", text(truth)));
             for h in r.hits.iter().take(3) {
-                let mark = if labels(&h.payload) == labels(truth) { "same action" } else { "other action" };
-                human.push_str(&format!("   {:.3}  [{mark}]  {}\n", h.score, text(&h.payload)));
+                let mark = if labels(&h.payload) == labels(truth) {
+                    "same action"
+                } else {
+                    "other action"
+                };
+                human.push_str(&format!(
+                    "   {:.3}  [{mark}]  {}\n",
+                    h.score,
+                    text(&h.payload)
+                ));
             }
             examples.push(json!({"query": text(truth), "hits": r.hits.iter().take(3).map(|h| json!({"id": h.id, "score": h.score, "text": text(&h.payload)})).collect::<Vec<_>>()}));
         }
@@ -96,7 +120,8 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
     let dir = match &a.dir {
         Some(d) => d.clone(),
         None => {
-            tmp = tempfile::tempdir().map_err(|e| CliError::Other(format!("temporary directory: {e}")))?;
+            tmp = tempfile::tempdir()
+                .map_err(|e| CliError::Other(format!("temporary directory: {e}")))?;
             tmp.path().to_path_buf()
         }
     };
@@ -106,9 +131,14 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
     // 1. Synthetic experiences with video.
     svc.create("synth", bddx()?)?;
     let bar = Progress::new(a.n as u64, "ingest synth");
-    let rows: Vec<Value> = Synth::new(SynthConfig { n: a.n, seed: a.seed, video: true, id_prefix: "synth".into() })
-        .map(|r| r.to_json())
-        .collect();
+    let rows: Vec<Value> = Synth::new(SynthConfig {
+        n: a.n,
+        seed: a.seed,
+        video: true,
+        id_prefix: "synth".into(),
+    })
+    .map(|r| r.to_json())
+    .collect();
     for chunk in rows.chunks(1000) {
         svc.ingest("synth", chunk)?;
         bar.inc(chunk.len() as u64);
@@ -121,7 +151,13 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
                 (json!({"video": j["video"], "control": j["control"], "predicates": j["predicates"], "k": 3}), j["payload"].clone())
             })
             .collect();
-    let synth = evaluate(&svc, "synth", &synth_queries, 3, "synthetic BDD-X-shaped experiences (video + control + predicates)")?;
+    let synth = evaluate(
+        &svc,
+        "synth",
+        &synth_queries,
+        3,
+        "synthetic BDD-X-shaped experiences (video + control + predicates)",
+    )?;
 
     // 2. The committed real excerpt: database = train rows, queries = dev rows (other videos).
     svc.create("bddx-real", bddx()?)?;
@@ -130,7 +166,8 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
             .enumerate()
             .filter(|(_, l)| !l.trim().is_empty())
             .map(|(i, l)| {
-                let v: Value = serde_json::from_str(l).map_err(|e| CliError::Input(format!("excerpt line {}: {e}", i + 1)))?;
+                let v: Value = serde_json::from_str(l)
+                    .map_err(|e| CliError::Input(format!("excerpt line {}: {e}", i + 1)))?;
                 Ok(bddx_real_row(&v, i + 1)?)
             })
             .collect()
@@ -139,9 +176,20 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
     svc.ingest("bddx-real", &train)?;
     let real_queries: Vec<(Value, Value)> = parse(EXCERPT_DEV)?
         .into_iter()
-        .map(|e| (json!({"control": e["control"], "predicates": e["predicates"], "k": 3}), e["payload"].clone()))
+        .map(|e| {
+            (
+                json!({"control": e["control"], "predicates": e["predicates"], "k": 3}),
+                e["payload"].clone(),
+            )
+        })
         .collect();
-    let real = evaluate(&svc, "bddx-real", &real_queries, 3, "real BDD-X excerpt (no video: control + predicates)")?;
+    let real = evaluate(
+        &svc,
+        "bddx-real",
+        &real_queries,
+        3,
+        "real BDD-X excerpt (no video: control + predicates)",
+    )?;
 
     let report = json!({
         "database": dir.display().to_string(),

@@ -4,6 +4,7 @@
 mod bench;
 mod data;
 mod demo;
+mod index;
 mod progress;
 
 use std::net::SocketAddr;
@@ -51,7 +52,11 @@ impl From<crate::experience::FieldError> for CliError {
 }
 
 #[derive(Parser, Debug)]
-#[command(name = "safeauto-db", version, about = "Multimodal retrieval database for driving experiences, with MLN safety verification (SafeAuto)")]
+#[command(
+    name = "safeauto-db",
+    version,
+    about = "Multimodal retrieval database for driving experiences, with MLN safety verification (SafeAuto)"
+)]
 pub struct Cli {
     /// Log filter (tracing EnvFilter syntax), e.g. `info`, `safeauto_db=debug`.
     #[arg(long, global = true, env = "SAFEAUTO_LOG", default_value = "warn")]
@@ -130,6 +135,17 @@ pub enum Cmd {
         #[arg(long)]
         collection: String,
     },
+    /// Build an HNSW index generation over the collection's unified embeddings and make it current.
+    BuildIndex {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long)]
+        collection: String,
+        #[command(flatten)]
+        index: index::IndexArgs,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
     /// The main job on an embedded default: build a database, ingest, query, print a report.
     Demo(demo::DemoArgs),
     /// Measurements (all report JSON with --json).
@@ -157,7 +173,8 @@ pub enum ImportFormat {
 }
 
 fn init_tracing(filter: &str) {
-    let filter = tracing_subscriber::EnvFilter::try_new(filter).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    let filter = tracing_subscriber::EnvFilter::try_new(filter)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
@@ -167,7 +184,10 @@ fn init_tracing(filter: &str) {
 /// Print a report: JSON when asked, else its human rendering.
 pub fn emit(json: bool, value: &serde_json::Value, human: impl FnOnce() -> String) {
     if json {
-        println!("{}", serde_json::to_string_pretty(value).unwrap_or_else(|_| value.to_string()));
+        println!(
+            "{}",
+            serde_json::to_string_pretty(value).unwrap_or_else(|_| value.to_string())
+        );
     } else {
         println!("{}", human());
     }
@@ -176,12 +196,17 @@ pub fn emit(json: bool, value: &serde_json::Value, human: impl FnOnce() -> Strin
 pub fn run(cli: Cli) -> Result<(), CliError> {
     init_tracing(&cli.log);
     match cli.cmd {
-        Cmd::Serve { data, addr, max_body_mb } => {
+        Cmd::Serve {
+            data,
+            addr,
+            max_body_mb,
+        } => {
             if cli.log == "warn" {
                 init_tracing("info");
             }
             let svc = std::sync::Arc::new(crate::service::Service::open(&data.data)?);
-            let rt = tokio::runtime::Runtime::new().map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
+            let rt = tokio::runtime::Runtime::new()
+                .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
             rt.block_on(async move {
                 let shutdown = async {
                     let _ = tokio::signal::ctrl_c().await;
@@ -191,19 +216,50 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             })
             .map_err(|e| CliError::Other(format!("server on {addr}: {e}")))
         }
-        Cmd::Create { data, collection, schema, json } => data::create(&data.data, &collection, &schema, json.json),
-        Cmd::Ingest { data, collection, file, batch, json } => data::ingest(&data.data, &collection, &file, batch, json.json),
+        Cmd::Create {
+            data,
+            collection,
+            schema,
+            json,
+        } => data::create(&data.data, &collection, &schema, json.json),
+        Cmd::Ingest {
+            data,
+            collection,
+            file,
+            batch,
+            json,
+        } => data::ingest(&data.data, &collection, &file, batch, json.json),
         Cmd::Import {
-            format: ImportFormat::BddxReal { data, collection, file, create, json },
+            format:
+                ImportFormat::BddxReal {
+                    data,
+                    collection,
+                    file,
+                    create,
+                    json,
+                },
         } => data::import_bddx_real(&data.data, &collection, &file, create, json.json),
         Cmd::Query(a) => data::query(a),
         Cmd::Synth(a) => data::synth(a),
         Cmd::Compact { data, collection } => {
             let svc = crate::service::Service::open(&data.data)?;
             let did = svc.compact(&collection)?;
-            println!("{}", if did { "compacted" } else { "nothing to compact" });
+            println!(
+                "{}",
+                if did {
+                    "compacted"
+                } else {
+                    "nothing to compact"
+                }
+            );
             Ok(())
         }
+        Cmd::BuildIndex {
+            data,
+            collection,
+            index,
+            json,
+        } => index::build_index(&data, &collection, &index, &json),
         Cmd::Demo(a) => demo::run(a),
         Cmd::Bench { what } => bench::run(what),
     }

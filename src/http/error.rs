@@ -20,7 +20,12 @@ pub struct ApiError {
 }
 
 impl ApiError {
-    pub fn new(status: StatusCode, code: &'static str, message: impl Into<String>, field: Option<&str>) -> Self {
+    pub fn new(
+        status: StatusCode,
+        code: &'static str,
+        message: impl Into<String>,
+        field: Option<&str>,
+    ) -> Self {
         ApiError {
             status,
             code,
@@ -66,13 +71,31 @@ impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
         let msg = e.to_string();
         match e {
-            StoreError::NotFound(_) => ApiError::new(StatusCode::NOT_FOUND, "collection_not_found", msg, Some("collection")),
-            StoreError::Exists(_) => ApiError::new(StatusCode::CONFLICT, "collection_exists", msg, Some("name")),
-            StoreError::InvalidName(_) => ApiError::new(StatusCode::BAD_REQUEST, "invalid_name", msg, Some("name")),
-            StoreError::Locked(_) => ApiError::new(StatusCode::CONFLICT, "collection_locked", msg, None),
-            StoreError::TooLarge(_) => ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "body_too_large", msg, None),
+            StoreError::NotFound(_) => ApiError::new(
+                StatusCode::NOT_FOUND,
+                "collection_not_found",
+                msg,
+                Some("collection"),
+            ),
+            StoreError::Exists(_) => {
+                ApiError::new(StatusCode::CONFLICT, "collection_exists", msg, Some("name"))
+            }
+            StoreError::InvalidName(_) => {
+                ApiError::new(StatusCode::BAD_REQUEST, "invalid_name", msg, Some("name"))
+            }
+            StoreError::Locked(_) => {
+                ApiError::new(StatusCode::CONFLICT, "collection_locked", msg, None)
+            }
+            StoreError::TooLarge(_) => {
+                ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "body_too_large", msg, None)
+            }
             StoreError::Io { .. } | StoreError::Corrupt { .. } | StoreError::Encode(_) => {
-                ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "storage_error", msg, None)
+                ApiError::new(
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    "storage_error",
+                    msg,
+                    None,
+                )
             }
         }
     }
@@ -88,8 +111,18 @@ impl From<SchemaError> for ApiError {
                 message: msg,
                 field: Some(format!("schema.{field}")),
             },
-            SchemaError::UnknownBuiltin(_) => ApiError::new(StatusCode::BAD_REQUEST, "unknown_schema", msg, Some("schema")),
-            SchemaError::Parse(_) => ApiError::new(StatusCode::BAD_REQUEST, "invalid_schema", msg, Some("schema")),
+            SchemaError::UnknownBuiltin(_) => ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "unknown_schema",
+                msg,
+                Some("schema"),
+            ),
+            SchemaError::Parse(_) => ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_schema",
+                msg,
+                Some("schema"),
+            ),
         }
     }
 }
@@ -101,14 +134,24 @@ impl From<ServiceError> for ApiError {
             ServiceError::Field(f) => f.into(),
             ServiceError::Schema(s) => s.into(),
             ServiceError::Query(QueryError::Field(f)) => f.into(),
-            ServiceError::Query(q @ QueryError::Embed(_)) => {
-                ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "embedding_failed", q.to_string(), None)
+            ServiceError::Query(q @ (QueryError::Embed(_) | QueryError::Index(_))) => {
+                ApiError::new(
+                    StatusCode::INTERNAL_SERVER_ERROR,
+                    "embedding_failed",
+                    q.to_string(),
+                    None,
+                )
             }
-            e @ ServiceError::ExperienceNotFound { .. } => {
-                ApiError::new(StatusCode::NOT_FOUND, "experience_not_found", e.to_string(), Some("id"))
-            }
+            e @ ServiceError::ExperienceNotFound { .. } => ApiError::new(
+                StatusCode::NOT_FOUND,
+                "experience_not_found",
+                e.to_string(),
+                Some("id"),
+            ),
             ServiceError::Conflict(m) => ApiError::new(StatusCode::CONFLICT, "conflict", m, None),
-            ServiceError::Internal(m) => ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", m, None),
+            ServiceError::Internal(m) => {
+                ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", m, None)
+            }
         }
     }
 }

@@ -54,17 +54,43 @@ impl Metrics {
     pub fn new() -> Metrics {
         let mut registry = Registry::with_prefix("safeauto");
         let requests = Family::<RequestLabels, Counter>::default();
-        let latency = Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(latency_histogram as fn() -> Histogram);
+        let latency = Family::<RouteLabels, Histogram, fn() -> Histogram>::new_with_constructor(
+            latency_histogram as fn() -> Histogram,
+        );
         let ingested = Family::<CollectionLabels, Counter>::default();
         let experiences = Family::<CollectionLabels, Gauge>::default();
         let segments = Family::<CollectionLabels, Gauge>::default();
         let wal_bytes = Family::<CollectionLabels, Gauge>::default();
-        registry.register("http_requests", "HTTP requests by route and status", requests.clone());
-        registry.register("http_request_duration_seconds", "HTTP request latency by route", latency.clone());
-        registry.register("ingested_experiences", "Experiences accepted by ingest", ingested.clone());
-        registry.register("collection_experiences", "Live experiences per collection", experiences.clone());
-        registry.register("collection_segments", "Immutable segments per collection", segments.clone());
-        registry.register("collection_wal_bytes", "Bytes in the write-ahead log since the last compaction", wal_bytes.clone());
+        registry.register(
+            "http_requests",
+            "HTTP requests by route and status",
+            requests.clone(),
+        );
+        registry.register(
+            "http_request_duration_seconds",
+            "HTTP request latency by route",
+            latency.clone(),
+        );
+        registry.register(
+            "ingested_experiences",
+            "Experiences accepted by ingest",
+            ingested.clone(),
+        );
+        registry.register(
+            "collection_experiences",
+            "Live experiences per collection",
+            experiences.clone(),
+        );
+        registry.register(
+            "collection_segments",
+            "Immutable segments per collection",
+            segments.clone(),
+        );
+        registry.register(
+            "collection_wal_bytes",
+            "Bytes in the write-ahead log since the last compaction",
+            wal_bytes.clone(),
+        );
         Metrics {
             registry,
             requests,
@@ -82,7 +108,9 @@ impl Metrics {
             if let Ok(e) = svc.engine(&name) {
                 let st = e.coll.stats();
                 let l = CollectionLabels { collection: name };
-                self.experiences.get_or_create(&l).set(st.experiences as i64);
+                self.experiences
+                    .get_or_create(&l)
+                    .set(st.experiences as i64);
                 self.segments.get_or_create(&l).set(st.segments as i64);
                 self.wal_bytes.get_or_create(&l).set(st.wal_bytes as i64);
             }

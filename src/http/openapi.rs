@@ -3,14 +3,41 @@
 
 use serde_json::{json, Map, Value};
 
-/// Every documented operation: (method, path, summary, request schema, response schema).
-pub const OPERATIONS: &[(&str, &str, &str, Option<&str>, Option<&str>)] = &[
+/// One documented operation: method, path, summary, request and response schema components.
+pub type Operation = (
+    &'static str,
+    &'static str,
+    &'static str,
+    Option<&'static str>,
+    Option<&'static str>,
+);
+
+/// Every documented operation.
+pub const OPERATIONS: &[Operation] = &[
     ("get", "/healthz", "Liveness probe", None, None),
-    ("get", "/metrics", "Prometheus metrics (text exposition)", None, None),
+    (
+        "get",
+        "/metrics",
+        "Prometheus metrics (text exposition)",
+        None,
+        None,
+    ),
     ("get", "/openapi.json", "This document", None, None),
-    ("post", "/v1/collections", "Create a collection from a built-in or inline schema", Some("CreateCollection"), None),
+    (
+        "post",
+        "/v1/collections",
+        "Create a collection from a built-in or inline schema",
+        Some("CreateCollection"),
+        None,
+    ),
     ("get", "/v1/collections", "List collections", None, None),
-    ("get", "/v1/collections/{c}", "Schema, counts, embedder and storage state of a collection", None, None),
+    (
+        "get",
+        "/v1/collections/{c}",
+        "Schema, counts, embedder and storage state of a collection",
+        None,
+        None,
+    ),
     (
         "post",
         "/v1/collections/{c}/experiences",
@@ -18,19 +45,81 @@ pub const OPERATIONS: &[(&str, &str, &str, Option<&str>, Option<&str>)] = &[
         Some("IngestExperiences"),
         None,
     ),
-    ("get", "/v1/collections/{c}/experiences/{id}", "Fetch one experience", None, None),
-    ("delete", "/v1/collections/{c}/experiences/{id}", "Delete one experience (durable before the answer)", None, None),
-    ("post", "/v1/collections/{c}/query", "Top-K similar experiences", Some("Query"), Some("QueryResponse")),
-    ("post", "/v1/collections/{c}/compact", "Compact the write-ahead log into a segment", None, None),
+    (
+        "get",
+        "/v1/collections/{c}/experiences/{id}",
+        "Fetch one experience",
+        None,
+        None,
+    ),
+    (
+        "delete",
+        "/v1/collections/{c}/experiences/{id}",
+        "Delete one experience (durable before the answer)",
+        None,
+        None,
+    ),
+    (
+        "post",
+        "/v1/collections/{c}/query",
+        "Top-K similar experiences",
+        Some("Query"),
+        Some("QueryResponse"),
+    ),
+    (
+        "post",
+        "/v1/collections/{c}/query/batch",
+        "Several queries in one snapshot (exact batches scored as one GEMM)",
+        None,
+        None,
+    ),
+    (
+        "post",
+        "/v1/collections/{c}/index",
+        "Start an index build job (HNSW generation); poll /v1/jobs/{id}",
+        None,
+        None,
+    ),
+    (
+        "post",
+        "/v1/collections/{c}/compact",
+        "Compact the write-ahead log into a segment",
+        None,
+        None,
+    ),
+    (
+        "get",
+        "/v1/jobs",
+        "Background jobs (index builds, training)",
+        None,
+        None,
+    ),
+    (
+        "get",
+        "/v1/jobs/{id}",
+        "One job's state, progress and result",
+        None,
+        None,
+    ),
+    ("delete", "/v1/jobs/{id}", "Cancel a job", None, None),
 ];
 
 /// The JSON Schemas, by component name.
 pub fn components() -> Vec<(&'static str, &'static str)> {
     vec![
-        ("CreateCollection", include_str!("../../schemas/create_collection.schema.json")),
-        ("IngestExperiences", include_str!("../../schemas/experiences.schema.json")),
+        (
+            "CreateCollection",
+            include_str!("../../schemas/create_collection.schema.json"),
+        ),
+        (
+            "IngestExperiences",
+            include_str!("../../schemas/experiences.schema.json"),
+        ),
         ("Query", include_str!("../../schemas/query.schema.json")),
-        ("QueryResponse", include_str!("../../schemas/query_response.schema.json")),
+        (
+            "QueryResponse",
+            include_str!("../../schemas/query_response.schema.json"),
+        ),
         ("Error", include_str!("../../schemas/error.schema.json")),
     ]
 }
@@ -41,7 +130,7 @@ fn path_params(path: &str) -> Vec<Value> {
         .map(|name| {
             let description = match name {
                 "c" => "collection name",
-                "id" => "experience id",
+                "id" => "experience or job id",
                 _ => name,
             };
             json!({"name": name, "in": "path", "required": true, "schema": {"type": "string"}, "description": description})
@@ -52,7 +141,8 @@ fn path_params(path: &str) -> Vec<Value> {
 pub fn document() -> Value {
     let mut schemas = Map::new();
     for (name, text) in components() {
-        let mut v: Value = serde_json::from_str(text).unwrap_or_else(|e| json!({"description": format!("unparsable: {e}")}));
+        let mut v: Value = serde_json::from_str(text)
+            .unwrap_or_else(|e| json!({"description": format!("unparsable: {e}")}));
         if let Some(o) = v.as_object_mut() {
             o.remove("$schema");
         }

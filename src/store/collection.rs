@@ -123,9 +123,37 @@ pub struct State {
     /// Bumped when the memory tail is compacted (mem row numbers restart).
     pub mem_epoch: u64,
     pub last_lsn: u64,
+    /// Ids touched (upserted or deleted) by applied operations, in order; `changes[0]` is change
+    /// number `changes_base`. Readers that cache per-id state (the ANN generation's tombstones)
+    /// catch up from their last position instead of rescanning everything.
+    changes: Vec<String>,
+    changes_base: u64,
 }
 
+/// Changes kept before the oldest half is dropped (a reader that far behind rescans).
+const MAX_CHANGES: usize = 1 << 20;
+
 impl State {
+    /// Position after the last change.
+    pub fn change_pos(&self) -> u64 {
+        self.changes_base + self.changes.len() as u64
+    }
+
+    /// Ids changed since position `pos`, or `None` if they were dropped (rescan instead).
+    pub fn changes_since(&self, pos: u64) -> Option<&[String]> {
+        let i = pos.checked_sub(self.changes_base)? as usize;
+        self.changes.get(i..)
+    }
+
+    fn record_change(&mut self, id: &str) {
+        if self.changes.len() >= MAX_CHANGES {
+            let half = self.changes.len() / 2;
+            self.changes.drain(..half);
+            self.changes_base += half as u64;
+        }
+        self.changes.push(id.to_string());
+    }
+
     pub fn len(&self) -> usize {
         self.ids.len()
     }
@@ -140,7 +168,10 @@ impl State {
     }
     pub fn row(&self, loc: Loc) -> Option<RowRef<'_>> {
         match loc {
-            Loc::Seg { seg, row } => self.segments.get(seg as usize).map(|s| RowRef::Seg(s, row as usize)),
+            Loc::Seg { seg, row } => self
+                .segments
+                .get(seg as usize)
+                .map(|s| RowRef::Seg(s, row as usize)),
             Loc::Mem(i) => self
                 .mem
                 .get(i as usize)
@@ -170,13 +201,20 @@ impl State {
         let segs = self.segments.iter().enumerate().flat_map(move |(si, s)| {
             (0..s.rows())
                 .filter(move |&r| self.seg_row_live(si, r))
-                .map(move |r| (Loc::Seg { seg: si as u32, row: r as u32 }, RowRef::Seg(s, r)))
+                .map(move |r| {
+                    (
+                        Loc::Seg {
+                            seg: si as u32,
+                            row: r as u32,
+                        },
+                        RowRef::Seg(s, r),
+                    )
+                })
         });
-        let mem = self
-            .mem
-            .iter()
-            .enumerate()
-            .filter_map(|(i, m)| m.as_ref().map(|m| (Loc::Mem(i as u32), RowRef::Mem(&m.exp, m.lsn))));
+        let mem = self.mem.iter().enumerate().filter_map(|(i, m)| {
+            m.as_ref()
+                .map(|m| (Loc::Mem(i as u32), RowRef::Mem(&m.exp, m.lsn)))
+        });
         segs.chain(mem)
     }
 
@@ -210,15 +248,20 @@ impl State {
         match op {
             Op::Upsert(exps) => {
                 for e in exps {
+                    self.record_change(&e.id);
                     self.unlink(&e.id);
                     self.deleted_since_flush.remove(&e.id);
                     let i = self.mem.len() as u32;
                     self.ids.insert(e.id.clone(), Loc::Mem(i));
-                    self.mem.push(Some(MemRow { exp: Arc::new(e), lsn }));
+                    self.mem.push(Some(MemRow {
+                        exp: Arc::new(e),
+                        lsn,
+                    }));
                 }
             }
             Op::Delete(ids) => {
                 for id in ids {
+                    self.record_change(&id);
                     self.unlink(&id);
                     self.deleted_since_flush.insert(id);
                 }
@@ -237,7 +280,13 @@ impl State {
         for r in 0..seg.rows() {
             let id = seg.id_of(r).to_string();
             self.unlink(&id);
-            self.ids.insert(id, Loc::Seg { seg: si as u32, row: r as u32 });
+            self.ids.insert(
+                id,
+                Loc::Seg {
+                    seg: si as u32,
+                    row: r as u32,
+                },
+            );
             self.set_seg_live(si, r, true);
         }
         self.segments.push(seg);
@@ -286,7 +335,9 @@ fn segment_path(dir: &Path, id: u64) -> PathBuf {
 pub fn valid_name(name: &str) -> bool {
     !name.is_empty()
         && name.len() <= 64
-        && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
 }
 
 impl Collection {
@@ -309,13 +360,15 @@ impl Collection {
             schema,
             created_unix,
         };
-        let json = serde_json::to_vec_pretty(&file).map_err(|e| StoreError::Encode(e.to_string()))?;
+        let json =
+            serde_json::to_vec_pretty(&file).map_err(|e| StoreError::Encode(e.to_string()))?;
         write_atomic(&tmp.join("collection.json"), &json)?;
         let manifest = Manifest {
             format: 1,
             ..Default::default()
         };
-        let mjson = serde_json::to_vec_pretty(&manifest).map_err(|e| StoreError::Encode(e.to_string()))?;
+        let mjson =
+            serde_json::to_vec_pretty(&manifest).map_err(|e| StoreError::Encode(e.to_string()))?;
         write_atomic(&manifest_path(&tmp), &mjson)?;
         fs::rename(&tmp, dir).map_err(|e| StoreError::io(dir, e))?;
         if let Some(p) = dir.parent() {
@@ -333,16 +386,18 @@ impl Collection {
         }
         let cpath = dir.join("collection.json");
         let cbytes = fs::read(&cpath).map_err(|e| StoreError::io(&cpath, e))?;
-        let cfile: CollectionFile = serde_json::from_slice(&cbytes).map_err(|e| StoreError::Corrupt {
-            path: cpath.clone(),
-            reason: e.to_string(),
-        })?;
+        let cfile: CollectionFile =
+            serde_json::from_slice(&cbytes).map_err(|e| StoreError::Corrupt {
+                path: cpath.clone(),
+                reason: e.to_string(),
+            })?;
         let mpath = manifest_path(dir);
         let mbytes = fs::read(&mpath).map_err(|e| StoreError::io(&mpath, e))?;
-        let manifest: Manifest = serde_json::from_slice(&mbytes).map_err(|e| StoreError::Corrupt {
-            path: mpath.clone(),
-            reason: e.to_string(),
-        })?;
+        let manifest: Manifest =
+            serde_json::from_slice(&mbytes).map_err(|e| StoreError::Corrupt {
+                path: mpath.clone(),
+                reason: e.to_string(),
+            })?;
         let mut state = State {
             segments: Vec::new(),
             seg_live: Vec::new(),
@@ -352,6 +407,8 @@ impl Collection {
             version: 0,
             mem_epoch: 0,
             last_lsn: manifest.flushed_lsn,
+            changes: Vec::new(),
+            changes_base: 0,
         };
         for &id in &manifest.segments {
             let seg = Segment::open(&segment_path(dir, id), id)?;
@@ -370,7 +427,10 @@ impl Collection {
             let current = wal_path(dir, manifest.wal);
             for e in rd.flatten() {
                 let p = e.path();
-                let is_wal = p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("wal-"));
+                let is_wal = p
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with("wal-"));
                 if is_wal && p != current {
                     let _ = fs::remove_file(&p);
                 }
@@ -444,7 +504,10 @@ impl Collection {
     pub fn delete(&self, ids: &[String]) -> Result<Vec<String>, StoreError> {
         let present: Vec<String> = {
             let s = self.read();
-            ids.iter().filter(|id| s.get(id).is_some()).cloned().collect()
+            ids.iter()
+                .filter(|id| s.get(id).is_some())
+                .cloned()
+                .collect()
         };
         if !present.is_empty() {
             self.log_and_apply(Op::Delete(present.clone()))?;
@@ -474,14 +537,31 @@ impl Collection {
                 .enumerate()
                 .filter_map(|(i, m)| m.as_ref().map(|m| (i as u32, m.exp.clone(), m.lsn)))
                 .collect();
-            (rows, s.deleted_since_flush.iter().cloned().collect::<Vec<_>>(), s.last_lsn)
+            (
+                rows,
+                s.deleted_since_flush.iter().cloned().collect::<Vec<_>>(),
+                s.last_lsn,
+            )
         };
         let seg_id = w.manifest.segments.last().map_or(1, |l| l + 1);
         let seg_dir = segment_path(&self.dir, seg_id);
-        let modalities: BTreeMap<String, usize> =
-            self.schema.modalities.iter().map(|(k, v)| (k.clone(), v.dim)).collect();
-        let row_in: Vec<RowIn<'_>> = rows.iter().map(|(_, e, lsn)| RowIn { exp: e, lsn: *lsn }).collect();
-        segment::write(&seg_dir, &row_in, &deleted, &modalities, self.schema.predicate_words())?;
+        let modalities: BTreeMap<String, usize> = self
+            .schema
+            .modalities
+            .iter()
+            .map(|(k, v)| (k.clone(), v.dim))
+            .collect();
+        let row_in: Vec<RowIn<'_>> = rows
+            .iter()
+            .map(|(_, e, lsn)| RowIn { exp: e, lsn: *lsn })
+            .collect();
+        segment::write(
+            &seg_dir,
+            &row_in,
+            &deleted,
+            &modalities,
+            self.schema.predicate_words(),
+        )?;
         let seg = Arc::new(Segment::open(&seg_dir, seg_id)?);
         let new_wal_seq = w.manifest.wal + 1;
         let (new_wal, _) = Wal::open(&wal_path(&self.dir, new_wal_seq))?;
@@ -489,7 +569,8 @@ impl Collection {
         manifest.segments.push(seg_id);
         manifest.wal = new_wal_seq;
         manifest.flushed_lsn = flushed_lsn;
-        let mjson = serde_json::to_vec_pretty(&manifest).map_err(|e| StoreError::Encode(e.to_string()))?;
+        let mjson =
+            serde_json::to_vec_pretty(&manifest).map_err(|e| StoreError::Encode(e.to_string()))?;
         // The manifest rename is the commit point: before it the old log and segments rule.
         write_atomic(&manifest_path(&self.dir), &mjson)?;
         let old_wal = std::mem::replace(&mut w.wal, new_wal);

@@ -175,7 +175,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let db = Database::open(dir.path()).unwrap();
         let c = db.create("bx", Schema::builtin("bddx").unwrap()).unwrap();
-        c.upsert(vec![exp("a", 1.0, &["StopSign"]), exp("b", 2.0, &[])]).unwrap();
+        c.upsert(vec![exp("a", 1.0, &["StopSign"]), exp("b", 2.0, &[])])
+            .unwrap();
         c.upsert(vec![exp("a", 3.0, &["HCSStop"])]).unwrap(); // idempotent overwrite
         assert_eq!(c.read().len(), 2);
         assert_eq!(c.get("a").unwrap().vectors["control"][0], 3.0);
@@ -189,7 +190,10 @@ mod tests {
         let c = db.get("bx").unwrap();
         let after: Vec<_> = c.read().live().map(|(_, r)| r.to_experience()).collect();
         assert_eq!(before, after);
-        assert_eq!(after.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(), ["a", "c"]);
+        assert_eq!(
+            after.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(),
+            ["a", "c"]
+        );
         // Compact again: the delete of a segment row must survive as the segment's deleted list.
         assert!(c.compact().unwrap());
         drop(c);
@@ -210,7 +214,8 @@ mod tests {
         let mut c = Collection::open(&dir.path().join("collections/bx")).unwrap();
         c.set_compaction(3, u64::MAX);
         for i in 0..10 {
-            c.upsert(vec![exp(&format!("e{i}"), i as f64, &[])]).unwrap();
+            c.upsert(vec![exp(&format!("e{i}"), i as f64, &[])])
+                .unwrap();
         }
         assert!(c.stats().segments >= 3);
         assert_eq!(c.read().len(), 10);
@@ -229,8 +234,14 @@ mod tests {
             Collection::open(&dir.path().join("collections/bx")),
             Err(StoreError::Locked(_))
         ));
-        assert!(matches!(db.create("bad name", Schema::builtin("bddx").unwrap()), Err(StoreError::InvalidName(_))));
-        assert!(matches!(db.create("bx", Schema::builtin("bddx").unwrap()), Err(StoreError::Exists(_))));
+        assert!(matches!(
+            db.create("bad name", Schema::builtin("bddx").unwrap()),
+            Err(StoreError::InvalidName(_))
+        ));
+        assert!(matches!(
+            db.create("bx", Schema::builtin("bddx").unwrap()),
+            Err(StoreError::Exists(_))
+        ));
         assert!(matches!(db.get("nope"), Err(StoreError::NotFound(_))));
     }
 }

@@ -64,7 +64,9 @@ impl Sink {
         let f = File::create(&path).map_err(io)?;
         let mut w = BufWriter::new(f);
         w.write_all(bytes).map_err(io)?;
-        let f = w.into_inner().map_err(|e| StoreError::io(&path, e.into_error()))?;
+        let f = w
+            .into_inner()
+            .map_err(|e| StoreError::io(&path, e.into_error()))?;
         f.sync_all().map_err(io)?;
         self.files.insert(
             name.to_string(),
@@ -76,7 +78,11 @@ impl Sink {
         Ok(())
     }
 
-    fn blob<'a>(&mut self, name: &str, items: impl Iterator<Item = Option<&'a [u8]>>) -> Result<(), StoreError> {
+    fn blob<'a>(
+        &mut self,
+        name: &str,
+        items: impl Iterator<Item = Option<&'a [u8]>>,
+    ) -> Result<(), StoreError> {
         let mut blob = Vec::new();
         let mut off = vec![0u64];
         let mut present = Vec::new();
@@ -136,12 +142,23 @@ pub fn write(
     let lsns: Vec<u64> = rows.iter().map(|r| r.lsn).collect();
     sink.write("lsn.u64", bytemuck::cast_slice(&lsns))?;
     sink.blob("ids", rows.iter().map(|r| Some(r.exp.id.as_bytes())))?;
-    sink.blob("payload", rows.iter().map(|r| Some(r.exp.payload.as_bytes())))?;
-    sink.blob("text", rows.iter().map(|r| r.exp.text.as_deref().map(str::as_bytes)))?;
+    sink.blob(
+        "payload",
+        rows.iter().map(|r| Some(r.exp.payload.as_bytes())),
+    )?;
+    sink.blob(
+        "text",
+        rows.iter()
+            .map(|r| r.exp.text.as_deref().map(str::as_bytes)),
+    )?;
     sink.blob(
         "text_embedding",
-        rows.iter()
-            .map(|r| r.exp.text_embedding.as_deref().map(|v| bytemuck::cast_slice::<f32, u8>(v))),
+        rows.iter().map(|r| {
+            r.exp
+                .text_embedding
+                .as_deref()
+                .map(bytemuck::cast_slice::<f32, u8>)
+        }),
     )?;
     sink.blob("deleted", deleted.iter().map(|d| Some(d.as_bytes())))?;
     let meta = SegmentMeta {
@@ -153,7 +170,8 @@ pub fn write(
         modalities: modalities.clone(),
         files: sink.files.clone(),
     };
-    let meta_json = serde_json::to_vec_pretty(&meta).map_err(|e| StoreError::Encode(e.to_string()))?;
+    let meta_json =
+        serde_json::to_vec_pretty(&meta).map_err(|e| StoreError::Encode(e.to_string()))?;
     let mut sink2 = Sink {
         dir: tmp.clone(),
         files: BTreeMap::new(),
@@ -185,7 +203,10 @@ struct Blob {
 impl Blob {
     fn get(&self, row: usize) -> Option<&[u8]> {
         let present: &[u64] = bytemuck::cast_slice(self.present.bytes());
-        if present.get(row / 64).is_none_or(|w| w & (1 << (row % 64)) == 0) {
+        if present
+            .get(row / 64)
+            .is_none_or(|w| w & (1 << (row % 64)) == 0)
+        {
             return None;
         }
         let off: &[u64] = bytemuck::cast_slice(self.off.bytes());
@@ -213,10 +234,11 @@ impl Segment {
     pub fn open(dir: &Path, id: u64) -> Result<Segment, StoreError> {
         let meta_path = dir.join("meta.json");
         let meta_bytes = fs::read(&meta_path).map_err(|e| StoreError::io(&meta_path, e))?;
-        let meta: SegmentMeta = serde_json::from_slice(&meta_bytes).map_err(|e| StoreError::Corrupt {
-            path: meta_path.clone(),
-            reason: e.to_string(),
-        })?;
+        let meta: SegmentMeta =
+            serde_json::from_slice(&meta_bytes).map_err(|e| StoreError::Corrupt {
+                path: meta_path.clone(),
+                reason: e.to_string(),
+            })?;
         if meta.format != FORMAT {
             return Err(StoreError::Corrupt {
                 path: meta_path,
@@ -241,7 +263,9 @@ impl Segment {
                 Mapped(None)
             } else {
                 // SAFETY: segment files are immutable once renamed into place; nothing writes them.
-                Mapped(Some(unsafe { Mmap::map(&f) }.map_err(|e| StoreError::io(&path, e))?))
+                Mapped(Some(
+                    unsafe { Mmap::map(&f) }.map_err(|e| StoreError::io(&path, e))?,
+                ))
             };
             if crc32fast::hash(m.bytes()) != expect.crc32 {
                 return Err(StoreError::Corrupt {
@@ -288,18 +312,27 @@ impl Segment {
     }
 
     pub fn id_of(&self, row: usize) -> &str {
-        self.ids.get(row).and_then(|b| std::str::from_utf8(b).ok()).unwrap_or("")
+        self.ids
+            .get(row)
+            .and_then(|b| std::str::from_utf8(b).ok())
+            .unwrap_or("")
     }
 
     pub fn lsn_of(&self, row: usize) -> u64 {
-        bytemuck::cast_slice::<u8, u64>(self.lsn.bytes()).get(row).copied().unwrap_or(0)
+        bytemuck::cast_slice::<u8, u64>(self.lsn.bytes())
+            .get(row)
+            .copied()
+            .unwrap_or(0)
     }
 
     /// The row's vector of a modality, if the row has it.
     pub fn vector(&self, modality: &str, row: usize) -> Option<&[f32]> {
         let (col, present) = self.vectors.get(modality)?;
         let bits: &[u64] = bytemuck::cast_slice(present.bytes());
-        if bits.get(row / 64).is_none_or(|w| w & (1 << (row % 64)) == 0) {
+        if bits
+            .get(row / 64)
+            .is_none_or(|w| w & (1 << (row % 64)) == 0)
+        {
             return None;
         }
         let dim = *self.meta.modalities.get(modality)?;
@@ -314,7 +347,10 @@ impl Segment {
     }
 
     pub fn payload(&self, row: usize) -> &str {
-        self.payload.get(row).and_then(|b| std::str::from_utf8(b).ok()).unwrap_or("{}")
+        self.payload
+            .get(row)
+            .and_then(|b| std::str::from_utf8(b).ok())
+            .unwrap_or("{}")
     }
 
     pub fn text(&self, row: usize) -> Option<&str> {
@@ -331,7 +367,11 @@ impl Segment {
     }
 
     pub fn deleted_ids(&self) -> impl Iterator<Item = &str> {
-        (0..self.meta.deleted).filter_map(|i| self.deleted.get(i).and_then(|b| std::str::from_utf8(b).ok()))
+        (0..self.meta.deleted).filter_map(|i| {
+            self.deleted
+                .get(i)
+                .and_then(|b| std::str::from_utf8(b).ok())
+        })
     }
 
     /// Materialise a row as an experience.
@@ -378,7 +418,8 @@ mod tests {
         let seg_dir = dir.path().join("seg-1");
         let (a, b) = (exp("a", true), exp("bb", false));
         let rows = [RowIn { exp: &a, lsn: 7 }, RowIn { exp: &b, lsn: 9 }];
-        let mods: BTreeMap<String, usize> = [("control".to_string(), 3), ("video".to_string(), 4)].into();
+        let mods: BTreeMap<String, usize> =
+            [("control".to_string(), 3), ("video".to_string(), 4)].into();
         let meta = write(&seg_dir, &rows, &["gone".to_string()], &mods, 1).unwrap();
         assert_eq!(meta.max_lsn, 9);
         let s = Segment::open(&seg_dir, 1).unwrap();
@@ -401,6 +442,9 @@ mod tests {
         }
         bytes.pop();
         fs::write(&col, &bytes).unwrap();
-        assert!(matches!(Segment::open(&seg_dir, 1), Err(StoreError::Corrupt { .. })));
+        assert!(matches!(
+            Segment::open(&seg_dir, 1),
+            Err(StoreError::Corrupt { .. })
+        ));
     }
 }

@@ -130,7 +130,11 @@ impl Wal {
         rec.extend_from_slice(&lsn_bytes);
         rec.extend_from_slice(body);
         let io = |e| StoreError::io(&self.path, e);
-        if let Err(e) = self.file.write_all(&rec).and_then(|_| self.file.sync_data()) {
+        if let Err(e) = self
+            .file
+            .write_all(&rec)
+            .and_then(|_| self.file.sync_data())
+        {
             // A partial write must not stay in front of the next record: cut back to the last good end.
             let _ = self.file.set_len(self.bytes);
             return Err(io(e));
@@ -155,7 +159,9 @@ mod tests {
     fn exp(id: &str) -> Experience {
         Experience {
             id: id.into(),
-            vectors: [("control".to_string(), vec![1.0, 2.0])].into_iter().collect(),
+            vectors: [("control".to_string(), vec![1.0, 2.0])]
+                .into_iter()
+                .collect(),
             predicates: vec![3],
             text: Some("t".into()),
             text_embedding: None,
@@ -170,13 +176,16 @@ mod tests {
         {
             let (mut w, r) = Wal::open(&p).unwrap();
             assert!(r.ops.is_empty());
-            w.append(1, &encode(&Op::Upsert(vec![exp("a"), exp("b")])).unwrap()).unwrap();
-            w.append(2, &encode(&Op::Delete(vec!["a".into()])).unwrap()).unwrap();
+            w.append(1, &encode(&Op::Upsert(vec![exp("a"), exp("b")])).unwrap())
+                .unwrap();
+            w.append(2, &encode(&Op::Delete(vec!["a".into()])).unwrap())
+                .unwrap();
         }
         let good_len = std::fs::metadata(&p).unwrap().len();
         // A torn third record: header claims more bytes than were written.
         let mut f = OpenOptions::new().append(true).open(&p).unwrap();
-        f.write_all(&[200, 0, 0, 0, 1, 2, 3, 4, 3, 0, 0, 0, 0, 0, 0, 0, 9, 9]).unwrap();
+        f.write_all(&[200, 0, 0, 0, 1, 2, 3, 4, 3, 0, 0, 0, 0, 0, 0, 0, 9, 9])
+            .unwrap();
         drop(f);
         let (mut w, r) = Wal::open(&p).unwrap();
         assert_eq!(r.ops.len(), 2);
@@ -184,7 +193,8 @@ mod tests {
         assert_eq!(r.ops[1].1, Op::Delete(vec!["a".into()]));
         assert_eq!(r.truncated_bytes, 18);
         assert_eq!(std::fs::metadata(&p).unwrap().len(), good_len);
-        w.append(3, &encode(&Op::Delete(vec!["b".into()])).unwrap()).unwrap();
+        w.append(3, &encode(&Op::Delete(vec!["b".into()])).unwrap())
+            .unwrap();
         drop(w);
         let (_, r) = Wal::open(&p).unwrap();
         assert_eq!(r.ops.len(), 3);
@@ -196,8 +206,10 @@ mod tests {
         let p = dir.path().join("wal.log");
         {
             let (mut w, _) = Wal::open(&p).unwrap();
-            w.append(1, &encode(&Op::Delete(vec!["x".into()])).unwrap()).unwrap();
-            w.append(2, &encode(&Op::Delete(vec!["y".into()])).unwrap()).unwrap();
+            w.append(1, &encode(&Op::Delete(vec!["x".into()])).unwrap())
+                .unwrap();
+            w.append(2, &encode(&Op::Delete(vec!["y".into()])).unwrap())
+                .unwrap();
         }
         let mut bytes = std::fs::read(&p).unwrap();
         let last = bytes.len() - 1;
