@@ -299,6 +299,27 @@ fn variants(epochs: usize) -> Vec<Variant> {
             false,
         ),
         v(
+            "contrastive",
+            "kinematic, batch 512, target 0.2 text + 0.8 label at tau 0.1, fused tau 0.1",
+            &kin,
+            &TrainConfig {
+                label_weight: 0.8,
+                tau: 0.1,
+                ..mid.clone()
+            },
+            false,
+        ),
+        v(
+            "contrastive-0.5",
+            "as contrastive, label weight 0.5",
+            &kin,
+            &TrainConfig {
+                tau: 0.1,
+                ..mid.clone()
+            },
+            false,
+        ),
+        v(
             "minilm-target",
             "sharp+label+kin with MiniLM text targets (eval still TF-IDF)",
             &kin,

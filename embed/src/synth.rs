@@ -19,7 +19,11 @@ pub struct SynthConfig {
     pub views: usize,
     /// Standard deviation of the noise on control and video.
     pub noise: f32,
+    /// Seed of the rows drawn.
     pub seed: u64,
+    /// Seed of the structure (class control profiles, video projection): keep it equal across a
+    /// database and its queries so both follow the same latent-to-input mapping.
+    pub world_seed: u64,
 }
 
 impl Default for SynthConfig {
@@ -31,6 +35,7 @@ impl Default for SynthConfig {
             views: 4,
             noise: 0.5,
             seed: 7,
+            world_seed: 42,
         }
     }
 }
@@ -45,14 +50,15 @@ pub struct SynthData {
 
 /// Generates `cfg.n` rows shaped like `shape` (video, control, predicate dims).
 pub fn generate(cfg: &SynthConfig, shape: &ProjectorConfig) -> SynthData {
-    let mut rng = SplitMix64::new(cfg.seed);
+    let mut world = SplitMix64::new(cfg.world_seed);
     let (vd, cd, pd) = (shape.video_dim, shape.control_dim, shape.predicate_dim);
     let latent = cfg.actions + cfg.scenes + cfg.views;
     let profiles: Vec<Vec<f32>> = (0..cfg.actions)
-        .map(|_| (0..cd).map(|_| rng.normal() * 2.0).collect())
+        .map(|_| (0..cd).map(|_| world.normal() * 2.0).collect())
         .collect();
     // Video: the view dominates, action and scene leak in weakly.
-    let proj: Vec<f32> = (0..vd * latent).map(|_| rng.normal()).collect();
+    let proj: Vec<f32> = (0..vd * latent).map(|_| world.normal()).collect();
+    let mut rng = SplitMix64::new(cfg.seed);
     let weight = |j: usize| {
         if j >= cfg.actions + cfg.scenes {
             1.0

@@ -105,7 +105,7 @@ fn training_lowers_loss_and_raises_retrieval_quality() {
         gain1(&long, &db, &dbt, &q, &qt),
     );
     assert!(
-        g_long > g_short + 0.05 && g_long > 0.2,
+        g_long > g_short + 0.03 && g_long > 0.35,
         "gain@1 {g_short} -> {g_long}"
     );
 }
