@@ -5,6 +5,7 @@ mod bench;
 mod data;
 mod demo;
 mod index;
+mod pipeline;
 mod progress;
 
 use std::net::SocketAddr;
@@ -146,6 +147,16 @@ pub enum Cmd {
         #[command(flatten)]
         json: JsonFlag,
     },
+    /// Markov Logic Network tools: check, infer, learn, eval.
+    Mln {
+        #[command(subcommand)]
+        cmd: pipeline::MlnCmd,
+    },
+    /// Evaluators: parser, drive, control, retrieval.
+    Eval {
+        #[command(subcommand)]
+        what: pipeline::EvalCmd,
+    },
     /// The main job on an embedded default: build a database, ingest, query, print a report.
     Demo(demo::DemoArgs),
     /// Measurements (all report JSON with --json).
@@ -260,6 +271,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             index,
             json,
         } => index::build_index(&data, &collection, &index, &json),
+        Cmd::Mln { cmd } => pipeline::mln(cmd),
+        Cmd::Eval { what } => pipeline::eval(what),
         Cmd::Demo(a) => demo::run(a),
         Cmd::Bench { what } => bench::run(what),
     }

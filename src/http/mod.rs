@@ -5,6 +5,7 @@
 pub mod error;
 pub mod metrics;
 pub mod openapi;
+pub mod pipeline;
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -489,6 +490,7 @@ pub fn router(state: AppState, max_body: usize) -> Router {
         .route("/v1/collections/{c}/compact", post(compact))
         .route("/v1/jobs", get(list_jobs))
         .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
+        .merge(pipeline::routes())
         .fallback(not_found)
         .layer(middleware::from_fn_with_state(state.clone(), track))
         .layer(DefaultBodyLimit::max(max_body))
