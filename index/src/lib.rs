@@ -32,4 +32,4 @@ pub use error::IndexError;
 pub use filter::RowFilter;
 pub use index::{Index, Plan};
 pub use params::{IndexMeta, IndexParams, Quantization};
-pub use topk::Hit;
+pub use topk::{merge_hits, Hit};

@@ -82,6 +82,17 @@ impl TopK {
     }
 }
 
+/// Best `k` of several hit lists (e.g. the index's hits and a flat scan of the unindexed tail,
+/// after the caller mapped both into one row space). A row present twice keeps its best score.
+pub fn merge_hits(lists: impl IntoIterator<Item = Vec<Hit>>, k: usize) -> Vec<Hit> {
+    let mut all: Vec<Hit> = lists.into_iter().flatten().collect();
+    sort_hits(&mut all);
+    let mut seen = std::collections::HashSet::with_capacity(all.len());
+    all.retain(|h| seen.insert(h.row));
+    all.truncate(k);
+    all
+}
+
 /// Sort best first (score descending, then row ascending).
 pub(crate) fn sort_hits(v: &mut [Hit]) {
     v.sort_unstable_by(|a, b| b.score.total_cmp(&a.score).then(a.row.cmp(&b.row)));
@@ -99,5 +110,14 @@ mod tests {
         }
         let rows: Vec<u32> = t.into_sorted().iter().map(|h| h.row).collect();
         assert_eq!(rows, vec![1, 3, 5]);
+    }
+
+    #[test]
+    fn merge_keeps_best_k_and_dedups_rows() {
+        let h = |row, score| Hit { row, score };
+        let a = vec![h(1, 0.9), h(2, 0.5)];
+        let b = vec![h(7, 0.8), h(1, 0.4), h(9, 0.6)];
+        let m = merge_hits([a, b], 3);
+        assert_eq!(m, vec![h(1, 0.9), h(7, 0.8), h(9, 0.6)]);
     }
 }
