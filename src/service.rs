@@ -160,7 +160,14 @@ impl Service {
         let (g, summary) =
             crate::ann::build(&e.coll, &dir, e.embedder_for_build(), params, progress)?;
         e.install(g);
+        // The retired generation goes as soon as the last query holding it finishes.
+        dir.gc();
         Ok(summary)
+    }
+
+    /// Remove retired index generations that no query holds any more; returns how many.
+    pub fn gc_indexes(&self) -> usize {
+        self.index_dirs.read().values().map(|d| d.gc()).sum()
     }
 
     pub fn names(&self) -> Vec<String> {

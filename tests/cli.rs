@@ -21,14 +21,27 @@ fn bddx_files() -> (PathBuf, PathBuf, bool) {
     } else {
         eprintln!("note: ../shared/data/bddx-real is absent; using the committed excerpt instead");
         let ex = repo().join("examples/data");
-        (ex.join("bddx-real-excerpt-train.jsonl"), ex.join("bddx-real-excerpt-dev.jsonl"), false)
+        (
+            ex.join("bddx-real-excerpt-train.jsonl"),
+            ex.join("bddx-real-excerpt-dev.jsonl"),
+            false,
+        )
     }
 }
 
 fn run(args: &[&str]) -> Value {
     let out = Command::new(BIN).args(args).output().expect("run binary");
-    assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{args:?}: not JSON ({e}): {}", String::from_utf8_lossy(&out.stdout)))
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{args:?}: not JSON ({e}): {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
 }
 
 fn serve(data: &Path) -> (Child, String) {
@@ -41,8 +54,14 @@ fn serve(data: &Path) -> (Child, String) {
         .expect("spawn server");
     let stdout = child.stdout.take().expect("stdout");
     let mut line = String::new();
-    BufReader::new(stdout).read_line(&mut line).expect("read listening line");
-    let base = line.trim().strip_prefix("listening on ").expect("listening line").to_string();
+    BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("read listening line");
+    let base = line
+        .trim()
+        .strip_prefix("listening on ")
+        .expect("listening line")
+        .to_string();
     (child, base)
 }
 
@@ -63,7 +82,9 @@ fn acknowledged_writes_survive_kill_9() {
     assert_eq!(r.status(), 201);
     let mut acked = Vec::new();
     for b in 0..20 {
-        let batch: Vec<Value> = (0..50).map(|i| exp(&format!("e{b}-{i}"), b as f64)).collect();
+        let batch: Vec<Value> = (0..50)
+            .map(|i| exp(&format!("e{b}-{i}"), b as f64))
+            .collect();
         let r = client
             .post(format!("{base}/v1/collections/bx/experiences"))
             .json(&json!({"experiences": batch}))
@@ -75,10 +96,18 @@ fn acknowledged_writes_survive_kill_9() {
     child.kill().unwrap(); // SIGKILL: no shutdown hooks run
     child.wait().unwrap();
     let (mut child, base) = serve(dir.path());
-    let info: Value = client.get(format!("{base}/v1/collections/bx")).send().unwrap().json().unwrap();
+    let info: Value = client
+        .get(format!("{base}/v1/collections/bx"))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
     assert_eq!(info["experiences"], acked.len());
     for id in acked.iter().step_by(97) {
-        let r = client.get(format!("{base}/v1/collections/bx/experiences/{id}")).send().unwrap();
+        let r = client
+            .get(format!("{base}/v1/collections/bx/experiences/{id}"))
+            .send()
+            .unwrap();
         assert_eq!(r.status(), 200, "{id} lost");
     }
     child.kill().unwrap();
@@ -90,15 +119,39 @@ fn import_bddx_real_and_query_it_through_cli_and_rest() {
     let (train, dev, full) = bddx_files();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().to_str().unwrap();
-    let r = run(&["import", "bddx-real", "--data", data, "--collection", "bx", train.to_str().unwrap(), "--json"]);
-    let n_train = std::fs::read_to_string(&train).unwrap().lines().filter(|l| !l.trim().is_empty()).count();
+    let r = run(&[
+        "import",
+        "bddx-real",
+        "--data",
+        data,
+        "--collection",
+        "bx",
+        train.to_str().unwrap(),
+        "--json",
+    ]);
+    let n_train = std::fs::read_to_string(&train)
+        .unwrap()
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .count();
     assert_eq!(r["imported"], n_train);
     if full {
         assert_eq!(n_train, 1919);
     }
     let r = run(&[
-        "query", "--data", data, "--collection", "bx", "--bddx-real", dev.to_str().unwrap(), "--limit", "4", "--k", "2",
-        "--exclude-same-video", "--json",
+        "query",
+        "--data",
+        data,
+        "--collection",
+        "bx",
+        "--bddx-real",
+        dev.to_str().unwrap(),
+        "--limit",
+        "4",
+        "--k",
+        "2",
+        "--exclude-same-video",
+        "--json",
     ]);
     let results = r.as_array().unwrap();
     assert_eq!(results.len(), 4);
@@ -106,11 +159,21 @@ fn import_bddx_real_and_query_it_through_cli_and_rest() {
         let hits = q["result"]["hits"].as_array().unwrap();
         assert_eq!(hits.len(), 2);
         assert!(hits[0]["payload"]["action"].is_string());
-        assert!(hits[0]["payload"]["action_predicates"].is_array(), "labels stay in the payload");
+        assert!(
+            hits[0]["payload"]["action_predicates"].is_array(),
+            "labels stay in the payload"
+        );
     }
     // The same collection over REST, queried with a dev row's control and predicates.
     let (mut child, base) = serve(dir.path());
-    let row: Value = serde_json::from_str(std::fs::read_to_string(&dev).unwrap().lines().next().unwrap()).unwrap();
+    let row: Value = serde_json::from_str(
+        std::fs::read_to_string(&dev)
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
     let e = safeauto_db::import::bddx_real_row(&row, 1).unwrap();
     let body = json!({"control": e["control"], "predicates": e["predicates"], "k": 3,
                       "filter": {"exclude_payload": {"video_id": row["video_id"]}}});
@@ -125,8 +188,13 @@ fn import_bddx_real_and_query_it_through_cli_and_rest() {
     child.wait().unwrap();
     let hits = resp["hits"].as_array().unwrap();
     assert_eq!(hits.len(), 3);
-    assert!(hits.iter().all(|h| h["payload"]["video_id"] != row["video_id"]));
-    assert_eq!(resp["hits"][0]["id"], results[0]["result"]["hits"][0]["id"], "CLI and REST agree on the first dev row");
+    assert!(hits
+        .iter()
+        .all(|h| h["payload"]["video_id"] != row["video_id"]));
+    assert_eq!(
+        resp["hits"][0]["id"], results[0]["result"]["hits"][0]["id"],
+        "CLI and REST agree on the first dev row"
+    );
 }
 
 #[test]
@@ -139,13 +207,27 @@ fn a_bad_line_in_a_cli_ingest_writes_nothing() {
     bad["control"] = json!([1]);
     std::fs::write(&file, format!("{}\n{}\n", exp("a", 1.0), bad)).unwrap();
     let out = Command::new(BIN)
-        .args(["ingest", "--data", data, "--collection", "bx", file.to_str().unwrap()])
+        .args([
+            "ingest",
+            "--data",
+            data,
+            "--collection",
+            "bx",
+            file.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("experiences[1].control") && err.contains("nothing written"), "{err}");
-    let out = Command::new(BIN).args(["synth", "--n", "0", "--out"]).arg(dir.path().join("x")).output().unwrap();
+    assert!(
+        err.contains("experiences[1].control") && err.contains("nothing written"),
+        "{err}"
+    );
+    let out = Command::new(BIN)
+        .args(["synth", "--n", "0", "--out"])
+        .arg(dir.path().join("x"))
+        .output()
+        .unwrap();
     assert!(out.status.success());
     let info = run(&["create", "--data", data, "--collection", "other", "--json"]);
     assert_eq!(info["experiences"], 0);

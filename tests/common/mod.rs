@@ -27,7 +27,9 @@ impl TestServer {
             svc: svc.clone(),
             metrics: Arc::new(Metrics::new()),
         };
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
         let addr = listener.local_addr().expect("addr");
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let app = router(state, max_body);
@@ -62,7 +64,12 @@ impl TestServer {
 }
 
 pub async fn post(url: &str, body: &Value) -> (u16, Value) {
-    let r = reqwest::Client::new().post(url).json(body).send().await.expect("send");
+    let r = reqwest::Client::new()
+        .post(url)
+        .json(body)
+        .send()
+        .await
+        .expect("send");
     let status = r.status().as_u16();
     (status, r.json().await.unwrap_or(Value::Null))
 }
@@ -86,7 +93,11 @@ pub async fn get(url: &str) -> (u16, Value) {
 }
 
 pub async fn delete(url: &str) -> (u16, Value) {
-    let r = reqwest::Client::new().delete(url).send().await.expect("send");
+    let r = reqwest::Client::new()
+        .delete(url)
+        .send()
+        .await
+        .expect("send");
     let status = r.status().as_u16();
     (status, r.json().await.unwrap_or(Value::Null))
 }
@@ -105,5 +116,7 @@ pub fn assert_error(resp: &(u16, Value), status: u16, code: &str, field: Option<
     if let Some(f) = field {
         assert_eq!(resp.1["error"]["field"], f, "field of {}", resp.1);
     }
-    assert!(resp.1["error"]["message"].as_str().is_some_and(|m| !m.is_empty()));
+    assert!(resp.1["error"]["message"]
+        .as_str()
+        .is_some_and(|m| !m.is_empty()));
 }
