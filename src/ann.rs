@@ -29,16 +29,17 @@ pub struct Sidecar {
     pub embedder: Value,
 }
 
-/// Turns a stored embedder spec back into an embedder (the projector kind needs the models).
-pub type EmbedderResolver = dyn Fn(&Value) -> Result<Arc<dyn Embedder>, ServiceError> + Send + Sync;
-
-/// The built-in resolver: baseline specs only.
-pub fn resolve_baseline(spec: &Value) -> Result<Arc<dyn Embedder>, ServiceError> {
+/// Turn a stored embedder spec back into the embedder that made a generation's vectors.
+pub fn resolve(spec: &Value, coll: &Collection) -> Result<Arc<dyn Embedder>, ServiceError> {
     match spec.get("kind").and_then(Value::as_str) {
         Some("baseline") => {
             let b: Baseline = serde_json::from_value(spec["baseline"].clone())
                 .map_err(|e| ServiceError::Internal(format!("stored baseline embedder: {e}")))?;
             Ok(Arc::new(b))
+        }
+        Some("projector") => {
+            let id = spec.get("model").and_then(Value::as_str).unwrap_or("");
+            Ok(Arc::new(crate::projector::load(coll, id)?))
         }
         other => Err(ServiceError::Internal(format!(
             "unknown embedder kind {other:?} in index generation"
@@ -182,10 +183,7 @@ pub fn index_root(coll: &Collection) -> PathBuf {
 }
 
 /// Open the collection's index directory and its current generation, if any.
-pub fn open(
-    coll: &Collection,
-    resolve: &EmbedderResolver,
-) -> Result<(IndexDir, Option<Generation>), ServiceError> {
+pub fn open(coll: &Collection) -> Result<(IndexDir, Option<Generation>), ServiceError> {
     let dir = IndexDir::open(index_root(coll))
         .map_err(|e| ServiceError::Internal(format!("index: {e}")))?;
     let Some(index) = dir.current() else {
@@ -193,7 +191,7 @@ pub fn open(
     };
     let number = dir.current_generation().unwrap_or(0);
     let sidecar = read_sidecar(index.path())?;
-    let embedder = resolve(&sidecar.embedder)?;
+    let embedder = resolve(&sidecar.embedder, coll)?;
     let s = coll.read();
     let g = Generation::attach(
         index,

@@ -103,7 +103,12 @@ impl Standardizer {
 /// The documented baseline embedder (see the module docs).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Baseline {
-    pub modalities: Vec<(String, usize, f32)>,
+    /// (name, dim, weight, position in the schema's modality order) of every modality at least
+    /// one fitted row had: a modality the collection never carries (video in bddx-real) takes no
+    /// space in the unified vector.
+    pub modalities: Vec<(String, usize, f32, usize)>,
+    /// Number of modalities in the schema (the length of `EmbedInput::vectors`).
+    pub schema_modalities: usize,
     pub predicate_weight: f32,
     pub num_predicates: usize,
     pub blocks: Vec<Standardizer>,
@@ -126,19 +131,24 @@ fn bits_to_f32(bits: &[u64], n: usize, out: &mut Vec<f32>) {
 impl Baseline {
     /// Fit the statistics on rows (`vectors` in schema modality order).
     pub fn fit(schema: &Schema, rows: &[EmbedInput<'_>]) -> Baseline {
-        let modalities: Vec<(String, usize, f32)> = schema
+        let present = |mi: usize| {
+            rows.iter()
+                .any(|r| r.vectors.get(mi).copied().flatten().is_some())
+        };
+        let modalities: Vec<(String, usize, f32, usize)> = schema
             .modalities
             .iter()
-            .map(|(n, m)| (n.clone(), m.dim, schema.weight_of(n)))
+            .enumerate()
+            .filter(|(mi, _)| present(*mi))
+            .map(|(mi, (n, m))| (n.clone(), m.dim, schema.weight_of(n), mi))
             .collect();
         let blocks = modalities
             .iter()
-            .enumerate()
-            .map(|(mi, (_, dim, _))| {
+            .map(|(_, dim, _, mi)| {
                 Standardizer::fit(
                     *dim,
                     rows.iter()
-                        .filter_map(|r| r.vectors.get(mi).copied().flatten()),
+                        .filter_map(|r| r.vectors.get(*mi).copied().flatten()),
                 )
             })
             .collect();
@@ -155,6 +165,7 @@ impl Baseline {
         let predicates = Standardizer::fit(p, pred_rows.iter().map(Vec::as_slice));
         Baseline {
             modalities,
+            schema_modalities: schema.modalities.len(),
             predicate_weight: schema.weights.predicates,
             num_predicates: p,
             blocks,
@@ -183,18 +194,18 @@ impl Embedder for Baseline {
         out.resize(start + rows.len() * d, 0.0);
         let mut pred = Vec::new();
         for (ri, r) in rows.iter().enumerate() {
-            if r.vectors.len() != self.modalities.len() {
+            if r.vectors.len() != self.schema_modalities {
                 return Err(EmbedError::Arity {
-                    expected: self.modalities.len(),
+                    expected: self.schema_modalities,
                     got: r.vectors.len(),
                 });
             }
             let row = &mut out[start + ri * d..start + (ri + 1) * d];
             let mut offset = 0;
             let mut weights = Vec::with_capacity(self.modalities.len() + 1);
-            for (mi, (_, dim, w)) in self.modalities.iter().enumerate() {
-                if let Some(x) = r.vectors[mi] {
-                    self.blocks[mi].apply(x, &mut row[offset..offset + dim]);
+            for (bi, (_, dim, w, mi)) in self.modalities.iter().enumerate() {
+                if let Some(x) = r.vectors[*mi] {
+                    self.blocks[bi].apply(x, &mut row[offset..offset + dim]);
                     weights.push((offset, *dim, *w));
                 }
                 offset += dim;

@@ -10,6 +10,7 @@ pub mod experience;
 pub mod http;
 pub mod import;
 pub mod jobs;
+pub mod projector;
 pub mod query;
 pub mod schema;
 pub mod service;

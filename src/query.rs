@@ -424,12 +424,19 @@ impl QueryEngine {
     }
 
     /// Use a fixed embedder (a trained projector) instead of the refitting baseline, or go back
-    /// to the baseline with `None`. An index generation built with another embedder keeps
-    /// answering with its own until the next build.
+    /// to the baseline with `None`. Queries use it at once: an index generation built with another
+    /// embedder is set aside (kept on disk) and queries scan exactly until the next build.
     pub fn set_embedder(&self, e: Option<Arc<dyn Embedder>>) {
         *self.model.write() = e.clone();
-        if self.generation.load().is_some() {
-            return;
+        if let Some(g) = self.generation() {
+            let same = match &e {
+                Some(m) => m.name() == g.embedder.name(),
+                None => g.embedder.name() == "baseline",
+            };
+            if same {
+                return;
+            }
+            self.generation.store(None);
         }
         let mut c = self.cache.write();
         *c = Cache::empty();

@@ -11,6 +11,7 @@ use parking_lot::RwLock;
 use serde::Serialize;
 use serde_json::Value;
 
+use crate::embedder::Embedder;
 use crate::experience::{parse_experience, Experience, FieldError};
 use crate::query::{Query, QueryEngine, QueryError, QueryResult};
 use crate::schema::{Schema, SchemaError};
@@ -67,6 +68,8 @@ pub struct CollectionInfo {
     pub index: Option<IndexInfo>,
     /// Live rows not in the index generation (scanned exactly by every query).
     pub unindexed: usize,
+    /// Trained projector models of the collection.
+    pub models: Vec<String>,
 }
 
 /// What `GET /v1/collections/{c}` says about the index generation.
@@ -87,27 +90,17 @@ pub struct Service {
     engines: RwLock<HashMap<String, Arc<QueryEngine>>>,
     /// Index directories, one per collection (opened with the engine).
     index_dirs: RwLock<HashMap<String, Arc<safeauto_index::IndexDir>>>,
-    resolver: Arc<crate::ann::EmbedderResolver>,
     pub jobs: crate::jobs::Jobs,
 }
 
 impl Service {
     /// Open a database directory and every collection in it (replaying their logs).
     pub fn open(dir: &Path) -> Result<Service, ServiceError> {
-        Self::open_with(dir, Arc::new(crate::ann::resolve_baseline))
-    }
-
-    /// Open with a resolver for the embedder specs stored in index generations.
-    pub fn open_with(
-        dir: &Path,
-        resolver: Arc<crate::ann::EmbedderResolver>,
-    ) -> Result<Service, ServiceError> {
         let db = Database::open(dir)?;
         let svc = Service {
             db,
             engines: RwLock::new(HashMap::new()),
             index_dirs: RwLock::new(HashMap::new()),
-            resolver,
             jobs: crate::jobs::Jobs::default(),
         };
         for c in svc.db.open_all()? {
@@ -119,10 +112,14 @@ impl Service {
     /// Wrap an open collection in a query engine with its index generation.
     fn attach(&self, c: Arc<crate::store::Collection>) -> Result<Arc<QueryEngine>, ServiceError> {
         let name = c.name.clone();
-        let (dir, generation) = crate::ann::open(&c, self.resolver.as_ref())?;
+        let (dir, generation) = crate::ann::open(&c)?;
+        let model = crate::projector::current(&c)?;
         let e = Arc::new(QueryEngine::new(c));
         if let Some(g) = generation {
             e.install(g);
+        }
+        if let Some(m) = model {
+            e.set_embedder(Some(Arc::new(m)));
         }
         self.index_dirs.write().insert(name.clone(), Arc::new(dir));
         self.engines.write().insert(name, e.clone());
@@ -165,6 +162,38 @@ impl Service {
         Ok(summary)
     }
 
+    /// Train a projector on the collection (see [`crate::projector::train`]); with
+    /// `req.activate` it becomes the embedder queries use.
+    pub fn train(
+        &self,
+        name: &str,
+        req: &crate::projector::TrainRequest,
+        progress: &mut dyn FnMut(safeauto_embed::EpochProgress),
+        cancel: &std::sync::atomic::AtomicBool,
+    ) -> Result<crate::projector::TrainOutcome, ServiceError> {
+        let e = self.engine(name)?;
+        let (model, outcome) = crate::projector::train(&e.coll, req, progress, cancel)?;
+        if req.activate {
+            e.set_embedder(Some(Arc::new(model)));
+        }
+        Ok(outcome)
+    }
+
+    /// Choose the embedder queries use: `baseline` or a model id of the collection.
+    pub fn use_embedder(&self, name: &str, model: &str) -> Result<String, ServiceError> {
+        let e = self.engine(name)?;
+        if model == "baseline" {
+            crate::projector::set_current(&e.coll, "baseline")?;
+            e.set_embedder(None);
+            return Ok("baseline".into());
+        }
+        let m = crate::projector::load(&e.coll, model)?;
+        crate::projector::set_current(&e.coll, model)?;
+        let n = Embedder::name(&m);
+        e.set_embedder(Some(Arc::new(m)));
+        Ok(n)
+    }
+
     /// Remove retired index generations that no query holds any more; returns how many.
     pub fn gc_indexes(&self) -> usize {
         self.index_dirs.read().values().map(|d| d.gc()).sum()
@@ -197,6 +226,7 @@ impl Service {
                 meta: g.index.meta().clone(),
             }),
             unindexed: e.unindexed_rows(),
+            models: crate::projector::list(&e.coll),
         })
     }
 

@@ -457,12 +457,16 @@ async fn metrics_health_and_openapi() {
     // references the JSON Schema shipped in schemas/.
     for (method, path, ..) in safeauto_db::http::openapi::OPERATIONS {
         assert!(doc["paths"][path][method].is_object(), "{method} {path}");
-        let concrete = path.replace("{c}", "bx").replace("{id}", "a");
+        let concrete = path
+            .replace("{c}", "bx")
+            .replace("{id}", "a")
+            .replace("{job}", "1");
         let client = reqwest::Client::new();
         let req = match *method {
             "get" => client.get(s.url(&concrete)),
             "post" => client.post(s.url(&concrete)).json(&json!({})),
             "delete" => client.delete(s.url(&concrete)),
+            "put" => client.put(s.url(&concrete)).json(&json!({})),
             _ => unreachable!(),
         };
         let r = req.send().await.unwrap();

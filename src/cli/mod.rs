@@ -7,6 +7,7 @@ mod demo;
 mod index;
 mod pipeline;
 mod progress;
+mod train;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -157,6 +158,27 @@ pub enum Cmd {
         #[command(subcommand)]
         what: pipeline::EvalCmd,
     },
+    /// Train the SafeAuto ranking projector on a collection (unified embedding mirroring text similarity).
+    Train {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long)]
+        collection: String,
+        #[command(flatten)]
+        args: train::TrainArgs,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+    /// Choose the embedder queries use: `baseline` or a model id.
+    UseEmbedder {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long)]
+        collection: String,
+        model: String,
+    },
+    /// Retrieval quality (act@1, sim@k, gain@k) of the baseline and projector variants.
+    EvalRetrieval(train::RetrievalArgs),
     /// The main job on an embedded default: build a database, ingest, query, print a report.
     Demo(demo::DemoArgs),
     /// Measurements (all report JSON with --json).
@@ -273,6 +295,18 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         } => index::build_index(&data, &collection, &index, &json),
         Cmd::Mln { cmd } => pipeline::mln(cmd),
         Cmd::Eval { what } => pipeline::eval(what),
+        Cmd::Train {
+            data,
+            collection,
+            args,
+            json,
+        } => train::train(&data, &collection, &args, &json),
+        Cmd::UseEmbedder {
+            data,
+            collection,
+            model,
+        } => train::use_embedder(&data, &collection, &model),
+        Cmd::EvalRetrieval(a) => train::eval_retrieval(a),
         Cmd::Demo(a) => demo::run(a),
         Cmd::Bench { what } => bench::run(what),
     }

@@ -6,6 +6,7 @@ pub mod error;
 pub mod metrics;
 pub mod openapi;
 pub mod pipeline;
+pub mod train;
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -164,7 +165,7 @@ impl RawBody {
 }
 
 /// Run blocking service work off the async workers.
-async fn blocking<T: Send + 'static>(
+pub(crate) async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, ServiceError> + Send + 'static,
 ) -> Result<T, ApiError> {
     match tokio::task::spawn_blocking(f).await {
@@ -491,6 +492,7 @@ pub fn router(state: AppState, max_body: usize) -> Router {
         .route("/v1/jobs", get(list_jobs))
         .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
         .merge(pipeline::routes())
+        .merge(train::routes())
         .fallback(not_found)
         .layer(middleware::from_fn_with_state(state.clone(), track))
         .layer(DefaultBodyLimit::max(max_body))
