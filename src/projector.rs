@@ -420,6 +420,68 @@ fn embed_err(e: safeauto_embed::EmbedError) -> ServiceError {
     }
 }
 
+/// The checks that must fail before a training job starts: enough experiences, a text (or a
+/// text embedding of one dimension) for every one of them, a valid configuration.
+pub fn precheck(coll: &Collection, req: &TrainRequest) -> Result<(), ServiceError> {
+    let bad =
+        |m: String| ServiceError::Field(FieldError::new("invalid_training_data", "collection", m));
+    let (pcfg, tcfg) = req.configs(&coll.schema);
+    let cfg_bad = |m: String| ServiceError::Field(FieldError::new("invalid_value", "config", m));
+    if tcfg.epochs == 0
+        || tcfg.batch_size < 2
+        || !(tcfg.lr > 0.0)
+        || !(tcfg.tau > 0.0)
+        || !(tcfg.fused_tau > 0.0)
+    {
+        return Err(cfg_bad(
+            "epochs >= 1, batch >= 2, and lr, tau, fused_tau > 0 are required".into(),
+        ));
+    }
+    if !(0.0..=1.0).contains(&tcfg.label_weight) {
+        return Err(cfg_bad("label_weight must be in [0, 1]".into()));
+    }
+    if !(pcfg.use_video || pcfg.use_control || pcfg.use_predicates) || pcfg.hidden == 0 {
+        return Err(cfg_bad(
+            "at least one modality and hidden >= 1 are required".into(),
+        ));
+    }
+    let s = coll.read();
+    if s.len() < safeauto_embed::train::MIN_ROWS {
+        return Err(bad(format!(
+            "{} experiences; training needs at least {}",
+            s.len(),
+            safeauto_embed::train::MIN_ROWS
+        )));
+    }
+    let mut dim = None;
+    for (_, r) in s.live() {
+        match req.text_encoder {
+            TextSource::Provided => {
+                let d = r
+                    .text_embedding()
+                    .map(|t| t.len())
+                    .ok_or_else(|| bad(format!("experience {:?} has no text_embedding", r.id())))?;
+                if *dim.get_or_insert(d) != d {
+                    return Err(bad(format!(
+                        "experience {:?} has a text_embedding of dimension {d}, others have {}",
+                        r.id(),
+                        dim.unwrap_or(0)
+                    )));
+                }
+            }
+            _ => {
+                if row_text(&r).is_none() {
+                    return Err(bad(format!(
+                        "experience {:?} has no text (and no payload action)",
+                        r.id()
+                    )));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Train a projector on every live row of the collection and save it; the previous model stays
 /// in service if anything fails or the run is cancelled.
 pub fn train(

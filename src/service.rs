@@ -118,9 +118,9 @@ impl Service {
         if let Some(g) = generation {
             e.install(g);
         }
-        if let Some(m) = model {
-            e.set_embedder(Some(Arc::new(m)));
-        }
+        // Reconcile the generation with the chosen embedder (a generation built with another one
+        // is set aside until the next build).
+        e.set_embedder(model.map(|m| Arc::new(m) as Arc<dyn Embedder>));
         self.index_dirs.write().insert(name.clone(), Arc::new(dir));
         self.engines.write().insert(name, e.clone());
         Ok(e)
@@ -172,11 +172,21 @@ impl Service {
         cancel: &std::sync::atomic::AtomicBool,
     ) -> Result<crate::projector::TrainOutcome, ServiceError> {
         let e = self.engine(name)?;
+        crate::projector::precheck(&e.coll, req)?;
         let (model, outcome) = crate::projector::train(&e.coll, req, progress, cancel)?;
         if req.activate {
             e.set_embedder(Some(Arc::new(model)));
         }
         Ok(outcome)
+    }
+
+    /// Validate a training request against the collection without training.
+    pub fn precheck_train(
+        &self,
+        name: &str,
+        req: &crate::projector::TrainRequest,
+    ) -> Result<(), ServiceError> {
+        crate::projector::precheck(&self.engine(name)?.coll, req)
     }
 
     /// Choose the embedder queries use: `baseline` or a model id of the collection.

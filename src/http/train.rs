@@ -37,7 +37,9 @@ async fn start_train(
             field.as_deref(),
         )
     })?;
-    st.svc.engine(&c)?;
+    // Bad input is a 4xx now, not a failed job later.
+    let (svc, name, r2) = (st.svc.clone(), c.clone(), req.clone());
+    blocking(move || svc.precheck_train(&name, &r2)).await?;
     let svc = st.svc.clone();
     let name = c.clone();
     let job = st.svc.jobs.spawn("train", &c, move |h| {
