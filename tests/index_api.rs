@@ -35,15 +35,7 @@ fn ids(r: &Value) -> Vec<String> {
 }
 
 async fn wait_job(s: &TestServer, job: &Value) -> Value {
-    let url = s.url(&format!("/v1/jobs/{}", job["id"]));
-    for _ in 0..600 {
-        let (_, j) = get(&url).await;
-        if j["state"] != "running" {
-            return j;
-        }
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
-    panic!("job did not finish");
+    wait_job_at(&s.url(&format!("/v1/jobs/{}", job["id"]))).await
 }
 
 #[tokio::test]

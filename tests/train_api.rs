@@ -19,16 +19,7 @@ fn synth(n: usize, seed: u64) -> Vec<Value> {
 }
 
 async fn wait(s: &TestServer, job: &Value) -> Value {
-    let url = s.url(&format!("/v1/collections/bx/train/{}", job["id"]));
-    for _ in 0..1200 {
-        let (st, j) = get(&url).await;
-        assert_eq!(st, 200, "{j}");
-        if j["state"] != "running" {
-            return j;
-        }
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
-    panic!("training did not finish");
+    wait_job_at(&s.url(&format!("/v1/collections/bx/train/{}", job["id"]))).await
 }
 
 #[tokio::test]
@@ -109,15 +100,7 @@ async fn train_serve_restart_choose_and_reject() {
         &json!({"m": 8, "ef_construction": 40}),
     )
     .await;
-    let url = s.url(&format!("/v1/jobs/{}", job["id"]));
-    let mut j = json!({});
-    for _ in 0..600 {
-        j = get(&url).await.1;
-        if j["state"] != "running" {
-            break;
-        }
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
+    let j = wait_job_at(&s.url(&format!("/v1/jobs/{}", job["id"]))).await;
     assert_eq!(j["result"]["embedder"], format!("projector:{model}"), "{j}");
     assert_eq!(j["result"]["dim"], 128);
 

@@ -379,13 +379,14 @@ async fn list_jobs(State(st): State<AppState>) -> Json<Value> {
     Json(json!({"jobs": st.svc.jobs.list()}))
 }
 
-fn job_id(id: &str) -> Result<u64, ApiError> {
+/// A job id from a path segment; `field` names the segment in the error.
+pub(crate) fn job_id(id: &str, field: &str) -> Result<u64, ApiError> {
     id.parse().map_err(|_| {
         ApiError::new(
             StatusCode::BAD_REQUEST,
             "invalid_value",
             format!("job id {id:?} is not a number"),
-            Some("id"),
+            Some(field),
         )
     })
 }
@@ -394,7 +395,7 @@ async fn get_job(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, ApiError> {
-    let id = job_id(&id)?;
+    let id = job_id(&id, "id")?;
     st.svc.jobs.get(id).map(|j| Json(json!(j))).ok_or_else(|| {
         ApiError::new(
             StatusCode::NOT_FOUND,
@@ -409,7 +410,7 @@ async fn cancel_job(
     State(st): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, ApiError> {
-    let id = job_id(&id)?;
+    let id = job_id(&id, "id")?;
     if !st.svc.jobs.cancel(id) {
         return Err(ApiError::new(
             StatusCode::NOT_FOUND,

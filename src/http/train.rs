@@ -64,14 +64,7 @@ async fn train_status(
     State(st): State<AppState>,
     Path((c, job)): Path<(String, String)>,
 ) -> Result<Json<Value>, ApiError> {
-    let id: u64 = job.parse().map_err(|_| {
-        ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "invalid_value",
-            format!("job id {job:?} is not a number"),
-            Some("job"),
-        )
-    })?;
+    let id = super::job_id(&job, "job")?;
     match st.svc.jobs.get(id) {
         Some(j) if j.collection == c && j.kind == "train" => Ok(Json(json!(j))),
         _ => Err(ApiError::new(

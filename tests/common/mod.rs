@@ -120,3 +120,16 @@ pub fn assert_error(resp: &(u16, Value), status: u16, code: &str, field: Option<
         .as_str()
         .is_some_and(|m| !m.is_empty()));
 }
+
+/// Poll a job URL until the job leaves `running`.
+pub async fn wait_job_at(url: &str) -> Value {
+    for _ in 0..1200 {
+        let (st, j) = get(url).await;
+        assert_eq!(st, 200, "{j}");
+        if j["state"] != "running" {
+            return j;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    panic!("job at {url} did not finish");
+}
