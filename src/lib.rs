@@ -5,6 +5,7 @@
 
 pub mod ann;
 pub mod cli;
+pub mod drive;
 pub mod embedder;
 pub mod experience;
 pub mod http;
@@ -15,3 +16,4 @@ pub mod schema;
 pub mod service;
 pub mod store;
 pub mod synth;
+pub mod verify;

@@ -92,6 +92,9 @@ pub enum Cmd {
         /// Largest accepted request body, in MiB.
         #[arg(long, default_value_t = 64)]
         max_body_mb: usize,
+        /// The MLLM `/drive` uses.
+        #[command(flatten)]
+        mllm: pipeline::MllmArgs,
     },
     /// Create a collection.
     Create {
@@ -152,6 +155,8 @@ pub enum Cmd {
         #[command(subcommand)]
         cmd: pipeline::MlnCmd,
     },
+    /// Drive situations through retrieval, the MLLM and MLN verification; print outcome + trace.
+    Drive(pipeline::DriveArgs),
     /// Evaluators: parser, drive, control, retrieval.
     Eval {
         #[command(subcommand)]
@@ -211,10 +216,13 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             data,
             addr,
             max_body_mb,
+            mllm,
         } => {
             if cli.log == "warn" {
                 init_tracing("info");
             }
+            let pipe = crate::http::pipeline::PipelineConfig::new(&mllm.choice())
+                .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
             let svc = std::sync::Arc::new(crate::service::Service::open(&data.data)?);
             let rt = tokio::runtime::Runtime::new()
                 .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
@@ -223,7 +231,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     let _ = tokio::signal::ctrl_c().await;
                     tracing::info!("shutting down");
                 };
-                crate::http::serve(svc, addr, max_body_mb << 20, shutdown).await
+                crate::http::serve(svc, addr, max_body_mb << 20, pipe, shutdown).await
             })
             .map_err(|e| CliError::Other(format!("server on {addr}: {e}")))
         }
@@ -272,6 +280,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             json,
         } => index::build_index(&data, &collection, &index, &json),
         Cmd::Mln { cmd } => pipeline::mln(cmd),
+        Cmd::Drive(a) => pipeline::drive_cmd(a),
         Cmd::Eval { what } => pipeline::eval(what),
         Cmd::Demo(a) => demo::run(a),
         Cmd::Bench { what } => bench::run(what),

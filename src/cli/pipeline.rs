@@ -1,19 +1,613 @@
 //! CLI commands of the downstream stages: `mln`, `drive`, `eval`.
 
-use clap::Subcommand;
+use std::path::{Path, PathBuf};
 
-use super::CliError;
+use clap::{Args, Subcommand, ValueEnum};
+use serde_json::{json, Value};
+
+use safeauto_mln::commands as mln_cmd;
+use safeauto_mln::learn::LearnConfig;
+use safeauto_pipeline::eval::ParserRow;
+use safeauto_pipeline::eval::SignalMetrics;
+use safeauto_pipeline::mllm::VoteMode;
+
+use super::{emit, CliError, DataDir, JsonFlag, Progress};
+use crate::drive::{self, DriveOptions, DriveRequest, MllmChoice};
+use crate::service::Service;
+use crate::verify::RuleSet;
+
+impl From<safeauto_mln::MlnError> for CliError {
+    fn from(e: safeauto_mln::MlnError) -> Self {
+        CliError::Input(e.to_string())
+    }
+}
+
+impl From<drive::DriveServiceError> for CliError {
+    fn from(e: drive::DriveServiceError) -> Self {
+        match e {
+            drive::DriveServiceError::Service(s) => CliError::Service(s),
+            other => CliError::Input(other.to_string()),
+        }
+    }
+}
+
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MllmKind {
+    /// Built-in policy answering from the retrieved experiences (no model needed).
+    Retrieval,
+    /// An OpenAI-compatible chat-completions endpoint.
+    Openai,
+}
+
+#[derive(ValueEnum, Debug, Clone, Copy)]
+pub enum Vote {
+    /// Similarity-weighted vote over the neighbours' action predicates.
+    Weighted,
+    /// Action and justification of the best neighbour.
+    Best,
+}
+
+/// Which MLLM drives (shared by `serve`, `drive` and `eval drive`).
+#[derive(Args, Debug, Clone)]
+pub struct MllmArgs {
+    #[arg(long, value_enum, default_value = "retrieval")]
+    pub mllm: MllmKind,
+    /// Base URL of the OpenAI-compatible API ("/chat/completions" is appended).
+    #[arg(long, default_value = "http://127.0.0.1:8000/v1")]
+    pub mllm_url: String,
+    #[arg(long, default_value = "safeauto-video-llava")]
+    pub mllm_model: String,
+    /// Name of the environment variable holding the API key (none sent if unset).
+    #[arg(long)]
+    pub mllm_api_key_env: Option<String>,
+    #[arg(long, default_value_t = 60.0)]
+    pub mllm_timeout_s: f64,
+    /// Extra attempts after a failed request (with exponential backoff).
+    #[arg(long, default_value_t = 2)]
+    pub mllm_retries: u32,
+    /// How the retrieval policy answers.
+    #[arg(long, value_enum, default_value = "weighted")]
+    pub vote: Vote,
+}
+
+impl MllmArgs {
+    pub fn choice(&self) -> MllmChoice {
+        match self.mllm {
+            MllmKind::Retrieval => MllmChoice::Retrieval(match self.vote {
+                Vote::Weighted => VoteMode::WeightedVote,
+                Vote::Best => VoteMode::BestNeighbour,
+            }),
+            MllmKind::Openai => MllmChoice::OpenAi(drive::openai_config(
+                &self.mllm_url,
+                &self.mllm_model,
+                self.mllm_api_key_env.clone(),
+                self.mllm_timeout_s,
+                self.mllm_retries,
+            )),
+        }
+    }
+}
+
+/// Drive options as flags.
+#[derive(Args, Debug, Clone)]
+pub struct DriveFlags {
+    /// Retrieved experiences per prompt.
+    #[arg(long, default_value_t = 2)]
+    pub k: usize,
+    /// BDD-X rule set of the MLN.
+    #[arg(long, value_enum, default_value = "paper")]
+    pub rules: RuleSet,
+    /// Re-prompts after a failed verification.
+    #[arg(long, default_value_t = 1)]
+    pub reprompts: u32,
+}
+
+impl DriveFlags {
+    fn options(&self) -> Result<DriveOptions, CliError> {
+        if self.k == 0 || self.k > drive::MAX_K {
+            return Err(CliError::Input(format!(
+                "--k must be in 1..={}",
+                drive::MAX_K
+            )));
+        }
+        Ok(DriveOptions {
+            k: self.k,
+            rules: self.rules,
+            reprompts: self.reprompts.min(drive::MAX_REPROMPTS),
+            exclude_same_video: true,
+        })
+    }
+}
 
 #[derive(Subcommand, Debug)]
-pub enum MlnCmd {}
+pub enum MlnCmd {
+    /// Parse a rule file and list its warnings (errors under --strict).
+    Check {
+        rules: PathBuf,
+        #[arg(long)]
+        worlds: Option<PathBuf>,
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        #[arg(long)]
+        strict: bool,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+    /// Exact inference: marginals, MAP world, world probabilities, log Z.
+    Infer {
+        #[arg(long)]
+        rules: PathBuf,
+        #[arg(long)]
+        worlds: Option<PathBuf>,
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// JSON object of observed predicate -> true/false (unnamed ones are false), or a list.
+        #[arg(long)]
+        evidence: PathBuf,
+        #[arg(long)]
+        strict: bool,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+    /// Learn the soft weights (conditional log-likelihood) and write a weights file.
+    Learn {
+        #[arg(long)]
+        rules: PathBuf,
+        #[arg(long)]
+        worlds: Option<PathBuf>,
+        /// Starting weights.
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Training data: predicate CSV or bddx-real JSONL (repeatable).
+        #[arg(long, required = true)]
+        data: Vec<PathBuf>,
+        /// Mix in N simulated examples.
+        #[arg(long)]
+        simulate: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        sim_seed: u64,
+        /// Share of simulated examples in the mix (default: all of them added).
+        #[arg(long)]
+        sim_fraction: Option<f64>,
+        /// `paper` (gradient ascent, the paper's settings) or `newton`.
+        #[arg(long, default_value = "newton")]
+        optimizer: String,
+        #[arg(long, default_value_t = 1e-5)]
+        lambda: f64,
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+    /// Accuracy of the MAP world against labels on a held-out file, or (--bddx-report) the full
+    /// BDD-X table over the shipped rule sets.
+    Eval {
+        #[arg(long, required_unless_present = "bddx_report")]
+        rules: Option<PathBuf>,
+        #[arg(long)]
+        worlds: Option<PathBuf>,
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Labelled file; with --bddx-report, the folder holding train_predicates.csv and dev.jsonl.
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        bddx_report: bool,
+        /// Folder of the shipped rule files (for --bddx-report).
+        #[arg(long, default_value = "schemas")]
+        schemas: PathBuf,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+}
 
 #[derive(Subcommand, Debug)]
-pub enum EvalCmd {}
+pub enum EvalCmd {
+    /// Exact-set accuracy of the action-text parser against `action_predicates`.
+    Parser {
+        /// bddx-real JSONL files (repeatable).
+        #[arg(long, required = true)]
+        queries: Vec<PathBuf>,
+        /// Confusions to list.
+        #[arg(long, default_value_t = 10)]
+        top: usize,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+    /// Drive every bddx-real row of a file against a collection and score the outcomes.
+    Drive {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long)]
+        collection: String,
+        #[arg(long)]
+        queries: PathBuf,
+        /// Only the first N rows.
+        #[arg(long)]
+        limit: Option<usize>,
+        #[command(flatten)]
+        drive: DriveFlags,
+        #[command(flatten)]
+        mllm: MllmArgs,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+    /// Score external control predictions (COCO-caption style) against ground truth.
+    Control {
+        #[arg(long)]
+        pred: PathBuf,
+        #[arg(long)]
+        gt: PathBuf,
+        /// Both files hold halved course (SafeAuto's convention): compare x2.
+        #[arg(long)]
+        halved_course: bool,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+}
+
+/// `safeauto-db drive`: drive bddx-real rows or one request body against a collection.
+#[derive(Args, Debug)]
+pub struct DriveArgs {
+    #[command(flatten)]
+    data: DataDir,
+    #[arg(long)]
+    collection: String,
+    /// bddx-real JSONL rows to drive.
+    #[arg(long, conflicts_with = "body", required_unless_present = "body")]
+    bddx_real: Option<PathBuf>,
+    /// With --bddx-real: only the first N rows.
+    #[arg(long, default_value_t = 1)]
+    limit: usize,
+    /// A `/drive` request body (JSON file).
+    #[arg(long)]
+    body: Option<PathBuf>,
+    #[command(flatten)]
+    drive: DriveFlags,
+    #[command(flatten)]
+    mllm: MllmArgs,
+    #[command(flatten)]
+    json: JsonFlag,
+}
+
+fn read(path: &Path) -> Result<String, CliError> {
+    std::fs::read_to_string(path).map_err(|e| CliError::io(path, e))
+}
+
+/// JSON lines of a file, naming file and line on a bad one.
+fn jsonl(path: &Path) -> Result<Vec<Value>, CliError> {
+    read(path)?
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .map_err(|e| CliError::Input(format!("{} line {}: {e}", path.display(), i + 1)))
+        })
+        .collect()
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime, CliError> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))
+}
+
+fn to_json<T: serde::Serialize>(v: &T) -> Value {
+    serde_json::to_value(v).unwrap_or(Value::Null)
+}
 
 pub fn mln(cmd: MlnCmd) -> Result<(), CliError> {
-    match cmd {}
+    match cmd {
+        MlnCmd::Check {
+            rules,
+            worlds,
+            weights,
+            strict,
+            json,
+        } => {
+            let r = mln_cmd::check(&rules, worlds.as_deref(), weights.as_deref(), strict)?;
+            emit(json.json, &to_json(&r), || r.to_string());
+        }
+        MlnCmd::Infer {
+            rules,
+            worlds,
+            weights,
+            evidence,
+            strict,
+            json,
+        } => {
+            let r = mln_cmd::infer(
+                &rules,
+                worlds.as_deref(),
+                weights.as_deref(),
+                &evidence,
+                strict,
+            )?;
+            emit(json.json, &to_json(&r), || r.to_string());
+        }
+        MlnCmd::Learn {
+            rules,
+            worlds,
+            weights,
+            data,
+            simulate,
+            sim_seed,
+            sim_fraction,
+            optimizer,
+            lambda,
+            out,
+            json,
+        } => {
+            let config = match optimizer.as_str() {
+                "paper" => LearnConfig {
+                    lambda,
+                    ..LearnConfig::paper()
+                },
+                "newton" => LearnConfig::newton(lambda),
+                other => {
+                    return Err(CliError::Input(format!(
+                        "--optimizer: expected paper or newton, got {other:?}"
+                    )))
+                }
+            };
+            let args = mln_cmd::LearnArgs {
+                rules,
+                worlds,
+                weights,
+                data,
+                simulate,
+                sim_seed,
+                sim_fraction,
+                config,
+                out,
+            };
+            let mut bar: Option<Progress> = None;
+            let r = mln_cmd::learn(&args, &mut |p| {
+                let b = bar.get_or_insert_with(|| Progress::new(p.epochs as u64, "epochs"));
+                b.set(p.epoch as u64);
+            })?;
+            if let Some(b) = bar {
+                b.finish();
+            }
+            emit(json.json, &to_json(&r), || r.to_string());
+        }
+        MlnCmd::Eval {
+            rules,
+            worlds,
+            weights,
+            data,
+            bddx_report,
+            schemas,
+            json,
+        } => {
+            if bddx_report {
+                let args = mln_cmd::BddxReportArgs {
+                    schemas,
+                    data,
+                    write_weights: false,
+                    sim_n: 20_000,
+                    sim_seed: 0,
+                    sim_fraction: 0.2,
+                };
+                let mut bar: Option<Progress> = None;
+                let r = mln_cmd::bddx_report(&args, &mut |p| {
+                    let b = bar.get_or_insert_with(|| Progress::new(p.epochs as u64, "epochs"));
+                    b.set(p.epoch as u64);
+                })?;
+                if let Some(b) = bar {
+                    b.finish();
+                }
+                emit(json.json, &to_json(&r), || r.to_string());
+            } else {
+                let rules = rules.ok_or_else(|| CliError::Input("--rules is required".into()))?;
+                let r = mln_cmd::eval(&rules, worlds.as_deref(), weights.as_deref(), &data)?;
+                emit(json.json, &to_json(&r), || r.to_string());
+            }
+        }
+    }
+    Ok(())
+}
+
+fn signal_line(name: &str, m: &SignalMetrics) -> String {
+    let a: Vec<String> = m
+        .a_delta
+        .iter()
+        .map(|(d, p)| format!("A{d}={p:.1}%"))
+        .collect();
+    format!(
+        "  {name:<7} RMSE {}  {}  (failed {}/{})",
+        m.rmse.map_or("n/a".into(), |r| format!("{r:.3}")),
+        a.join(" "),
+        m.failed,
+        m.n
+    )
+}
+
+fn drive_human(r: &drive::EvalDriveReport) -> String {
+    let d = &r.report;
+    format!(
+        "drive eval on {} with {} (k={}, rules {:?}): n={} failed={} unparsable actions={}\n  \
+         action accuracy  before MLN {:.4}  after {:.4}\n  \
+         violation rate   before MLN {:.4}  after {:.4}\n  re-prompt rate {:.4}\n{}\n{}",
+        r.collection,
+        r.mllm,
+        r.options.k,
+        r.options.rules,
+        d.n,
+        d.failed,
+        d.unparsable_actions,
+        d.action_accuracy_before,
+        d.action_accuracy_after,
+        d.violation_rate_before,
+        d.violation_rate_after,
+        d.reprompt_rate,
+        signal_line("speed", &d.speed),
+        signal_line("course", &d.course),
+    )
 }
 
 pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
-    match cmd {}
+    match cmd {
+        EvalCmd::Parser { queries, top, json } => {
+            let mut rows = Vec::new();
+            for f in &queries {
+                for (i, v) in jsonl(f)?.into_iter().enumerate() {
+                    let row: ParserRow = serde_json::from_value(v).map_err(|e| {
+                        CliError::Input(format!("{} row {}: {e}", f.display(), i + 1))
+                    })?;
+                    rows.push(row);
+                }
+            }
+            let r = safeauto_pipeline::eval::parser(&rows, top);
+            emit(json.json, &to_json(&r), || {
+                let mut s = format!(
+                    "parser: {}/{} exact ({:.4}), unparsable {}\nmain confusions (gold -> predicted):\n",
+                    r.exact, r.n, r.accuracy, r.unparsable
+                );
+                for c in &r.confusions {
+                    s += &format!(
+                        "  {:>4}  {:?} -> {:?}  e.g. {:?}\n",
+                        c.count,
+                        c.gold,
+                        c.predicted,
+                        c.examples.first().map(String::as_str).unwrap_or("")
+                    );
+                }
+                s
+            });
+        }
+        EvalCmd::Drive {
+            data,
+            collection,
+            queries,
+            limit,
+            drive: flags,
+            mllm,
+            json,
+        } => {
+            let options = flags.options()?;
+            let mut rows = jsonl(&queries)?;
+            if let Some(n) = limit {
+                rows.truncate(n);
+            }
+            let svc = Service::open(&data.data)?;
+            let backend = drive::build_mllm(&mllm.choice())
+                .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
+            let bar = Progress::new(rows.len() as u64, "drive");
+            let r = runtime()?.block_on(drive::eval_drive(
+                &svc,
+                &collection,
+                &rows,
+                backend.as_ref(),
+                &options,
+                &mut |i| bar.set(i as u64),
+            ))?;
+            bar.finish();
+            emit(json.json, &to_json(&r), || drive_human(&r));
+        }
+        EvalCmd::Control {
+            pred,
+            gt,
+            halved_course,
+            json,
+        } => {
+            let r = safeauto_pipeline::eval::control(&read(&pred)?, &read(&gt)?, halved_course)
+                .map_err(|e| CliError::Input(e.to_string()))?;
+            emit(json.json, &to_json(&r), || {
+                format!(
+                    "control: n={} missing={} unparsable={} extra={} (course {})\n{}\n{}",
+                    r.n,
+                    r.missing,
+                    r.unparsable,
+                    r.extra,
+                    if r.halved_course { "x2" } else { "as given" },
+                    signal_line("speed", &r.speed),
+                    signal_line("course", &r.course)
+                )
+            });
+        }
+    }
+    Ok(())
+}
+
+/// `safeauto-db drive`.
+pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
+    let options = a.drive.options()?;
+    let bodies: Vec<DriveRequest> = match (&a.bddx_real, &a.body) {
+        (Some(f), _) => jsonl(f)?
+            .into_iter()
+            .take(a.limit)
+            .enumerate()
+            .map(|(i, row)| {
+                Ok(DriveRequest {
+                    experience: drive::bddx_real_experience(
+                        &row,
+                        &format!("{} row {}", f.display(), i + 1),
+                    )?,
+                    options: options.clone(),
+                })
+            })
+            .collect::<Result<_, CliError>>()?,
+        (None, Some(b)) => {
+            let v: Value = serde_json::from_str(&read(b)?)
+                .map_err(|e| CliError::Input(format!("{}: {e}", b.display())))?;
+            let mut req = DriveRequest::parse(&v)?;
+            // Flags given on the command line win over the file's defaults only for k/rules.
+            req.options.k = options.k;
+            req.options.rules = options.rules;
+            vec![req]
+        }
+        (None, None) => {
+            return Err(CliError::Input(
+                "give --bddx-real FILE or --body Q.json".into(),
+            ))
+        }
+    };
+    let svc = Service::open(&a.data.data)?;
+    let backend =
+        drive::build_mllm(&a.mllm.choice()).map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
+    let rt = runtime()?;
+    let bar = Progress::new(bodies.len() as u64, "drive");
+    let mut out = Vec::new();
+    let mut failures = 0;
+    for req in &bodies {
+        let p = drive::prepare(&svc, &a.collection, req)?;
+        match rt.block_on(drive::drive(&p, backend.as_ref(), &req.options))? {
+            Ok(o) => out.push(json!(o)),
+            Err(e) => {
+                failures += 1;
+                out.push(json!({"error": {"stage": e.stage, "message": e.to_string()}, "trace": e.trace_so_far}));
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish();
+    let report = json!({"collection": a.collection, "mllm": backend.name(), "results": out});
+    emit(a.json.json, &report, || {
+        let mut s = String::new();
+        for r in &out {
+            if let Some(err) = r.get("error") {
+                s += &format!("FAILED at {}: {}\n", err["stage"], err["message"]);
+                continue;
+            }
+            let t = &r["trace"];
+            s += &format!(
+                "action: {}\njustification: {}\ncontrol: speed {} course {}\nretrieved {}  predicates {} -> {}  re-prompted {}\n\n",
+                r["action"].as_str().unwrap_or(""),
+                r["justification"].as_str().unwrap_or(""),
+                r["speed"], r["course"],
+                t["retrieved_ids"], t["predicates_before"], t["predicates_after"], t["reprompted"]
+            );
+        }
+        s
+    });
+    if failures > 0 {
+        return Err(CliError::Other(format!(
+            "{failures} of {} drives failed",
+            bodies.len()
+        )));
+    }
+    Ok(())
 }

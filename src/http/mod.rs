@@ -468,8 +468,13 @@ async fn track(
     resp
 }
 
-/// The router with every route of the API.
+/// The router with every route of the API (the pipeline routes drive with the retrieval policy).
 pub fn router(state: AppState, max_body: usize) -> Router {
+    router_with(state, max_body, pipeline::PipelineConfig::default())
+}
+
+/// The router, with the MLLM the pipeline routes drive with.
+pub fn router_with(state: AppState, max_body: usize, pipe: pipeline::PipelineConfig) -> Router {
     Router::new()
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics_text))
@@ -492,6 +497,7 @@ pub fn router(state: AppState, max_body: usize) -> Router {
         .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
         .merge(pipeline::routes())
         .fallback(not_found)
+        .layer(axum::Extension(pipe))
         .layer(middleware::from_fn_with_state(state.clone(), track))
         .layer(DefaultBodyLimit::max(max_body))
         .layer(tower_http::trace::TraceLayer::new_for_http())
@@ -503,6 +509,7 @@ pub async fn serve(
     svc: Arc<Service>,
     addr: SocketAddr,
     max_body: usize,
+    pipe: pipeline::PipelineConfig,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     let state = AppState {
@@ -514,7 +521,7 @@ pub async fn serve(
     tracing::info!(%local, "listening");
     // Tests and scripts read this line to learn the port when binding to :0.
     println!("listening on http://{local}");
-    axum::serve(listener, router(state, max_body))
+    axum::serve(listener, router_with(state, max_body, pipe))
         .with_graceful_shutdown(shutdown)
         .await
 }
