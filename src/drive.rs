@@ -12,7 +12,9 @@ use std::time::Duration;
 use serde::Serialize;
 use serde_json::{json, Map, Value};
 
-use safeauto_pipeline::eval::{drive as score_drive, DriveEvalItem, DriveReport};
+use safeauto_pipeline::eval::{
+    drive as score_drive, signal_metrics, DriveEvalItem, DriveReport, SignalMetrics,
+};
 use safeauto_pipeline::mllm::VoteMode;
 use safeauto_pipeline::prompt::{bddx_conversation, Conversation};
 use safeauto_pipeline::{
@@ -418,6 +420,41 @@ pub struct EvalDriveReport {
     pub unlabelled: usize,
     #[serde(flatten)]
     pub report: DriveReport,
+    /// The peer on the same rows: a kinematic extrapolation that needs no learning.
+    pub kinematic: KinematicBaseline,
+}
+
+/// Next speed = last speed + 0.5 s x last acceleration; next course = last course (compared x2,
+/// like the pipeline's). Ratios below 1 mean the pipeline beats it.
+#[derive(Debug, Clone, Serialize)]
+pub struct KinematicBaseline {
+    pub speed: SignalMetrics,
+    pub course: SignalMetrics,
+    pub speed_rmse_ratio: Option<f64>,
+    pub course_rmse_ratio: Option<f64>,
+}
+
+impl KinematicBaseline {
+    /// `rows`: (28-value control, ground-truth next speed, halved next course).
+    fn new(rows: &[(Vec<f32>, f64, f64)], pipeline: &DriveReport) -> KinematicBaseline {
+        let at = |c: &[f32], i: usize| c.get(i).map(|v| f64::from(*v));
+        let speed: Vec<(f64, Option<f64>)> = rows
+            .iter()
+            .map(|(c, s, _)| (*s, at(c, 6).zip(at(c, 20)).map(|(v, a)| v + 0.5 * a)))
+            .collect();
+        let course: Vec<(f64, Option<f64>)> = rows
+            .iter()
+            .map(|(c, _, k)| (2.0 * k, at(c, 27).map(|v| 2.0 * v)))
+            .collect();
+        let (speed, course) = (signal_metrics(&speed), signal_metrics(&course));
+        let ratio = |a: Option<f64>, b: Option<f64>| Some(a? / b?);
+        KinematicBaseline {
+            speed_rmse_ratio: ratio(pipeline.speed.rmse, speed.rmse),
+            course_rmse_ratio: ratio(pipeline.course.rmse, course.rmse),
+            speed,
+            course,
+        }
+    }
 }
 
 /// Drives every bddx-real row and scores the outcomes. Retrieval runs inline (blocking), so call
@@ -431,6 +468,7 @@ pub async fn eval_drive(
     progress: &mut dyn FnMut(usize),
 ) -> Result<EvalDriveReport, DriveServiceError> {
     let mut items = Vec::with_capacity(rows.len());
+    let mut kin = Vec::with_capacity(rows.len());
     let mut unlabelled = 0;
     for (i, row) in rows.iter().enumerate() {
         let Some(labels) = Labels::of_row(row) else {
@@ -443,6 +481,7 @@ pub async fn eval_drive(
             options: options.clone(),
         };
         let prepared = prepare(svc, collection, &req)?;
+        kin.push((prepared.query.control.clone(), labels.speed, labels.course));
         let outcome = drive(&prepared, mllm, options).await?.map_err(|e| *e);
         items.push(DriveEvalItem {
             outcome,
@@ -454,11 +493,13 @@ pub async fn eval_drive(
         });
         progress(i + 1);
     }
+    let report = score_drive(&items);
     Ok(EvalDriveReport {
         collection: collection.to_string(),
         mllm: mllm.name(),
         options: options.clone(),
         unlabelled,
-        report: score_drive(&items),
+        kinematic: KinematicBaseline::new(&kin, &report),
+        report,
     })
 }

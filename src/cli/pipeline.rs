@@ -425,12 +425,17 @@ fn signal_line(name: &str, m: &SignalMetrics) -> String {
     )
 }
 
+fn ratio(r: Option<f64>) -> String {
+    r.map_or("n/a".into(), |r| format!("{r:.3}"))
+}
+
 fn drive_human(r: &drive::EvalDriveReport) -> String {
     let d = &r.report;
     format!(
         "drive eval on {} with {} (k={}, rules {:?}): n={} failed={} unparsable actions={}\n  \
          action accuracy  before MLN {:.4}  after {:.4}\n  \
-         violation rate   before MLN {:.4}  after {:.4}\n  re-prompt rate {:.4}\n{}\n{}",
+         violation rate   before MLN {:.4}  after {:.4}\n  re-prompt rate {:.4}\n{}\n{}\n\
+         kinematic baseline on the same rows (RMSE ratio pipeline/kinematic: speed {}, course {}):\n{}\n{}",
         r.collection,
         r.mllm,
         r.options.k,
@@ -445,6 +450,10 @@ fn drive_human(r: &drive::EvalDriveReport) -> String {
         d.reprompt_rate,
         signal_line("speed", &d.speed),
         signal_line("course", &d.course),
+        ratio(r.kinematic.speed_rmse_ratio),
+        ratio(r.kinematic.course_rmse_ratio),
+        signal_line("speed", &r.kinematic.speed),
+        signal_line("course", &r.kinematic.course),
     )
 }
 
