@@ -191,20 +191,86 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
         "real BDD-X excerpt (no video: control + predicates)",
     )?;
 
+    let pipeline = pipeline_section(&svc, "bddx-real")?;
+
     let report = json!({
         "database": dir.display().to_string(),
         "embedder": "baseline",
         "synthetic": synth.report,
         "bddx_real_excerpt": real.report,
+        "pipeline": pipeline.report,
     });
     emit(a.json.json, &report, || {
         format!(
-            "safeauto-db demo: database at {} ({})\n\n{}\n{}",
+            "safeauto-db demo: database at {} ({})\n\n{}\n{}\n{}",
             dir.display(),
             if a.dir.is_some() { "kept" } else { "temporary" },
             synth.human,
-            real.human
+            real.human,
+            pipeline.human
         )
     });
     Ok(())
+}
+
+/// 3. The driving pipeline on the excerpt: each dev row retrieves its top-2 train experiences,
+/// the built-in retrieval policy answers, and the MLN verifies (and re-prompts) with each rule set.
+fn pipeline_section(svc: &Service, coll: &str) -> Result<Section, CliError> {
+    let rows: Vec<Value> = EXCERPT_DEV
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).map_err(|e| CliError::Input(format!("excerpt: {e}"))))
+        .collect::<Result<_, _>>()?;
+    let mllm = crate::drive::build_mllm(&crate::drive::MllmChoice::default())
+        .map_err(|e| CliError::Other(e.to_string()))?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
+    let mut human = format!(
+        "== driving pipeline on the excerpt ({} dev queries, k=2, retrieval policy + MLN)\n",
+        rows.len()
+    );
+    let mut runs = Vec::new();
+    for rules in [
+        crate::verify::RuleSet::Paper,
+        crate::verify::RuleSet::Improved,
+    ] {
+        let options = crate::drive::DriveOptions {
+            rules,
+            ..Default::default()
+        };
+        let bar = Progress::new(rows.len() as u64, "drive");
+        let r = rt.block_on(crate::drive::eval_drive(
+            svc,
+            coll,
+            &rows,
+            mllm.as_ref(),
+            &options,
+            &mut |i| bar.set(i as u64),
+        ))?;
+        bar.finish();
+        let d = &r.report;
+        let rmse = |m: &safeauto_pipeline::eval::SignalMetrics| {
+            m.rmse.map_or("n/a".to_string(), |x| format!("{x:.3}"))
+        };
+        human += &format!(
+            "  rules {:<8}  action accuracy {:.3} -> {:.3} after MLN   violations {:.3} -> {:.3}   re-prompted {:.3}   RMSE speed {} course {} (kinematic baseline: {} / {})\n",
+            rules.name(),
+            d.action_accuracy_before,
+            d.action_accuracy_after,
+            d.violation_rate_before,
+            d.violation_rate_after,
+            d.reprompt_rate,
+            rmse(&d.speed),
+            rmse(&d.course),
+            rmse(&r.kinematic.speed),
+            rmse(&r.kinematic.course),
+        );
+        runs.push(json!({"rules": rules.name(), "report": r}));
+    }
+    Ok(Section {
+        report: json!(runs),
+        human,
+    })
 }
