@@ -448,3 +448,32 @@ async fn a_down_slow_or_garbage_mllm_is_a_gateway_error_naming_the_stage() {
         );
     }
 }
+
+fn schema(name: &str) -> jsonschema::Validator {
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("schemas")
+        .join(name);
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
+    jsonschema::validator_for(&v).expect("schema compiles")
+}
+
+#[tokio::test]
+async fn request_schemas_match_the_server_and_are_documented() {
+    let v = schema("verify.schema.json");
+    assert!(v.is_valid(&json!({"mllm_actions": ["Accelerate"], "predicates": ["SolidRedLight"], "rules": "improved"})));
+    assert!(!v.is_valid(&json!({"mllm_actions": []})));
+    assert!(!v.is_valid(&json!({"mllm_actions": ["Stop"], "rules": "strict"})));
+    let d = schema("drive.schema.json");
+    assert!(d.is_valid(&json!({"bddx_real": query_row(), "k": 2})));
+    assert!(!d.is_valid(&json!({"k": 2})));
+    assert!(!d.is_valid(&json!({"bddx_real": query_row(), "k": 0})));
+    let (_d, s, _stop) = server(PipelineConfig::default()).await;
+    let (_, doc) = get(&format!("{s}/openapi.json")).await;
+    for p in ["verify", "prompt", "drive"] {
+        assert!(
+            doc["paths"][format!("/v1/collections/{{c}}/{p}")]["post"]["requestBody"].is_object(),
+            "{p}"
+        );
+    }
+    assert!(doc["components"]["schemas"]["Drive"].is_object());
+}

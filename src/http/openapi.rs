@@ -102,6 +102,27 @@ pub const OPERATIONS: &[Operation] = &[
         None,
     ),
     ("delete", "/v1/jobs/{id}", "Cancel a job", None, None),
+    (
+        "post",
+        "/v1/collections/{c}/verify",
+        "MLN verdict on an MLLM's action predicates given the observed predicates",
+        Some("Verify"),
+        None,
+    ),
+    (
+        "post",
+        "/v1/collections/{c}/prompt",
+        "The retrieval-augmented conversation for a query situation and K",
+        Some("Drive"),
+        None,
+    ),
+    (
+        "post",
+        "/v1/collections/{c}/drive",
+        "Retrieve, ask the MLLM, verify with the MLN (re-prompt), answer with the trace; 502/504 name the failed stage",
+        Some("Drive"),
+        None,
+    ),
 ];
 
 /// The JSON Schemas, by component name.
@@ -121,6 +142,8 @@ pub fn components() -> Vec<(&'static str, &'static str)> {
             include_str!("../../schemas/query_response.schema.json"),
         ),
         ("Error", include_str!("../../schemas/error.schema.json")),
+        ("Verify", include_str!("../../schemas/verify.schema.json")),
+        ("Drive", include_str!("../../schemas/drive.schema.json")),
     ]
 }
 
