@@ -289,15 +289,8 @@ fn eval_drive_and_drive_on_bddx_real() {
     ]);
     let results = r["results"].as_array().unwrap();
     assert_eq!(results.len(), 2);
-    let first: Value = serde_json::from_str(
-        &std::fs::read_to_string(&dev)
-            .unwrap()
-            .lines()
-            .next()
-            .unwrap()
-            .to_string(),
-    )
-    .unwrap();
+    let dev_text = std::fs::read_to_string(&dev).unwrap();
+    let first: Value = serde_json::from_str(dev_text.lines().next().unwrap()).unwrap();
     for o in results {
         assert_eq!(
             o["trace"]["retrieved_ids"].as_array().unwrap().len(),

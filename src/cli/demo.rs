@@ -213,8 +213,8 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-/// 3. The driving pipeline on the excerpt: each dev row retrieves its top-2 train experiences,
-/// the built-in retrieval policy answers, and the MLN verifies (and re-prompts) with each rule set.
+/// 3. The driving pipeline on the excerpt: each dev row retrieves its top-2 train experiences;
+///    the built-in retrieval policy answers, and the MLN verifies (and re-prompts) with each rule set.
 fn pipeline_section(svc: &Service, coll: &str) -> Result<Section, CliError> {
     let rows: Vec<Value> = EXCERPT_DEV
         .lines()
