@@ -196,6 +196,14 @@ pub enum MlnCmd {
         /// Folder of the shipped rule files (for --bddx-report).
         #[arg(long, default_value = "schemas")]
         schemas: PathBuf,
+        /// --bddx-report: simulated examples generated, their seed and their share of the mix
+        /// (the defaults are those of `cargo run -p safeauto-mln --example bddx_report`).
+        #[arg(long, default_value_t = 20_000)]
+        sim_n: usize,
+        #[arg(long, default_value_t = 7)]
+        sim_seed: u64,
+        #[arg(long, default_value_t = 0.25)]
+        sim_fraction: f64,
         #[command(flatten)]
         json: JsonFlag,
     },
@@ -380,6 +388,9 @@ pub fn mln(cmd: MlnCmd) -> Result<(), CliError> {
             data,
             bddx_report,
             schemas,
+            sim_n,
+            sim_seed,
+            sim_fraction,
             json,
         } => {
             if bddx_report {
@@ -387,9 +398,9 @@ pub fn mln(cmd: MlnCmd) -> Result<(), CliError> {
                     schemas,
                     data,
                     write_weights: false,
-                    sim_n: 20_000,
-                    sim_seed: 0,
-                    sim_fraction: 0.2,
+                    sim_n,
+                    sim_seed,
+                    sim_fraction,
                 };
                 let mut bar: Option<Progress> = None;
                 let r = mln_cmd::bddx_report(&args, &mut |p| {
