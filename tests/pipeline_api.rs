@@ -477,3 +477,29 @@ async fn request_schemas_match_the_server_and_are_documented() {
     }
     assert!(doc["components"]["schemas"]["Drive"].is_object());
 }
+
+#[tokio::test]
+async fn drivelm_collections_verify_with_their_own_rules_and_refuse_bddx_drives() {
+    let (_d, s, _stop) = server(PipelineConfig::default()).await;
+    let r = post(
+        &format!("{s}/v1/collections"),
+        &json!({"name": "dl", "schema": "drivelm"}),
+    )
+    .await;
+    assert_eq!(r.0, 201, "{}", r.1);
+    let (st, v) = post(
+        &format!("{s}/v1/collections/dl/verify"),
+        &json!({"mllm_actions": ["Fast", "Straight"], "predicates": ["SolidRedLight"]}),
+    )
+    .await;
+    assert_eq!(st, 200, "{v}");
+    assert_eq!(v["rules"], "drivelm");
+    assert_eq!(v["mllm_world"], json!(["Fast", "Straight"]));
+    assert!(!v["map_world"].as_array().unwrap().is_empty());
+    let r = post(
+        &format!("{s}/v1/collections/dl/drive"),
+        &json!({"bddx_real": query_row()}),
+    )
+    .await;
+    assert_error(&r, 400, "unsupported_schema", None);
+}
