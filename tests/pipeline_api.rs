@@ -368,6 +368,7 @@ async fn fake_llm(mode: &'static str) -> String {
         match mode {
             "slow" => { tokio::time::sleep(Duration::from_secs(5)).await; Json(json!({})) }
             "garbage" => Json(json!({"hello": "world"})),
+            "nonsense" => Json(json!({"choices": [{"index": 0, "message": {"role": "assistant", "content": "purple monkey dishwasher"}}]})),
             _ => {
                 let answer = if last.ends_with("Predict the control signal for next frame.") { "Speed: 04.632 Course: 00.000" }
                     else if last.ends_with("Why does the ego car doing this?") { "Because the light is red." }
@@ -502,4 +503,21 @@ async fn drivelm_collections_verify_with_their_own_rules_and_refuse_bddx_drives(
     )
     .await;
     assert_error(&r, 400, "unsupported_schema", None);
+}
+
+#[tokio::test]
+async fn unparsable_answers_are_reported_in_the_trace_not_dropped() {
+    let (st, o) = drive_via("nonsense").await;
+    assert_eq!(st, 200, "{o}");
+    let t = &o["trace"];
+    assert_eq!(t["predicates_before"], json!([]));
+    // No action world: inconsistent by definition, so the MLN's suggestion is asked once.
+    assert_eq!(t["reprompted"], true);
+    assert_eq!(t["verdicts"][0]["consistent"], false);
+    assert!(t["verdicts"][0]["suggestion"]
+        .as_str()
+        .unwrap()
+        .starts_with("The ego vehicle should"));
+    assert_eq!(t["unparsable"], json!(["action", "control"]));
+    assert!(o["speed"].is_null() && o["course"].is_null());
 }
