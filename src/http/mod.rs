@@ -470,8 +470,13 @@ async fn track(
     resp
 }
 
-/// The router with every route of the API.
+/// The router with every route of the API (the pipeline routes drive with the retrieval policy).
 pub fn router(state: AppState, max_body: usize) -> Router {
+    router_with(state, max_body, pipeline::PipelineConfig::default())
+}
+
+/// The router, with the MLLM the pipeline routes drive with.
+pub fn router_with(state: AppState, max_body: usize, pipe: pipeline::PipelineConfig) -> Router {
     Router::new()
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics_text))
@@ -495,6 +500,7 @@ pub fn router(state: AppState, max_body: usize) -> Router {
         .merge(pipeline::routes())
         .merge(train::routes())
         .fallback(not_found)
+        .layer(axum::Extension(pipe))
         .layer(middleware::from_fn_with_state(state.clone(), track))
         .layer(DefaultBodyLimit::max(max_body))
         .layer(tower_http::trace::TraceLayer::new_for_http())
@@ -506,6 +512,7 @@ pub async fn serve(
     svc: Arc<Service>,
     addr: SocketAddr,
     max_body: usize,
+    pipe: pipeline::PipelineConfig,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     let state = AppState {
@@ -517,7 +524,7 @@ pub async fn serve(
     tracing::info!(%local, "listening");
     // Tests and scripts read this line to learn the port when binding to :0.
     println!("listening on http://{local}");
-    axum::serve(listener, router(state, max_body))
+    axum::serve(listener, router_with(state, max_body, pipe))
         .with_graceful_shutdown(shutdown)
         .await
 }
