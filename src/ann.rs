@@ -47,6 +47,9 @@ pub fn resolve(spec: &Value, coll: &Collection) -> Result<Arc<dyn Embedder>, Ser
     }
 }
 
+/// JSON value text -> index rows whose payload field has that value.
+type RowsByValue = HashMap<String, Vec<u32>>;
+
 struct Tombstones {
     deny: RowFilter,
     seen: u64,
@@ -61,7 +64,7 @@ pub struct Generation {
     preds: Vec<u64>,
     tomb: Mutex<Tombstones>,
     /// field -> JSON value text -> rows, built on first use of a field in `exclude_payload`.
-    payload_rows: Mutex<HashMap<String, Arc<HashMap<String, Vec<u32>>>>>,
+    payload_rows: Mutex<HashMap<String, Arc<RowsByValue>>>,
 }
 
 impl Generation {

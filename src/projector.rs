@@ -429,9 +429,11 @@ pub fn precheck(coll: &Collection, req: &TrainRequest) -> Result<(), ServiceErro
     let cfg_bad = |m: String| ServiceError::Field(FieldError::new("invalid_value", "config", m));
     if tcfg.epochs == 0
         || tcfg.batch_size < 2
-        || !(tcfg.lr > 0.0)
-        || !(tcfg.tau > 0.0)
-        || !(tcfg.fused_tau > 0.0)
+        || tcfg.lr.is_nan()
+        || tcfg.lr <= 0.0
+        || [tcfg.tau, tcfg.fused_tau]
+            .iter()
+            .any(|v| v.is_nan() || *v <= 0.0)
     {
         return Err(cfg_bad(
             "epochs >= 1, batch >= 2, and lr, tau, fused_tau > 0 are required".into(),

@@ -16,7 +16,7 @@ use crate::synth::{Synth, SynthConfig};
 pub enum BenchCmd {
     /// ANN recall@k vs exact, QPS, p50/p99, build time, index size, open time, cold/warm first
     /// query, exact scan vs memory bandwidth; peers (hnswlib, FAISS) in the same run with --python.
-    Recall(super::index::RecallArgs),
+    Recall(Box<super::index::RecallArgs>),
     /// Ingest throughput (NDJSON over HTTP, BDD-X-shaped with video) and exact-query latency.
     Ingest {
         #[arg(long, default_value_t = 100_000)]
@@ -65,7 +65,7 @@ pub enum BenchCmd {
 
 pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
     if let BenchCmd::Recall(a) = cmd {
-        return super::index::bench_recall(a);
+        return super::index::bench_recall(*a);
     }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

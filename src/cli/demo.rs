@@ -193,21 +193,38 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
 
     let pipeline = pipeline_section(&svc, "bddx-real")?;
 
+    // 4. An HNSW index over the synthetic collection, checked against exact answers.
+    let bodies: Vec<Value> = synth_queries.iter().map(|(b, _)| b.clone()).collect();
+    let (index_report, index_human) = super::demo_ml::index_section(&svc, "synth", &bodies, 10)?;
+
+    // 5. The SafeAuto ranking projector trained on the excerpt, against the baseline.
+    let act1 = |svc: &Service, qs: &[(Value, Value)]| -> Result<f64, CliError> {
+        Ok(evaluate(svc, "bddx-real", qs, 0, "")?.report["act_at_1"]
+            .as_f64()
+            .unwrap_or(f64::NAN))
+    };
+    let (proj_report, proj_human) =
+        super::demo_ml::projector_section(&svc, "bddx-real", &real_queries, act1)?;
+
     let report = json!({
         "database": dir.display().to_string(),
         "embedder": "baseline",
         "synthetic": synth.report,
         "bddx_real_excerpt": real.report,
         "pipeline": pipeline.report,
+        "index": index_report,
+        "projector": proj_report,
     });
     emit(a.json.json, &report, || {
         format!(
-            "safeauto-db demo: database at {} ({})\n\n{}\n{}\n{}",
+            "safeauto-db demo: database at {} ({})\n\n{}\n{}\n{}\n{}\n{}",
             dir.display(),
             if a.dir.is_some() { "kept" } else { "temporary" },
             synth.human,
             real.human,
-            pipeline.human
+            pipeline.human,
+            index_human,
+            proj_human
         )
     });
     Ok(())

@@ -16,10 +16,19 @@ fn ids(r: &crate::query::QueryResult) -> Vec<String> {
 }
 
 /// Build an index over `coll` and measure recall@k of the ANN answers against exact ones.
-pub fn index_section(svc: &Service, coll: &str, queries: &[Value], k: usize) -> Result<(Value, String), CliError> {
+pub fn index_section(
+    svc: &Service,
+    coll: &str,
+    queries: &[Value],
+    k: usize,
+) -> Result<(Value, String), CliError> {
     let n = svc.info(coll)?.stats.experiences;
     let bar = Progress::new(n as u64, "build-index");
-    let params = safeauto_index::IndexParams { m: 16, ef_construction: 100, ..Default::default() };
+    let params = safeauto_index::IndexParams {
+        m: 16,
+        ef_construction: 100,
+        ..Default::default()
+    };
     let summary = svc.build_index(coll, &params, &mut |p| bar.set(p.done as u64))?;
     bar.finish();
     let (mut found, mut total, mut ann_ms, mut exact_ms) = (0usize, 0usize, 0f64, 0f64);
@@ -71,9 +80,17 @@ pub fn projector_section(
     act_at_1: impl Fn(&Service, &[(Value, Value)]) -> Result<f64, CliError>,
 ) -> Result<(Value, String), CliError> {
     let baseline = act_at_1(svc, queries)?;
-    let req = TrainRequest { epochs: 100, ..TrainRequest::default() };
+    let req = TrainRequest {
+        epochs: 100,
+        ..TrainRequest::default()
+    };
     let bar = Progress::new(req.epochs as u64, "train");
-    let out = svc.train(coll, &req, &mut |p| bar.set(p.epoch as u64), &AtomicBool::new(false))?;
+    let out = svc.train(
+        coll,
+        &req,
+        &mut |p| bar.set(p.epoch as u64),
+        &AtomicBool::new(false),
+    )?;
     bar.finish();
     let projector = act_at_1(svc, queries)?;
     let report = json!({

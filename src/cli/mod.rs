@@ -4,6 +4,7 @@
 mod bench;
 mod data;
 mod demo;
+mod demo_ml;
 mod index;
 mod pipeline;
 mod progress;
@@ -182,8 +183,6 @@ pub enum Cmd {
         collection: String,
         model: String,
     },
-    /// Retrieval quality (act@1, sim@k, gain@k) of the baseline and projector variants.
-    EvalRetrieval(train::RetrievalArgs),
     /// The main job on an embedded default: build a database, ingest, query, print a report.
     Demo(demo::DemoArgs),
     /// Measurements (all report JSON with --json).
@@ -315,7 +314,6 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             collection,
             model,
         } => train::use_embedder(&data, &collection, &model),
-        Cmd::EvalRetrieval(a) => train::eval_retrieval(a),
         Cmd::Demo(a) => demo::run(a),
         Cmd::Bench { what } => bench::run(what),
     }

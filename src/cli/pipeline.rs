@@ -211,6 +211,8 @@ pub enum MlnCmd {
 
 #[derive(Subcommand, Debug)]
 pub enum EvalCmd {
+    /// Retrieval quality (act@1, sim@k, gain@k) of the baseline and projector variants.
+    Retrieval(super::train::RetrievalArgs),
     /// Exact-set accuracy of the action-text parser against `action_predicates`.
     Parser {
         /// bddx-real JSONL files (repeatable).
@@ -470,6 +472,7 @@ fn drive_human(r: &drive::EvalDriveReport) -> String {
 
 pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
     match cmd {
+        EvalCmd::Retrieval(a) => super::train::eval_retrieval(a)?,
         EvalCmd::Parser { queries, top, json } => {
             let mut rows = Vec::new();
             for f in &queries {
