@@ -1,33 +1,14 @@
 //! The binary end to end: crash safety under kill -9, importing and querying bddx-real through
 //! the CLI and REST, and the demo.
 
+mod common;
+
+use common::{bddx_files, BIN};
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
 use serde_json::{json, Value};
-
-const BIN: &str = env!("CARGO_BIN_EXE_safeauto-db");
-
-fn repo() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
-/// The full bddx-real data if this checkout sits next to `shared/`, else the committed excerpt.
-fn bddx_files() -> (PathBuf, PathBuf, bool) {
-    let full = repo().join("../shared/data/bddx-real");
-    if full.join("train.jsonl").exists() {
-        (full.join("train.jsonl"), full.join("dev.jsonl"), true)
-    } else {
-        eprintln!("note: ../shared/data/bddx-real is absent; using the committed excerpt instead");
-        let ex = repo().join("examples/data");
-        (
-            ex.join("bddx-real-excerpt-train.jsonl"),
-            ex.join("bddx-real-excerpt-dev.jsonl"),
-            false,
-        )
-    }
-}
 
 fn run(args: &[&str]) -> Value {
     let out = Command::new(BIN).args(args).output().expect("run binary");

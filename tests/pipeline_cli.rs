@@ -1,34 +1,15 @@
 //! The pipeline commands of the binary: `mln check/infer`, `eval parser/control/drive`, `drive`.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use common::{bddx_files, repo, BIN};
+use std::path::Path;
 use std::process::{Command, Output};
 
 use serde_json::{json, Value};
 
-const BIN: &str = env!("CARGO_BIN_EXE_safeauto-db");
-
-fn repo() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
 fn schemas(f: &str) -> String {
     repo().join("schemas").join(f).display().to_string()
-}
-
-/// The full bddx-real data if this checkout sits next to `shared/`, else the committed excerpt.
-fn bddx_files() -> (PathBuf, PathBuf, bool) {
-    let full = repo().join("../shared/data/bddx-real");
-    if full.join("train.jsonl").exists() {
-        (full.join("train.jsonl"), full.join("dev.jsonl"), true)
-    } else {
-        eprintln!("note: ../shared/data/bddx-real is absent; using the committed excerpt instead");
-        let ex = repo().join("examples/data");
-        (
-            ex.join("bddx-real-excerpt-train.jsonl"),
-            ex.join("bddx-real-excerpt-dev.jsonl"),
-            false,
-        )
-    }
 }
 
 fn output(args: &[&str]) -> Output {

@@ -373,14 +373,9 @@ pub fn mln(cmd: MlnCmd) -> Result<(), CliError> {
                 config,
                 out,
             };
-            let mut bar: Option<Progress> = None;
-            let r = mln_cmd::learn(&args, &mut |p| {
-                let b = bar.get_or_insert_with(|| Progress::new(p.epochs as u64, "epochs"));
-                b.set(p.epoch as u64);
-            })?;
-            if let Some(b) = bar {
-                b.finish();
-            }
+            let mut bar = EpochBar::default();
+            let r = mln_cmd::learn(&args, &mut |p| bar.show(p.epoch, p.epochs))?;
+            bar.finish();
             emit(json.json, &to_json(&r), || r.to_string());
         }
         MlnCmd::Eval {
@@ -404,14 +399,9 @@ pub fn mln(cmd: MlnCmd) -> Result<(), CliError> {
                     sim_seed,
                     sim_fraction,
                 };
-                let mut bar: Option<Progress> = None;
-                let r = mln_cmd::bddx_report(&args, &mut |p| {
-                    let b = bar.get_or_insert_with(|| Progress::new(p.epochs as u64, "epochs"));
-                    b.set(p.epoch as u64);
-                })?;
-                if let Some(b) = bar {
-                    b.finish();
-                }
+                let mut bar = EpochBar::default();
+                let r = mln_cmd::bddx_report(&args, &mut |p| bar.show(p.epoch, p.epochs))?;
+                bar.finish();
                 emit(json.json, &to_json(&r), || r.to_string());
             } else {
                 let rules = rules.ok_or_else(|| CliError::Input("--rules is required".into()))?;
@@ -468,6 +458,24 @@ fn drive_human(r: &drive::EvalDriveReport) -> String {
         signal_line("speed", &r.kinematic.speed),
         signal_line("course", &r.kinematic.course),
     )
+}
+
+/// A progress bar for learning epochs, created when the total is first known.
+#[derive(Default)]
+struct EpochBar(Option<Progress>);
+
+impl EpochBar {
+    fn show(&mut self, epoch: usize, epochs: usize) {
+        self.0
+            .get_or_insert_with(|| Progress::new(epochs as u64, "epochs"))
+            .set(epoch as u64);
+    }
+
+    fn finish(self) {
+        if let Some(b) = self.0 {
+            b.finish();
+        }
+    }
 }
 
 pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {

@@ -2,7 +2,7 @@
 
 #![allow(dead_code)]
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use safeauto_db::http::{metrics::Metrics, router, AppState};
@@ -132,4 +132,27 @@ pub async fn wait_job_at(url: &str) -> Value {
         tokio::time::sleep(std::time::Duration::from_millis(50)).await;
     }
     panic!("job at {url} did not finish");
+}
+
+/// The binary under test.
+pub const BIN: &str = env!("CARGO_BIN_EXE_safeauto-db");
+
+pub fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The full bddx-real data if this checkout sits next to `shared/`, else the committed excerpt.
+pub fn bddx_files() -> (PathBuf, PathBuf, bool) {
+    let full = repo().join("../shared/data/bddx-real");
+    if full.join("train.jsonl").exists() {
+        (full.join("train.jsonl"), full.join("dev.jsonl"), true)
+    } else {
+        eprintln!("note: ../shared/data/bddx-real is absent; using the committed excerpt instead");
+        let ex = repo().join("examples/data");
+        (
+            ex.join("bddx-real-excerpt-train.jsonl"),
+            ex.join("bddx-real-excerpt-dev.jsonl"),
+            false,
+        )
+    }
 }
