@@ -220,14 +220,14 @@ fn init_tracing(filter: &str) {
 
 /// Print a report: JSON when asked, else its human rendering.
 pub fn emit(json: bool, value: &serde_json::Value, human: impl FnOnce() -> String) {
-    if json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(value).unwrap_or_else(|_| value.to_string())
-        );
+    use std::io::Write;
+    let text = if json {
+        serde_json::to_string_pretty(value).unwrap_or_else(|_| value.to_string())
     } else {
-        println!("{}", human());
-    }
+        human()
+    };
+    // A closed pipe (`| head`) is the reader's choice, not an error worth a panic.
+    let _ = writeln!(std::io::stdout().lock(), "{text}");
 }
 
 pub fn run(cli: Cli) -> Result<(), CliError> {
