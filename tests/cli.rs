@@ -11,18 +11,7 @@ use std::process::{Child, Command, Stdio};
 use serde_json::{json, Value};
 
 fn run(args: &[&str]) -> Value {
-    let out = Command::new(BIN).args(args).output().expect("run binary");
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "{args:?}: not JSON ({e}): {}",
-            String::from_utf8_lossy(&out.stdout)
-        )
-    })
+    common::run_json(args)
 }
 
 fn serve(data: &Path) -> (Child, String) {

@@ -17,18 +17,7 @@ fn output(args: &[&str]) -> Output {
 }
 
 fn run(args: &[&str]) -> Value {
-    let out = output(args);
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "{args:?}: not JSON ({e}): {}",
-            String::from_utf8_lossy(&out.stdout)
-        )
-    })
+    common::run_json(args)
 }
 
 fn lines(n: usize, path: &Path) -> usize {

@@ -156,3 +156,22 @@ pub fn bddx_files() -> (PathBuf, PathBuf, bool) {
         )
     }
 }
+
+/// Run the binary with `args`, assert success, and parse its stdout as JSON.
+pub fn run_json(args: &[&str]) -> Value {
+    let out = std::process::Command::new(BIN)
+        .args(args)
+        .output()
+        .expect("run binary");
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{args:?}: not JSON ({e}): {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
