@@ -185,7 +185,13 @@ pub fn build(
         total: n,
     });
     let t1 = Instant::now();
-    let repaired = gbuild::repair(&mut graph, vectors, dim, params.ef_construction);
+    let repaired = gbuild::repair(
+        &mut graph,
+        vectors,
+        dim,
+        params.ef_construction,
+        2 * params.m,
+    );
     if repaired > 0 {
         tracing::info!(repaired, "linked unreachable points");
     }
@@ -214,7 +220,7 @@ pub fn build(
         params: params.clone(),
         entry_point: graph.entry,
         max_level: graph.max_level,
-        level0_edges: flat.l0_adj.len() as u64,
+        level0_edges: flat.l0_edges,
         unreachable_repaired: repaired,
         build_seconds: 0.0,
         created_unix_s: std::time::SystemTime::now()
@@ -230,8 +236,7 @@ pub fn build(
         (Kind::IdOffsets, bytes_of(&id_off)),
         (Kind::IdBlob, &id_blob),
         (Kind::IdSorted, bytes_of(&id_sorted)),
-        (Kind::L0Offsets, bytes_of(&flat.l0_off)),
-        (Kind::L0Adjacency, bytes_of(&flat.l0_adj)),
+        (Kind::L0Blocks, bytes_of(&flat.l0)),
         (Kind::UpperPtr, bytes_of(&flat.up_ptr)),
         (Kind::UpperOffsets, bytes_of(&flat.up_off)),
         (Kind::UpperAdjacency, bytes_of(&flat.up_adj)),

@@ -18,7 +18,8 @@ use std::io::Write;
 use std::path::Path;
 
 pub(crate) const MAGIC: &[u8; 8] = b"SAFEIDX\0";
-pub(crate) const VERSION: u32 = 1;
+/// 2: level 0 as fixed-stride blocks (`graph_l0_blocks`) instead of CSR offsets + adjacency.
+pub(crate) const VERSION: u32 = 2;
 const TABLE_AT: usize = 24;
 const ENTRY: usize = 32;
 const ALIGN: u64 = 64;
@@ -32,8 +33,8 @@ pub(crate) enum Kind {
     IdOffsets = 2,
     IdBlob = 3,
     IdSorted = 4,
-    L0Offsets = 5,
-    L0Adjacency = 6,
+    // 5 was the level-0 CSR offsets of format 1.
+    L0Blocks = 6,
     UpperPtr = 7,
     UpperOffsets = 8,
     UpperAdjacency = 9,
@@ -42,17 +43,17 @@ pub(crate) enum Kind {
     QuantF16 = 12,
 }
 
+/// One past the largest discriminant (arrays indexed by `kind as usize`).
 pub(crate) const KINDS: usize = 13;
 
 impl Kind {
-    pub(crate) const ALL: [Kind; KINDS] = [
+    pub(crate) const ALL: [Kind; 12] = [
         Kind::Meta,
         Kind::Vectors,
         Kind::IdOffsets,
         Kind::IdBlob,
         Kind::IdSorted,
-        Kind::L0Offsets,
-        Kind::L0Adjacency,
+        Kind::L0Blocks,
         Kind::UpperPtr,
         Kind::UpperOffsets,
         Kind::UpperAdjacency,
@@ -68,8 +69,7 @@ impl Kind {
             Kind::IdOffsets => "id_offsets",
             Kind::IdBlob => "id_blob",
             Kind::IdSorted => "id_sorted",
-            Kind::L0Offsets => "graph_l0_offsets",
-            Kind::L0Adjacency => "graph_l0_adjacency",
+            Kind::L0Blocks => "graph_l0_blocks",
             Kind::UpperPtr => "graph_upper_ptr",
             Kind::UpperOffsets => "graph_upper_offsets",
             Kind::UpperAdjacency => "graph_upper_adjacency",
@@ -80,7 +80,7 @@ impl Kind {
     }
 
     fn from_u32(v: u32) -> Option<Kind> {
-        Kind::ALL.get(v as usize).copied()
+        Kind::ALL.iter().copied().find(|&k| k as u32 == v)
     }
 }
 

@@ -119,13 +119,12 @@ impl Index {
         if dim == 0 || n > u32::MAX as u64 {
             return Err(corrupt(Kind::Meta, format!("dim {dim}, count {n}")));
         }
-        let exact: [(Kind, Option<u64>); 9] = [
+        let exact: [(Kind, Option<u64>); 8] = [
             (Kind::Vectors, Some(n * dim * 4)),
             (Kind::IdOffsets, Some((n + 1) * 8)),
             (Kind::IdBlob, None),
             (Kind::IdSorted, Some(n * 4)),
-            (Kind::L0Offsets, Some((n + 1) * 8)),
-            (Kind::L0Adjacency, None),
+            (Kind::L0Blocks, None),
             (Kind::UpperPtr, Some(n * 4)),
             (Kind::UpperOffsets, None),
             (Kind::UpperAdjacency, None),
@@ -139,11 +138,14 @@ impl Index {
                 }
             }
         }
-        for (kind, unit) in [
-            (Kind::L0Adjacency, 4),
-            (Kind::UpperOffsets, 8),
-            (Kind::UpperAdjacency, 4),
-        ] {
+        let l0 = self.sections[Kind::L0Blocks as usize].map_or(0, |s| s.len);
+        if n > 0 && (l0 == 0 || !l0.is_multiple_of(4 * n)) {
+            return Err(corrupt(
+                Kind::L0Blocks,
+                format!("length {l0} is not a positive multiple of 4 x {n} nodes"),
+            ));
+        }
+        for (kind, unit) in [(Kind::UpperOffsets, 8), (Kind::UpperAdjacency, 4)] {
             let len = self.sections[kind as usize].map_or(0, |s| s.len);
             if !len.is_multiple_of(unit) {
                 return Err(corrupt(
@@ -244,9 +246,11 @@ impl Index {
     }
 
     fn graph(&self) -> FlatGraph<'_> {
+        let l0 = self.view(Kind::L0Blocks);
         FlatGraph {
-            l0_off: self.view(Kind::L0Offsets),
-            l0_adj: self.view(Kind::L0Adjacency),
+            // Checked at open: a positive multiple of the node count.
+            stride: l0.len() / self.meta.count.max(1),
+            l0,
             up_ptr: self.view(Kind::UpperPtr),
             up_off: self.view(Kind::UpperOffsets),
             up_adj: self.view(Kind::UpperAdjacency),

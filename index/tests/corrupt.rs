@@ -59,6 +59,18 @@ fn bad_magic_version_and_table() {
         Index::open(&p).unwrap_err(),
         IndexError::BadMagic { .. }
     ));
+    // Format 1 (level 0 as CSR) is refused by number, not misread.
+    let mut b = bytes.clone();
+    b[8] = 1;
+    std::fs::write(&p, &b).unwrap();
+    assert!(matches!(
+        Index::open(&p).unwrap_err(),
+        IndexError::UnsupportedVersion {
+            found: 1,
+            supported: 2,
+            ..
+        }
+    ));
     let mut b = bytes.clone();
     b[8] = 99;
     std::fs::write(&p, &b).unwrap();

@@ -5,7 +5,7 @@
 
 use super::search::{beam, greedy, Space, Visited, VISITED};
 use super::Neighbors;
-use crate::kernel::dot_body;
+use crate::kernel::{BestKern, Kern, Portable};
 use crate::topk::Hit;
 use parking_lot::{Mutex, RwLock};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -46,20 +46,37 @@ struct Building<'a> {
     entry: RwLock<(u32, usize)>,
 }
 
-impl Neighbors for Building<'_> {
+/// A neighbour list copied out from under its lock (the caller scores vectors for a while).
+pub(crate) struct Copied {
+    buf: [u32; 128],
+    len: usize,
+}
+
+impl std::ops::Deref for Copied {
+    type Target = [u32];
     #[inline(always)]
-    fn with<R>(&self, node: u32, level: usize, f: impl FnOnce(&[u32]) -> R) -> R {
-        // Copy under the lock, call outside it: `f` may score vectors for a while.
-        let mut buf = [0u32; 128];
-        let mut len = 0;
-        {
-            let l = self.links[node as usize].lock();
-            if let Some(list) = l.get(level) {
-                len = list.len().min(buf.len());
-                buf[..len].copy_from_slice(&list[..len]);
-            }
+    fn deref(&self) -> &[u32] {
+        &self.buf[..self.len]
+    }
+}
+
+impl Neighbors for Building<'_> {
+    type List<'a>
+        = Copied
+    where
+        Self: 'a;
+    #[inline(always)]
+    fn list(&self, node: u32, level: usize) -> Copied {
+        let mut c = Copied {
+            buf: [0u32; 128],
+            len: 0,
+        };
+        let l = self.links[node as usize].lock();
+        if let Some(list) = l.get(level) {
+            c.len = list.len().min(c.buf.len());
+            c.buf[..c.len].copy_from_slice(&list[..c.len]);
         }
-        f(&buf[..len])
+        c
     }
 }
 
@@ -73,14 +90,22 @@ impl Building<'_> {
     /// Heuristic selection: keep a candidate only if it is closer to the base than to every
     /// neighbour already kept (this spreads links across directions and keeps clusters bridged).
     #[inline(always)]
-    fn select(&self, cands: &[Hit], m: usize) -> Vec<u32> {
+    fn select<K: Kern>(&self, kern: K, cands: &[Hit], m: usize) -> Vec<u32> {
         let mut kept: Vec<u32> = Vec::with_capacity(m);
         for c in cands {
             if kept.len() >= m {
                 break;
             }
+            // A plain loop, not `iter().all(closure)`: see `Neighbors` on closures and AVX2.
             let cv = self.vec(c.row);
-            if kept.iter().all(|&k| dot_body(cv, self.vec(k)) <= c.score) {
+            let mut diverse = true;
+            for &k in &kept {
+                if kern.dot(cv, self.vec(k)) > c.score {
+                    diverse = false;
+                    break;
+                }
+            }
+            if diverse {
                 kept.push(c.row);
             }
         }
@@ -88,15 +113,15 @@ impl Building<'_> {
     }
 
     #[inline(always)]
-    fn insert(&self, q: u32, level: usize, vis: &mut Visited) {
+    fn insert<K: Kern>(&self, kern: K, q: u32, level: usize, vis: &mut Visited) {
         let qv = self.vec(q);
         let (entry, top) = *self.entry.read();
         let mut ep = Hit {
             row: entry,
-            score: self.sp.score(entry, qv),
+            score: self.sp.score(kern, entry, qv),
         };
         for l in (level + 1..=top).rev() {
-            ep = greedy(self, &self.sp, qv, ep, l);
+            ep = greedy(self, &self.sp, kern, qv, ep, l);
         }
         let mut eps = vec![ep];
         for l in (0..=level.min(top)).rev() {
@@ -104,6 +129,7 @@ impl Building<'_> {
             let cands: Vec<Hit> = beam(
                 self,
                 &self.sp,
+                kern,
                 qv,
                 &eps,
                 self.cfg.ef_construction,
@@ -114,11 +140,11 @@ impl Building<'_> {
             .into_iter()
             .filter(|h| h.row != q)
             .collect();
-            let chosen = self.select(&cands, self.cfg.m);
+            let chosen = self.select(kern, &cands, self.cfg.m);
             self.links[q as usize].lock()[l] = chosen.clone();
             let cap = if l == 0 { 2 * self.cfg.m } else { self.cfg.m };
             for &nb in &chosen {
-                self.link_back(nb, q, l, cap);
+                self.link_back(kern, nb, q, l, cap);
             }
             if !cands.is_empty() {
                 eps = cands;
@@ -134,7 +160,7 @@ impl Building<'_> {
 
     /// Adds `q` to `nb`'s list on `level`, re-selecting with the heuristic when it overflows.
     #[inline(always)]
-    fn link_back(&self, nb: u32, q: u32, level: usize, cap: usize) {
+    fn link_back<K: Kern>(&self, kern: K, nb: u32, q: u32, level: usize, cap: usize) {
         let mut guard = self.links[nb as usize].lock();
         let Some(list) = guard.get_mut(level) else {
             return;
@@ -147,34 +173,53 @@ impl Building<'_> {
             return;
         }
         let nv = self.vec(nb);
-        let mut cands: Vec<Hit> = list
-            .iter()
-            .chain(std::iter::once(&q))
-            .map(|&r| Hit {
+        let mut cands: Vec<Hit> = Vec::with_capacity(list.len() + 1);
+        for &r in list.iter().chain(std::iter::once(&q)) {
+            cands.push(Hit {
                 row: r,
-                score: dot_body(nv, self.vec(r)),
-            })
-            .collect();
+                score: kern.dot(nv, self.vec(r)),
+            });
+        }
         crate::topk::sort_hits(&mut cands);
-        *list = self.select(&cands, cap);
+        *list = self.select(kern, &cands, cap);
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn insert_avx2(b: &Building, q: u32, level: usize, vis: &mut Visited) {
-    b.insert(q, level, vis)
+unsafe fn insert_avx2(
+    b: &Building,
+    kern: crate::kernel::Avx2,
+    q: u32,
+    level: usize,
+    vis: &mut Visited,
+) {
+    b.insert(kern, q, level, vis)
 }
 
-/// `b.insert` compiled with the best kernel this CPU has (`avx2` from `kernel::has_avx2`).
-fn insert_best(b: &Building, q: u32, level: usize, vis: &mut Visited, avx2: bool) {
-    #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        // SAFETY: the caller checked AVX2+FMA support.
-        return unsafe { insert_avx2(b, q, level, vis) };
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn insert_avx512(
+    b: &Building,
+    kern: crate::kernel::Avx512,
+    q: u32,
+    level: usize,
+    vis: &mut Visited,
+) {
+    b.insert(kern, q, level, vis)
+}
+
+/// `b.insert` compiled with the best kernel this CPU has.
+fn insert_best(b: &Building, q: u32, level: usize, vis: &mut Visited, kern: BestKern) {
+    match kern {
+        // SAFETY: a SIMD kernel value is only handed out after its CPU check.
+        #[cfg(target_arch = "x86_64")]
+        BestKern::Avx512(kn) => unsafe { insert_avx512(b, kn, q, level, vis) },
+        // SAFETY: as above.
+        #[cfg(target_arch = "x86_64")]
+        BestKern::Avx2(kn) => unsafe { insert_avx2(b, kn, q, level, vis) },
+        BestKern::Portable => b.insert(Portable, q, level, vis),
     }
-    let _ = avx2;
-    b.insert(q, level, vis)
 }
 
 /// Builds the graph over the `n x dim` unit vectors in `data`. `done` counts inserted points (for
@@ -198,12 +243,9 @@ pub(crate) fn build(
         entry: RwLock::new((0, levels.first().copied().unwrap_or(0))),
     };
     if n > 1 {
-        #[cfg(target_arch = "x86_64")]
-        let avx2 = crate::kernel::has_avx2();
-        #[cfg(not(target_arch = "x86_64"))]
-        let avx2 = false;
+        let kern = crate::kernel::best_kern();
         let work = |i: usize| {
-            VISITED.with(|v| insert_best(&b, i as u32, levels[i], &mut v.borrow_mut(), avx2));
+            VISITED.with(|v| insert_best(&b, i as u32, levels[i], &mut v.borrow_mut(), kern));
             done.fetch_add(1, Ordering::Relaxed);
         };
         if threads == 1 {
@@ -225,9 +267,15 @@ pub(crate) fn build(
     }
 }
 
+/// How many reachable nodes link each orphan. One link from the nearest reachable node is not
+/// enough: a search for the orphan's own vector at a small ef often settles next to it without
+/// expanding that one host (seen in 2-thread builds, where link-back races orphan a few nodes).
+const REPAIR_LINKS: usize = 3;
+
 /// Level-0 reachability from the entry point; links every unreachable node from its nearest
-/// reachable neighbour (found by searching the graph for its vector). Returns how many it linked.
-pub(crate) fn repair(g: &mut Graph, data: &[f32], dim: usize, ef: usize) -> usize {
+/// reachable neighbours (found by searching the graph for its vector), preferring hosts with fewer
+/// than `cap` links so the fixed level-0 block stride stays `cap`. Returns how many it linked.
+pub(crate) fn repair(g: &mut Graph, data: &[f32], dim: usize, ef: usize, cap: usize) -> usize {
     let n = g.links.len();
     if n == 0 {
         return 0;
@@ -244,18 +292,39 @@ pub(crate) fn repair(g: &mut Graph, data: &[f32], dim: usize, ef: usize) -> usiz
             continue;
         }
         let q = &data[u as usize * dim..(u as usize + 1) * dim];
-        let view = LinksView(&g.links);
+        vis.reset(n);
+        // The search only walks reachable nodes, so its hits are reachable hosts, best first.
+        // Portable kernel: orphans are few, not worth a `#[target_feature]` copy.
         let ep = Hit {
             row: g.entry,
-            score: sp.score(g.entry, q),
+            score: sp.score(Portable, g.entry, q),
         };
-        vis.reset(n);
-        // The search only walks reachable nodes, so its best hit is a reachable host.
-        let host = beam(&view, &sp, q, &[ep], ef, 0, None, &mut vis)
-            .into_iter()
-            .find(|h| h.row != u && seen[h.row as usize])
-            .map_or(g.entry, |h| h.row);
-        g.links[host as usize][0].push(u);
+        let hits = beam(
+            &LinksView(&g.links),
+            &sp,
+            Portable,
+            q,
+            &[ep],
+            ef,
+            0,
+            None,
+            &mut vis,
+        );
+        let mut hosts: Vec<u32> = hits
+            .iter()
+            .filter(|h| {
+                h.row != u && seen[h.row as usize] && g.links[h.row as usize][0].len() < cap
+            })
+            .take(REPAIR_LINKS)
+            .map(|h| h.row)
+            .collect();
+        if hosts.is_empty() {
+            // Every candidate is full: overflow the best one (the block stride grows by one).
+            hosts.push(hits.iter().find(|h| h.row != u).map_or(g.entry, |h| h.row));
+        }
+        for h in hosts {
+            g.links[h as usize][0].push(u);
+        }
         repaired += 1;
         seen[u as usize] = true;
         stack.push(u);
@@ -279,11 +348,115 @@ fn flood(links: &Links, seen: &mut [bool], stack: &mut Vec<u32>) {
 pub(crate) struct LinksView<'a>(pub &'a Links);
 
 impl Neighbors for LinksView<'_> {
-    fn with<R>(&self, node: u32, level: usize, f: impl FnOnce(&[u32]) -> R) -> R {
-        f(self
-            .0
+    type List<'a>
+        = &'a [u32]
+    where
+        Self: 'a;
+    fn list(&self, node: u32, level: usize) -> &[u32] {
+        self.0
             .get(node as usize)
             .and_then(|l| l.get(level))
-            .map_or(&[], |v| v.as_slice()))
+            .map_or(&[], |v| v.as_slice())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::layout::{flatten, FlatGraph, NONE};
+
+    fn unit_rows(n: usize, dim: usize) -> Vec<f32> {
+        crate::bench::synth::LowRank::new(dim, 4, 0.5, 3).sample(n, 5)
+    }
+
+    fn built(data: &[f32], dim: usize) -> Graph {
+        let cfg = BuildCfg {
+            m: 4,
+            ef_construction: 32,
+            seed: 9,
+        };
+        build(data, dim, &cfg, 1, &AtomicUsize::new(0))
+    }
+
+    fn reachable(links: &Links, entry: u32) -> usize {
+        let mut seen = vec![false; links.len()];
+        seen[entry as usize] = true;
+        flood(links, &mut seen, &mut vec![entry]);
+        seen.iter().filter(|&&s| s).count()
+    }
+
+    /// Cuts every level-0 link into `victims`, making them orphans.
+    fn orphan(g: &mut Graph, victims: &[u32]) {
+        for l in &mut g.links {
+            l[0].retain(|x| !victims.contains(x));
+        }
+    }
+
+    #[test]
+    fn repair_links_orphans_from_hosts_with_room() {
+        let (n, dim) = (400, 16);
+        let data = unit_rows(n, dim);
+        let mut g = built(&data, dim);
+        let victims: Vec<u32> = (0..n as u32)
+            .filter(|&r| r != g.entry)
+            .step_by(37)
+            .collect();
+        orphan(&mut g, &victims);
+        let cap = 8;
+        // Leave room everywhere: the stride must stay `cap`.
+        for l in &mut g.links {
+            l[0].truncate(cap - 1);
+        }
+        assert!(reachable(&g.links, g.entry) < n);
+        let fixed = repair(&mut g, &data, dim, 32, cap);
+        assert!(fixed >= victims.len(), "{fixed} < {}", victims.len());
+        assert_eq!(reachable(&g.links, g.entry), n);
+        for &v in &victims {
+            let hosts = g.links.iter().filter(|l| l[0].contains(&v)).count();
+            assert!((1..=REPAIR_LINKS).contains(&hosts), "{v}: {hosts} hosts");
+        }
+        assert!(g.links.iter().all(|l| l[0].len() <= cap));
+        let flat = flatten(&g.links);
+        assert_eq!(flat.l0.len(), n * cap);
+    }
+
+    #[test]
+    fn full_hosts_overflow_one_block_and_search_still_reads_it() {
+        let (n, dim) = (300, 16);
+        let data = unit_rows(n, dim);
+        let mut g = built(&data, dim);
+        let victim = (0..n as u32).find(|&r| r != g.entry).unwrap_or(1);
+        orphan(&mut g, &[victim]);
+        // Cap 0: every host counts as full, so repair overflows exactly one.
+        assert_eq!(repair(&mut g, &data, dim, 32, 0), 1);
+        assert_eq!(reachable(&g.links, g.entry), n);
+        let hosts: Vec<usize> = (0..n)
+            .filter(|&h| g.links[h][0].contains(&victim))
+            .collect();
+        assert_eq!(hosts.len(), 1);
+        let host = hosts[0] as u32;
+        let flat = flatten(&g.links);
+        let stride = flat.l0.len() / n;
+        assert_eq!(
+            stride,
+            g.links.iter().map(|l| l[0].len()).max().unwrap_or(0)
+        );
+        let fg = FlatGraph {
+            l0: &flat.l0,
+            stride,
+            up_ptr: &flat.up_ptr,
+            up_off: &flat.up_off,
+            up_adj: &flat.up_adj,
+        };
+        let block = fg.neighbors(host, 0);
+        assert_eq!(block.len(), stride);
+        assert!(block.contains(&victim));
+        // Shorter lists are padded, and padding only follows real ids.
+        for node in 0..n as u32 {
+            let b = fg.neighbors(node, 0);
+            let real = b.iter().take_while(|&&x| x != NONE).count();
+            assert_eq!(real, g.links[node as usize][0].len());
+            assert!(b[real..].iter().all(|&x| x == NONE));
+        }
     }
 }

@@ -6,8 +6,17 @@ pub(crate) mod layout;
 pub(crate) mod search;
 
 /// Read access to neighbour lists, so construction (mutex-guarded lists) and serving (mmap'ed
-/// CSR arrays) share one search loop. Generic (not `dyn`) so the hot loop inlines.
+/// arrays) share one search loop. Generic (not `dyn`) so the hot loop inlines. It returns the list
+/// instead of taking a closure: a closure is its own function, and one that LLVM does not inline
+/// into the `#[target_feature]` caller is compiled without AVX2 (the dot product then runs on SSE).
 pub(crate) trait Neighbors {
-    /// Calls `f` with the neighbours of `node` on `level`. Ids are not trusted: the search checks them.
-    fn with<R>(&self, node: u32, level: usize, f: impl FnOnce(&[u32]) -> R) -> R;
+    /// A borrowed slice for mmap'ed lists, a copy for lists behind a lock.
+    type List<'a>: std::ops::Deref<Target = [u32]>
+    where
+        Self: 'a;
+    /// The neighbours of `node` on `level`. Ids are not trusted: the search checks them.
+    fn list(&self, node: u32, level: usize) -> Self::List<'_>;
+    /// Hint that `node`'s level-0 list is read soon (no-op where lists live behind locks).
+    #[inline(always)]
+    fn prefetch(&self, _node: u32) {}
 }

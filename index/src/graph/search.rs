@@ -9,7 +9,7 @@
 
 use super::Neighbors;
 use crate::filter::RowFilter;
-use crate::kernel::dot_body;
+use crate::kernel::{Kern, Portable};
 use crate::topk::{Hit, Worst};
 use std::cell::RefCell;
 use std::cmp::Ordering;
@@ -87,43 +87,39 @@ impl Space<'_> {
     }
 
     #[inline(always)]
-    pub(crate) fn score(&self, row: u32, q: &[f32]) -> f32 {
-        dot_body(self.vec(row), q)
+    pub(crate) fn score<K: Kern>(&self, kern: K, row: u32, q: &[f32]) -> f32 {
+        kern.dot(self.vec(row), q)
     }
 
     #[inline(always)]
     fn prefetch(&self, row: u32) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-            let v = self.vec(row);
-            for line in (0..v.len()).step_by(16) {
-                // SAFETY: prefetch is a hint; the address is inside `v`.
-                unsafe { _mm_prefetch::<_MM_HINT_T0>(v.as_ptr().add(line).cast()) };
-            }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        let _ = row;
+        crate::kernel::prefetch_lines(self.vec(row));
     }
 }
 
 /// Greedy walk on `level` from `start` towards `q`; returns the local best.
 #[inline(always)]
-pub(crate) fn greedy<G: Neighbors>(g: &G, sp: &Space, q: &[f32], start: Hit, level: usize) -> Hit {
+pub(crate) fn greedy<G: Neighbors, K: Kern>(
+    g: &G,
+    sp: &Space,
+    kern: K,
+    q: &[f32],
+    start: Hit,
+    level: usize,
+) -> Hit {
     let mut cur = start;
     loop {
-        let next = g.with(cur.row, level, |nbs| {
-            let mut next = cur;
-            for &nb in nbs {
-                if (nb as usize) < sp.n {
-                    let s = sp.score(nb, q);
-                    if s > next.score {
-                        next = Hit { row: nb, score: s };
-                    }
-                }
+        let mut next = cur;
+        for &nb in g.list(cur.row, level).iter() {
+            // Level-0 blocks are padded with ids >= n; a corrupt id ends the list too.
+            if nb as usize >= sp.n {
+                break;
             }
-            next
-        });
+            let s = sp.score(kern, nb, q);
+            if s > next.score {
+                next = Hit { row: nb, score: s };
+            }
+        }
         if next.row == cur.row {
             return cur;
         }
@@ -135,9 +131,10 @@ pub(crate) fn greedy<G: Neighbors>(g: &G, sp: &Space, q: &[f32], start: Hit, lev
 /// hits, best first. `vis` must have been reset for this graph size.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-pub(crate) fn beam<G: Neighbors>(
+pub(crate) fn beam<G: Neighbors, K: Kern>(
     g: &G,
     sp: &Space,
+    kern: K,
     q: &[f32],
     eps: &[Hit],
     ef: usize,
@@ -170,17 +167,22 @@ pub(crate) fn beam<G: Neighbors>(
         if c.score < worst {
             break;
         }
+        // Most often the next node expanded: its list arrives while this one's are scored.
+        if let Some(next) = cand.peek() {
+            g.prefetch(next.0.row);
+        }
         fresh.clear();
-        g.with(c.row, level, |nbs| {
-            for &nb in nbs {
-                if (nb as usize) < sp.n && vis.insert(nb) {
-                    sp.prefetch(nb);
-                    fresh.push(nb);
-                }
+        for &nb in g.list(c.row, level).iter() {
+            if nb as usize >= sp.n {
+                break;
             }
-        });
+            if vis.insert(nb) {
+                sp.prefetch(nb);
+                fresh.push(nb);
+            }
+        }
         for &nb in &fresh {
-            let s = sp.score(nb, q);
+            let s = sp.score(kern, nb, q);
             if s > worst {
                 let h = Hit { row: nb, score: s };
                 cand.push(Best(h));
@@ -204,52 +206,62 @@ pub(crate) fn beam<G: Neighbors>(
 /// Full HNSW query: descend from `entry` (at `max_level`) to level 0, then beam search there.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn knn_body<G: Neighbors>(
+fn knn_body<G: Neighbors, K: Kern>(
     g: &G,
     sp: &Space,
+    kern: K,
     q: &[f32],
     entry: u32,
     max_level: usize,
     k: usize,
     ef: usize,
     filter: Option<&RowFilter>,
+    vis: &mut Visited,
 ) -> Vec<Hit> {
     if sp.n == 0 || entry as usize >= sp.n {
         return Vec::new();
     }
     let mut ep = Hit {
         row: entry,
-        score: sp.score(entry, q),
+        score: sp.score(kern, entry, q),
     };
     for level in (1..=max_level).rev() {
-        ep = greedy(g, sp, q, ep, level);
+        ep = greedy(g, sp, kern, q, ep, level);
     }
-    let mut hits = VISITED.with(|v| {
-        let mut v = v.borrow_mut();
-        v.reset(sp.n);
-        beam(g, sp, q, &[ep], ef.max(k), 0, filter, &mut v)
-    });
+    vis.reset(sp.n);
+    let mut hits = beam(g, sp, kern, q, &[ep], ef.max(k), 0, filter, vis);
     hits.truncate(k);
     hits
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn knn_avx2<G: Neighbors>(
-    g: &G,
-    sp: &Space,
-    q: &[f32],
-    entry: u32,
-    max_level: usize,
-    k: usize,
-    ef: usize,
-    filter: Option<&RowFilter>,
-) -> Vec<Hit> {
-    knn_body(g, sp, q, entry, max_level, k, ef, filter)
+/// Monomorphises `$body::<.., $kern>` inside a `#[target_feature]` function, so the body and its
+/// inlined kernel are compiled with those features.
+macro_rules! with_features {
+    ($name:ident, $features:literal, $kern:ty) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn $name<G: Neighbors>(
+            g: &G,
+            sp: &Space,
+            kern: $kern,
+            q: &[f32],
+            entry: u32,
+            max_level: usize,
+            k: usize,
+            ef: usize,
+            filter: Option<&RowFilter>,
+            vis: &mut Visited,
+        ) -> Vec<Hit> {
+            knn_body(g, sp, kern, q, entry, max_level, k, ef, filter, vis)
+        }
+    };
 }
+with_features!(knn_avx2, "avx2,fma", crate::kernel::Avx2);
+with_features!(knn_avx512, "avx512f,avx2,fma", crate::kernel::Avx512);
 
-/// [`knn_body`] with the best kernel this CPU has.
+/// [`knn_body`] with the best kernel this CPU has, on this thread's visited set. The thread-local
+/// borrow happens out here: the body must not sit in a closure (see [`Neighbors`]).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn knn<G: Neighbors>(
     g: &G,
@@ -261,10 +273,23 @@ pub(crate) fn knn<G: Neighbors>(
     ef: usize,
     filter: Option<&RowFilter>,
 ) -> Vec<Hit> {
-    #[cfg(target_arch = "x86_64")]
-    if crate::kernel::has_avx2() {
-        // SAFETY: the CPU supports AVX2+FMA (checked just above).
-        return unsafe { knn_avx2(g, sp, q, entry, max_level, k, ef, filter) };
-    }
-    knn_body(g, sp, q, entry, max_level, k, ef, filter)
+    use crate::kernel::BestKern;
+    VISITED.with(|v| {
+        let vis = &mut *v.borrow_mut();
+        match crate::kernel::best_kern() {
+            // SAFETY: a SIMD kernel value is only handed out after its CPU check.
+            #[cfg(target_arch = "x86_64")]
+            BestKern::Avx512(kn) => unsafe {
+                knn_avx512(g, sp, kn, q, entry, max_level, k, ef, filter, vis)
+            },
+            // SAFETY: as above.
+            #[cfg(target_arch = "x86_64")]
+            BestKern::Avx2(kn) => unsafe {
+                knn_avx2(g, sp, kn, q, entry, max_level, k, ef, filter, vis)
+            },
+            BestKern::Portable => {
+                knn_body(g, sp, Portable, q, entry, max_level, k, ef, filter, vis)
+            }
+        }
+    })
 }
