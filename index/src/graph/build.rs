@@ -46,37 +46,16 @@ struct Building<'a> {
     entry: RwLock<(u32, usize)>,
 }
 
-/// A neighbour list copied out from under its lock (the caller scores vectors for a while).
-pub(crate) struct Copied {
-    buf: [u32; 128],
-    len: usize,
-}
-
-impl std::ops::Deref for Copied {
-    type Target = [u32];
-    #[inline(always)]
-    fn deref(&self) -> &[u32] {
-        &self.buf[..self.len]
-    }
-}
-
 impl Neighbors for Building<'_> {
-    type List<'a>
-        = Copied
-    where
-        Self: 'a;
     #[inline(always)]
-    fn list(&self, node: u32, level: usize) -> Copied {
-        let mut c = Copied {
-            buf: [0u32; 128],
-            len: 0,
-        };
-        let l = self.links[node as usize].lock();
-        if let Some(list) = l.get(level) {
-            c.len = list.len().min(c.buf.len());
-            c.buf[..c.len].copy_from_slice(&list[..c.len]);
+    fn list<'a>(&'a self, node: u32, level: usize, buf: &'a mut Vec<u32>) -> &'a [u32] {
+        // Copy under the lock, score outside it. Only the list's own length is copied: a fixed
+        // 128-slot copy returned by value was 15% of build time in memmove.
+        buf.clear();
+        if let Some(list) = self.links[node as usize].lock().get(level) {
+            buf.extend_from_slice(list);
         }
-        c
+        buf
     }
 }
 
@@ -348,11 +327,7 @@ fn flood(links: &Links, seen: &mut [bool], stack: &mut Vec<u32>) {
 pub(crate) struct LinksView<'a>(pub &'a Links);
 
 impl Neighbors for LinksView<'_> {
-    type List<'a>
-        = &'a [u32]
-    where
-        Self: 'a;
-    fn list(&self, node: u32, level: usize) -> &[u32] {
+    fn list<'a>(&'a self, node: u32, level: usize, _buf: &'a mut Vec<u32>) -> &'a [u32] {
         self.0
             .get(node as usize)
             .and_then(|l| l.get(level))

@@ -90,12 +90,8 @@ impl FlatGraph<'_> {
 }
 
 impl Neighbors for FlatGraph<'_> {
-    type List<'a>
-        = &'a [u32]
-    where
-        Self: 'a;
     #[inline(always)]
-    fn list(&self, node: u32, level: usize) -> &[u32] {
+    fn list<'a>(&'a self, node: u32, level: usize, _buf: &'a mut Vec<u32>) -> &'a [u32] {
         self.neighbors(node, level)
     }
 

@@ -10,12 +10,10 @@ pub(crate) mod search;
 /// instead of taking a closure: a closure is its own function, and one that LLVM does not inline
 /// into the `#[target_feature]` caller is compiled without AVX2 (the dot product then runs on SSE).
 pub(crate) trait Neighbors {
-    /// A borrowed slice for mmap'ed lists, a copy for lists behind a lock.
-    type List<'a>: std::ops::Deref<Target = [u32]>
-    where
-        Self: 'a;
-    /// The neighbours of `node` on `level`. Ids are not trusted: the search checks them.
-    fn list(&self, node: u32, level: usize) -> Self::List<'_>;
+    /// The neighbours of `node` on `level`: borrowed from `self` (mmap'ed lists) or copied into
+    /// `buf` (lists behind a lock; the caller scores vectors for a while after). Ids are not
+    /// trusted: the search checks them.
+    fn list<'a>(&'a self, node: u32, level: usize, buf: &'a mut Vec<u32>) -> &'a [u32];
     /// Hint that `node`'s level-0 list is read soon (no-op where lists live behind locks).
     #[inline(always)]
     fn prefetch(&self, _node: u32) {}

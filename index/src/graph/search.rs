@@ -108,9 +108,10 @@ pub(crate) fn greedy<G: Neighbors, K: Kern>(
     level: usize,
 ) -> Hit {
     let mut cur = start;
+    let mut buf = Vec::new();
     loop {
         let mut next = cur;
-        for &nb in g.list(cur.row, level).iter() {
+        for &nb in g.list(cur.row, level, &mut buf) {
             // Level-0 blocks are padded with ids >= n; a corrupt id ends the list too.
             if nb as usize >= sp.n {
                 break;
@@ -158,6 +159,7 @@ pub(crate) fn beam<G: Neighbors, K: Kern>(
         res.pop();
     }
     let mut fresh: Vec<u32> = Vec::with_capacity(256);
+    let mut buf = Vec::new();
     let mut worst = if res.len() >= ef {
         res.peek().map_or(f32::NEG_INFINITY, |w| w.0.score)
     } else {
@@ -172,7 +174,7 @@ pub(crate) fn beam<G: Neighbors, K: Kern>(
             g.prefetch(next.0.row);
         }
         fresh.clear();
-        for &nb in g.list(c.row, level).iter() {
+        for &nb in g.list(c.row, level, &mut buf) {
             if nb as usize >= sp.n {
                 break;
             }
