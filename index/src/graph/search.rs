@@ -10,16 +10,17 @@
 use super::Neighbors;
 use crate::filter::RowFilter;
 use crate::kernel::{Kern, Portable};
-use crate::topk::{Hit, Worst};
+use crate::topk::Hit;
 use std::cell::RefCell;
-use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
-/// Visited marks with an epoch counter, so clearing between searches is O(1).
+/// Visited marks with an epoch counter, so clearing between searches is O(1) (a real clear every
+/// 65535 searches). u16 tags halve the footprint that competes with vectors for cache (hnswlib's
+/// choice too).
 #[derive(Default)]
 pub(crate) struct Visited {
-    tags: Vec<u32>,
-    epoch: u32,
+    tags: Vec<u16>,
+    epoch: u16,
 }
 
 impl Visited {
@@ -49,26 +50,51 @@ thread_local! {
     pub(crate) static VISITED: RefCell<Visited> = RefCell::new(Visited::default());
 }
 
-/// Candidate ordered best-first (max-heap by score).
-#[derive(Clone, Copy)]
-struct Best(Hit);
-impl PartialEq for Best {
-    fn eq(&self, o: &Self) -> bool {
-        self.cmp(o) == Ordering::Equal
+/// `x` as a u32 whose unsigned order is `f32::total_cmp`'s order.
+#[inline(always)]
+fn ord_bits(x: f32) -> u32 {
+    let b = x.to_bits();
+    if b >> 31 == 1 {
+        !b
+    } else {
+        b | 0x8000_0000
     }
 }
-impl Eq for Best {}
-impl PartialOrd for Best {
-    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
-        Some(self.cmp(o))
+
+#[inline(always)]
+fn from_ord_bits(o: u32) -> f32 {
+    f32::from_bits(if o >> 31 == 1 { o & 0x7fff_ffff } else { !o })
+}
+
+// The beam's heaps hold packed u64 keys: one integer compare per sift step instead of a float
+// total_cmp plus a row tie-break. The orders are those of `Best`/`topk::Worst` before: higher score
+// first, ties to the lower row.
+
+/// Candidate key, greatest = best: score, then lower row.
+#[inline(always)]
+fn best_key(h: Hit) -> u64 {
+    (ord_bits(h.score) as u64) << 32 | !h.row as u64
+}
+
+#[inline(always)]
+fn from_best_key(k: u64) -> Hit {
+    Hit {
+        row: !(k as u32),
+        score: from_ord_bits((k >> 32) as u32),
     }
 }
-impl Ord for Best {
-    fn cmp(&self, o: &Self) -> Ordering {
-        self.0
-            .score
-            .total_cmp(&o.0.score)
-            .then(o.0.row.cmp(&self.0.row))
+
+/// Result key, greatest = worst: lower score, then higher row (the one to evict).
+#[inline(always)]
+fn worst_key(h: Hit) -> u64 {
+    (!ord_bits(h.score) as u64) << 32 | h.row as u64
+}
+
+#[inline(always)]
+fn from_worst_key(k: u64) -> Hit {
+    Hit {
+        row: k as u32,
+        score: from_ord_bits(!((k >> 32) as u32)),
     }
 }
 
@@ -145,33 +171,34 @@ pub(crate) fn beam<G: Neighbors, K: Kern>(
 ) -> Vec<Hit> {
     let ef = ef.max(1);
     let allowed = |r: u32| filter.is_none_or(|f| f.contains(r));
-    let mut cand: BinaryHeap<Best> = BinaryHeap::with_capacity(ef * 4);
-    let mut res: BinaryHeap<Worst> = BinaryHeap::with_capacity(ef + 1);
+    let mut cand: BinaryHeap<u64> = BinaryHeap::with_capacity(ef * 4);
+    let mut res: BinaryHeap<u64> = BinaryHeap::with_capacity(ef + 1);
     for &e in eps {
         if vis.insert(e.row) {
-            cand.push(Best(e));
+            cand.push(best_key(e));
             if allowed(e.row) {
-                res.push(Worst(e));
+                res.push(worst_key(e));
             }
         }
     }
     while res.len() > ef {
         res.pop();
     }
+    let threshold = |res: &BinaryHeap<u64>| match res.peek() {
+        Some(&w) if res.len() >= ef => from_worst_key(w).score,
+        _ => f32::NEG_INFINITY,
+    };
     let mut fresh: Vec<u32> = Vec::with_capacity(256);
     let mut buf = Vec::new();
-    let mut worst = if res.len() >= ef {
-        res.peek().map_or(f32::NEG_INFINITY, |w| w.0.score)
-    } else {
-        f32::NEG_INFINITY
-    };
-    while let Some(Best(c)) = cand.pop() {
+    let mut worst = threshold(&res);
+    while let Some(ck) = cand.pop() {
+        let c = from_best_key(ck);
         if c.score < worst {
             break;
         }
         // Most often the next node expanded: its list arrives while this one's are scored.
-        if let Some(next) = cand.peek() {
-            g.prefetch(next.0.row);
+        if let Some(&next) = cand.peek() {
+            g.prefetch(from_best_key(next).row);
         }
         fresh.clear();
         for &nb in g.list(c.row, level, &mut buf) {
@@ -187,20 +214,21 @@ pub(crate) fn beam<G: Neighbors, K: Kern>(
             let s = sp.score(kern, nb, q);
             if s > worst {
                 let h = Hit { row: nb, score: s };
-                cand.push(Best(h));
+                cand.push(best_key(h));
                 if allowed(nb) {
-                    res.push(Worst(h));
-                    if res.len() > ef {
-                        res.pop();
+                    if res.len() < ef {
+                        res.push(worst_key(h));
+                    } else if let Some(mut top) = res.peek_mut() {
+                        // Full: `h` beats the top strictly, so replacing it (one sift) keeps the
+                        // same set as push + pop.
+                        *top = worst_key(h);
                     }
-                    if res.len() >= ef {
-                        worst = res.peek().map_or(f32::NEG_INFINITY, |w| w.0.score);
-                    }
+                    worst = threshold(&res);
                 }
             }
         }
     }
-    let mut out: Vec<Hit> = res.into_iter().map(|w| w.0).collect();
+    let mut out: Vec<Hit> = res.into_iter().map(from_worst_key).collect();
     crate::topk::sort_hits(&mut out);
     out
 }
@@ -294,4 +322,40 @@ pub(crate) fn knn<G: Neighbors>(
             }
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn heap_keys_round_trip_and_order_like_total_cmp_then_row() {
+        let xs = [
+            -1.0f32,
+            -0.5,
+            -0.0,
+            0.0,
+            1e-30,
+            0.25,
+            0.999,
+            1.0,
+            f32::NEG_INFINITY,
+        ];
+        for &a in &xs {
+            assert_eq!(from_ord_bits(ord_bits(a)).to_bits(), a.to_bits());
+            for &b in &xs {
+                assert_eq!(ord_bits(a).cmp(&ord_bits(b)), a.total_cmp(&b), "{a} {b}");
+            }
+        }
+        let h = |row, score| Hit { row, score };
+        for x in [h(3, 0.5), h(0, -1.0), h(u32::MAX - 1, 1.0)] {
+            assert_eq!(from_best_key(best_key(x)), x);
+            assert_eq!(from_worst_key(worst_key(x)), x);
+        }
+        // Best: higher score first, ties to the lower row. Worst: the reverse.
+        assert!(best_key(h(9, 0.6)) > best_key(h(1, 0.5)));
+        assert!(best_key(h(1, 0.5)) > best_key(h(2, 0.5)));
+        assert!(worst_key(h(1, 0.5)) > worst_key(h(9, 0.6)));
+        assert!(worst_key(h(2, 0.5)) > worst_key(h(1, 0.5)));
+    }
 }
