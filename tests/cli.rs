@@ -210,3 +210,57 @@ fn demo_runs_offline_and_retrieves_same_action_experiences() {
     assert_eq!(r["bddx_real_excerpt"]["queries"], 140);
     assert!(r["bddx_real_excerpt"]["act_at_1"].as_f64().unwrap() > 0.2);
 }
+
+/// `eval retrieval` on the committed excerpt: the baseline and the paper's projector are scored,
+/// and the hidden-label yardsticks behave as yardsticks (a classifier beats the majority answer,
+/// rows with the query's own label set are closer in text than random rows).
+#[test]
+fn eval_retrieval_reports_variants_and_label_yardsticks() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().to_str().unwrap();
+    let ex = common::repo().join("examples/data");
+    let train = ex.join("bddx-real-excerpt-train.jsonl");
+    let dev = ex.join("bddx-real-excerpt-dev.jsonl");
+    run(&[
+        "import",
+        "bddx-real",
+        "--data",
+        data,
+        "--collection",
+        "bx",
+        train.to_str().unwrap(),
+        "--json",
+    ]);
+    let r = run(&[
+        "eval",
+        "retrieval",
+        "--data",
+        data,
+        "--collection",
+        "bx",
+        "--queries",
+        dev.to_str().unwrap(),
+        "--variants",
+        "baseline,paper",
+        "--json",
+    ]);
+    assert_eq!(r["database"], 380);
+    assert_eq!(r["queries"], 140);
+    let vs = r["variants"].as_array().unwrap();
+    assert_eq!(vs.len(), 2);
+    for v in vs {
+        let rep = &v["report"];
+        let act = rep["act_at_1"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&act), "{v}");
+        assert_eq!(rep["at"].as_array().unwrap().len(), 2, "{v}");
+        assert!(rep["at"][0]["gain"].as_f64().unwrap().is_finite(), "{v}");
+    }
+    let c = &r["references"]["classifier"];
+    assert!(
+        c["query_accuracy"].as_f64().unwrap() > c["majority_accuracy"].as_f64().unwrap() + 0.05,
+        "{c}"
+    );
+    let o = &r["references"]["label_oracle"];
+    assert!(o["covered"].as_f64().unwrap() > 0.8, "{o}");
+    assert!(o["gain_same_set_random"].as_f64().unwrap() > 0.0, "{o}");
+}

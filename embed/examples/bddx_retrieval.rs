@@ -16,9 +16,13 @@ use std::sync::atomic::AtomicBool;
 
 use serde::{Deserialize, Serialize};
 
+use safeauto_embed::ceiling::{
+    classifier_features, classifier_stats, label_classifier, ClassifierConfig, ClassifierReport,
+};
 use safeauto_embed::{
-    evaluate, train, ControlFeatures, ControlNorm, EvalSet, Inputs, MiniLm, ModalityInput,
-    ProjectorConfig, QualityReport, TextEncoder, TfIdf, TrainConfig, TrainTargets,
+    evaluate, label_oracle, train, ControlFeatures, ControlNorm, EvalSet, Inputs, LabelOracle,
+    MiniLm, ModalityInput, ProjectorConfig, QualityReport, TextEncoder, TfIdf, TrainConfig,
+    TrainTargets,
 };
 
 #[derive(Deserialize)]
@@ -457,8 +461,10 @@ fn main() -> Result<(), Box<dyn Error>> {
         }
         results.push(summarise(v.name, v.note, reports, secs / seeds as f64));
     }
+    let refs = references(&tr, &dev, &dev_t, &tr_t, seeds, &exclude)?;
     if json {
-        println!("{}", serde_json::to_string_pretty(&results)?);
+        let out = serde_json::json!({ "variants": results, "references": refs });
+        println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
     println!("bddx-real: db = train ({}), queries = dev ({}), exclude same video: {exclude_video}, TF-IDF eval texts", tr.inputs.n, dev.inputs.n);
@@ -490,5 +496,86 @@ fn main() -> Result<(), Box<dyn Error>> {
             r.random, r.at[0].oracle, r.at[1].oracle
         );
     }
+    println!("references (they read the hidden labels: yardsticks, not methods)");
+    println!(
+        "  label-set classifier on the same inputs: act@1 {:.3} ±{:.3} (train {:.3}, majority {:.3}, {} classes)",
+        refs.classifier_act_at_1,
+        refs.classifier_act_at_1_sd,
+        refs.classifier.train_accuracy,
+        refs.classifier.majority_accuracy,
+        refs.classifier.classes
+    );
+    let o = &refs.label_oracle;
+    println!(
+        "  top-1 with the query's true label set ({:.3} of queries have one): gain@1 {:.3} for a random such row, {:.3} for the nearest by the baseline",
+        o.covered, o.gain_same_set_random, o.gain_same_set_nearest
+    );
     Ok(())
+}
+
+#[derive(Serialize)]
+struct References {
+    /// Mean over seeds of the classifier's exact-set accuracy on dev: retrieval's act@1 is the
+    /// accuracy of a classifier too, so this estimates act@1's ceiling on these inputs.
+    classifier_act_at_1: f64,
+    classifier_act_at_1_sd: f64,
+    /// The first seed's full report.
+    classifier: ClassifierReport,
+    label_oracle: LabelOracle,
+}
+
+fn references(
+    tr: &Split,
+    dev: &Split,
+    dev_t: &[f32],
+    tr_t: &[f32],
+    seeds: usize,
+    exclude: &(dyn Fn(usize, usize) -> bool + Sync),
+) -> Result<References, Box<dyn Error>> {
+    let pcfg = ProjectorConfig {
+        use_video: false,
+        ..ProjectorConfig::bddx()
+    };
+    let stats = classifier_stats(&pcfg, &tr.inputs);
+    let (xt, xq) = (
+        classifier_features(&pcfg, &stats, &tr.inputs),
+        classifier_features(&pcfg, &stats, &dev.inputs),
+    );
+    let dim = xt.len() / tr.inputs.n;
+    let mut reports = Vec::new();
+    for seed in 0..seeds.max(1) as u64 {
+        let cfg = ClassifierConfig {
+            seed,
+            ..ClassifierConfig::default()
+        };
+        reports.push(label_classifier(
+            &xt,
+            &tr.labels,
+            &xq,
+            &dev.labels,
+            dim,
+            &cfg,
+        )?);
+    }
+    let (m, sd) = mean_sd(&reports.iter().map(|r| r.query_accuracy).collect::<Vec<_>>());
+    let label_oracle = label_oracle(
+        &EvalSet {
+            emb: &baseline(tr, dev),
+            text: dev_t,
+            labels: &dev.labels,
+        },
+        &EvalSet {
+            emb: &baseline(tr, tr),
+            text: tr_t,
+            labels: &tr.labels,
+        },
+        48,
+        exclude,
+    )?;
+    Ok(References {
+        classifier_act_at_1: m,
+        classifier_act_at_1_sd: sd,
+        classifier: reports.swap_remove(0),
+        label_oracle,
+    })
 }

@@ -6,6 +6,7 @@
 //! texts rank each other. Text encoders ([`text`]) produce those targets; [`quality`] measures how
 //! well an embedding retrieves.
 
+pub mod ceiling;
 pub mod config;
 pub mod error;
 pub mod features;
@@ -23,6 +24,6 @@ pub use config::{ControlFeatures, ControlNorm, ModalityWeights, ProjectorConfig,
 pub use error::EmbedError;
 pub use inputs::{stack_rows, Inputs, ModalityInput};
 pub use projector::{Projector, FORMAT_VERSION, SCHEMA_NAME};
-pub use quality::{evaluate, EvalSet, QualityAtK, QualityReport};
+pub use quality::{evaluate, label_oracle, EvalSet, LabelOracle, QualityAtK, QualityReport};
 pub use text::{minilm::MiniLm, provided::Provided, tfidf::TfIdf, TextEncoder};
 pub use train::{train, EpochProgress, TrainSummary, TrainTargets};

@@ -126,6 +126,20 @@ pub fn evaluate(
     k: usize,
     exclude: &(dyn Fn(usize, usize) -> bool + Sync),
 ) -> Result<QualityReport, EmbedError> {
+    evaluate_pool(query, db, dim, k, exclude, &|_, _| true)
+}
+
+/// [`evaluate`] where the embedding may only rank database rows with `pool(q, d)`; `random` and
+/// the oracle still see every non-excluded row, so gains stay comparable. Rows outside the pool
+/// fill the ranking only when the pool has fewer than `k`.
+fn evaluate_pool(
+    query: &EvalSet,
+    db: &EvalSet,
+    dim: usize,
+    k: usize,
+    exclude: &(dyn Fn(usize, usize) -> bool + Sync),
+    pool: &(dyn Fn(usize, usize) -> bool + Sync),
+) -> Result<QualityReport, EmbedError> {
     if k == 0 {
         return Err(EmbedError::Config("k must be >= 1".into()));
     }
@@ -154,9 +168,21 @@ pub fn evaluate(
                 .iter()
                 .map(|&d| (d, dot(qt, &db.text[d * td..(d + 1) * td])))
                 .collect();
+            let pooled = cand.iter().filter(|&&d| pool(q, d)).count();
             let esim: Vec<(usize, f32)> = cand
                 .iter()
-                .map(|&d| (d, dot(qe, &db.emb[d * dim..(d + 1) * dim])))
+                .map(|&d| {
+                    let s = dot(qe, &db.emb[d * dim..(d + 1) * dim]);
+                    // Out-of-pool rows rank below every pooled row (cosines are >= -1).
+                    (
+                        d,
+                        if pooled >= k && !pool(q, d) {
+                            s - 4.0
+                        } else {
+                            s
+                        },
+                    )
+                })
                 .collect();
             let text_of = |d: usize| dot(qt, &db.text[d * td..(d + 1) * td]) as f64;
             let cum = |ids: Vec<usize>| -> Vec<f64> {
@@ -200,5 +226,54 @@ pub fn evaluate(
         act_at_1: mean(&|p| p.act),
         random,
         at,
+    })
+}
+
+/// References that read the hidden labels, to tell how far any retrieval on these inputs could
+/// go; they are yardsticks, never methods.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LabelOracle {
+    /// Fraction of queries whose exact label set occurs in the database: the act@1 of both
+    /// references below.
+    pub covered: f64,
+    /// gain@1 when the top-1 is a uniformly random database row with the query's label set.
+    pub gain_same_set_random: f64,
+    /// gain@1 when the top-1 is the nearest row by the given embedding among those with the
+    /// query's label set (the whole database when none has it).
+    pub gain_same_set_nearest: f64,
+}
+
+/// Computes [`LabelOracle`] for `k = 1`, with the same `random` and oracle as [`evaluate`].
+pub fn label_oracle(
+    query: &EvalSet,
+    db: &EvalSet,
+    dim: usize,
+    exclude: &(dyn Fn(usize, usize) -> bool + Sync),
+) -> Result<LabelOracle, EmbedError> {
+    let same = |q: usize, d: usize| query.labels[q] == db.labels[d];
+    let nearest = evaluate_pool(query, db, dim, 1, exclude, &same)?;
+    let td = query.text.len() / query.labels.len();
+    let nd = db.labels.len();
+    let per: Vec<Option<f64>> = (0..query.labels.len())
+        .into_par_iter()
+        .map(|q| {
+            let qt = &query.text[q * td..(q + 1) * td];
+            let (sum, n) = (0..nd)
+                .filter(|&d| !exclude(q, d) && same(q, d))
+                .fold((0f64, 0usize), |(s, n), d| {
+                    (s + dot(qt, &db.text[d * td..(d + 1) * td]) as f64, n + 1)
+                });
+            (n > 0).then(|| sum / n as f64)
+        })
+        .collect();
+    let nq = per.len() as f64;
+    let covered = per.iter().filter(|p| p.is_some()).count() as f64 / nq;
+    // A query with no same-set row contributes `random` (gain 0): no label can help it.
+    let sim = per.iter().map(|p| p.unwrap_or(nearest.random)).sum::<f64>() / nq;
+    let at1 = &nearest.at[0];
+    Ok(LabelOracle {
+        covered,
+        gain_same_set_random: (sim - nearest.random) / (at1.oracle - nearest.random),
+        gain_same_set_nearest: at1.gain,
     })
 }

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
 use clap::Args;
-use safeauto_embed::{EvalSet, QualityReport, TextEncoder, TfIdf, TrainTargets};
+use safeauto_embed::{ceiling, EvalSet, QualityReport, TextEncoder, TfIdf, TrainTargets};
 use serde_json::{json, Value};
 
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
@@ -365,6 +365,60 @@ pub fn eval_retrieval(a: RetrievalArgs) -> Result<(), CliError> {
         bar.inc(1);
     }
     bar.finish();
+    let refs = {
+        let b = Baseline::fit(&schema, &as_embed(&db_in));
+        let (mut de, mut qe) = (Vec::new(), Vec::new());
+        b.embed_into(&as_embed(&db_in), &mut de)
+            .map_err(|e| CliError::Other(e.to_string()))?;
+        b.embed_into(&as_embed(&q_in), &mut qe)
+            .map_err(|e| CliError::Other(e.to_string()))?;
+        let oracle = safeauto_embed::label_oracle(
+            &EvalSet {
+                emb: &qe,
+                text: &q_t,
+                labels: &q.labels,
+            },
+            &EvalSet {
+                emb: &de,
+                text: &db_t,
+                labels: &db.labels,
+            },
+            b.dim(),
+            &exclude,
+        )
+        .map_err(|e| CliError::Other(e.to_string()))?;
+        let (pcfg, _) = TrainRequest::default().configs(&schema);
+        let inputs = |side: &[RowIn]| {
+            to_inputs(
+                &as_embed(side),
+                video_at,
+                control_at,
+                pcfg.video_dim,
+                pcfg.control_dim,
+                pcfg.predicate_dim,
+            )
+        };
+        let (db_x, q_x) = (inputs(&db_in), inputs(&q_in));
+        let stats = ceiling::classifier_stats(&pcfg, &db_x);
+        let xt = ceiling::classifier_features(&pcfg, &stats, &db_x);
+        let clf = ceiling::label_classifier(
+            &xt,
+            &db.labels,
+            &ceiling::classifier_features(&pcfg, &stats, &q_x),
+            &q.labels,
+            xt.len() / db_x.n.max(1),
+            &ceiling::ClassifierConfig {
+                seed: a.seed,
+                ..Default::default()
+            },
+        )
+        .map_err(|e| CliError::Other(format!("label-set classifier: {e}")))?;
+        json!({
+            "note": "these read the hidden labels: yardsticks for what retrieval on these inputs could reach, not methods",
+            "classifier": clf,
+            "label_oracle": oracle,
+        })
+    };
     let out = json!({
         "collection": a.collection,
         "queries": q.exps.len(),
@@ -373,6 +427,7 @@ pub fn eval_retrieval(a: RetrievalArgs) -> Result<(), CliError> {
         "text_encoder": "tfidf (fitted on the database texts)",
         "exclude_same_video": a.exclude_same_video,
         "variants": rows,
+        "references": refs,
     });
     emit(a.json.json, &out, || {
         let mut s = format!(
@@ -406,7 +461,16 @@ pub fn eval_retrieval(a: RetrievalArgs) -> Result<(), CliError> {
                 at(a.k, "gain"),
             ));
         }
-        s.trim_end().to_string()
+        let f = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
+        let (c, o) = (&refs["classifier"], &refs["label_oracle"]);
+        s.push_str(&format!(
+            "references (they read the hidden labels: yardsticks, not methods)\n  label-set classifier on the same inputs: act@1 {:.3} (majority {:.3})\n  top-1 with the query's true label set: gain@1 {:.3} (random such row), {:.3} (nearest by the baseline)",
+            f(&c["query_accuracy"]),
+            f(&c["majority_accuracy"]),
+            f(&o["gain_same_set_random"]),
+            f(&o["gain_same_set_nearest"]),
+        ));
+        s
     });
     Ok(())
 }
