@@ -8,7 +8,7 @@ use super::Neighbors;
 use crate::kernel::{BestKern, Kern, Portable};
 use crate::topk::Hit;
 use parking_lot::{Mutex, RwLock};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering};
 
 /// Highest level a node can get (levels beyond are astronomically unlikely at m >= 4).
 const MAX_LEVEL: usize = 15;
@@ -41,7 +41,14 @@ fn level_of(node: usize, seed: u64, m: usize) -> usize {
 struct Building<'a> {
     sp: Space<'a>,
     cfg: &'a BuildCfg,
+    /// Per node: the lock for all its lists, and its upper-level lists (`[level]`; the level-0
+    /// slot stays empty while building, level 0 lives in `l0`).
     links: Vec<Mutex<Vec<Vec<u32>>>>,
+    /// Level 0 as `stride0 = 2m + 1` words per node, `[len, ids..]`: one fixed address per node
+    /// (prefetchable, no pointer chase through the lock's Vec). Read and written only under the
+    /// node's `links` lock; atomics (Relaxed, the lock orders them) keep the shared array safe code.
+    l0: Vec<AtomicU32>,
+    stride0: usize,
     /// (entry node, its level); written only when a node taller than the graph arrives.
     entry: RwLock<(u32, usize)>,
 }
@@ -49,17 +56,55 @@ struct Building<'a> {
 impl Neighbors for Building<'_> {
     #[inline(always)]
     fn list<'a>(&'a self, node: u32, level: usize, buf: &'a mut Vec<u32>) -> &'a [u32] {
-        // Copy under the lock, score outside it. Only the list's own length is copied: a fixed
-        // 128-slot copy returned by value was 15% of build time in memmove.
-        buf.clear();
-        if let Some(list) = self.links[node as usize].lock().get(level) {
-            buf.extend_from_slice(list);
+        // Copy under the lock, score outside it.
+        let guard = self.links[node as usize].lock();
+        if level == 0 {
+            self.read0(node, buf);
+        } else {
+            buf.clear();
+            if let Some(list) = guard.get(level) {
+                buf.extend_from_slice(list);
+            }
         }
         buf
+    }
+
+    #[inline(always)]
+    fn prefetch(&self, node: u32) {
+        crate::kernel::prefetch_lines(std::slice::from_ref(&self.links[node as usize]));
+        crate::kernel::prefetch_lines(self.block0(node));
     }
 }
 
 impl Building<'_> {
+    #[inline(always)]
+    fn block0(&self, node: u32) -> &[AtomicU32] {
+        let at = node as usize * self.stride0;
+        &self.l0[at..at + self.stride0]
+    }
+
+    /// `node`'s level-0 list into `out`. The caller holds `node`'s lock.
+    #[inline(always)]
+    fn read0(&self, node: u32, out: &mut Vec<u32>) {
+        let b = self.block0(node);
+        let len = (b[0].load(Ordering::Relaxed) as usize).min(b.len() - 1);
+        out.clear();
+        for x in &b[1..=len] {
+            out.push(x.load(Ordering::Relaxed));
+        }
+    }
+
+    /// Sets `node`'s level-0 list. The caller holds `node`'s lock; `ids` fits (at most 2m).
+    #[inline(always)]
+    fn write0(&self, node: u32, ids: &[u32]) {
+        let b = self.block0(node);
+        let len = ids.len().min(b.len() - 1);
+        for (slot, &x) in b[1..].iter().zip(&ids[..len]) {
+            slot.store(x, Ordering::Relaxed);
+        }
+        b[0].store(len as u32, Ordering::Relaxed);
+    }
+
     #[inline(always)]
     fn vec(&self, r: u32) -> &[f32] {
         let d = self.sp.dim;
@@ -120,7 +165,14 @@ impl Building<'_> {
             .filter(|h| h.row != q)
             .collect();
             let chosen = self.select(kern, &cands, self.cfg.m);
-            self.links[q as usize].lock()[l] = chosen.clone();
+            {
+                let mut guard = self.links[q as usize].lock();
+                if l == 0 {
+                    self.write0(q, &chosen);
+                } else {
+                    guard[l] = chosen.clone();
+                }
+            }
             let cap = if l == 0 { 2 * self.cfg.m } else { self.cfg.m };
             for &nb in &chosen {
                 self.link_back(kern, nb, q, l, cap);
@@ -141,15 +193,26 @@ impl Building<'_> {
     #[inline(always)]
     fn link_back<K: Kern>(&self, kern: K, nb: u32, q: u32, level: usize, cap: usize) {
         let mut guard = self.links[nb as usize].lock();
-        let Some(list) = guard.get_mut(level) else {
-            return;
-        };
+        if level == 0 {
+            let mut list = Vec::with_capacity(cap + 1);
+            self.read0(nb, &mut list);
+            if self.add_link(kern, nb, q, &mut list, cap) {
+                self.write0(nb, &list);
+            }
+        } else if let Some(list) = guard.get_mut(level) {
+            self.add_link(kern, nb, q, list, cap);
+        }
+    }
+
+    /// `list` (of `nb`) with `q` added, re-selected down to `cap` if needed; false if unchanged.
+    #[inline(always)]
+    fn add_link<K: Kern>(&self, kern: K, nb: u32, q: u32, list: &mut Vec<u32>, cap: usize) -> bool {
         if list.contains(&q) {
-            return;
+            return false;
         }
         if list.len() < cap {
             list.push(q);
-            return;
+            return true;
         }
         let nv = self.vec(nb);
         let mut cands: Vec<Hit> = Vec::with_capacity(list.len() + 1);
@@ -161,6 +224,7 @@ impl Building<'_> {
         }
         crate::topk::sort_hits(&mut cands);
         *list = self.select(kern, &cands, cap);
+        true
     }
 }
 
@@ -219,6 +283,10 @@ pub(crate) fn build(
             .iter()
             .map(|&l| Mutex::new(vec![Vec::new(); l + 1]))
             .collect(),
+        l0: (0..n * (2 * cfg.m + 1))
+            .map(|_| AtomicU32::new(0))
+            .collect(),
+        stride0: 2 * cfg.m + 1,
         entry: RwLock::new((0, levels.first().copied().unwrap_or(0))),
     };
     if n > 1 {
@@ -239,8 +307,14 @@ pub(crate) fn build(
     }
     done.fetch_add(1, Ordering::Relaxed);
     let (entry, max_level) = *b.entry.read();
+    let mut links: Links = Vec::with_capacity(n);
+    for (node, lock) in b.links.iter().enumerate() {
+        let mut lists = std::mem::take(&mut *lock.lock());
+        b.read0(node as u32, &mut lists[0]);
+        links.push(lists);
+    }
     Graph {
-        links: b.links.into_iter().map(Mutex::into_inner).collect(),
+        links,
         entry,
         max_level,
     }
