@@ -2,8 +2,8 @@
 //!
 //! One immutable, checksummed file per generation holds the unit vectors (f32, optional i8/f16
 //! copies), the row -> id table (plus an id-sorted row table for O(log n) lookups), and an HNSW
-//! graph in a flat CSR layout that is searched straight from the mmap: opening is O(1) in the
-//! number of points. The crate knows vectors, rows, ids and graphs, nothing about driving.
+//! graph in a flat layout (fixed-stride level-0 blocks, CSR upper levels) that is searched
+//! straight from the mmap: opening is O(1) in the number of points. The crate knows vectors, rows, ids and graphs, nothing about driving.
 //!
 //! Entry points: [`build()`], [`Index`], [`flat`], [`RowFilter`], [`IndexDir`], [`bench`].
 //!

@@ -2,10 +2,12 @@
 //! the level that is asked for), with an optional row filter applied during traversal: denied rows
 //! are still walked through (they keep the graph connected) but never enter the results.
 //!
-//! Everything here is `#[inline(always)]` so that the entry points, compiled once more inside an
-//! AVX2 `#[target_feature]` wrapper, get a vectorised, inlined dot product (no call per distance).
-//! Neighbour vectors are prefetched before they are scored, which hides most of the memory
-//! latency of the random accesses (the same trick hnswlib uses).
+//! Everything here is `#[inline(always)]` and generic over the dot kernel ([`Kern`]), so that the
+//! entry points, compiled once more inside AVX2 and AVX-512 `#[target_feature]` wrappers, get the
+//! matching inlined dot product (no call per distance). Fresh neighbours' vectors are all
+//! prefetched before the first is scored, and the next candidate's level-0 block while the current
+//! one's neighbours are scored: that hides most of the latency of the random accesses (measured
+//! better than hnswlib's one-ahead prefetch here).
 
 use super::Neighbors;
 use crate::filter::RowFilter;
