@@ -4,7 +4,7 @@
 //! fast-math. On x86-64 the AVX2+FMA and AVX-512 paths are explicit intrinsics, picked at run time
 //! (the workspace builds for baseline x86-64): rustc 1.95's SLP vectoriser turns the portable loop
 //! into 2-wide `vmovsd`/`vmulps xmm` code even inside an AVX2 function, 3-4x the work per dot.
-//! Generic search and build code takes a [`Kern`] type parameter so each `#[target_feature]`
+//! Generic search and build code takes a `Kern` type parameter so each `#[target_feature]`
 //! wrapper instantiates it with the matching kernel, inlined (no call per distance).
 //! No closures on hot paths: a closure that is not inlined into the `#[target_feature]` caller is
 //! compiled without its features (research note §5).
