@@ -165,15 +165,8 @@ impl Building<'_> {
             .filter(|h| h.row != q)
             .collect();
             let chosen = self.select(kern, &cands, self.cfg.m);
-            {
-                let mut guard = self.links[q as usize].lock();
-                if l == 0 {
-                    self.write0(q, &chosen);
-                } else {
-                    guard[l] = chosen.clone();
-                }
-            }
             let cap = if l == 0 { 2 * self.cfg.m } else { self.cfg.m };
+            self.set_own(kern, q, l, &chosen, cap);
             for &nb in &chosen {
                 self.link_back(kern, nb, q, l, cap);
             }
@@ -187,6 +180,56 @@ impl Building<'_> {
                 *e = (q, level);
             }
         }
+    }
+
+    /// Sets `q`'s own list on `level` to `chosen`, keeping links that other threads added while `q`
+    /// was searching: `q` is reachable from the level above (a concurrent insert can descend to it
+    /// and link back into its still-empty list) before its list here is written. Overwriting those
+    /// lost the reverse edge of a fresh neighbour, and a 2-thread build of 4000 points then left a
+    /// few points that a self-query at ef 32 could not find.
+    #[inline(always)]
+    fn set_own<K: Kern>(&self, kern: K, q: u32, level: usize, chosen: &[u32], cap: usize) {
+        let mut guard = self.links[q as usize].lock();
+        let mut list = Vec::with_capacity(cap + 1);
+        if level == 0 {
+            self.read0(q, &mut list);
+        } else {
+            list = std::mem::take(&mut guard[level]);
+        }
+        if list.is_empty() {
+            list.extend_from_slice(chosen);
+        } else {
+            let mut merged = chosen.to_vec();
+            for x in list {
+                if !merged.contains(&x) {
+                    merged.push(x);
+                }
+            }
+            list = merged;
+            if list.len() > cap {
+                list = self.reselect(kern, q, &list, cap);
+            }
+        }
+        if level == 0 {
+            self.write0(q, &list);
+        } else {
+            guard[level] = list;
+        }
+    }
+
+    /// The heuristic's pick of at most `cap` of `ids` as neighbours of `base`.
+    #[inline(always)]
+    fn reselect<K: Kern>(&self, kern: K, base: u32, ids: &[u32], cap: usize) -> Vec<u32> {
+        let bv = self.vec(base);
+        let mut cands: Vec<Hit> = Vec::with_capacity(ids.len());
+        for &r in ids {
+            cands.push(Hit {
+                row: r,
+                score: kern.dot(bv, self.vec(r)),
+            });
+        }
+        crate::topk::sort_hits(&mut cands);
+        self.select(kern, &cands, cap)
     }
 
     /// Adds `q` to `nb`'s list on `level`, re-selecting with the heuristic when it overflows.
@@ -214,16 +257,8 @@ impl Building<'_> {
             list.push(q);
             return true;
         }
-        let nv = self.vec(nb);
-        let mut cands: Vec<Hit> = Vec::with_capacity(list.len() + 1);
-        for &r in list.iter().chain(std::iter::once(&q)) {
-            cands.push(Hit {
-                row: r,
-                score: kern.dot(nv, self.vec(r)),
-            });
-        }
-        crate::topk::sort_hits(&mut cands);
-        *list = self.select(kern, &cands, cap);
+        list.push(q);
+        *list = self.reselect(kern, nb, list, cap);
         true
     }
 }
