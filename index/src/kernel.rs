@@ -61,6 +61,14 @@ impl Kern for Portable {
 pub(crate) struct Avx2(());
 
 #[cfg(target_arch = "x86_64")]
+impl Avx2 {
+    /// `Some` where the CPU has AVX2 and FMA.
+    pub(crate) fn detected() -> Option<Avx2> {
+        has_avx2().then_some(Avx2(()))
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
 impl Kern for Avx2 {
     #[inline(always)]
     fn dot(self, a: &[f32], b: &[f32]) -> f32 {
@@ -99,8 +107,8 @@ pub(crate) fn best_kern() -> BestKern {
         if has_avx2() && std::is_x86_feature_detected!("avx512f") {
             return BestKern::Avx512(Avx512(()));
         }
-        if has_avx2() {
-            return BestKern::Avx2(Avx2(()));
+        if let Some(k) = Avx2::detected() {
+            return BestKern::Avx2(k);
         }
     }
     BestKern::Portable
@@ -322,6 +330,39 @@ mod tests {
         scores_into(&m, 20, &q, &mut out);
         for r in 0..3 {
             assert!((out[r] - dot_portable(&m[r * 20..(r + 1) * 20], &q)).abs() < 1e-3);
+        }
+    }
+
+    /// Every `Kern` this CPU can run, on lengths that hit each loop and tail of the SIMD kernels.
+    #[test]
+    fn every_kern_matches_naive() {
+        fn check<K: Kern>(k: K, name: &str) {
+            for n in [
+                0usize, 1, 7, 8, 15, 16, 31, 32, 33, 63, 64, 65, 100, 128, 200, 768,
+            ] {
+                let a: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin()).collect();
+                let b: Vec<f32> = (0..n).map(|i| (i as f32 * 0.11).cos()).collect();
+                let naive: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+                let got = k.dot(&a, &b);
+                assert!((got - naive).abs() < 1e-3, "{name} n={n}: {got} vs {naive}");
+            }
+        }
+        check(Portable, "portable");
+        #[cfg(target_arch = "x86_64")]
+        {
+            if has_avx2() {
+                check(Avx2(()), "avx2");
+            }
+            if has_avx2() && std::is_x86_feature_detected!("avx512f") {
+                check(Avx512(()), "avx512");
+            }
+        }
+        match best_kern() {
+            BestKern::Portable => check(Portable, "best"),
+            #[cfg(target_arch = "x86_64")]
+            BestKern::Avx2(k) => check(k, "best"),
+            #[cfg(target_arch = "x86_64")]
+            BestKern::Avx512(k) => check(k, "best"),
         }
     }
 }

@@ -360,4 +360,79 @@ mod tests {
         assert!(worst_key(h(1, 0.5)) > worst_key(h(9, 0.6)));
         assert!(worst_key(h(2, 0.5)) > worst_key(h(1, 0.5)));
     }
+
+    /// The SIMD instantiations of the search (only one of which `knn` picks on a given CPU) find
+    /// what the portable one finds.
+    #[test]
+    fn every_kernel_instantiation_searches_alike() {
+        use crate::graph::build::{build, BuildCfg};
+        use crate::graph::layout::{flatten, FlatGraph};
+        let (n, dim) = (2000, 24);
+        let data = crate::bench::synth::LowRank::new(dim, 6, 0.5, 4).sample(n, 8);
+        let cfg = BuildCfg {
+            m: 8,
+            ef_construction: 64,
+            seed: 2,
+        };
+        let g = build(&data, dim, &cfg, 1, &std::sync::atomic::AtomicUsize::new(0));
+        let flat = flatten(&g.links);
+        let fg = FlatGraph {
+            l0: &flat.l0,
+            stride: flat.l0.len() / n,
+            up_ptr: &flat.up_ptr,
+            up_off: &flat.up_off,
+            up_adj: &flat.up_adj,
+        };
+        let sp = Space {
+            data: &data,
+            dim,
+            n,
+        };
+        let queries = crate::bench::synth::LowRank::new(dim, 6, 0.5, 4).sample(20, 9);
+        let mut vis = Visited::default();
+        for q in queries.chunks_exact(dim) {
+            let rows = |hits: Vec<Hit>| hits.iter().map(|h| h.row).collect::<Vec<_>>();
+            let base = rows(knn_body(
+                &fg,
+                &sp,
+                Portable,
+                q,
+                g.entry,
+                g.max_level,
+                10,
+                32,
+                None,
+                &mut vis,
+            ));
+            assert_eq!(base.len(), 10);
+            let mut others = Vec::new();
+            #[cfg(target_arch = "x86_64")]
+            {
+                use crate::kernel::{best_kern, BestKern};
+                let (e, l) = (g.entry, g.max_level);
+                match best_kern() {
+                    // SAFETY: the kernel values come from `best_kern`'s CPU check.
+                    BestKern::Avx512(k) => unsafe {
+                        others.push(rows(knn_avx512(
+                            &fg, &sp, k, q, e, l, 10, 32, None, &mut vis,
+                        )));
+                        let k2 = crate::kernel::Avx2::detected().expect("avx512 implies avx2");
+                        others.push(rows(knn_avx2(
+                            &fg, &sp, k2, q, e, l, 10, 32, None, &mut vis,
+                        )));
+                    },
+                    // SAFETY: as above.
+                    BestKern::Avx2(k) => unsafe {
+                        others.push(rows(knn_avx2(&fg, &sp, k, q, e, l, 10, 32, None, &mut vis)));
+                    },
+                    BestKern::Portable => {}
+                }
+            }
+            for o in others {
+                // Rounding (FMA) may swap near-ties at the edge, not more.
+                let common = o.iter().filter(|r| base.contains(r)).count();
+                assert!(common >= 9, "{o:?} vs {base:?}");
+            }
+        }
+    }
 }
