@@ -26,6 +26,7 @@ fn epoch(c: &mut Criterion) {
         ..TrainConfig::default()
     };
     let targets = TrainTargets {
+        predicate_rows: None,
         text: &text,
         text_encoder: "tfidf",
         labels: None,

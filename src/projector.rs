@@ -334,6 +334,7 @@ impl TrainRequest {
             seed: self.seed,
             label_weight: self.label_weight,
             fused_tau: self.fused_tau,
+            pretrain_predicate_epochs: 0,
         };
         (p, t)
     }
@@ -567,6 +568,7 @@ pub fn train(
         }
     };
     let targets = TrainTargets {
+        predicate_rows: None,
         text: &text,
         text_encoder: &encoder_name,
         labels: (req.label_weight > 0.0).then_some(labels.as_slice()),

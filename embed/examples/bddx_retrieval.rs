@@ -21,8 +21,8 @@ use safeauto_embed::ceiling::{
 };
 use safeauto_embed::{
     evaluate, label_oracle, train, ControlFeatures, ControlNorm, EvalSet, Inputs, LabelOracle,
-    MiniLm, ModalityInput, ProjectorConfig, QualityReport, TextEncoder, TfIdf, TrainConfig,
-    TrainTargets,
+    MiniLm, ModalityInput, PredicateRows, ProjectorConfig, QualityReport, TextEncoder, TfIdf,
+    TrainConfig, TrainTargets,
 };
 
 #[derive(Deserialize)]
@@ -94,6 +94,51 @@ fn load(path: &Path, predicates: &[String]) -> Result<Split, Box<dyn Error>> {
         predicates: Some(ModalityInput::dense(preds)),
     };
     Ok(s)
+}
+
+type Labels = Vec<BTreeSet<String>>;
+
+/// `train_predicates.csv`: a header of 16 action names then predicate names, one 0/1 row each.
+/// Returns the predicate bits in schema order and each row's action set (empty when absent).
+fn predicate_rows(
+    path: &Path,
+    predicates: &[String],
+) -> Result<(Vec<f32>, Labels), Box<dyn Error>> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok((vec![], vec![]));
+    };
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let cols: Vec<usize> = predicates
+        .iter()
+        .map(|p| {
+            header
+                .iter()
+                .position(|h| h == p)
+                .ok_or_else(|| format!("{}: no column {p}", path.display()))
+        })
+        .collect::<Result<_, _>>()?;
+    let (mut bits, mut labels) = (Vec::new(), Vec::new());
+    for (i, line) in lines.enumerate() {
+        let v: Vec<f32> = line
+            .split(',')
+            .map(|x| x.trim().parse::<f32>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| format!("{}:{}: {e}", path.display(), i + 2))?;
+        if v.len() != header.len() {
+            return Err(format!("{}:{}: {} fields", path.display(), i + 2, v.len()).into());
+        }
+        bits.extend(cols.iter().map(|&c| v[c]));
+        labels.push(
+            header[..16]
+                .iter()
+                .zip(&v)
+                .filter(|(_, &x)| x > 0.0)
+                .map(|(h, _)| h.to_string())
+                .collect(),
+        );
+    }
+    Ok((bits, labels))
 }
 
 /// The reference baseline: z-scored control (train statistics) concatenated with the predicate
@@ -314,6 +359,18 @@ fn variants(epochs: usize) -> Vec<Variant> {
             false,
         ),
         v(
+            "contrastive+pretrain",
+            "contrastive after 10 epochs of predicate-projector pre-training on train_predicates.csv",
+            &kin,
+            &TrainConfig {
+                label_weight: 0.8,
+                tau: 0.1,
+                pretrain_predicate_epochs: 10,
+                ..mid.clone()
+            },
+            false,
+        ),
+        v(
             "contrastive-0.5",
             "as contrastive, label weight 0.5",
             &kin,
@@ -377,6 +434,7 @@ fn main() -> Result<(), Box<dyn Error>> {
         Some(d) => Some(MiniLm::load(Path::new(d))?.encode(&tr_texts)?),
         None => None,
     };
+    let (pre_preds, pre_labels) = predicate_rows(&data.join("train_predicates.csv"), &predicates)?;
     let exclude = |q: usize, d: usize| exclude_video && dev.videos[q] == tr.videos[d];
     let eval = |qe: &[f32], de: &[f32], dim: usize| {
         evaluate(
@@ -443,6 +501,10 @@ fn main() -> Result<(), Box<dyn Error>> {
                 text,
                 text_encoder: if v.minilm_targets { "minilm" } else { "tfidf" },
                 labels: Some(&tr.labels),
+                predicate_rows: Some(PredicateRows {
+                    predicates: &pre_preds,
+                    labels: &pre_labels,
+                }),
             };
             let (p, s) = train(
                 &tr.inputs,

@@ -57,6 +57,7 @@ fn main() -> Result<(), Box<dyn Error>> {
             ..shape.clone()
         };
         let targets = TrainTargets {
+            predicate_rows: None,
             text: &db_text,
             text_encoder: "tfidf",
             labels: None,

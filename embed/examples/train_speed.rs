@@ -52,6 +52,7 @@ fn main() -> Result<(), Box<dyn Error>> {
         ..TrainConfig::default()
     };
     let targets = TrainTargets {
+        predicate_rows: None,
         text: &text,
         text_encoder: "random",
         labels: None,

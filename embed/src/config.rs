@@ -160,6 +160,10 @@ pub struct TrainConfig {
     /// Temperature of the fused side. The paper uses 1, which caps how sharp p can get: cosines of
     /// ReLU embeddings lie in [0, 1], so no neighbour can be more than e times likelier than another.
     pub fused_tau: f32,
+    /// Epochs of pre-training the predicate projector on `TrainTargets::predicate_rows` (cross-
+    /// entropy over action sets through a throwaway head) before the ranking loss. 0 = off.
+    #[serde(default)]
+    pub pretrain_predicate_epochs: usize,
 }
 
 impl Default for TrainConfig {
@@ -172,6 +176,7 @@ impl Default for TrainConfig {
             seed: 0,
             label_weight: 0.0,
             fused_tau: 1.0,
+            pretrain_predicate_epochs: 0,
         }
     }
 }

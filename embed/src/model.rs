@@ -38,8 +38,15 @@ impl Mlp {
         Ok(Mlp { layers })
     }
 
+    pub(crate) fn vars(&self) -> Vec<Var> {
+        self.layers
+            .iter()
+            .flat_map(|(w, b)| [w.clone(), b.clone()])
+            .collect()
+    }
+
     /// ReLU after every layer including the last; dropout (when given) after all but the last.
-    fn forward(
+    pub(crate) fn forward(
         &self,
         x: &Tensor,
         dropout: &mut Option<(f32, &mut SplitMix64)>,

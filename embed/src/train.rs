@@ -15,6 +15,7 @@ use crate::features::{control_feature_dim, control_features, ControlStats};
 use crate::inputs::Inputs;
 use crate::loss::{kl_rows, softmax_rows};
 use crate::model::Net;
+use crate::pretrain::{pretrain_tower, PredicateRows};
 use crate::projector::{Prepared, Projector, ProjectorMeta, FORMAT_VERSION, SCHEMA_NAME};
 use crate::rng::SplitMix64;
 
@@ -31,6 +32,9 @@ pub struct TrainTargets<'a> {
     /// Ground-truth label sets per row; read only when `TrainConfig::label_weight > 0`, and only
     /// to shape the training target.
     pub labels: Option<&'a [BTreeSet<String>]>,
+    /// Rows for pre-training the predicate projector; read only when
+    /// `TrainConfig::pretrain_predicate_epochs > 0`.
+    pub predicate_rows: Option<PredicateRows<'a>>,
 }
 
 /// Reported after every epoch.
@@ -161,6 +165,23 @@ pub fn train(
     }
     let text_dim = validate_targets(n, targets)?;
     let presence = inputs.validate(pcfg)?;
+    let pretrain = match (tcfg.pretrain_predicate_epochs, targets.predicate_rows) {
+        (0, _) => None,
+        (_, None) => {
+            return Err(EmbedError::Config(
+                "pretrain_predicate_epochs > 0 needs predicate rows".into(),
+            ))
+        }
+        (_, Some(_)) if !pcfg.use_predicates => {
+            return Err(EmbedError::Config(
+                "predicate pre-training needs the predicate projector".into(),
+            ))
+        }
+        (e, Some(rows)) => {
+            rows.validate(pcfg.predicate_dim)?;
+            Some((e, rows))
+        }
+    };
     let start = Instant::now();
     let dev = Device::Cpu;
 
@@ -186,6 +207,10 @@ pub fn train(
 
     let mut rng = SplitMix64::new(tcfg.seed);
     let net = Net::init(pcfg, &mut rng, &dev)?;
+    if let (Some((epochs, rows)), Some(tower)) = (pretrain, net.towers[2].as_ref()) {
+        let loss = pretrain_tower(tower, &rows, pcfg, epochs, &mut rng, cancel)?;
+        tracing::info!(epochs, loss, "predicate projector pre-trained");
+    }
     let mut opt = AdamW::new(
         net.vars(),
         ParamsAdamW {

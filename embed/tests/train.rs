@@ -45,6 +45,7 @@ fn fit(
         ..TrainConfig::default()
     };
     let targets = TrainTargets {
+        predicate_rows: None,
         text,
         text_encoder: "tfidf",
         labels: None,
@@ -187,6 +188,7 @@ fn bad_input_is_refused_before_training() {
         train(
             inputs,
             &TrainTargets {
+                predicate_rows: None,
                 text,
                 text_encoder: "x",
                 labels,
@@ -260,6 +262,7 @@ fn batch_larger_than_data_trains_on_all_rows_and_cancel_stops() {
     let (d, t, _) = data(40, 6);
     let cfg = small_cfg();
     let targets = TrainTargets {
+        predicate_rows: None,
         text: &t,
         text_encoder: "tfidf",
         labels: Some(&d.labels),
@@ -293,4 +296,81 @@ fn batch_larger_than_data_trains_on_all_rows_and_cancel_stops() {
     .err()
     .unwrap();
     assert!(matches!(err, EmbedError::Cancelled { epochs_done: 0 }));
+}
+
+/// Pre-training the predicate projector changes the model it starts from, and is refused without
+/// rows, with too few rows, or without a predicate projector.
+#[test]
+fn predicate_pretraining_runs_and_is_checked() {
+    let (d, t, _) = data(64, 5);
+    let pcfg = small_cfg();
+    let p = pcfg.predicate_dim;
+    // Rows whose action set is named by their first set bit: a learnable mapping.
+    let mut bits = Vec::new();
+    let mut labels = Vec::new();
+    for i in 0..600 {
+        let on = i % p;
+        bits.extend((0..p).map(|j| (j == on || j == (i * 7) % p) as u8 as f32));
+        labels.push(BTreeSet::from([format!("A{}", on % 5)]));
+    }
+    let rows = safeauto_embed::PredicateRows {
+        predicates: &bits,
+        labels: &labels,
+    };
+    let run =
+        |epochs: usize, rows: Option<safeauto_embed::PredicateRows>, pcfg: &ProjectorConfig| {
+            let tcfg = TrainConfig {
+                epochs: 1,
+                batch_size: 64,
+                seed: 1,
+                pretrain_predicate_epochs: epochs,
+                ..TrainConfig::default()
+            };
+            let targets = TrainTargets {
+                predicate_rows: rows,
+                text: &t,
+                text_encoder: "tfidf",
+                labels: None,
+            };
+            train(
+                &d.inputs,
+                &targets,
+                pcfg,
+                &tcfg,
+                &mut |_| {},
+                &AtomicBool::new(false),
+            )
+        };
+    let plain = run(0, Some(rows), &pcfg)
+        .unwrap()
+        .0
+        .embed(&d.inputs)
+        .unwrap();
+    let pre = run(3, Some(rows), &pcfg)
+        .unwrap()
+        .0
+        .embed(&d.inputs)
+        .unwrap();
+    let diff: f32 = plain.iter().zip(&pre).map(|(a, b)| (a - b).abs()).sum();
+    assert!(
+        diff > 1e-3,
+        "pre-training left the model unchanged ({diff})"
+    );
+    assert!(matches!(run(3, None, &pcfg), Err(EmbedError::Config(_))));
+    let few = safeauto_embed::PredicateRows {
+        predicates: &bits[..10 * p],
+        labels: &labels[..10],
+    };
+    assert!(matches!(
+        run(3, Some(few), &pcfg),
+        Err(EmbedError::Config(_))
+    ));
+    let no_pred = ProjectorConfig {
+        use_predicates: false,
+        ..pcfg.clone()
+    };
+    assert!(matches!(
+        run(3, Some(rows), &no_pred),
+        Err(EmbedError::Config(_))
+    ));
 }

@@ -5,14 +5,14 @@ use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
 use clap::Args;
-use safeauto_embed::{ceiling, EvalSet, QualityReport, TextEncoder, TfIdf, TrainTargets};
+use safeauto_embed::{ceiling, EvalSet, QualityReport, TrainTargets};
 use serde_json::{json, Value};
 
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
 use crate::embedder::{Baseline, EmbedInput, Embedder};
 use crate::experience::{parse_experience, Experience};
 use crate::import::bddx_real_row;
-use crate::projector::{row_labels, row_text, to_inputs, TextSource, TrainRequest};
+use crate::projector::{row_labels, row_text, text_encoder, to_inputs, TextSource, TrainRequest};
 use crate::service::Service;
 
 #[derive(Args, Debug, Clone)]
@@ -153,6 +153,12 @@ pub struct RetrievalArgs {
     /// Never retrieve a clip of the query's own video.
     #[arg(long)]
     pub exclude_same_video: bool,
+    /// Text encoder for sim@k and gain@k, and for the projector variants' training targets.
+    #[arg(long, default_value = "tfidf", value_parser = ["tfidf", "minilm"])]
+    pub text_encoder: String,
+    /// sentence-transformers folder of all-MiniLM-L6-v2 (else $SAFEAUTO_MINILM_DIR).
+    #[arg(long)]
+    pub minilm_dir: Option<PathBuf>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[command(flatten)]
@@ -268,12 +274,16 @@ pub fn eval_retrieval(a: RetrievalArgs) -> Result<(), CliError> {
     }
     let db_texts: Vec<&str> = db.texts.iter().map(String::as_str).collect();
     let q_texts: Vec<&str> = q.texts.iter().map(String::as_str).collect();
-    let tfidf = TfIdf::fit(&db_texts).map_err(|e| CliError::Other(e.to_string()))?;
+    let (src, encoder_note) = match a.text_encoder.as_str() {
+        "minilm" => (TextSource::Minilm, "minilm (all-MiniLM-L6-v2)"),
+        _ => (TextSource::Tfidf, "tfidf (fitted on the database texts)"),
+    };
+    let encoder = text_encoder(src, a.minilm_dir.as_deref(), &db_texts)?;
     let (db_t, q_t) = (
-        tfidf
+        encoder
             .encode(&db_texts)
             .map_err(|e| CliError::Other(e.to_string()))?,
-        tfidf
+        encoder
             .encode(&q_texts)
             .map_err(|e| CliError::Other(e.to_string()))?,
     );
@@ -316,8 +326,9 @@ pub fn eval_retrieval(a: RetrievalArgs) -> Result<(), CliError> {
                 pcfg.predicate_dim,
             );
             let targets = TrainTargets {
+                predicate_rows: None,
                 text: &db_t,
-                text_encoder: "tfidf",
+                text_encoder: encoder.name(),
                 labels: (req.label_weight > 0.0).then_some(db.labels.as_slice()),
             };
             let (model, _) = safeauto_embed::train(
@@ -424,14 +435,14 @@ pub fn eval_retrieval(a: RetrievalArgs) -> Result<(), CliError> {
         "queries": q.exps.len(),
         "database": db.exps.len(),
         "k": a.k,
-        "text_encoder": "tfidf (fitted on the database texts)",
+        "text_encoder": encoder_note,
         "exclude_same_video": a.exclude_same_video,
         "variants": rows,
         "references": refs,
     });
     emit(a.json.json, &out, || {
         let mut s = format!(
-            "retrieval quality: {} queries against {} experiences, k = {} (text similarity: TF-IDF)\n{:<14} {:>6} {:>7} {:>7} {:>7} {:>7}\n",
+            "retrieval quality: {} queries against {} experiences, k = {} (text similarity: {encoder_note})\n{:<14} {:>6} {:>7} {:>7} {:>7} {:>7}\n",
             q.exps.len(),
             db.exps.len(),
             a.k,
