@@ -98,6 +98,9 @@ fn load(path: &Path, predicates: &[String]) -> Result<Split, Box<dyn Error>> {
 
 type Labels = Vec<BTreeSet<String>>;
 
+/// The variant that feeds ground-truth labels at query time; never run unless named.
+const LEAKAGE: &str = "LABEL-LEAKAGE";
+
 /// `train_predicates.csv`: a header of 16 action names then predicate names, one 0/1 row each.
 /// Returns the predicate bits in schema order and each row's action set (empty when absent).
 fn predicate_rows(
@@ -522,6 +525,68 @@ fn main() -> Result<(), Box<dyn Error>> {
             )?);
         }
         results.push(summarise(v.name, v.note, reports, secs / seeds as f64));
+    }
+    // The released SafeAuto retrieval fed the query's ground-truth action bits with its
+    // predicates. Run only when asked for by name, and named for what it is.
+    if only
+        .as_ref()
+        .is_some_and(|o| o.iter().any(|x| x == LEAKAGE))
+    {
+        let actions: Vec<String> = serde_json::from_value(schema["actions"].clone())?;
+        let leak = |s: &Split| {
+            let p = s
+                .inputs
+                .predicates
+                .as_ref()
+                .map(|p| p.values.as_slice())
+                .unwrap_or(&[]);
+            let mut out = Vec::new();
+            for (row, l) in p.chunks(predicates.len()).zip(&s.labels) {
+                out.extend_from_slice(row);
+                out.extend(actions.iter().map(|a| l.contains(a) as u8 as f32));
+            }
+            Inputs {
+                predicates: Some(ModalityInput::dense(out)),
+                ..s.inputs.clone()
+            }
+        };
+        let (ltr, ldev) = (leak(&tr), leak(&dev));
+        let pcfg = ProjectorConfig {
+            use_video: false,
+            predicate_dim: predicates.len() + actions.len(),
+            ..ProjectorConfig::bddx()
+        };
+        let mut reports = Vec::new();
+        let mut secs = 0.0;
+        for seed in 0..seeds as u64 {
+            let tcfg = TrainConfig {
+                seed,
+                epochs,
+                ..TrainConfig::default()
+            };
+            let targets = TrainTargets {
+                text: &tr_t,
+                text_encoder: "tfidf",
+                labels: None,
+                predicate_rows: None,
+            };
+            let (p, s) = train(
+                &ltr,
+                &targets,
+                &pcfg,
+                &tcfg,
+                &mut |_| {},
+                &AtomicBool::new(false),
+            )?;
+            secs += s.seconds;
+            reports.push(eval(&p.embed(&ldev)?, &p.embed(&ltr)?, p.dim())?);
+        }
+        results.push(summarise(
+            LEAKAGE,
+            "LABEL LEAKAGE, not a method: the paper's projector with the query's ground-truth action bits appended to its predicates (as the released code)",
+            reports,
+            secs / seeds as f64,
+        ));
     }
     let refs = references(&tr, &dev, &dev_t, &tr_t, seeds, &exclude)?;
     if json {
