@@ -18,6 +18,7 @@ use safeauto_embed::synth::{generate, SynthConfig};
 use safeauto_embed::{train, ProjectorConfig, TrainConfig, TrainTargets};
 
 fn main() -> Result<(), Box<dyn Error>> {
+    safeauto_embed::keep_freed_memory();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let opt = |name: &str| {
         args.iter()

@@ -29,3 +29,17 @@ pub use projector::{Projector, FORMAT_VERSION, SCHEMA_NAME};
 pub use quality::{evaluate, label_oracle, EvalSet, LabelOracle, QualityAtK, QualityReport};
 pub use text::{minilm::MiniLm, provided::Provided, tfidf::TfIdf, TextEncoder};
 pub use train::{train, EpochProgress, TrainSummary, TrainTargets};
+
+/// Makes glibc keep freed memory in the heap instead of returning it to the OS. candle allocates
+/// a fresh buffer per tensor op; above glibc's mmap threshold each one is a new mapping that is
+/// unmapped on free, so every training step faults its pages in again (measured: a quarter of an
+/// epoch in page faults and TLB shootdowns, and 1.4x the examples/s once they are kept). Process
+/// wide, so binaries call it once at start, before other threads exist; a no-op off glibc.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator thresholds.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
