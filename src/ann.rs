@@ -185,16 +185,47 @@ pub fn index_root(coll: &Collection) -> PathBuf {
     coll.dir().join("index")
 }
 
-/// Open the collection's index directory and its current generation, if any.
-pub fn open(coll: &Collection) -> Result<(IndexDir, Option<Generation>), ServiceError> {
-    let dir = IndexDir::open(index_root(coll))
+/// What [`open`] found: the directory, its usable current generation, and why a current
+/// generation was set aside instead (corrupt, truncated, an older format, an unreadable sidecar).
+pub struct Opened {
+    pub dir: IndexDir,
+    pub generation: Option<Generation>,
+    pub set_aside: Option<String>,
+}
+
+/// Open the collection's index directory and its current generation, if any. A generation that
+/// cannot be used does not make the collection unavailable: it is set aside (queries scan
+/// exactly) and reported, until the next build replaces it.
+pub fn open(coll: &Collection) -> Result<Opened, ServiceError> {
+    let (dir, bad) = IndexDir::open_or_set_aside(index_root(coll))
         .map_err(|e| ServiceError::Internal(format!("index: {e}")))?;
+    let set_aside = |dir, why: String| {
+        tracing::warn!(collection = %coll.name, %why, "index generation set aside; run build-index");
+        Ok(Opened {
+            dir,
+            generation: None,
+            set_aside: Some(why),
+        })
+    };
+    if let Some(e) = bad {
+        return set_aside(dir, e.to_string());
+    }
     let Some(index) = dir.current() else {
-        return Ok((dir, None));
+        return Ok(Opened {
+            dir,
+            generation: None,
+            set_aside: None,
+        });
     };
     let number = dir.current_generation().unwrap_or(0);
-    let sidecar = read_sidecar(index.path())?;
-    let embedder = resolve(&sidecar.embedder, coll)?;
+    let sidecar = match read_sidecar(index.path()) {
+        Ok(s) => s,
+        Err(e) => return set_aside(dir, e.to_string()),
+    };
+    let embedder = match resolve(&sidecar.embedder, coll) {
+        Ok(e) => e,
+        Err(e) => return set_aside(dir, format!("embedder of generation {number}: {e}")),
+    };
     let s = coll.read();
     let g = Generation::attach(
         index,
@@ -205,7 +236,11 @@ pub fn open(coll: &Collection) -> Result<(IndexDir, Option<Generation>), Service
         coll.schema.predicate_words(),
     );
     drop(s);
-    Ok((dir, Some(g)))
+    Ok(Opened {
+        dir,
+        generation: Some(g),
+        set_aside: None,
+    })
 }
 
 fn sidecar_path(index_file: &Path) -> PathBuf {

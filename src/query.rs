@@ -411,6 +411,8 @@ pub struct QueryEngine {
     generation: arc_swap::ArcSwapOption<Generation>,
     /// A fixed embedder (a trained projector) chosen for this collection, if any.
     model: RwLock<Option<Arc<dyn Embedder>>>,
+    /// Why the on-disk generation was unusable at open; cleared by the next install.
+    set_aside: RwLock<Option<String>>,
 }
 
 impl QueryEngine {
@@ -420,7 +422,16 @@ impl QueryEngine {
             cache: RwLock::new(Cache::empty()),
             generation: arc_swap::ArcSwapOption::empty(),
             model: RwLock::new(None),
+            set_aside: RwLock::new(None),
         }
+    }
+
+    pub fn note_index_set_aside(&self, why: Option<String>) {
+        *self.set_aside.write() = why;
+    }
+
+    pub fn index_set_aside(&self) -> Option<String> {
+        self.set_aside.read().clone()
     }
 
     /// Use a fixed embedder (a trained projector) instead of the refitting baseline, or go back
@@ -462,6 +473,8 @@ impl QueryEngine {
         c.embedder = Some(g.embedder.clone());
         c.min_lsn = g.build_lsn;
         self.generation.store(Some(g));
+        drop(c);
+        *self.set_aside.write() = None;
     }
 
     pub fn generation(&self) -> Option<Arc<Generation>> {

@@ -66,6 +66,10 @@ pub struct CollectionInfo {
     pub embedder: String,
     /// The current index generation, if one was built.
     pub index: Option<IndexInfo>,
+    /// Why the collection's index generation could not be used (corrupt, truncated, an older
+    /// format), if so: queries scan exactly until the next `build-index`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub index_set_aside: Option<String>,
     /// Live rows not in the index generation (scanned exactly by every query).
     pub unindexed: usize,
     /// Trained projector models of the collection.
@@ -112,12 +116,17 @@ impl Service {
     /// Wrap an open collection in a query engine with its index generation.
     fn attach(&self, c: Arc<crate::store::Collection>) -> Result<Arc<QueryEngine>, ServiceError> {
         let name = c.name.clone();
-        let (dir, generation) = crate::ann::open(&c)?;
+        let crate::ann::Opened {
+            dir,
+            generation,
+            set_aside,
+        } = crate::ann::open(&c)?;
         let model = crate::projector::current(&c)?;
         let e = Arc::new(QueryEngine::new(c));
         if let Some(g) = generation {
             e.install(g);
         }
+        e.note_index_set_aside(set_aside);
         // Reconcile the generation with the chosen embedder (a generation built with another one
         // is set aside until the next build).
         e.set_embedder(model.map(|m| Arc::new(m) as Arc<dyn Embedder>));
@@ -235,6 +244,7 @@ impl Service {
                 tombstones: g.tombstones(&e.coll.read()),
                 meta: g.index.meta().clone(),
             }),
+            index_set_aside: e.index_set_aside(),
             unindexed: e.unindexed_rows(),
             models: crate::projector::list(&e.coll),
         })

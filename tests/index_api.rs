@@ -243,3 +243,71 @@ fn rebuilding_under_concurrent_queries_never_fails_a_query() {
         .count();
     assert_eq!(live_gens, 1);
 }
+
+/// A corrupt index file must not take the collection down: after a restart the generation is set
+/// aside (reported, naming the file), queries are answered by exact scan, and a rebuild clears it.
+#[tokio::test]
+async fn corrupt_index_is_set_aside_and_rebuilt() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = TestServer::start(dir.path()).await;
+    post(
+        &s.url("/v1/collections"),
+        &json!({"name": "bx", "schema": "bddx"}),
+    )
+    .await;
+    let data = synth(600, 5, "e");
+    post(
+        &s.url("/v1/collections/bx/experiences"),
+        &json!({"experiences": data}),
+    )
+    .await;
+    let (_, job) = post(&s.url("/v1/collections/bx/index"), &json!({})).await;
+    assert_eq!(wait_job(&s, &job).await["state"], "succeeded");
+    let qurl = s.url("/v1/collections/bx/query");
+    let probe = query_of(&data[7], 5);
+    let (_, before) = post(&qurl, &probe).await;
+    assert_eq!(before["answered"], "index");
+    s.stop().await;
+
+    let files: Vec<_> = walk(dir.path())
+        .into_iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "sai"))
+        .collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    let mut bytes = std::fs::read(&files[0]).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&files[0], &bytes).unwrap();
+
+    let s = TestServer::start(dir.path()).await;
+    let (st, info) = get(&s.url("/v1/collections/bx")).await;
+    assert_eq!(st, 200, "{info}");
+    assert!(info["index"].is_null(), "{info}");
+    let why = info["index_set_aside"].as_str().unwrap_or_default();
+    let name = files[0].file_name().unwrap().to_string_lossy().into_owned();
+    assert!(why.contains(&name), "{info}");
+    let (st, exact) = post(&s.url("/v1/collections/bx/query"), &probe).await;
+    assert_eq!(st, 200, "{exact}");
+    assert_ne!(exact["answered"], "index");
+    assert_eq!(ids(&exact)[0], ids(&before)[0]);
+
+    let (_, job) = post(&s.url("/v1/collections/bx/index"), &json!({})).await;
+    assert_eq!(wait_job(&s, &job).await["state"], "succeeded");
+    let (_, info) = get(&s.url("/v1/collections/bx")).await;
+    assert!(info["index"]["generation"].as_u64().unwrap() >= 2, "{info}");
+    assert!(info.get("index_set_aside").is_none(), "{info}");
+    s.stop().await;
+}
+
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}

@@ -74,7 +74,25 @@ impl IndexDir {
     /// Opens (creating if needed) `root`; opens and verifies the current generation if the
     /// manifest names one, and removes every other `gen-*` directory (unfinished or retired).
     pub fn open(root: impl AsRef<Path>) -> Result<IndexDir, IndexError> {
-        let root = root.as_ref().to_path_buf();
+        Self::open_inner(root.as_ref(), false).map(|(d, _)| d)
+    }
+
+    /// As [`IndexDir::open`], but a current generation that fails to open or verify (corrupt,
+    /// truncated, an older format) is set aside instead of failing: the directory opens with no
+    /// current generation and the error is returned beside it. An index is derived data, so a
+    /// caller can serve exact scans and rebuild; the next build gets a fresh generation number
+    /// and the unusable one is removed on the next open.
+    pub fn open_or_set_aside(
+        root: impl AsRef<Path>,
+    ) -> Result<(IndexDir, Option<IndexError>), IndexError> {
+        Self::open_inner(root.as_ref(), true)
+    }
+
+    fn open_inner(
+        root: &Path,
+        lenient: bool,
+    ) -> Result<(IndexDir, Option<IndexError>), IndexError> {
+        let root = root.to_path_buf();
         std::fs::create_dir_all(&root).map_err(|e| IndexError::io(&root, e))?;
         let mpath = root.join(MANIFEST);
         let manifest: Option<Manifest> = match std::fs::read(&mpath) {
@@ -89,8 +107,16 @@ impl IndexDir {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
             Err(e) => return Err(IndexError::io(&mpath, e)),
         };
+        let mut set_aside = None;
         let current = match &manifest {
-            Some(m) => Some(Arc::new(Index::open_verified(root.join(&m.file))?)),
+            Some(m) => match Index::open_verified(root.join(&m.file)) {
+                Ok(i) => Some(Arc::new(i)),
+                Err(e) if lenient => {
+                    set_aside = Some(e);
+                    None
+                }
+                Err(e) => return Err(e),
+            },
             None => None,
         };
         let mut max_seen = manifest.as_ref().map_or(0, |m| m.generation);
@@ -107,15 +133,19 @@ impl IndexDir {
                 }
             }
         }
-        Ok(IndexDir {
-            root,
-            current: ArcSwapOption::new(current),
-            book: Mutex::new(Book {
-                next: max_seen + 1,
-                current: manifest.map(|m| m.generation),
-                retired: Vec::new(),
-            }),
-        })
+        let current_number = manifest.map(|m| m.generation).filter(|_| current.is_some());
+        Ok((
+            IndexDir {
+                root,
+                current: ArcSwapOption::new(current),
+                book: Mutex::new(Book {
+                    next: max_seen + 1,
+                    current: current_number,
+                    retired: Vec::new(),
+                }),
+            },
+            set_aside,
+        ))
     }
 
     /// The current generation (cheap: an atomic load and an `Arc` clone).

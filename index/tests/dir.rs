@@ -87,3 +87,44 @@ fn corrupt_manifest_is_a_typed_error() {
         other => panic!("unexpected {:?}", other.err()),
     }
 }
+
+/// A corrupt current generation fails a strict open, and a lenient open sets it aside: no current
+/// generation, the error naming the file, a rebuild gets a new number, the bad one goes on reopen.
+#[test]
+fn corrupt_current_generation_is_set_aside_by_a_lenient_open() {
+    let root = tempfile::tempdir().unwrap();
+    let v = data(800, 31);
+    let params = IndexParams {
+        threads: 1,
+        ..Default::default()
+    };
+    let dir = IndexDir::open(root.path()).unwrap();
+    dir.publish(|f| Ok(build_small(f, &v, &params))).unwrap();
+    let file = dir.current().unwrap().path().to_path_buf();
+    drop(dir);
+    let mut bytes = std::fs::read(&file).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&file, &bytes).unwrap();
+
+    assert!(
+        IndexDir::open(root.path()).is_err(),
+        "strict open must fail"
+    );
+    let (dir, why) = IndexDir::open_or_set_aside(root.path()).unwrap();
+    let why = why.expect("the corrupt generation is reported").to_string();
+    assert!(why.contains(&file.display().to_string()), "{why}");
+    assert!(dir.current().is_none());
+    assert_eq!(dir.current_generation(), None);
+    assert!(file.exists(), "kept for inspection until the next open");
+
+    dir.publish(|f| Ok(build_small(f, &v, &params))).unwrap();
+    assert_eq!(dir.current_generation(), Some(2));
+    drop(dir);
+    let dir = IndexDir::open(root.path()).unwrap();
+    assert_eq!(dir.current().unwrap().len(), 800);
+    assert!(
+        !file.exists(),
+        "the set-aside generation is removed once another is current"
+    );
+}

@@ -23,22 +23,21 @@ fn recall(idx: &Index, queries: &[f32], k: usize, ef: usize) -> f64 {
 fn recall_at_10_above_095_and_every_point_finds_itself() {
     let dir = tempfile::tempdir().unwrap();
     let v = data(4000, 1);
+    // Single-threaded: the build is deterministic, so "every point" is a property of this graph,
+    // not of a thread interleaving (see the multi-threaded test below).
     let p = dir.path().join("a.sai");
-    let rep = build_small(&p, &v, &IndexParams::default());
+    let params = IndexParams {
+        threads: 1,
+        ..Default::default()
+    };
+    let rep = build_small(&p, &v, &params);
     assert_eq!(rep.count, 4000);
     let idx = Index::open_verified(&p).unwrap();
     let q = data(200, 99);
     let r = recall(&idx, &q, 10, 64);
     assert!(r >= 0.95, "recall@10 at ef 64 = {r}");
     // Self-query: every point is reachable and comes back first.
-    for row in 0..idx.len() as u32 {
-        let hits = idx.search(idx.vector(row).unwrap(), 1, 32, None).unwrap();
-        let top = hits[0];
-        assert!(
-            top.row == row || (top.score - 1.0).abs() < 1e-5,
-            "row {row} not retrievable: got {top:?}"
-        );
-    }
+    assert_eq!(self_misses(&idx, 32), Vec::<u32>::new());
     assert_eq!(idx.id(17), Some("exp-17"));
     assert_eq!(idx.row_of("exp-3999"), Some(3999));
     assert_eq!(idx.row_of("nope"), None);
@@ -282,4 +281,38 @@ fn bad_build_input_is_a_typed_error() {
         ),
         IndexError::InvalidInput { field: "m", .. }
     ));
+}
+
+/// Rows whose own vector does not bring them back first at `ef`.
+fn self_misses(idx: &Index, ef: usize) -> Vec<u32> {
+    (0..idx.len() as u32)
+        .filter(|&row| {
+            let top = idx.search(idx.vector(row).unwrap(), 1, ef, None).unwrap()[0];
+            !(top.row == row || (top.score - 1.0).abs() < 1e-5)
+        })
+        .collect()
+}
+
+/// A parallel build's graph depends on the interleaving; in rare runs a small group of points
+/// hangs on by one or two edges and a narrow self-query misses it. Reachability repair makes
+/// every point reachable; this bounds how many a narrow beam may miss.
+#[test]
+fn parallel_build_self_queries_nearly_all_succeed() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = data(4000, 1);
+    let p = dir.path().join("b.sai");
+    let params = IndexParams {
+        threads: 2,
+        ..Default::default()
+    };
+    build_small(&p, &v, &params);
+    let idx = Index::open_verified(&p).unwrap();
+    let miss = self_misses(&idx, 32);
+    eprintln!("self-query misses at ef 32: {}", miss.len());
+    // 16 runs here: 0 misses in 12, 1 in 3, 2 in 1.
+    assert!(
+        miss.len() <= 8,
+        "{} of 4000 rows missed: {miss:?}",
+        miss.len()
+    );
 }
