@@ -89,16 +89,7 @@ fn import_bddx_real_and_query_it_through_cli_and_rest() {
     let (train, dev, full) = bddx_files();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().to_str().unwrap();
-    let r = run(&[
-        "import",
-        "bddx-real",
-        "--data",
-        data,
-        "--collection",
-        "bx",
-        train.to_str().unwrap(),
-        "--json",
-    ]);
+    let r = common::import_bddx(data, &train);
     let n_train = std::fs::read_to_string(&train)
         .unwrap()
         .lines()
@@ -221,16 +212,7 @@ fn eval_retrieval_reports_variants_and_label_yardsticks() {
     let ex = common::repo().join("examples/data");
     let train = ex.join("bddx-real-excerpt-train.jsonl");
     let dev = ex.join("bddx-real-excerpt-dev.jsonl");
-    run(&[
-        "import",
-        "bddx-real",
-        "--data",
-        data,
-        "--collection",
-        "bx",
-        train.to_str().unwrap(),
-        "--json",
-    ]);
+    common::import_bddx(data, &train);
     let r = run(&[
         "eval",
         "retrieval",

@@ -191,16 +191,7 @@ fn eval_drive_and_drive_on_bddx_real() {
     let (train, dev, _) = bddx_files();
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().to_str().unwrap();
-    run(&[
-        "import",
-        "bddx-real",
-        "--data",
-        data,
-        "--collection",
-        "bx",
-        train.to_str().unwrap(),
-        "--json",
-    ]);
+    common::import_bddx(data, &train);
     let r = run(&[
         "eval",
         "drive",

@@ -472,10 +472,12 @@ fn main() -> Result<(), Box<dyn Error>> {
             train_seconds: secs,
         }
     };
+    // Query and database baselines: a variant here and the yardsticks' nearest-row reference.
+    let base = (baseline(&tr, &dev), baseline(&tr, &tr));
     results.push(summarise(
         "baseline",
         "z-scored control + predicate bits, no training",
-        vec![eval(&baseline(&tr, &dev), &baseline(&tr, &tr), 48)?],
+        vec![eval(&base.0, &base.1, 48)?],
         0.0,
     ));
     for v in variants(epochs) {
@@ -588,7 +590,7 @@ fn main() -> Result<(), Box<dyn Error>> {
             secs / seeds as f64,
         ));
     }
-    let refs = references(&tr, &dev, &dev_t, &tr_t, seeds, &exclude)?;
+    let refs = references(&tr, &dev, &dev_t, &tr_t, &base, seeds, &exclude)?;
     if json {
         let out = serde_json::json!({ "variants": results, "references": refs });
         println!("{}", serde_json::to_string_pretty(&out)?);
@@ -656,6 +658,7 @@ fn references(
     dev: &Split,
     dev_t: &[f32],
     tr_t: &[f32],
+    base: &(Vec<f32>, Vec<f32>),
     seeds: usize,
     exclude: &(dyn Fn(usize, usize) -> bool + Sync),
 ) -> Result<References, Box<dyn Error>> {
@@ -687,12 +690,12 @@ fn references(
     let (m, sd) = mean_sd(&reports.iter().map(|r| r.query_accuracy).collect::<Vec<_>>());
     let label_oracle = label_oracle(
         &EvalSet {
-            emb: &baseline(tr, dev),
+            emb: &base.0,
             text: dev_t,
             labels: &dev.labels,
         },
         &EvalSet {
-            emb: &baseline(tr, tr),
+            emb: &base.1,
             text: tr_t,
             labels: &tr.labels,
         },

@@ -296,21 +296,25 @@ pub fn eval_retrieval(a: RetrievalArgs) -> Result<(), CliError> {
     };
     let video_at = schema.modality_names().position(|n| n == "video");
     let control_at = schema.modality_names().position(|n| n == "control");
+    // The baseline is a variant and the yardsticks' nearest-row reference: embed once.
+    let base = {
+        let b = Baseline::fit(&schema, &as_embed(&db_in));
+        let (mut de, mut qe) = (Vec::new(), Vec::new());
+        b.embed_into(&as_embed(&db_in), &mut de)
+            .map_err(|e| CliError::Other(e.to_string()))?;
+        b.embed_into(&as_embed(&q_in), &mut qe)
+            .map_err(|e| CliError::Other(e.to_string()))?;
+        (de, qe, b.dim())
+    };
     let mut rows = Vec::new();
     let bar = Progress::new(a.variants.len() as u64, "variants");
     for name in &a.variants {
         let t0 = std::time::Instant::now();
         let (db_e, q_e, dim, note) = if name == "baseline" {
-            let b = Baseline::fit(&schema, &as_embed(&db_in));
-            let (mut de, mut qe) = (Vec::new(), Vec::new());
-            b.embed_into(&as_embed(&db_in), &mut de)
-                .map_err(|e| CliError::Other(e.to_string()))?;
-            b.embed_into(&as_embed(&q_in), &mut qe)
-                .map_err(|e| CliError::Other(e.to_string()))?;
             (
-                de,
-                qe,
-                b.dim(),
+                base.0.clone(),
+                base.1.clone(),
+                base.2,
                 "z-scored modalities + predicates, weighted concatenation (no training)",
             )
         } else {
@@ -377,24 +381,18 @@ pub fn eval_retrieval(a: RetrievalArgs) -> Result<(), CliError> {
     }
     bar.finish();
     let refs = {
-        let b = Baseline::fit(&schema, &as_embed(&db_in));
-        let (mut de, mut qe) = (Vec::new(), Vec::new());
-        b.embed_into(&as_embed(&db_in), &mut de)
-            .map_err(|e| CliError::Other(e.to_string()))?;
-        b.embed_into(&as_embed(&q_in), &mut qe)
-            .map_err(|e| CliError::Other(e.to_string()))?;
         let oracle = safeauto_embed::label_oracle(
             &EvalSet {
-                emb: &qe,
+                emb: &base.1,
                 text: &q_t,
                 labels: &q.labels,
             },
             &EvalSet {
-                emb: &de,
+                emb: &base.0,
                 text: &db_t,
                 labels: &db.labels,
             },
-            b.dim(),
+            base.2,
             &exclude,
         )
         .map_err(|e| CliError::Other(e.to_string()))?;

@@ -175,3 +175,17 @@ pub fn run_json(args: &[&str]) -> Value {
         )
     })
 }
+
+/// `safeauto-db import bddx-real FILE --collection bx` into the data directory `data`; the report.
+pub fn import_bddx(data: &str, file: &Path) -> Value {
+    run_json(&[
+        "import",
+        "bddx-real",
+        "--data",
+        data,
+        "--collection",
+        "bx",
+        file.to_str().unwrap(),
+        "--json",
+    ])
+}
