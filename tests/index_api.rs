@@ -34,6 +34,21 @@ fn ids(r: &Value) -> Vec<String> {
         .collect()
 }
 
+/// Creates collection `bx` (schema bddx) and ingests `data`, which must be accepted.
+async fn bx_with(s: &TestServer, data: &[Value]) {
+    post(
+        &s.url("/v1/collections"),
+        &json!({"name": "bx", "schema": "bddx"}),
+    )
+    .await;
+    let (st, r) = post(
+        &s.url("/v1/collections/bx/experiences"),
+        &json!({"experiences": data}),
+    )
+    .await;
+    assert_eq!(st, 200, "{r}");
+}
+
 async fn wait_job(s: &TestServer, job: &Value) -> Value {
     wait_job_at(&s.url(&format!("/v1/jobs/{}", job["id"]))).await
 }
@@ -42,18 +57,8 @@ async fn wait_job(s: &TestServer, job: &Value) -> Value {
 async fn build_through_rest_then_tail_tombstones_filters_and_restart() {
     let dir = tempfile::tempdir().unwrap();
     let s = TestServer::start(dir.path()).await;
-    post(
-        &s.url("/v1/collections"),
-        &json!({"name": "bx", "schema": "bddx"}),
-    )
-    .await;
     let data = synth(1500, 3, "e");
-    let (st, _) = post(
-        &s.url("/v1/collections/bx/experiences"),
-        &json!({"experiences": data}),
-    )
-    .await;
-    assert_eq!(st, 200);
+    bx_with(&s, &data).await;
     assert_error(
         &post(&s.url("/v1/collections/bx/index"), &json!({"m": 1000})).await,
         400,
@@ -250,17 +255,8 @@ fn rebuilding_under_concurrent_queries_never_fails_a_query() {
 async fn corrupt_index_is_set_aside_and_rebuilt() {
     let dir = tempfile::tempdir().unwrap();
     let s = TestServer::start(dir.path()).await;
-    post(
-        &s.url("/v1/collections"),
-        &json!({"name": "bx", "schema": "bddx"}),
-    )
-    .await;
     let data = synth(600, 5, "e");
-    post(
-        &s.url("/v1/collections/bx/experiences"),
-        &json!({"experiences": data}),
-    )
-    .await;
+    bx_with(&s, &data).await;
     let (_, job) = post(&s.url("/v1/collections/bx/index"), &json!({})).await;
     assert_eq!(wait_job(&s, &job).await["state"], "succeeded");
     let qurl = s.url("/v1/collections/bx/query");
@@ -269,23 +265,18 @@ async fn corrupt_index_is_set_aside_and_rebuilt() {
     assert_eq!(before["answered"], "index");
     s.stop().await;
 
-    let files: Vec<_> = walk(dir.path())
-        .into_iter()
-        .filter(|p| p.extension().is_some_and(|e| e == "sai"))
-        .collect();
-    assert_eq!(files.len(), 1, "{files:?}");
-    let mut bytes = std::fs::read(&files[0]).unwrap();
+    let file = dir.path().join("collections/bx/index/gen-1/index.sai");
+    let mut bytes = std::fs::read(&file).unwrap();
     let mid = bytes.len() / 2;
     bytes[mid] ^= 0xff;
-    std::fs::write(&files[0], &bytes).unwrap();
+    std::fs::write(&file, &bytes).unwrap();
 
     let s = TestServer::start(dir.path()).await;
     let (st, info) = get(&s.url("/v1/collections/bx")).await;
     assert_eq!(st, 200, "{info}");
     assert!(info["index"].is_null(), "{info}");
     let why = info["index_set_aside"].as_str().unwrap_or_default();
-    let name = files[0].file_name().unwrap().to_string_lossy().into_owned();
-    assert!(why.contains(&name), "{info}");
+    assert!(why.contains(&file.display().to_string()), "{info}");
     let (st, exact) = post(&s.url("/v1/collections/bx/query"), &probe).await;
     assert_eq!(st, 200, "{exact}");
     assert_ne!(exact["answered"], "index");
@@ -297,17 +288,4 @@ async fn corrupt_index_is_set_aside_and_rebuilt() {
     assert!(info["index"]["generation"].as_u64().unwrap() >= 2, "{info}");
     assert!(info.get("index_set_aside").is_none(), "{info}");
     s.stop().await;
-}
-
-fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).unwrap().flatten() {
-        let p = e.path();
-        if p.is_dir() {
-            out.extend(walk(&p));
-        } else {
-            out.push(p);
-        }
-    }
-    out
 }

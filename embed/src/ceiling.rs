@@ -54,13 +54,19 @@ pub struct ClassifierReport {
     pub majority_accuracy: f64,
 }
 
+/// The classifier always sees the kinematic summaries, z-scored, whatever the projector uses.
+fn kinematic(pcfg: &ProjectorConfig) -> ProjectorConfig {
+    ProjectorConfig {
+        control_features: ControlFeatures::Kinematic,
+        control_norm: ControlNorm::Standardise,
+        ..pcfg.clone()
+    }
+}
+
 /// Classifier inputs: the control history with kinematic summaries, z-scored with `stats`, then
 /// the predicate bits. Absent modalities are zeros.
 pub fn classifier_features(pcfg: &ProjectorConfig, stats: &ControlStats, x: &Inputs) -> Vec<f32> {
-    let cfg = ProjectorConfig {
-        control_features: ControlFeatures::Kinematic,
-        ..pcfg.clone()
-    };
+    let cfg = kinematic(pcfg);
     let cd = control_feature_dim(&cfg);
     let mut control = match &x.control {
         Some(c) => control_features(&cfg, &c.values, x.n),
@@ -83,11 +89,7 @@ pub fn classifier_features(pcfg: &ProjectorConfig, stats: &ControlStats, x: &Inp
 
 /// Fits the control statistics [`classifier_features`] needs on `train`.
 pub fn classifier_stats(pcfg: &ProjectorConfig, train: &Inputs) -> ControlStats {
-    let cfg = ProjectorConfig {
-        control_features: ControlFeatures::Kinematic,
-        control_norm: ControlNorm::Standardise,
-        ..pcfg.clone()
-    };
+    let cfg = kinematic(pcfg);
     let dim = control_feature_dim(&cfg);
     let (feats, present) = match &train.control {
         Some(c) => (
