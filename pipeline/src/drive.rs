@@ -97,14 +97,28 @@ pub struct DriveError {
     pub trace_so_far: Box<Trace>,
 }
 
+/// What kind of failure a drive met, for callers that map it to their own codes (the HTTP
+/// layer answers 504, 502, 400 and 500 for these).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DriveErrorKind {
+    /// The MLLM did not answer in time.
+    MllmTimeout,
+    /// The MLLM answered with an error or could not be reached.
+    MllmFailed,
+    /// The caller's input (a view of the query or an experience) is unusable.
+    InvalidInput,
+    /// The verifier failed (its rules, not the answer).
+    Verification,
+}
+
 impl DriveError {
-    /// 504 for a timed-out MLLM, 502 for another MLLM failure, 400 for bad input, 500 otherwise.
-    pub fn http_status(&self) -> u16 {
+    pub fn kind(&self) -> DriveErrorKind {
         match &self.source {
-            DriveFailure::Mllm(e) if e.is_timeout() => 504,
-            DriveFailure::Mllm(_) => 502,
-            DriveFailure::View(_) => 400,
-            DriveFailure::Verify(_) => 500,
+            DriveFailure::Mllm(e) if e.is_timeout() => DriveErrorKind::MllmTimeout,
+            DriveFailure::Mllm(_) => DriveErrorKind::MllmFailed,
+            DriveFailure::View(_) => DriveErrorKind::InvalidInput,
+            DriveFailure::Verify(_) => DriveErrorKind::Verification,
         }
     }
 }

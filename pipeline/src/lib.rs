@@ -15,7 +15,7 @@ pub mod prompt;
 pub mod verify;
 pub mod view;
 
-pub use drive::{DriveConfig, DriveError, DriveOutcome, Stage, Trace};
+pub use drive::{DriveConfig, DriveError, DriveErrorKind, DriveOutcome, Stage, Trace};
 pub use mllm::{Mllm, MllmError, MllmRequest, OpenAiClient, OpenAiConfig, RetrievalPolicy};
 pub use prompt::{Conversation, Role, Turn};
 pub use verify::{ActionVerifier, Verification, VerifyError};

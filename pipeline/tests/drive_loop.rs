@@ -5,7 +5,7 @@ mod common;
 use std::sync::Mutex;
 
 use common::RuleVerifier;
-use safeauto_pipeline::drive::{run, run_drivelm, DriveFailure};
+use safeauto_pipeline::drive::{run, run_drivelm, DriveErrorKind, DriveFailure};
 use safeauto_pipeline::eval::{drive as eval_drive, DriveEvalItem};
 use safeauto_pipeline::mllm::{BoxFuture, Question};
 use safeauto_pipeline::{
@@ -190,7 +190,7 @@ async fn failure_names_the_stage_and_keeps_the_trace() {
     .await
     .unwrap_err();
     assert_eq!(e.stage, Stage::Control);
-    assert_eq!(e.http_status(), 504);
+    assert_eq!(e.kind(), DriveErrorKind::MllmTimeout);
     assert_eq!(
         e.trace_so_far.raw_answers,
         vec!["The car stops", "because."]
@@ -258,7 +258,7 @@ async fn retrieval_policy_needs_neighbours() {
     .await
     .unwrap_err();
     assert_eq!(e.stage, Stage::Action);
-    assert_eq!(e.http_status(), 502);
+    assert_eq!(e.kind(), DriveErrorKind::MllmFailed);
 }
 
 #[tokio::test]

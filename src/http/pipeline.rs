@@ -147,13 +147,12 @@ async fn drive_route(
     match drive::drive(&p, mllm.as_ref(), &req.options).await? {
         Ok(outcome) => Ok(Json(json!(outcome)).into_response()),
         Err(e) => {
-            let status =
-                StatusCode::from_u16(e.http_status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
-            let code = match status.as_u16() {
-                504 => "mllm_timeout",
-                502 => "mllm_failed",
-                400 => "invalid_value",
-                _ => "verify_failed",
+            use safeauto_pipeline::DriveErrorKind as K;
+            let (status, code) = match e.kind() {
+                K::MllmTimeout => (StatusCode::GATEWAY_TIMEOUT, "mllm_timeout"),
+                K::MllmFailed => (StatusCode::BAD_GATEWAY, "mllm_failed"),
+                K::InvalidInput => (StatusCode::BAD_REQUEST, "invalid_value"),
+                K::Verification => (StatusCode::INTERNAL_SERVER_ERROR, "verify_failed"),
             };
             tracing::warn!(stage = ?e.stage, error = %e, "drive failed");
             let body = json!({
