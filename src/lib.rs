@@ -1,20 +1,11 @@
 //! safeauto-db: a multimodal retrieval database for driving experiences, and the safety layer
-//! around it (SafeAuto, ICML 2025).
+//! around it (SafeAuto, ICML 2025). This crate is the binary's edge: the typed [`api`], the REST
+//! server ([`http`]), the command line ([`cli`]) and the data formats ([`data`]).
 //!
-//! Data flows one way: [`schema`] -> [`store`] -> [`embedder`] -> [`query`] -> HTTP/CLI.
+//! Dependencies point down: `safeauto-storage` <- `safeauto-collection` <- `safeauto-drive` <-
+//! this crate. Inside it, `cli` and `http` use `api` and `data`; `api` uses `data`.
 
-pub mod ann;
+pub mod api;
 pub mod cli;
-pub mod drive;
-pub mod embedder;
-pub mod experience;
+pub mod data;
 pub mod http;
-pub mod import;
-pub mod jobs;
-pub mod projector;
-pub mod query;
-pub mod schema;
-pub mod service;
-pub mod store;
-pub mod synth;
-pub mod verify;

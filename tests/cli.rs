@@ -135,7 +135,7 @@ fn import_bddx_real_and_query_it_through_cli_and_rest() {
             .unwrap(),
     )
     .unwrap();
-    let e = safeauto_db::import::bddx_real_row(&row, 1).unwrap();
+    let e = safeauto_db::data::bddx::bddx_real_row(&row, 1).unwrap();
     let body = json!({"control": e["control"], "predicates": e["predicates"], "k": 3,
                       "filter": {"exclude_payload": {"video_id": row["video_id"]}}});
     let resp: Value = reqwest::blocking::Client::new()

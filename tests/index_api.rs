@@ -6,8 +6,8 @@ mod common;
 use std::sync::Arc;
 
 use common::*;
-use safeauto_db::service::Service;
-use safeauto_db::synth::{Synth, SynthConfig};
+use safeauto_db::data::synth::{Synth, SynthConfig};
+use safeauto_storage::experience::parse_experience;
 use serde_json::{json, Value};
 
 fn synth(n: usize, seed: u64, prefix: &str) -> Vec<Value> {
@@ -200,26 +200,35 @@ async fn build_through_rest_then_tail_tombstones_filters_and_restart() {
 #[test]
 fn rebuilding_under_concurrent_queries_never_fails_a_query() {
     let dir = tempfile::tempdir().unwrap();
-    let svc = Arc::new(Service::open(dir.path()).unwrap());
-    svc.create("bx", safeauto_db::schema::Schema::builtin("bddx").unwrap())
+    let svc = safeauto_db::data::open(dir.path()).unwrap();
+    let coll = svc
+        .create("bx", safeauto_storage::Schema::builtin("bddx").unwrap())
         .unwrap();
-    svc.ingest("bx", &synth(800, 5, "e")).unwrap();
+    let schema = coll.schema().clone();
+    let parse = |v: &Value| parse_experience(v, "", &schema).unwrap();
+    coll.upsert(synth(800, 5, "e").iter().map(parse).collect())
+        .unwrap();
     let params = safeauto_index::IndexParams {
         m: 8,
         ef_construction: 40,
         ..Default::default()
     };
-    svc.build_index("bx", &params, &mut |_| {}).unwrap();
-    let queries = synth(20, 6, "q");
+    coll.build_index(&params, &mut |_| {}).unwrap();
+    let queries: Vec<safeauto_collection::Query> = synth(20, 6, "q")
+        .iter()
+        .map(|e| {
+            safeauto_db::api::query::parse(query_of(e, 5).to_string().as_bytes(), &schema).unwrap()
+        })
+        .collect();
     let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let mut readers = Vec::new();
     for t in 0..2 {
-        let (svc, stop, queries) = (svc.clone(), stop.clone(), queries.clone());
+        let (coll, stop, queries) = (coll.clone(), stop.clone(), queries.clone());
         readers.push(std::thread::spawn(move || {
             let mut n = 0;
             while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                let r = svc
-                    .query("bx", &query_of(&queries[(n + t) % queries.len()], 5))
+                let r = coll
+                    .query(&queries[(n + t) % queries.len()])
                     .expect("query during rebuild");
                 assert_eq!(r.hits.len(), 5);
                 n += 1;
@@ -229,11 +238,7 @@ fn rebuilding_under_concurrent_queries_never_fails_a_query() {
     }
     let mut gens = Vec::new();
     for _ in 0..3 {
-        gens.push(
-            svc.build_index("bx", &params, &mut |_| {})
-                .unwrap()
-                .generation,
-        );
+        gens.push(coll.build_index(&params, &mut |_| {}).unwrap().generation);
     }
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let served: usize = readers.into_iter().map(|h| h.join().unwrap()).sum();

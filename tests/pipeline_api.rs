@@ -11,10 +11,8 @@ use axum::{Json, Router};
 use common::*;
 use serde_json::{json, Value};
 
-use safeauto_db::drive::{openai_config, MllmChoice};
-use safeauto_db::http::pipeline::PipelineConfig;
-use safeauto_db::http::{metrics::Metrics, router_with, AppState};
-use safeauto_db::service::Service;
+use safeauto_db::http::{PipelineConfig, ServerConfig};
+use safeauto_drive::{openai_config, MllmChoice};
 
 /// A bddx-real row (the import format) with a constant-speed history.
 fn row(id: &str, video: &str, speed: f64, action: &str, env: &[&str], cs: &[&str]) -> Value {
@@ -30,7 +28,7 @@ fn row(id: &str, video: &str, speed: f64, action: &str, env: &[&str], cs: &[&str
 async fn ingest_rows(s: &str, rows: &[Value]) {
     let exps: Vec<Value> = rows
         .iter()
-        .map(|r| safeauto_db::import::bddx_real_row(r, 1).unwrap())
+        .map(|r| safeauto_db::data::bddx::bddx_real_row(r, 1).unwrap())
         .collect();
     let r = post(
         &format!("{s}/v1/collections/bx/experiences"),
@@ -46,22 +44,16 @@ async fn server(
     pipe: PipelineConfig,
 ) -> (tempfile::TempDir, String, tokio::sync::oneshot::Sender<()>) {
     let dir = tempfile::tempdir().unwrap();
-    let svc = Arc::new(Service::open(dir.path()).unwrap());
-    let state = AppState {
-        svc,
-        metrics: Arc::new(Metrics::new()),
+    let svc = Arc::new(safeauto_db::data::open(dir.path()).unwrap());
+    let cfg = ServerConfig {
+        max_body: 1 << 20,
+        pipeline: pipe,
     };
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let base = format!("http://{}", listener.local_addr().unwrap());
-    let app = router_with(state, 1 << 20, pipe);
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(async move {
-        let _ = axum::serve(listener, app)
-            .with_graceful_shutdown(async {
-                let _ = rx.await;
-            })
-            .await;
-    });
+    let mut running = safeauto_db::http::start(svc, "127.0.0.1:0".parse().unwrap(), cfg)
+        .await
+        .unwrap();
+    let base = running.base_url();
+    let tx = running.take_stop().unwrap();
     let r = post(
         &format!("{base}/v1/collections"),
         &json!({"name": "bx", "schema": "bddx"}),

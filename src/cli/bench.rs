@@ -7,10 +7,12 @@ use std::time::{Duration, Instant};
 use clap::Subcommand;
 use serde_json::{json, Value};
 
+use safeauto_collection::Service;
+use safeauto_storage::Schema;
+
 use super::{emit, CliError, Progress};
-use crate::schema::Schema;
-use crate::service::{Service, ServiceError};
-use crate::synth::{Synth, SynthConfig};
+use crate::data::synth::{Synth, SynthConfig};
+use crate::http::{RunningServer, ServerConfig};
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCmd {
@@ -120,53 +122,67 @@ pub fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i.clamp(1, sorted.len()) - 1]
 }
 
+/// A server on a loopback port over a temporary database with one bddx collection, `bench`.
 struct Server {
     base: String,
     svc: Arc<Service>,
+    running: Option<RunningServer>,
     _dir: tempfile::TempDir,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
 }
 
 async fn start_server() -> Result<Server, CliError> {
     let dir =
         tempfile::tempdir().map_err(|e| CliError::Other(format!("temporary directory: {e}")))?;
-    let svc = Arc::new(Service::open(dir.path())?);
-    svc.create(
-        "bench",
-        Schema::builtin("bddx").map_err(ServiceError::from)?,
-    )?;
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-        .await
-        .map_err(|e| CliError::Other(format!("bind: {e}")))?;
-    let addr = listener
-        .local_addr()
-        .map_err(|e| CliError::Other(e.to_string()))?;
-    let state = crate::http::AppState {
-        svc: svc.clone(),
-        metrics: Arc::new(crate::http::metrics::Metrics::new()),
+    let svc = Arc::new(crate::data::open(dir.path())?);
+    svc.create("bench", Schema::builtin("bddx")?)?;
+    let cfg = ServerConfig {
+        max_body: 256 << 20,
+        ..ServerConfig::default()
     };
-    let app = crate::http::router(state, 256 << 20);
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(async move {
-        let _ = axum::serve(listener, app)
-            .with_graceful_shutdown(async {
-                let _ = rx.await;
-            })
-            .await;
-    });
+    let running = crate::http::start(
+        svc.clone(),
+        "127.0.0.1:0"
+            .parse()
+            .map_err(|e| CliError::Other(format!("{e}")))?,
+        cfg,
+    )
+    .await
+    .map_err(|e| CliError::Other(format!("bind: {e}")))?;
     Ok(Server {
-        base: format!("http://{addr}/v1/collections/bench"),
+        base: format!("{}/v1/collections/bench", running.base_url()),
         svc,
+        running: Some(running),
         _dir: dir,
-        stop: Some(tx),
     })
 }
 
-impl Drop for Server {
-    fn drop(&mut self) {
-        if let Some(tx) = self.stop.take() {
-            let _ = tx.send(());
+impl Server {
+    async fn stop(mut self) {
+        if let Some(r) = self.running.take() {
+            let _ = r.stop().await;
         }
+    }
+
+    /// Ingest synthetic rows in-process (the data a bench queries, not what it measures).
+    fn load(&self, n: usize, seed: u64, video: bool) -> Result<(), CliError> {
+        let coll = self.svc.collection("bench")?;
+        let bar = Progress::new(n as u64, "load data");
+        let mut batch = Vec::with_capacity(2000);
+        for row in Synth::new(SynthConfig {
+            n,
+            seed,
+            video,
+            id_prefix: "b".into(),
+        }) {
+            batch.push(row.to_experience(coll.schema())?);
+            if batch.len() == 2000 {
+                bar.inc(batch.len() as u64);
+                coll.upsert(std::mem::take(&mut batch))?;
+            }
+        }
+        coll.upsert(batch)?;
+        bar.finish();
+        Ok(())
     }
 }
 
@@ -285,10 +301,12 @@ async fn bench_ingest(
     })
     .collect();
     // The first query fits the embedder and fills the embedding cache: time it on its own.
-    let tw = Instant::now();
-    server.svc.query("bench", &qrows[0])?;
-    let warmup_ms = tw.elapsed().as_secs_f64() * 1e3;
     let qurl = format!("{}/query", server.base);
+    let tw = Instant::now();
+    if let Some(q) = qrows.first() {
+        post(&client, &qurl, q.to_string(), false).await?;
+    }
+    let warmup_ms = tw.elapsed().as_secs_f64() * 1e3;
     let mut http_ms = Vec::new();
     let mut engine_ms = Vec::new();
     for q in &qrows {
@@ -315,8 +333,9 @@ async fn bench_ingest(
             "engine_p50_ms": percentile(&engine_ms, 50.0),
             "engine_p99_ms": percentile(&engine_ms, 99.0),
         },
-        "collection": server.svc.info("bench")?.stats,
+        "collection": server.svc.collection("bench")?.store().stats(),
     });
+    server.stop().await;
     emit(json, &report, || {
         format!(
             "ingest: {accepted} experiences ({}) in {secs:.1} s = {:.0} experiences/s ({:.1} MB/s NDJSON over HTTP, batch {batch}, {concurrency} connection(s))\n\
@@ -345,29 +364,13 @@ async fn bench_http(
     json: bool,
 ) -> Result<(), CliError> {
     let server = start_server().await?;
-    let bar = Progress::new(n as u64, "load data");
-    let mut batch = Vec::with_capacity(2000);
-    for row in Synth::new(SynthConfig {
-        n,
-        seed,
-        video,
-        id_prefix: "b".into(),
-    }) {
-        batch.push(row.to_json());
-        if batch.len() == 2000 {
-            server.svc.ingest("bench", &batch)?;
-            bar.inc(batch.len() as u64);
-            batch.clear();
-        }
-    }
-    server.svc.ingest("bench", &batch)?;
-    bar.finish();
+    server.load(n, seed, video)?;
     let build = if index {
-        let svc = server.svc.clone();
+        let coll = server.svc.collection("bench")?;
         let bar = Progress::new(n as u64, "build-index");
         let b2 = bar.clone_handle();
         let summary = tokio::task::spawn_blocking(move || {
-            svc.build_index("bench", &safeauto_index::IndexParams::default(), &mut |p| {
+            coll.build_index(&safeauto_index::IndexParams::default(), &mut |p| {
                 b2.set(p.done as u64)
             })
         })
@@ -433,6 +436,7 @@ async fn bench_http(
             "p99_ms": percentile(&lat, 99.0),
         }));
     }
+    server.stop().await;
     let report = json!({"experiences": n, "video": video, "k": k, "exact": exact, "index": build, "levels": results});
     emit(json, &report, || {
         let plan = match (&build, exact) {

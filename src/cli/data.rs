@@ -7,29 +7,41 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use serde_json::{json, Value};
 
+use safeauto_collection::conventions::parse_payload;
+use safeauto_collection::{CollectionError, Filter, PayloadConventions, Query, Service};
+use safeauto_storage::{Experience, Schema, StoreError};
+
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
-use crate::import::bddx_real_row;
-use crate::schema::Schema;
-use crate::service::{parse_batch, Service, ServiceError};
-use crate::store::StoreError;
-use crate::synth::{Synth, SynthConfig};
+use crate::api;
+use crate::data::bddx::{bddx_real_experience, bddx_real_row, Bddx};
+use crate::data::synth::{Synth, SynthConfig};
 
 /// A built-in schema name or a schema file.
 pub fn load_schema(spec: &str) -> Result<Schema, CliError> {
     if matches!(spec, "bddx" | "drivelm") {
-        return Ok(Schema::builtin(spec).map_err(ServiceError::from)?);
+        return Ok(Schema::builtin(spec)?);
     }
     let path = Path::new(spec);
     let text = std::fs::read_to_string(path).map_err(|e| CliError::io(path, e))?;
     let v: Value =
         serde_json::from_str(&text).map_err(|e| CliError::Input(format!("{spec}: {e}")))?;
-    Ok(Schema::from_value(v).map_err(ServiceError::from)?)
+    Ok(Schema::from_value(v)?)
+}
+
+/// The named collection, created with `schema` if it does not exist yet.
+fn ensure(svc: &Service, name: &str, schema: &str) -> Result<(), CliError> {
+    match svc.collection(name) {
+        Err(CollectionError::Store(StoreError::NotFound(_))) => {
+            svc.create(name, load_schema(schema)?)?;
+            Ok(())
+        }
+        r => r.map(|_| ()).map_err(CliError::from),
+    }
 }
 
 pub fn create(data: &Path, name: &str, schema: &str, json: bool) -> Result<(), CliError> {
-    let svc = Service::open(data)?;
-    svc.create(name, load_schema(schema)?)?;
-    let info = svc.info(name)?;
+    let svc = crate::data::open(data)?;
+    let info = svc.create(name, load_schema(schema)?)?.info()?;
     emit(json, &json!(info), || {
         format!("created collection {name:?} (schema {})", info.schema.name)
     });
@@ -64,14 +76,24 @@ fn ingest_values(
     batch: usize,
     label: &str,
 ) -> Result<usize, CliError> {
-    let engine = svc.engine(collection)?;
-    parse_batch(items, &engine.coll.schema)
+    let coll = svc.collection(collection)?;
+    let schema = coll.schema();
+    let exps: Vec<Experience> = items
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            safeauto_storage::experience::parse_experience(v, &format!("experiences[{i}]"), schema)
+        })
+        .collect::<Result<_, _>>()
         .map_err(|e| CliError::Input(format!("nothing written: {e}")))?;
-    let bar = Progress::new(items.len() as u64, label);
+    let bar = Progress::new(exps.len() as u64, label);
     let mut n = 0;
-    for chunk in items.chunks(batch.max(1)) {
-        n += svc.ingest(collection, chunk)?;
-        bar.inc(chunk.len() as u64);
+    let mut it = exps.into_iter().peekable();
+    while it.peek().is_some() {
+        let chunk: Vec<Experience> = it.by_ref().take(batch.max(1)).collect();
+        let len = chunk.len() as u64;
+        n += coll.upsert(chunk)?;
+        bar.inc(len);
     }
     bar.finish();
     Ok(n)
@@ -84,7 +106,7 @@ pub fn ingest(
     batch: usize,
     json: bool,
 ) -> Result<(), CliError> {
-    let svc = Service::open(data)?;
+    let svc = crate::data::open(data)?;
     let t0 = std::time::Instant::now();
     let items = read_jsonl(file, |v, _| Ok(v))?;
     let n = ingest_values(&svc, collection, &items, batch, "ingest")?;
@@ -103,21 +125,13 @@ pub fn import_bddx_real(
     create: bool,
     json: bool,
 ) -> Result<(), CliError> {
-    let svc = Service::open(data)?;
-    if create
-        && matches!(
-            svc.engine(collection),
-            Err(ServiceError::Store(StoreError::NotFound(_)))
-        )
-    {
-        svc.create(
-            collection,
-            Schema::builtin("bddx").map_err(ServiceError::from)?,
-        )?;
+    let svc = crate::data::open(data)?;
+    if create {
+        ensure(&svc, collection, "bddx")?;
     }
     let items = read_jsonl(file, |v, line| Ok(bddx_real_row(&v, line)?))?;
     let n = ingest_values(&svc, collection, &items, 2000, "import")?;
-    let info = svc.info(collection)?;
+    let info = svc.collection(collection)?.info()?;
     let report =
         json!({"imported": n, "collection": collection, "experiences": info.stats.experiences});
     emit(json, &report, || {
@@ -163,28 +177,36 @@ fn payload_str<'a>(v: &'a Value, key: &str) -> &'a str {
 }
 
 pub fn query(a: QueryArgs) -> Result<(), CliError> {
-    let svc = Service::open(&a.data.data)?;
-    let mut bodies: Vec<(Value, Option<Value>)> = Vec::new();
+    let svc = crate::data::open(&a.data.data)?;
+    let coll = svc.collection(&a.collection)?;
+    let schema = coll.schema().clone();
+    let mut queries: Vec<(Query, Option<Value>)> = Vec::new();
     if let Some(p) = &a.body {
-        let text = std::fs::read_to_string(p).map_err(|e| CliError::io(p, e))?;
-        let mut v: Value = serde_json::from_str(&text)
+        let bytes = std::fs::read(p).map_err(|e| CliError::io(p, e))?;
+        let mut q = api::query::parse(&bytes, &schema)
             .map_err(|e| CliError::Input(format!("{}: {e}", p.display())))?;
-        v["k"] = json!(a.k);
-        bodies.push((v, None));
+        q.k = a.k;
+        queries.push((q, None));
     } else if let Some(p) = &a.bddx_real {
-        let rows = read_jsonl(p, |v, line| {
-            let e = bddx_real_row(&v, line)?;
-            Ok(json!({"query": e, "row": v}))
-        })?;
-        for r in rows.into_iter().take(a.limit) {
-            let e = &r["query"];
-            let mut body = json!({"control": e["control"], "predicates": e["predicates"], "k": a.k, "exact": a.exact});
-            let mut filter = json!({"exclude_ids": [e["id"]]});
+        let rows = read_jsonl(p, |v, _| Ok(v))?;
+        for (i, row) in rows.into_iter().take(a.limit).enumerate() {
+            let e = bddx_real_experience(&row, &format!("line {}", i + 1), &schema)?;
+            let mut filter = Filter {
+                exclude_ids: vec![e.id.clone()],
+                ..Filter::default()
+            };
             if a.exclude_same_video {
-                filter["exclude_payload"] = json!({"video_id": r["row"]["video_id"]});
+                let payload = parse_payload(&e.payload);
+                if let Some((field, value)) = Bddx.source_video(&payload) {
+                    filter.exclude_payload = vec![(field.to_string(), value.clone())];
+                }
             }
-            body["filter"] = filter;
-            bodies.push((body, Some(r["row"].clone())));
+            let q = Query {
+                exact: a.exact,
+                filter,
+                ..Query::like(&e, &schema, a.k)
+            };
+            queries.push((q, Some(row)));
         }
     } else {
         return Err(CliError::Input(
@@ -193,25 +215,28 @@ pub fn query(a: QueryArgs) -> Result<(), CliError> {
     }
     let mut reports = Vec::new();
     let mut human = String::new();
-    for (body, row) in &bodies {
-        let r = svc.query(&a.collection, body)?;
+    for (q, row) in &queries {
+        let r = api::query::QueryResponse::from(coll.query(q).map_err(CollectionError::from)?);
         if let Some(row) = row {
+            let truth = bddx_real_experience(row, "query", &schema)
+                .map(|e| {
+                    Bddx.scenario_text(&parse_payload(&e.payload))
+                        .unwrap_or_default()
+                })
+                .unwrap_or_default();
             human.push_str(&format!(
-                "query {} | truth: {} {}\n",
+                "query {} | truth: {truth}\n",
                 payload_str(row, "id"),
-                payload_str(row, "action"),
-                payload_str(row, "justification")
             ));
         } else {
             human.push_str("query\n");
         }
         for h in &r.hits {
             human.push_str(&format!(
-                "  {:>7.4}  {:<24} {} {}\n",
+                "  {:>7.4}  {:<24} {}\n",
                 h.score,
                 h.id,
-                payload_str(&h.payload, "action"),
-                payload_str(&h.payload, "justification")
+                Bddx.scenario_text(&h.payload).unwrap_or_default()
             ));
         }
         human.push_str(&format!(
@@ -275,24 +300,19 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
             "give --out FILE or --collection NAME".into(),
         ));
     };
-    let svc = Service::open(&a.data.data)?;
-    if matches!(
-        svc.engine(coll),
-        Err(ServiceError::Store(StoreError::NotFound(_)))
-    ) {
-        svc.create(coll, Schema::builtin("bddx").map_err(ServiceError::from)?)?;
-    }
+    let svc = crate::data::open(&a.data.data)?;
+    ensure(&svc, coll, "bddx")?;
+    let c = svc.collection(coll)?;
     let mut batch = Vec::with_capacity(2000);
     let mut n = 0;
     for row in Synth::new(cfg) {
-        batch.push(row.to_json());
+        batch.push(row.to_experience(c.schema())?);
         if batch.len() == 2000 {
-            n += svc.ingest(coll, &batch)?;
             bar.inc(batch.len() as u64);
-            batch.clear();
+            n += c.upsert(std::mem::take(&mut batch))?;
         }
     }
-    n += svc.ingest(coll, &batch)?;
+    n += c.upsert(batch)?;
     bar.finish();
     println!("ingested {n} synthetic experiences into {coll:?}");
     Ok(())

@@ -8,11 +8,13 @@ use std::path::PathBuf;
 use clap::Args;
 use serde_json::{json, Value};
 
+use safeauto_collection::{CollectionError, Payload, PayloadConventions, Query, Service};
+use safeauto_drive::{CollectionRetriever, LabelledSituation, Situation};
+use safeauto_storage::Schema;
+
 use super::{emit, CliError, JsonFlag, Progress};
-use crate::import::bddx_real_row;
-use crate::schema::Schema;
-use crate::service::{Service, ServiceError};
-use crate::synth::{Synth, SynthConfig};
+use crate::data::bddx::{self, bddx_real_experience, Bddx};
+use crate::data::synth::{Synth, SynthConfig};
 
 const EXCERPT_TRAIN: &str = include_str!("../../examples/data/bddx-real-excerpt-train.jsonl");
 const EXCERPT_DEV: &str = include_str!("../../examples/data/bddx-real-excerpt-dev.jsonl");
@@ -34,27 +36,18 @@ pub struct DemoArgs {
     json: JsonFlag,
 }
 
-fn labels(payload: &Value) -> BTreeSet<String> {
-    payload
-        .get("action_predicates")
-        .and_then(Value::as_array)
-        .map(|a| {
-            a.iter()
-                .filter_map(|x| x.as_str().map(str::to_string))
-                .collect()
-        })
-        .unwrap_or_default()
+fn labels(payload: &Payload) -> BTreeSet<String> {
+    Bddx.action_labels(payload)
 }
 
-fn text(payload: &Value) -> String {
-    format!(
-        "{} {}",
-        payload.get("action").and_then(Value::as_str).unwrap_or(""),
-        payload
-            .get("justification")
-            .and_then(Value::as_str)
-            .unwrap_or("")
-    )
+fn text(payload: &Payload) -> String {
+    Bddx.scenario_text(payload).unwrap_or_default()
+}
+
+/// A held-out query and the ground truth it is judged against.
+pub struct DemoQuery {
+    pub query: Query,
+    pub truth: Payload,
 }
 
 struct Section {
@@ -66,17 +59,18 @@ struct Section {
 fn evaluate(
     svc: &Service,
     coll: &str,
-    queries: &[(Value, Value)],
+    queries: &[DemoQuery],
     show: usize,
     title: &str,
 ) -> Result<Section, CliError> {
+    let coll = svc.collection(coll)?;
     let mut hits1 = 0usize;
     let mut examples = Vec::new();
     let mut human = format!("== {title}\n");
     let mut lat = Vec::new();
     let bar = Progress::new(queries.len() as u64, "queries");
-    for (i, (body, truth)) in queries.iter().enumerate() {
-        let r = svc.query(coll, body)?;
+    for (i, DemoQuery { query, truth }) in queries.iter().enumerate() {
+        let r = coll.query(query).map_err(CollectionError::from)?;
         lat.push(r.took_ms);
         let top_ok = r
             .hits
@@ -125,32 +119,38 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
             tmp.path().to_path_buf()
         }
     };
-    let svc = Service::open(&dir)?;
-    let bddx = || Schema::builtin("bddx").map_err(ServiceError::from);
+    let svc = crate::data::open(&dir)?;
+    let schema = Schema::builtin("bddx")?;
 
     // 1. Synthetic experiences with video.
-    svc.create("synth", bddx()?)?;
+    let synth_coll = svc.create("synth", schema.clone())?;
     let bar = Progress::new(a.n as u64, "ingest synth");
-    let rows: Vec<Value> = Synth::new(SynthConfig {
+    let rows = Synth::new(SynthConfig {
         n: a.n,
         seed: a.seed,
         video: true,
         id_prefix: "synth".into(),
     })
-    .map(|r| r.to_json())
-    .collect();
+    .map(|r| r.to_experience(&schema))
+    .collect::<Result<Vec<_>, _>>()?;
     for chunk in rows.chunks(1000) {
-        svc.ingest("synth", chunk)?;
+        synth_coll.upsert(chunk.to_vec())?;
         bar.inc(chunk.len() as u64);
     }
     bar.finish();
-    let synth_queries: Vec<(Value, Value)> =
-        Synth::new(SynthConfig { n: a.queries, seed: a.seed + 1000, video: true, id_prefix: "query".into() })
-            .map(|r| {
-                let j = r.to_json();
-                (json!({"video": j["video"], "control": j["control"], "predicates": j["predicates"], "k": 3}), j["payload"].clone())
-            })
-            .collect();
+    let synth_queries: Vec<DemoQuery> = Synth::new(SynthConfig {
+        n: a.queries,
+        seed: a.seed + 1000,
+        video: true,
+        id_prefix: "query".into(),
+    })
+    .map(|r| {
+        Ok(DemoQuery {
+            query: Query::like(&r.to_experience(&schema)?, &schema, 3),
+            truth: r.payload.as_object().cloned().unwrap_or_default(),
+        })
+    })
+    .collect::<Result<_, CliError>>()?;
     let synth = evaluate(
         &svc,
         "synth",
@@ -160,29 +160,24 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
     )?;
 
     // 2. The committed real excerpt: database = train rows, queries = dev rows (other videos).
-    svc.create("bddx-real", bddx()?)?;
-    let parse = |text: &str| -> Result<Vec<Value>, CliError> {
-        text.lines()
-            .enumerate()
-            .filter(|(_, l)| !l.trim().is_empty())
-            .map(|(i, l)| {
-                let v: Value = serde_json::from_str(l)
-                    .map_err(|e| CliError::Input(format!("excerpt line {}: {e}", i + 1)))?;
-                Ok(bddx_real_row(&v, i + 1)?)
+    let real_coll = svc.create("bddx-real", schema.clone())?;
+    let train = excerpt_rows(EXCERPT_TRAIN)?
+        .iter()
+        .enumerate()
+        .map(|(i, v)| bddx_real_experience(v, &format!("excerpt line {}", i + 1), &schema))
+        .collect::<Result<Vec<_>, _>>()?;
+    real_coll.upsert(train)?;
+    let real_queries: Vec<DemoQuery> = excerpt_rows(EXCERPT_DEV)?
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let e = bddx_real_experience(v, &format!("excerpt line {}", i + 1), &schema)?;
+            Ok(DemoQuery {
+                truth: safeauto_collection::conventions::parse_payload(&e.payload),
+                query: Query::like(&e, &schema, 3),
             })
-            .collect()
-    };
-    let train = parse(EXCERPT_TRAIN)?;
-    svc.ingest("bddx-real", &train)?;
-    let real_queries: Vec<(Value, Value)> = parse(EXCERPT_DEV)?
-        .into_iter()
-        .map(|e| {
-            (
-                json!({"control": e["control"], "predicates": e["predicates"], "k": 3}),
-                e["payload"].clone(),
-            )
         })
-        .collect();
+        .collect::<Result<_, CliError>>()?;
     let real = evaluate(
         &svc,
         "bddx-real",
@@ -194,11 +189,11 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
     let pipeline = pipeline_section(&svc, "bddx-real")?;
 
     // 4. An HNSW index over the synthetic collection, checked against exact answers.
-    let bodies: Vec<Value> = synth_queries.iter().map(|(b, _)| b.clone()).collect();
-    let (index_report, index_human) = super::demo_ml::index_section(&svc, "synth", &bodies, 10)?;
+    let queries: Vec<Query> = synth_queries.iter().map(|q| q.query.clone()).collect();
+    let (index_report, index_human) = super::demo_ml::index_section(&svc, "synth", &queries, 10)?;
 
     // 5. The SafeAuto ranking projector trained on the excerpt, against the baseline.
-    let act1 = |svc: &Service, qs: &[(Value, Value)]| -> Result<f64, CliError> {
+    let act1 = |svc: &Service, qs: &[DemoQuery]| -> Result<f64, CliError> {
         Ok(evaluate(svc, "bddx-real", qs, 0, "")?.report["act_at_1"]
             .as_f64()
             .unwrap_or(f64::NAN))
@@ -230,15 +225,40 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
     Ok(())
 }
 
+/// The rows of a committed excerpt file.
+fn excerpt_rows(text: &str) -> Result<Vec<Value>, CliError> {
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .map_err(|e| CliError::Input(format!("excerpt line {}: {e}", i + 1)))
+        })
+        .collect()
+}
+
 /// 3. The driving pipeline on the excerpt: each dev row retrieves its top-2 train experiences;
 ///    the built-in retrieval policy answers, and the MLN verifies (and re-prompts) with each rule set.
 fn pipeline_section(svc: &Service, coll: &str) -> Result<Section, CliError> {
-    let rows: Vec<Value> = EXCERPT_DEV
-        .lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| serde_json::from_str(l).map_err(|e| CliError::Input(format!("excerpt: {e}"))))
-        .collect::<Result<_, _>>()?;
-    let mllm = crate::drive::build_mllm(&crate::drive::MllmChoice::default())
+    let retriever = CollectionRetriever {
+        collection: svc.collection(coll)?,
+        reader: std::sync::Arc::new(Bddx),
+    };
+    let schema = retriever.collection.schema().clone();
+    let rows = excerpt_rows(EXCERPT_DEV)?
+        .iter()
+        .enumerate()
+        .map(|(i, row)| {
+            Ok(LabelledSituation {
+                situation: Situation {
+                    id: row.get("id").and_then(Value::as_str).map(str::to_string),
+                    experience: bddx_real_experience(row, &format!("queries[{i}]"), &schema)?,
+                },
+                labels: bddx::labels(row),
+            })
+        })
+        .collect::<Result<Vec<_>, CliError>>()?;
+    let mllm = safeauto_drive::build_mllm(&safeauto_drive::MllmChoice::default())
         .map_err(|e| CliError::Other(e.to_string()))?;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -250,16 +270,16 @@ fn pipeline_section(svc: &Service, coll: &str) -> Result<Section, CliError> {
     );
     let mut runs = Vec::new();
     for rules in [
-        crate::verify::RuleSet::Paper,
-        crate::verify::RuleSet::Improved,
+        safeauto_drive::RuleSet::Paper,
+        safeauto_drive::RuleSet::Improved,
     ] {
-        let options = crate::drive::DriveOptions {
+        let options = safeauto_drive::DriveOptions {
             rules,
             ..Default::default()
         };
         let bar = Progress::new(rows.len() as u64, "drive");
-        let r = rt.block_on(crate::drive::eval_drive(
-            svc,
+        let r = rt.block_on(safeauto_drive::eval_drive(
+            &retriever,
             coll,
             &rows,
             mllm.as_ref(),

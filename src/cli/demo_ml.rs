@@ -7,11 +7,12 @@ use std::sync::atomic::AtomicBool;
 
 use serde_json::{json, Value};
 
-use super::{CliError, Progress};
-use crate::projector::TrainRequest;
-use crate::service::Service;
+use safeauto_collection::{CollectionError, Query, QueryResult, Service, TrainRequest};
 
-fn ids(r: &crate::query::QueryResult) -> Vec<String> {
+use super::demo::DemoQuery;
+use super::{CliError, Progress};
+
+fn ids(r: &QueryResult) -> Vec<String> {
     r.hits.iter().map(|h| h.id.clone()).collect()
 }
 
@@ -19,25 +20,25 @@ fn ids(r: &crate::query::QueryResult) -> Vec<String> {
 pub fn index_section(
     svc: &Service,
     coll: &str,
-    queries: &[Value],
+    queries: &[Query],
     k: usize,
 ) -> Result<(Value, String), CliError> {
-    let n = svc.info(coll)?.stats.experiences;
+    let c = svc.collection(coll)?;
+    let n = c.store().stats().experiences;
     let bar = Progress::new(n as u64, "build-index");
     let params = safeauto_index::IndexParams {
         m: 16,
         ef_construction: 100,
         ..Default::default()
     };
-    let summary = svc.build_index(coll, &params, &mut |p| bar.set(p.done as u64))?;
+    let summary = c.build_index(&params, &mut |p| bar.set(p.done as u64))?;
     bar.finish();
     let (mut found, mut total, mut ann_ms, mut exact_ms) = (0usize, 0usize, 0f64, 0f64);
     for q in queries {
-        let mut body = q.clone();
-        body["k"] = json!(k);
-        let ann = svc.query(coll, &body)?;
-        body["exact"] = json!(true);
-        let exact = svc.query(coll, &body)?;
+        let mut q = Query { k, ..q.clone() };
+        let ann = c.query(&q).map_err(CollectionError::from)?;
+        q.exact = true;
+        let exact = c.query(&q).map_err(CollectionError::from)?;
         let truth: BTreeSet<String> = ids(&exact).into_iter().collect();
         found += ids(&ann).iter().filter(|i| truth.contains(*i)).count();
         total += truth.len();
@@ -76,8 +77,8 @@ pub fn index_section(
 pub fn projector_section(
     svc: &Service,
     coll: &str,
-    queries: &[(Value, Value)],
-    act_at_1: impl Fn(&Service, &[(Value, Value)]) -> Result<f64, CliError>,
+    queries: &[DemoQuery],
+    act_at_1: impl Fn(&Service, &[DemoQuery]) -> Result<f64, CliError>,
 ) -> Result<(Value, String), CliError> {
     let baseline = act_at_1(svc, queries)?;
     let req = TrainRequest {
@@ -85,8 +86,7 @@ pub fn projector_section(
         ..TrainRequest::default()
     };
     let bar = Progress::new(req.epochs as u64, "train");
-    let out = svc.train(
-        coll,
+    let out = svc.collection(coll)?.train(
         &req,
         &mut |p| bar.set(p.epoch as u64),
         &AtomicBool::new(false),

@@ -6,11 +6,13 @@ use clap::Args;
 use safeauto_index::{bench, IndexParams, Quantization};
 use serde_json::json;
 
+use safeauto_collection::embedder::{Baseline, EmbedInput, Embedder};
+use safeauto_storage::experience::predicate_bits;
+use safeauto_storage::Schema;
+
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
-use crate::embedder::{Baseline, EmbedInput, Embedder};
-use crate::schema::Schema;
-use crate::service::Service;
-use crate::synth::{Rng, Synth, SynthConfig};
+use crate::api::index::quantization;
+use crate::data::synth::{Rng, Synth, SynthConfig, SynthRow};
 
 #[derive(Args, Debug, Clone)]
 pub struct IndexArgs {
@@ -33,11 +35,7 @@ impl IndexArgs {
             m: self.m,
             ef_construction: self.ef_construction,
             threads: self.threads,
-            quantization: match self.quantization.as_str() {
-                "f16" => Quantization::F16,
-                "i8" => Quantization::I8,
-                _ => Quantization::None,
-            },
+            quantization: quantization(&self.quantization).unwrap_or(Quantization::None),
             ..IndexParams::default()
         }
     }
@@ -49,12 +47,10 @@ pub fn build_index(
     args: &IndexArgs,
     json: &JsonFlag,
 ) -> Result<(), CliError> {
-    let svc = Service::open(&data.data)?;
-    let bar = Progress::new(
-        svc.info(collection)?.stats.experiences as u64,
-        "build-index",
-    );
-    let summary = svc.build_index(collection, &args.params(), &mut |p| {
+    let svc = crate::data::open(&data.data)?;
+    let coll = svc.collection(collection)?;
+    let bar = Progress::new(coll.store().stats().experiences as u64, "build-index");
+    let summary = coll.build_index(&args.params(), &mut |p| {
         bar.message(format!("{:?}", p.phase).to_lowercase());
         bar.set(p.done as u64);
     })?;
@@ -130,7 +126,7 @@ fn normalize(v: &mut [f32], dim: usize) {
 /// Synthetic experiences -> baseline unified embeddings -> a seeded Gaussian projection to `dim`
 /// (the trained projector's output size), unit rows.
 fn synth_vectors(n: usize, dim: usize, seed: u64) -> Result<Vec<f32>, CliError> {
-    let schema = Schema::builtin("bddx").map_err(crate::service::ServiceError::from)?;
+    let schema = Schema::builtin("bddx")?;
     let gen = |n: usize, s: u64| {
         Synth::new(SynthConfig {
             n,
@@ -139,13 +135,11 @@ fn synth_vectors(n: usize, dim: usize, seed: u64) -> Result<Vec<f32>, CliError> 
             id_prefix: "r".into(),
         })
     };
-    let to_inputs = |rows: &[crate::synth::SynthRow]| -> Vec<(Vec<f32>, Vec<f32>, Vec<u64>)> {
+    let to_inputs = |rows: &[SynthRow]| -> Vec<(Vec<f32>, Vec<f32>, Vec<u64>)> {
         rows.iter()
             .map(|r| {
-                let j = r.to_json();
-                let bits =
-                    crate::experience::parse_predicates(&j["predicates"], "predicates", &schema)
-                        .unwrap_or_default();
+                let names: Vec<String> = r.predicates.iter().map(|p| p.to_string()).collect();
+                let bits = predicate_bits(&names, "predicates", &schema).unwrap_or_default();
                 (r.control.clone(), r.video.clone().unwrap_or_default(), bits)
             })
             .collect()

@@ -20,7 +20,9 @@ pub use progress::Progress;
 #[derive(Debug, thiserror::Error)]
 pub enum CliError {
     #[error(transparent)]
-    Service(#[from] crate::service::ServiceError),
+    Collection(#[from] safeauto_collection::CollectionError),
+    #[error(transparent)]
+    Drive(#[from] safeauto_drive::DriveServiceError),
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,
@@ -42,15 +44,21 @@ impl CliError {
     }
 }
 
-impl From<crate::store::StoreError> for CliError {
-    fn from(e: crate::store::StoreError) -> Self {
-        CliError::Service(e.into())
+impl From<safeauto_storage::StoreError> for CliError {
+    fn from(e: safeauto_storage::StoreError) -> Self {
+        CliError::Collection(e.into())
     }
 }
 
-impl From<crate::experience::FieldError> for CliError {
-    fn from(e: crate::experience::FieldError) -> Self {
-        CliError::Service(e.into())
+impl From<safeauto_storage::FieldError> for CliError {
+    fn from(e: safeauto_storage::FieldError) -> Self {
+        CliError::Collection(e.into())
+    }
+}
+
+impl From<safeauto_storage::SchemaError> for CliError {
+    fn from(e: safeauto_storage::SchemaError) -> Self {
+        CliError::Collection(e.into())
     }
 }
 
@@ -242,17 +250,22 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             if cli.log == "warn" {
                 init_tracing("info");
             }
-            let pipe = crate::http::pipeline::PipelineConfig::new(&mllm.choice())
+            let pipeline = crate::http::PipelineConfig::new(&mllm.choice())
                 .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
-            let svc = std::sync::Arc::new(crate::service::Service::open(&data.data)?);
+            let svc = std::sync::Arc::new(crate::data::open(&data.data)?);
             let rt = tokio::runtime::Runtime::new()
                 .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
+            let cfg = crate::http::ServerConfig {
+                max_body: max_body_mb << 20,
+                pipeline,
+            };
             rt.block_on(async move {
-                let shutdown = async {
-                    let _ = tokio::signal::ctrl_c().await;
-                    tracing::info!("shutting down");
-                };
-                crate::http::serve(svc, addr, max_body_mb << 20, pipe, shutdown).await
+                let server = crate::http::start(svc, addr, cfg).await?;
+                // Tests and scripts read this line to learn the port when binding to :0.
+                println!("listening on {}", server.base_url());
+                let _ = tokio::signal::ctrl_c().await;
+                tracing::info!("shutting down");
+                server.stop().await
             })
             .map_err(|e| CliError::Other(format!("server on {addr}: {e}")))
         }
@@ -282,8 +295,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Cmd::Query(a) => data::query(a),
         Cmd::Synth(a) => data::synth(a),
         Cmd::Compact { data, collection } => {
-            let svc = crate::service::Service::open(&data.data)?;
-            let did = svc.compact(&collection)?;
+            let svc = crate::data::open(&data.data)?;
+            let did = svc.collection(&collection)?.compact()?;
             println!(
                 "{}",
                 if did {

@@ -11,10 +11,16 @@ use safeauto_pipeline::eval::ParserRow;
 use safeauto_pipeline::eval::SignalMetrics;
 use safeauto_pipeline::mllm::VoteMode;
 
+use std::sync::Arc;
+
+use safeauto_drive::drive::{MAX_K, MAX_REPROMPTS};
+use safeauto_drive::{
+    CollectionRetriever, DriveOptions, DriveRequest, LabelledSituation, MllmChoice, Situation,
+};
+
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
-use crate::drive::{self, DriveOptions, DriveRequest, MllmChoice};
-use crate::service::Service;
-use crate::verify::RuleSet;
+use crate::api;
+use crate::data::bddx::{self, Bddx};
 
 impl From<safeauto_mln::MlnError> for CliError {
     fn from(e: safeauto_mln::MlnError) -> Self {
@@ -22,13 +28,35 @@ impl From<safeauto_mln::MlnError> for CliError {
     }
 }
 
-impl From<drive::DriveServiceError> for CliError {
-    fn from(e: drive::DriveServiceError) -> Self {
-        match e {
-            drive::DriveServiceError::Service(s) => CliError::Service(s),
-            other => CliError::Input(other.to_string()),
+/// The BDD-X rule sets, as a flag.
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RuleSet {
+    /// The paper's 35 formulas (`schemas/bddx.mln`) with learned weights.
+    Paper,
+    /// Same hard rules plus learned evidence-combining formulas (`schemas/bddx-improved.mln`).
+    Improved,
+}
+
+impl From<RuleSet> for safeauto_drive::RuleSet {
+    fn from(r: RuleSet) -> Self {
+        match r {
+            RuleSet::Paper => safeauto_drive::RuleSet::Paper,
+            RuleSet::Improved => safeauto_drive::RuleSet::Improved,
         }
     }
+}
+
+/// Retrieval from a collection of `svc`, read with the BDD-X conventions.
+fn retriever(
+    svc: &safeauto_collection::Service,
+    name: &str,
+) -> Result<CollectionRetriever, CliError> {
+    let collection = svc.collection(name)?;
+    safeauto_drive::drive::supported(collection.schema())?;
+    Ok(CollectionRetriever {
+        collection,
+        reader: Arc::new(Bddx),
+    })
 }
 
 #[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -77,7 +105,7 @@ impl MllmArgs {
                 Vote::Weighted => VoteMode::WeightedVote,
                 Vote::Best => VoteMode::BestNeighbour,
             }),
-            MllmKind::Openai => MllmChoice::OpenAi(drive::openai_config(
+            MllmKind::Openai => MllmChoice::OpenAi(safeauto_drive::openai_config(
                 &self.mllm_url,
                 &self.mllm_model,
                 self.mllm_api_key_env.clone(),
@@ -104,16 +132,13 @@ pub struct DriveFlags {
 
 impl DriveFlags {
     fn options(&self) -> Result<DriveOptions, CliError> {
-        if self.k == 0 || self.k > drive::MAX_K {
-            return Err(CliError::Input(format!(
-                "--k must be in 1..={}",
-                drive::MAX_K
-            )));
+        if self.k == 0 || self.k > MAX_K {
+            return Err(CliError::Input(format!("--k must be in 1..={MAX_K}")));
         }
         Ok(DriveOptions {
             k: self.k,
-            rules: self.rules,
-            reprompts: self.reprompts.min(drive::MAX_REPROMPTS),
+            rules: self.rules.into(),
+            reprompts: self.reprompts.min(MAX_REPROMPTS),
             exclude_same_video: true,
         })
     }
@@ -432,7 +457,7 @@ fn ratio(r: Option<f64>) -> String {
     r.map_or("n/a".into(), |r| format!("{r:.3}"))
 }
 
-fn drive_human(r: &drive::EvalDriveReport) -> String {
+fn drive_human(r: &safeauto_drive::EvalDriveReport) -> String {
     let d = &r.report;
     format!(
         "drive eval on {} with {} (k={}, rules {:?}): n={} failed={} unparsable actions={}\n  \
@@ -523,14 +548,33 @@ pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
             if let Some(n) = limit {
                 rows.truncate(n);
             }
-            let svc = Service::open(&data.data)?;
-            let backend = drive::build_mllm(&mllm.choice())
+            let svc = crate::data::open(&data.data)?;
+            let retriever = retriever(&svc, &collection)?;
+            let schema = retriever.collection.schema().clone();
+            let situations = rows
+                .iter()
+                .enumerate()
+                .map(|(i, row)| {
+                    Ok(LabelledSituation {
+                        situation: Situation {
+                            id: row.get("id").and_then(Value::as_str).map(str::to_string),
+                            experience: bddx::bddx_real_experience(
+                                row,
+                                &format!("queries[{i}]"),
+                                &schema,
+                            )?,
+                        },
+                        labels: bddx::labels(row),
+                    })
+                })
+                .collect::<Result<Vec<_>, CliError>>()?;
+            let backend = safeauto_drive::build_mllm(&mllm.choice())
                 .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
             let bar = Progress::new(rows.len() as u64, "drive");
-            let r = runtime()?.block_on(drive::eval_drive(
-                &svc,
+            let r = runtime()?.block_on(safeauto_drive::eval_drive(
+                &retriever,
                 &collection,
-                &rows,
+                &situations,
                 backend.as_ref(),
                 &options,
                 &mut |i| bar.set(i as u64),
@@ -566,6 +610,9 @@ pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
 /// `safeauto-db drive`.
 pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
     let options = a.drive.options()?;
+    let svc = crate::data::open(&a.data.data)?;
+    let retriever = retriever(&svc, &a.collection)?;
+    let schema = retriever.collection.schema().clone();
     let bodies: Vec<DriveRequest> = match (&a.bddx_real, &a.body) {
         (Some(f), _) => jsonl(f)?
             .into_iter()
@@ -573,18 +620,22 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
             .enumerate()
             .map(|(i, row)| {
                 Ok(DriveRequest {
-                    experience: drive::bddx_real_experience(
-                        &row,
-                        &format!("{} row {}", f.display(), i + 1),
-                    )?,
+                    situation: Situation {
+                        id: row.get("id").and_then(Value::as_str).map(str::to_string),
+                        experience: bddx::bddx_real_experience(
+                            &row,
+                            &format!("{} row {}", f.display(), i + 1),
+                            &schema,
+                        )?,
+                    },
                     options: options.clone(),
                 })
             })
             .collect::<Result<_, CliError>>()?,
         (None, Some(b)) => {
-            let v: Value = serde_json::from_str(&read(b)?)
+            let bytes = std::fs::read(b).map_err(|e| CliError::io(b, e))?;
+            let mut req = api::drive::parse_drive(&bytes, &schema)
                 .map_err(|e| CliError::Input(format!("{}: {e}", b.display())))?;
-            let mut req = DriveRequest::parse(&v)?;
             // Flags given on the command line win over the file's defaults only for k/rules.
             req.options.k = options.k;
             req.options.rules = options.rules;
@@ -596,16 +647,19 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
             ))
         }
     };
-    let svc = Service::open(&a.data.data)?;
-    let backend =
-        drive::build_mllm(&a.mllm.choice()).map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
+    let backend = safeauto_drive::build_mllm(&a.mllm.choice())
+        .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
     let rt = runtime()?;
     let bar = Progress::new(bodies.len() as u64, "drive");
     let mut out = Vec::new();
     let mut failures = 0;
     for req in &bodies {
-        let p = drive::prepare(&svc, &a.collection, req)?;
-        match rt.block_on(drive::drive(&p, backend.as_ref(), &req.options))? {
+        let p = safeauto_drive::prepare(&retriever, req)?;
+        match rt.block_on(safeauto_drive::drive::drive(
+            &p,
+            backend.as_ref(),
+            &req.options,
+        ))? {
             Ok(o) => out.push(json!(o)),
             Err(e) => {
                 failures += 1;

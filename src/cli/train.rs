@@ -1,19 +1,16 @@
 //! `train`, `use-embedder` and `eval retrieval`.
 
-use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
 use clap::Args;
-use safeauto_embed::{ceiling, EvalSet, QualityReport, TrainTargets};
 use serde_json::{json, Value};
 
+use safeauto_collection::eval::{self, RetrievalEval};
+use safeauto_collection::{TextSource, TrainRequest};
+
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
-use crate::embedder::{Baseline, EmbedInput, Embedder};
-use crate::experience::{parse_experience, Experience};
-use crate::import::bddx_real_row;
-use crate::projector::{row_labels, row_text, text_encoder, to_inputs, TextSource, TrainRequest};
-use crate::service::Service;
+use crate::data::bddx::bddx_real_experience;
 
 #[derive(Args, Debug, Clone)]
 pub struct TrainArgs {
@@ -92,12 +89,11 @@ pub fn train(
     args: &TrainArgs,
     json: &JsonFlag,
 ) -> Result<(), CliError> {
-    let svc = Service::open(&data.data)?;
+    let svc = crate::data::open(&data.data)?;
     let req = args.request();
     let bar = Progress::new(req.epochs as u64, "train");
     let cancel = AtomicBool::new(false);
-    let out = svc.train(
-        collection,
+    let out = svc.collection(collection)?.train(
         &req,
         &mut |p| {
             bar.set(p.epoch as u64);
@@ -125,8 +121,8 @@ pub fn train(
 }
 
 pub fn use_embedder(data: &DataDir, collection: &str, model: &str) -> Result<(), CliError> {
-    let svc = Service::open(&data.data)?;
-    let name = svc.use_embedder(collection, model)?;
+    let svc = crate::data::open(&data.data)?;
+    let name = svc.collection(collection)?.use_embedder(model)?;
     println!("queries of {collection:?} now use {name}");
     Ok(())
 }
@@ -165,96 +161,11 @@ pub struct RetrievalArgs {
     pub json: JsonFlag,
 }
 
-/// The compared embedders; the projector ones train on the collection itself.
-fn variant_request(name: &str, seed: u64) -> Option<(TrainRequest, &'static str)> {
-    let base = TrainRequest {
-        seed,
-        activate: false,
-        ..TrainRequest::default()
-    };
-    Some(match name {
-        "paper" => (base, "the paper's projector (RAG w/ EP): standardised control, 100 epochs, batch 2048"),
-        "paper-raw" => (TrainRequest { raw_control: true, ..base }, "as released: raw control values"),
-        "no-predicates" => (TrainRequest { no_predicates: true, ..base }, "RAG w/o EP: no predicate projector"),
-        "control-only" => (TrainRequest { no_predicates: true, no_video: true, ..base }, "control signals only"),
-        "contrastive" => (
-            TrainRequest { kinematic: true, batch: 512, label_weight: 0.8, tau: 0.1, fused_tau: 0.1, epochs: 300, ..base },
-            "beyond the paper: kinematic features, batch 512, label-shaped targets (0.8, training only), tau 0.1, fused tau 0.1, 300 epochs",
-        ),
-        _ => return None,
-    })
-}
-
-struct Side {
-    exps: Vec<Experience>,
-    texts: Vec<String>,
-    labels: Vec<BTreeSet<String>>,
-    videos: Vec<Option<String>>,
-}
-
-fn side_inputs<'a>(
-    schema: &crate::schema::Schema,
-    exps: &'a [Experience],
-) -> Vec<Vec<Option<&'a [f32]>>> {
-    exps.iter()
-        .map(|e| {
-            schema
-                .modality_names()
-                .map(|m| e.vectors.get(m).map(Vec::as_slice))
-                .collect()
-        })
-        .collect()
-}
-
-type RowIn<'a> = (Vec<Option<&'a [f32]>>, Vec<u64>);
-
-fn with_predicates<'a>(vecs: &[Vec<Option<&'a [f32]>>], exps: &[Experience]) -> Vec<RowIn<'a>> {
-    vecs.iter()
-        .cloned()
-        .zip(exps.iter().map(|e| e.predicates.clone()))
-        .collect()
-}
-
-fn as_embed<'a>(v: &'a [RowIn<'a>]) -> Vec<EmbedInput<'a>> {
-    v.iter()
-        .map(|(x, p)| EmbedInput {
-            vectors: x,
-            predicates: Some(p),
-        })
-        .collect()
-}
-
 pub fn eval_retrieval(a: RetrievalArgs) -> Result<(), CliError> {
-    let svc = Service::open(&a.data.data)?;
-    let engine = svc.engine(&a.collection)?;
-    let schema = engine.coll.schema.clone();
-    let db = {
-        let s = engine.coll.read();
-        let rows: Vec<_> = s.live().map(|(_, r)| r).collect();
-        Side {
-            texts: rows
-                .iter()
-                .map(|r| row_text(r).unwrap_or_default())
-                .collect(),
-            labels: rows.iter().map(|r| row_labels(r.payload())).collect(),
-            videos: rows
-                .iter()
-                .map(|r| {
-                    serde_json::from_str::<Value>(r.payload())
-                        .ok()
-                        .and_then(|p| p["video_id"].as_str().map(str::to_string))
-                })
-                .collect(),
-            exps: rows.iter().map(|r| r.to_experience()).collect(),
-        }
-    };
+    let svc = crate::data::open(&a.data.data)?;
+    let coll = svc.collection(&a.collection)?;
     let text = std::fs::read_to_string(&a.queries).map_err(|e| CliError::io(&a.queries, e))?;
-    let mut q = Side {
-        exps: vec![],
-        texts: vec![],
-        labels: vec![],
-        videos: vec![],
-    };
+    let mut queries = Vec::new();
     for (i, line) in text
         .lines()
         .enumerate()
@@ -262,222 +173,60 @@ pub fn eval_retrieval(a: RetrievalArgs) -> Result<(), CliError> {
     {
         let v: Value = serde_json::from_str(line)
             .map_err(|e| CliError::Input(format!("{}:{}: {e}", a.queries.display(), i + 1)))?;
-        let e = parse_experience(
-            &bddx_real_row(&v, i + 1)?,
+        queries.push(bddx_real_experience(
+            &v,
             &format!("line {}", i + 1),
-            &schema,
-        )?;
-        q.texts.push(e.text.clone().unwrap_or_default());
-        q.labels.push(row_labels(&e.payload));
-        q.videos.push(v["video_id"].as_str().map(str::to_string));
-        q.exps.push(e);
+            coll.schema(),
+        )?);
     }
-    let db_texts: Vec<&str> = db.texts.iter().map(String::as_str).collect();
-    let q_texts: Vec<&str> = q.texts.iter().map(String::as_str).collect();
-    let (src, encoder_note) = match a.text_encoder.as_str() {
-        "minilm" => (TextSource::Minilm, "minilm (all-MiniLM-L6-v2)"),
-        _ => (TextSource::Tfidf, "tfidf (fitted on the database texts)"),
+    let cfg = RetrievalEval {
+        k: a.k,
+        variants: a.variants.clone(),
+        exclude_same_video: a.exclude_same_video,
+        text_encoder: match a.text_encoder.as_str() {
+            "minilm" => TextSource::Minilm,
+            _ => TextSource::Tfidf,
+        },
+        minilm_dir: a.minilm_dir.clone(),
+        seed: a.seed,
     };
-    let encoder = text_encoder(src, a.minilm_dir.as_deref(), &db_texts)?;
-    let (db_t, q_t) = (
-        encoder
-            .encode(&db_texts)
-            .map_err(|e| CliError::Other(e.to_string()))?,
-        encoder
-            .encode(&q_texts)
-            .map_err(|e| CliError::Other(e.to_string()))?,
-    );
-    let db_vecs = side_inputs(&schema, &db.exps);
-    let q_vecs = side_inputs(&schema, &q.exps);
-    let db_in = with_predicates(&db_vecs, &db.exps);
-    let q_in = with_predicates(&q_vecs, &q.exps);
-    let exclude = |qi: usize, di: usize| {
-        a.exclude_same_video && q.videos[qi].is_some() && q.videos[qi] == db.videos[di]
-    };
-    let video_at = schema.modality_names().position(|n| n == "video");
-    let control_at = schema.modality_names().position(|n| n == "control");
-    // The baseline is a variant and the yardsticks' nearest-row reference: embed once.
-    let base = {
-        let b = Baseline::fit(&schema, &as_embed(&db_in));
-        let (mut de, mut qe) = (Vec::new(), Vec::new());
-        b.embed_into(&as_embed(&db_in), &mut de)
-            .map_err(|e| CliError::Other(e.to_string()))?;
-        b.embed_into(&as_embed(&q_in), &mut qe)
-            .map_err(|e| CliError::Other(e.to_string()))?;
-        (de, qe, b.dim())
-    };
-    let mut rows = Vec::new();
     let bar = Progress::new(a.variants.len() as u64, "variants");
-    for name in &a.variants {
-        let t0 = std::time::Instant::now();
-        let (db_e, q_e, dim, note) = if name == "baseline" {
-            (
-                base.0.clone(),
-                base.1.clone(),
-                base.2,
-                "z-scored modalities + predicates, weighted concatenation (no training)",
-            )
-        } else {
-            let (req, note) = variant_request(name, a.seed)
-                .ok_or_else(|| CliError::Input(format!("unknown variant {name:?} (baseline, paper, paper-raw, no-predicates, control-only, contrastive)")))?;
-            let (pcfg, tcfg) = req.configs(&schema);
-            let train_in = to_inputs(
-                &as_embed(&db_in),
-                video_at,
-                control_at,
-                pcfg.video_dim,
-                pcfg.control_dim,
-                pcfg.predicate_dim,
-            );
-            let targets = TrainTargets {
-                predicate_rows: None,
-                text: &db_t,
-                text_encoder: encoder.name(),
-                labels: (req.label_weight > 0.0).then_some(db.labels.as_slice()),
-            };
-            let (model, _) = safeauto_embed::train(
-                &train_in,
-                &targets,
-                &pcfg,
-                &tcfg,
-                &mut |_| {},
-                &AtomicBool::new(false),
-            )
-            .map_err(|e| CliError::Other(format!("variant {name}: {e}")))?;
-            let q_inputs = to_inputs(
-                &as_embed(&q_in),
-                video_at,
-                control_at,
-                pcfg.video_dim,
-                pcfg.control_dim,
-                pcfg.predicate_dim,
-            );
-            let de = model
-                .embed(&train_in)
-                .map_err(|e| CliError::Other(e.to_string()))?;
-            let qe = model
-                .embed(&q_inputs)
-                .map_err(|e| CliError::Other(e.to_string()))?;
-            (de, qe, model.dim(), note)
-        };
-        let report: QualityReport = safeauto_embed::evaluate(
-            &EvalSet {
-                emb: &q_e,
-                text: &q_t,
-                labels: &q.labels,
-            },
-            &EvalSet {
-                emb: &db_e,
-                text: &db_t,
-                labels: &db.labels,
-            },
-            dim,
-            a.k,
-            &exclude,
-        )
-        .map_err(|e| CliError::Other(e.to_string()))?;
-        rows.push(json!({"variant": name, "note": note, "seconds": t0.elapsed().as_secs_f64(), "report": report}));
-        bar.inc(1);
-    }
+    let r = eval::evaluate(&coll, &queries, &cfg, &mut |done, _| bar.set(done as u64))
+        .map_err(|e| CliError::Other(safeauto_collection::generation::chain(&e)))?;
     bar.finish();
-    let refs = {
-        let oracle = safeauto_embed::label_oracle(
-            &EvalSet {
-                emb: &base.1,
-                text: &q_t,
-                labels: &q.labels,
-            },
-            &EvalSet {
-                emb: &base.0,
-                text: &db_t,
-                labels: &db.labels,
-            },
-            base.2,
-            &exclude,
-        )
-        .map_err(|e| CliError::Other(e.to_string()))?;
-        let (pcfg, _) = TrainRequest::default().configs(&schema);
-        let inputs = |side: &[RowIn]| {
-            to_inputs(
-                &as_embed(side),
-                video_at,
-                control_at,
-                pcfg.video_dim,
-                pcfg.control_dim,
-                pcfg.predicate_dim,
-            )
-        };
-        let (db_x, q_x) = (inputs(&db_in), inputs(&q_in));
-        let stats = ceiling::classifier_stats(&pcfg, &db_x);
-        let xt = ceiling::classifier_features(&pcfg, &stats, &db_x);
-        let clf = ceiling::label_classifier(
-            &xt,
-            &db.labels,
-            &ceiling::classifier_features(&pcfg, &stats, &q_x),
-            &q.labels,
-            xt.len() / db_x.n.max(1),
-            &ceiling::ClassifierConfig {
-                seed: a.seed,
-                ..Default::default()
-            },
-        )
-        .map_err(|e| CliError::Other(format!("label-set classifier: {e}")))?;
-        json!({
-            "note": "these read the hidden labels: yardsticks for what retrieval on these inputs could reach, not methods",
-            "classifier": clf,
-            "label_oracle": oracle,
-        })
-    };
-    let out = json!({
-        "collection": a.collection,
-        "queries": q.exps.len(),
-        "database": db.exps.len(),
-        "k": a.k,
-        "text_encoder": encoder_note,
-        "exclude_same_video": a.exclude_same_video,
-        "variants": rows,
-        "references": refs,
-    });
-    emit(a.json.json, &out, || {
+    emit(a.json.json, &json!(r), || {
         let mut s = format!(
-            "retrieval quality: {} queries against {} experiences, k = {} (text similarity: {encoder_note})\n{:<14} {:>6} {:>7} {:>7} {:>7} {:>7}\n",
-            q.exps.len(),
-            db.exps.len(),
-            a.k,
+            "retrieval quality: {} queries against {} experiences, k = {} (text similarity: {})\n{:<14} {:>6} {:>7} {:>7} {:>7} {:>7}\n",
+            r.queries,
+            r.database,
+            r.k,
+            r.text_encoder,
             "variant",
             "act@1",
             "sim@1",
             "gain@1",
-            format!("sim@{}", a.k),
-            format!("gain@{}", a.k)
+            format!("sim@{}", r.k),
+            format!("gain@{}", r.k)
         );
-        for r in &rows {
-            let rep = &r["report"];
-            let at = |k: usize, f: &str| {
-                rep["at"]
-                    .as_array()
-                    .and_then(|v| v.get(k - 1))
-                    .and_then(|x| x[f].as_f64())
-                    .unwrap_or(f64::NAN)
-            };
+        for v in &r.variants {
+            let at = |k: usize| v.report.at.get(k.saturating_sub(1));
             s.push_str(&format!(
                 "{:<14} {:>6.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3}\n",
-                r["variant"].as_str().unwrap_or(""),
-                rep["act_at_1"].as_f64().unwrap_or(f64::NAN),
-                at(1, "sim"),
-                at(1, "gain"),
-                at(a.k, "sim"),
-                at(a.k, "gain"),
+                v.variant,
+                v.report.act_at_1,
+                at(1).map_or(f64::NAN, |x| x.sim),
+                at(1).map_or(f64::NAN, |x| x.gain),
+                at(r.k).map_or(f64::NAN, |x| x.sim),
+                at(r.k).map_or(f64::NAN, |x| x.gain),
             ));
         }
-        let f = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
-        let (c, o) = (&refs["classifier"], &refs["label_oracle"]);
+        let (c, o) = (&r.references.classifier, &r.references.label_oracle);
         s.push_str(&format!(
             "references (they read the hidden labels: yardsticks, not methods)\n  label-set classifier on the same inputs: act@1 {:.3} (majority {:.3})\n  top-1 with the query's true label set: gain@1 {:.3} (random such row), {:.3} (nearest by the baseline)",
-            f(&c["query_accuracy"]),
-            f(&c["majority_accuracy"]),
-            f(&o["gain_same_set_random"]),
-            f(&o["gain_same_set_nearest"]),
+            c.query_accuracy,
+            c.majority_accuracy,
+            o.gain_same_set_random,
+            o.gain_same_set_nearest,
         ));
         s
     });

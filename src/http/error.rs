@@ -1,15 +1,22 @@
-//! The one JSON error envelope of the REST API: `{"error": {"code", "message", "field", "index"}}`.
+//! The one JSON error envelope of the REST API, `{"error": {"code", "message", "field",
+//! "index"}}`, and the one mapping from every layer's errors to a status and a code.
 
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde_json::json;
 
-use crate::experience::FieldError;
-use crate::query::QueryError;
-use crate::schema::SchemaError;
-use crate::service::ServiceError;
-use crate::store::StoreError;
+use safeauto_collection::generation::GenerationError;
+use safeauto_collection::jobs::JobError;
+use safeauto_collection::models::ModelError;
+use safeauto_collection::train::TrainError;
+use safeauto_collection::{CollectionError, SearchError};
+use safeauto_drive::{DriveServiceError, VerifyServiceError};
+use safeauto_storage::{FieldError, SchemaError, StoreError};
+
+use safeauto_pipeline::DriveErrorKind;
+
+use crate::api::collections::CreateError;
 
 #[derive(Debug)]
 pub struct ApiError {
@@ -33,6 +40,16 @@ impl ApiError {
             field: field.map(str::to_string),
         }
     }
+
+    /// A server-side failure: the whole chain of causes in the message.
+    fn internal(code: &'static str, e: &dyn std::error::Error) -> Self {
+        ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, code, chain(e), None)
+    }
+}
+
+/// An error and its causes, joined.
+pub fn chain(e: &dyn std::error::Error) -> String {
+    safeauto_collection::generation::chain(e)
 }
 
 /// `experiences[3].control` -> 3
@@ -89,13 +106,8 @@ impl From<StoreError> for ApiError {
             StoreError::TooLarge(_) => {
                 ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "body_too_large", msg, None)
             }
-            StoreError::Io { .. } | StoreError::Corrupt { .. } | StoreError::Encode(_) => {
-                ApiError::new(
-                    StatusCode::INTERNAL_SERVER_ERROR,
-                    "storage_error",
-                    msg,
-                    None,
-                )
+            StoreError::Io { .. } | StoreError::Corrupt { .. } | StoreError::Encode { .. } => {
+                ApiError::internal("storage_error", &e)
             }
         }
     }
@@ -127,31 +139,130 @@ impl From<SchemaError> for ApiError {
     }
 }
 
-impl From<ServiceError> for ApiError {
-    fn from(e: ServiceError) -> Self {
+impl From<CreateError> for ApiError {
+    fn from(e: CreateError) -> Self {
         match e {
-            ServiceError::Store(s) => s.into(),
-            ServiceError::Field(f) => f.into(),
-            ServiceError::Schema(s) => s.into(),
-            ServiceError::Query(QueryError::Field(f)) => f.into(),
-            ServiceError::Query(q @ (QueryError::Embed(_) | QueryError::Index(_))) => {
-                ApiError::new(
-                    StatusCode::INTERNAL_SERVER_ERROR,
-                    "embedding_failed",
-                    q.to_string(),
-                    None,
-                )
+            CreateError::Field(f) => f.into(),
+            CreateError::Schema(s) => s.into(),
+        }
+    }
+}
+
+impl From<ModelError> for ApiError {
+    fn from(e: ModelError) -> Self {
+        match e {
+            ModelError::InvalidId(_) => ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_value",
+                e.to_string(),
+                Some("model"),
+            ),
+            ModelError::Unknown { .. } => ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "unknown_model",
+                e.to_string(),
+                Some("model"),
+            ),
+            ModelError::Store(s) => s.into(),
+            ModelError::Load { .. } | ModelError::Save { .. } => {
+                ApiError::internal("model_error", &e)
             }
-            e @ ServiceError::ExperienceNotFound { .. } => ApiError::new(
+        }
+    }
+}
+
+impl From<JobError> for ApiError {
+    fn from(e: JobError) -> Self {
+        let field = match e {
+            JobError::NotFound(_) => "id",
+            JobError::NotFoundFor { .. } => "job",
+        };
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            "job_not_found",
+            e.to_string(),
+            Some(field),
+        )
+    }
+}
+
+impl From<CollectionError> for ApiError {
+    fn from(e: CollectionError) -> Self {
+        match e {
+            CollectionError::Store(s) => s.into(),
+            CollectionError::Field(f) => f.into(),
+            CollectionError::Schema(s) => s.into(),
+            CollectionError::Search(SearchError::Field(f)) => f.into(),
+            CollectionError::Search(e) => ApiError::internal("embedding_failed", &e),
+            CollectionError::Generation(GenerationError::Empty) => ApiError::new(
+                StatusCode::CONFLICT,
+                "conflict",
+                GenerationError::Empty.to_string(),
+                None,
+            ),
+            CollectionError::Generation(GenerationError::Store(s)) => s.into(),
+            CollectionError::Generation(e) => ApiError::internal("index_error", &e),
+            CollectionError::Model(m) => m.into(),
+            CollectionError::Train(TrainError::Invalid(f)) => f.into(),
+            CollectionError::Train(TrainError::Model(m)) => m.into(),
+            CollectionError::Train(e @ TrainError::Cancelled(_)) => {
+                ApiError::new(StatusCode::CONFLICT, "conflict", chain(&e), None)
+            }
+            CollectionError::Train(e @ TrainError::Failed(_)) => {
+                ApiError::internal("train_failed", &e)
+            }
+            CollectionError::Job(j) => j.into(),
+            e @ CollectionError::ExperienceNotFound { .. } => ApiError::new(
                 StatusCode::NOT_FOUND,
                 "experience_not_found",
                 e.to_string(),
                 Some("id"),
             ),
-            ServiceError::Conflict(m) => ApiError::new(StatusCode::CONFLICT, "conflict", m, None),
-            ServiceError::Internal(m) => {
-                ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", m, None)
+        }
+    }
+}
+
+impl From<VerifyServiceError> for ApiError {
+    fn from(e: VerifyServiceError) -> Self {
+        match e {
+            VerifyServiceError::Field(f) => f.into(),
+            e @ VerifyServiceError::NoRules(_) => {
+                ApiError::new(StatusCode::BAD_REQUEST, "no_rules", e.to_string(), None)
+            }
+            e @ (VerifyServiceError::Rules(_) | VerifyServiceError::Engine(_)) => {
+                ApiError::internal("mln_rules", &e)
             }
         }
+    }
+}
+
+impl From<DriveServiceError> for ApiError {
+    fn from(e: DriveServiceError) -> Self {
+        match e {
+            DriveServiceError::Collection(c) => c.into(),
+            e @ DriveServiceError::Unusable { .. } => ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "unusable_experience",
+                e.to_string(),
+                None,
+            ),
+            e @ DriveServiceError::Unsupported(_) => ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "unsupported_schema",
+                e.to_string(),
+                None,
+            ),
+            e @ DriveServiceError::Rules(_) => ApiError::internal("mln_rules", &e),
+        }
+    }
+}
+
+/// The status and code of a drive that failed inside a stage (its body also carries the trace).
+pub fn drive_failure(kind: DriveErrorKind) -> (StatusCode, &'static str) {
+    match kind {
+        DriveErrorKind::MllmTimeout => (StatusCode::GATEWAY_TIMEOUT, "mllm_timeout"),
+        DriveErrorKind::MllmFailed => (StatusCode::BAD_GATEWAY, "mllm_failed"),
+        DriveErrorKind::InvalidInput => (StatusCode::BAD_REQUEST, "invalid_value"),
+        DriveErrorKind::Verification => (StatusCode::INTERNAL_SERVER_ERROR, "verify_failed"),
     }
 }

@@ -9,7 +9,7 @@ use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
 use prometheus_client::registry::Registry;
 
-use crate::service::Service;
+use safeauto_collection::Service;
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct RequestLabels {
@@ -105,8 +105,8 @@ impl Metrics {
     /// The Prometheus text exposition, with collection gauges refreshed from `svc`.
     pub fn render(&self, svc: &Service) -> String {
         for name in svc.names() {
-            if let Ok(e) = svc.engine(&name) {
-                let st = e.coll.stats();
+            if let Ok(c) = svc.collection(&name) {
+                let st = c.store().stats();
                 let l = CollectionLabels { collection: name };
                 self.experiences
                     .get_or_create(&l)

@@ -5,15 +5,14 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use safeauto_db::http::{metrics::Metrics, router, AppState};
-use safeauto_db::service::Service;
+use safeauto_collection::Service;
+use safeauto_db::http::{RunningServer, ServerConfig};
 use serde_json::{json, Value};
 
 pub struct TestServer {
     pub base: String,
     pub svc: Arc<Service>,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    task: Option<tokio::task::JoinHandle<()>>,
+    running: Option<RunningServer>,
 }
 
 impl TestServer {
@@ -22,39 +21,25 @@ impl TestServer {
     }
 
     pub async fn start_with_limit(dir: &Path, max_body: usize) -> TestServer {
-        let svc = Arc::new(Service::open(dir).expect("open service"));
-        let state = AppState {
-            svc: svc.clone(),
-            metrics: Arc::new(Metrics::new()),
+        let svc = Arc::new(safeauto_db::data::open(dir).expect("open service"));
+        let cfg = ServerConfig {
+            max_body,
+            ..ServerConfig::default()
         };
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        let running = safeauto_db::http::start(svc.clone(), "127.0.0.1:0".parse().unwrap(), cfg)
             .await
             .expect("bind");
-        let addr = listener.local_addr().expect("addr");
-        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-        let app = router(state, max_body);
-        let task = tokio::spawn(async move {
-            let _ = axum::serve(listener, app)
-                .with_graceful_shutdown(async {
-                    let _ = rx.await;
-                })
-                .await;
-        });
         TestServer {
-            base: format!("http://{addr}"),
+            base: running.base_url(),
             svc,
-            stop: Some(tx),
-            task: Some(task),
+            running: Some(running),
         }
     }
 
     /// Stop serving and release the collections (so the directory can be reopened).
     pub async fn stop(mut self) {
-        if let Some(tx) = self.stop.take() {
-            let _ = tx.send(());
-        }
-        if let Some(t) = self.task.take() {
-            let _ = t.await;
+        if let Some(r) = self.running.take() {
+            let _ = r.stop().await;
         }
     }
 

@@ -1,0 +1,31 @@
+//! safeauto-collection: the database as a library.
+//!
+//! A [`Service`] holds a data directory's collections; a [`Collection`] serves one of them:
+//! validated writes go to its store (crate `safeauto-storage`), queries embed with its current
+//! [`embedder`] (the documented baseline or a trained projector), scan the cached embeddings of
+//! rows no index generation covers and search the current [`generation`] (crate
+//! `safeauto-index`) for the rest. Index builds and projector training run as background
+//! [`jobs`].
+//!
+//! Dependencies point down: this crate knows the store, the index and the embed crates; HTTP,
+//! the CLI and the driving pipeline sit above it.
+
+pub mod collection;
+pub mod conventions;
+pub mod embedder;
+pub mod error;
+pub mod eval;
+pub mod generation;
+pub mod jobs;
+pub mod models;
+pub mod search;
+pub mod service;
+pub mod train;
+
+pub use collection::{Collection, CollectionInfo, IndexInfo};
+pub use conventions::{Payload, PayloadConventions};
+pub use error::CollectionError;
+pub use jobs::{JobKind, JobOutput, JobState, JobStatus, Jobs};
+pub use search::{Answered, Filter, Hit, Query, QueryResult, SearchError};
+pub use service::Service;
+pub use train::{TextSource, TrainOutcome, TrainRequest};

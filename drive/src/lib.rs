@@ -1,0 +1,24 @@
+//! safeauto-drive: where the database, the driving pipeline and the MLN meet.
+//!
+//! - [`rules`]: the shipped MLN rule sets (compiled once per process) and `/verify`;
+//! - [`verifier`]: the MLN as the pipeline's `ActionVerifier`;
+//! - [`retrieve`]: the [`Retriever`] seam between the pipeline and a collection;
+//! - [`drive`]: prepare (retrieve), prompt and drive one situation;
+//! - [`eval`]: drive labelled situations and score them;
+//! - [`mllm`]: which MLLM answers.
+
+pub mod drive;
+pub mod error;
+pub mod eval;
+pub mod mllm;
+pub mod retrieve;
+pub mod rules;
+pub mod verifier;
+
+pub use drive::{prepare, prompt, DriveOptions, DriveRequest, Prepared, PromptResponse};
+pub use error::DriveServiceError;
+pub use eval::{eval_drive, EvalDriveReport, LabelledSituation, Labels};
+pub use mllm::{build_mllm, openai_config, MllmChoice};
+pub use retrieve::{CollectionRetriever, ExperienceReader, Retriever, Situation};
+pub use rules::{Family, RuleSet, VerifyRequest, VerifyResponse, VerifyServiceError};
+pub use verifier::MlnVerifier;

@@ -1,0 +1,47 @@
+//! Creating collections.
+
+use serde::Deserialize;
+use serde_json::Value;
+
+use safeauto_storage::{FieldError, Schema, SchemaError};
+
+use super::decode;
+
+/// `POST /v1/collections`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CreateCollection {
+    pub name: Option<String>,
+    /// A built-in schema name (`bddx`, `drivelm`) or an inline schema document.
+    pub schema: Option<Value>,
+}
+
+/// Why a create request is refused before the store sees it.
+#[derive(Debug, thiserror::Error)]
+pub enum CreateError {
+    #[error(transparent)]
+    Field(#[from] FieldError),
+    #[error(transparent)]
+    Schema(#[from] SchemaError),
+}
+
+/// The collection name and schema of a create body.
+pub fn parse_create(bytes: &[u8]) -> Result<(String, Schema), CreateError> {
+    let body: CreateCollection = decode::object(bytes)?;
+    let name = body
+        .name
+        .ok_or_else(|| FieldError::new("missing_field", "name", "a string name is required"))?;
+    let schema = match body.schema {
+        Some(Value::String(s)) => Schema::builtin(&s)?,
+        Some(o @ Value::Object(_)) => Schema::from_value(o)?,
+        _ => {
+            return Err(FieldError::new(
+                "missing_field",
+                "schema",
+                "schema: a built-in name (\"bddx\", \"drivelm\") or an inline schema object",
+            )
+            .into())
+        }
+    };
+    Ok((name, schema))
+}

@@ -1,0 +1,290 @@
+//! Query bodies (`POST .../query`, `.../query/batch`) and their answers.
+
+use std::fmt;
+
+use serde::de::{DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
+use serde::{Deserialize, Deserializer, Serialize};
+use serde_json::{Map, Value};
+
+use safeauto_collection::search::MAX_K;
+use safeauto_collection::{Answered, Filter, Query, QueryResult};
+use safeauto_storage::experience::{check_vector, join, predicate_bits};
+use safeauto_storage::{FieldError, Schema};
+
+use super::decode::{self, int_or, IntParam};
+
+/// Most queries in one batch request.
+pub const MAX_BATCH_QUERIES: usize = 10_000;
+/// Largest HNSW beam a query may ask for.
+pub const MAX_EF: u64 = 100_000;
+
+/// The filter of a query: which rows it may return.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FilterBody {
+    pub exclude_ids: Option<Vec<String>>,
+    /// Drop hits whose payload field equals the value.
+    pub exclude_payload: Option<Map<String, Value>>,
+    /// Predicates every hit must have.
+    pub must_have: Option<Vec<String>>,
+}
+
+/// A query as sent: modality vectors under the schema's modality names, plus the fixed fields.
+#[derive(Debug, Clone, Default)]
+pub struct QueryBody {
+    pub vectors: Vec<(String, Option<Vec<f32>>)>,
+    pub predicates: Option<Vec<String>>,
+    pub k: Option<IntParam>,
+    pub exact: Option<bool>,
+    pub ef: Option<IntParam>,
+    pub filter: Option<FilterBody>,
+    pub with_vectors: Option<bool>,
+    pub unknown: Vec<String>,
+}
+
+/// Deserialises a query for a schema.
+#[derive(Clone, Copy)]
+pub struct QuerySeed<'a>(pub &'a Schema);
+
+impl<'de> DeserializeSeed<'de> for QuerySeed<'_> {
+    type Value = QueryBody;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<QueryBody, D::Error> {
+        d.deserialize_map(self)
+    }
+}
+
+impl<'de> Visitor<'de> for QuerySeed<'_> {
+    type Value = QueryBody;
+
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("a query object")
+    }
+
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<QueryBody, A::Error> {
+        let mut q = QueryBody::default();
+        while let Some(key) = map.next_key::<String>()? {
+            match key.as_str() {
+                "predicates" => q.predicates = map.next_value()?,
+                "k" => q.k = map.next_value()?,
+                "exact" => q.exact = map.next_value()?,
+                "ef" => q.ef = map.next_value()?,
+                "filter" => q.filter = map.next_value()?,
+                "with_vectors" => q.with_vectors = map.next_value()?,
+                m if self.0.modalities.contains_key(m) => {
+                    let v = map.next_value()?;
+                    q.vectors.push((key, v));
+                }
+                _ => {
+                    map.next_value::<IgnoredAny>()?;
+                    q.unknown.push(key);
+                }
+            }
+        }
+        Ok(q)
+    }
+}
+
+impl QueryBody {
+    /// Check the query against the schema; `prefix` is its JSON path (`queries[3]` in a batch,
+    /// empty for a single query).
+    pub fn into_query(self, schema: &Schema, prefix: &str) -> Result<Query, FieldError> {
+        let at = |f: &str| join(prefix, f);
+        if let Some(k) = self.unknown.first() {
+            return Err(FieldError::new(
+                "unknown_field",
+                at(k),
+                "unknown query field",
+            ));
+        }
+        let mut given: std::collections::BTreeMap<String, Option<Vec<f32>>> =
+            self.vectors.into_iter().collect();
+        let mut vectors = Vec::with_capacity(schema.modalities.len());
+        for (name, spec) in &schema.modalities {
+            let v = given.remove(name).flatten();
+            if let Some(v) = &v {
+                check_vector(v, &at(name), Some(spec.dim))?;
+            }
+            vectors.push(v);
+        }
+        let predicates = self
+            .predicates
+            .as_deref()
+            .map(|p| predicate_bits(p, &at("predicates"), schema))
+            .transpose()?;
+        if vectors.iter().all(Option::is_none) && predicates.is_none() {
+            return Err(FieldError::new(
+                "empty_query",
+                if prefix.is_empty() { "$" } else { prefix },
+                format!(
+                    "a query needs at least one of {:?} or predicates",
+                    schema.modality_names().collect::<Vec<_>>()
+                ),
+            ));
+        }
+        let k = int_or(&self.k, &at("k"), 10, 1, MAX_K as u64)? as usize;
+        let ef = self
+            .ef
+            .as_ref()
+            .map(|p| p.check(&at("ef"), 1, MAX_EF))
+            .transpose()?
+            .map(|e| e as usize);
+        let mut filter = Filter::default();
+        if let Some(f) = self.filter {
+            filter.exclude_ids = f.exclude_ids.unwrap_or_default();
+            filter.exclude_payload = f.exclude_payload.unwrap_or_default().into_iter().collect();
+            if let Some(m) = &f.must_have {
+                filter.must_have = Some(predicate_bits(m, &at("filter.must_have"), schema)?);
+            }
+        }
+        Ok(Query {
+            vectors,
+            predicates,
+            k,
+            exact: self.exact.unwrap_or(false),
+            ef,
+            filter,
+            with_vectors: self.with_vectors.unwrap_or(false),
+        })
+    }
+}
+
+/// `POST .../query`.
+pub fn parse(bytes: &[u8], schema: &Schema) -> Result<Query, FieldError> {
+    decode::object_seed(QuerySeed(schema), bytes)?.into_query(schema, "")
+}
+
+struct BatchSeed<'a>(&'a Schema);
+
+impl<'de> DeserializeSeed<'de> for BatchSeed<'_> {
+    type Value = (Option<Vec<QueryBody>>, Vec<String>);
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+        d.deserialize_map(self)
+    }
+}
+
+impl<'de> Visitor<'de> for BatchSeed<'_> {
+    type Value = (Option<Vec<QueryBody>>, Vec<String>);
+
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("{\"queries\": [...]}")
+    }
+
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
+        let (mut queries, mut unknown) = (None, Vec::new());
+        while let Some(key) = map.next_key::<String>()? {
+            if key == "queries" {
+                queries = Some(map.next_value_seed(QueriesSeed(self.0))?);
+            } else {
+                map.next_value::<IgnoredAny>()?;
+                unknown.push(key);
+            }
+        }
+        Ok((queries, unknown))
+    }
+}
+
+struct QueriesSeed<'a>(&'a Schema);
+
+impl<'de> DeserializeSeed<'de> for QueriesSeed<'_> {
+    type Value = Vec<QueryBody>;
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Vec<QueryBody>, D::Error> {
+        d.deserialize_seq(self)
+    }
+}
+
+impl<'de> Visitor<'de> for QueriesSeed<'_> {
+    type Value = Vec<QueryBody>;
+
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("an array of queries")
+    }
+
+    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<QueryBody>, A::Error> {
+        let mut out = Vec::new();
+        while let Some(q) = seq.next_element_seed(QuerySeed(self.0))? {
+            out.push(q);
+        }
+        Ok(out)
+    }
+}
+
+/// `POST .../query/batch`: `{"queries": [...]}`; errors name `queries[i].field`.
+pub fn parse_batch(bytes: &[u8], schema: &Schema) -> Result<Vec<Query>, FieldError> {
+    let (queries, unknown) = decode::object_seed(BatchSeed(schema), bytes)?;
+    if let Some(k) = unknown.first() {
+        return Err(FieldError::new("unknown_field", k.clone(), "unknown field"));
+    }
+    let queries = queries.ok_or_else(|| {
+        FieldError::new("missing_field", "queries", "expected {\"queries\": [...]}")
+    })?;
+    if queries.len() > MAX_BATCH_QUERIES {
+        return Err(FieldError::new(
+            "batch_too_large",
+            "queries",
+            format!("at most {MAX_BATCH_QUERIES} queries per batch"),
+        ));
+    }
+    queries
+        .into_iter()
+        .enumerate()
+        .map(|(i, q)| q.into_query(schema, &format!("queries[{i}]")))
+        .collect()
+}
+
+/// One hit as the API returns it; with `with_vectors`, the stored vectors ride in the payload
+/// as `_<modality>`.
+#[derive(Debug, Clone, Serialize)]
+pub struct HitOut {
+    pub id: String,
+    pub score: f32,
+    pub predicates: Vec<String>,
+    pub payload: Map<String, Value>,
+}
+
+/// A query's answer as the API returns it.
+#[derive(Debug, Clone, Serialize)]
+pub struct QueryResponse {
+    pub hits: Vec<HitOut>,
+    pub took_ms: f64,
+    pub embedder: String,
+    pub exact: bool,
+    pub scanned: usize,
+    pub answered: Answered,
+    pub generation: Option<u64>,
+}
+
+impl From<QueryResult> for QueryResponse {
+    fn from(r: QueryResult) -> Self {
+        QueryResponse {
+            hits: r
+                .hits
+                .into_iter()
+                .map(|h| {
+                    let mut payload = h.payload;
+                    for (m, v) in h.vectors.into_iter().flatten() {
+                        payload.insert(format!("_{m}"), Value::from(v));
+                    }
+                    HitOut {
+                        id: h.id,
+                        score: h.score,
+                        predicates: h.predicates,
+                        payload,
+                    }
+                })
+                .collect(),
+            took_ms: r.took_ms,
+            embedder: r.embedder,
+            exact: r.exact,
+            scanned: r.scanned,
+            answered: r.answered,
+            generation: r.generation,
+        }
+    }
+}
+
+/// The batch answer.
+#[derive(Debug, Clone, Serialize)]
+pub struct BatchResponse {
+    pub results: Vec<QueryResponse>,
+    pub took_ms: f64,
+}

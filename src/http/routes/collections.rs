@@ -1,0 +1,69 @@
+//! `/v1/collections`: create, list, describe, compact.
+
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::Serialize;
+
+use safeauto_collection::CollectionInfo;
+
+use crate::api;
+use crate::http::error::ApiError;
+use crate::http::extract::Body;
+use crate::http::{blocking, AppState};
+
+pub fn routes() -> Router<AppState> {
+    Router::new()
+        .route(
+            "/v1/collections",
+            post(create_collection).get(list_collections),
+        )
+        .route("/v1/collections/{c}", get(get_collection))
+        .route("/v1/collections/{c}/compact", post(compact))
+}
+
+#[derive(Serialize)]
+pub struct CollectionList {
+    pub collections: Vec<String>,
+}
+
+#[derive(Serialize)]
+pub struct Compacted {
+    pub compacted: bool,
+}
+
+async fn create_collection(
+    State(st): State<AppState>,
+    body: Body,
+) -> Result<(StatusCode, Json<CollectionInfo>), ApiError> {
+    let (name, schema) = api::collections::parse_create(body.json()?)?;
+    let svc = st.svc.clone();
+    let info = blocking(move || Ok(svc.create(&name, schema)?.info()?)).await?;
+    Ok((StatusCode::CREATED, Json(info)))
+}
+
+async fn list_collections(State(st): State<AppState>) -> Json<CollectionList> {
+    Json(CollectionList {
+        collections: st.svc.names(),
+    })
+}
+
+async fn get_collection(
+    State(st): State<AppState>,
+    Path(c): Path<String>,
+) -> Result<Json<CollectionInfo>, ApiError> {
+    let svc = st.svc.clone();
+    Ok(Json(
+        blocking(move || Ok(svc.collection(&c)?.info()?)).await?,
+    ))
+}
+
+async fn compact(
+    State(st): State<AppState>,
+    Path(c): Path<String>,
+) -> Result<Json<Compacted>, ApiError> {
+    let svc = st.svc.clone();
+    let compacted = blocking(move || Ok(svc.collection(&c)?.compact()?)).await?;
+    Ok(Json(Compacted { compacted }))
+}

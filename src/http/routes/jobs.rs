@@ -1,0 +1,117 @@
+//! Background work: index builds, projector training, the embedder choice, and the job registry.
+
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::routing::{get, post, put};
+use axum::{Json, Router};
+use serde::Serialize;
+
+use safeauto_collection::{JobKind, JobStatus};
+use safeauto_storage::FieldError;
+
+use crate::api;
+use crate::http::error::ApiError;
+use crate::http::extract::Body;
+use crate::http::{blocking, AppState};
+
+pub fn routes() -> Router<AppState> {
+    Router::new()
+        .route("/v1/collections/{c}/index", post(start_index))
+        .route("/v1/collections/{c}/train", post(start_train))
+        .route("/v1/collections/{c}/train/{job}", get(train_status))
+        .route("/v1/collections/{c}/embedder", put(use_embedder))
+        .route("/v1/jobs", get(list_jobs))
+        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
+}
+
+#[derive(Serialize)]
+pub struct JobList {
+    pub jobs: Vec<JobStatus>,
+}
+
+#[derive(Serialize)]
+pub struct Cancelling {
+    pub cancelling: u64,
+}
+
+#[derive(Serialize)]
+pub struct EmbedderChoice {
+    pub embedder: String,
+}
+
+/// A job id from a path segment; `field` names the segment in the error.
+fn job_id(id: &str, field: &str) -> Result<u64, FieldError> {
+    id.parse().map_err(|_| {
+        FieldError::new(
+            "invalid_value",
+            field,
+            format!("job id {id:?} is not a number"),
+        )
+    })
+}
+
+async fn start_index(
+    State(st): State<AppState>,
+    Path(c): Path<String>,
+    body: Body,
+) -> Result<(StatusCode, Json<JobStatus>), ApiError> {
+    let params = api::index::parse(body.json()?)?;
+    let job = st.svc.start_index_job(&c, params)?;
+    Ok((StatusCode::ACCEPTED, Json(job)))
+}
+
+async fn start_train(
+    State(st): State<AppState>,
+    Path(c): Path<String>,
+    body: Body,
+) -> Result<(StatusCode, Json<JobStatus>), ApiError> {
+    let req = api::train::parse(body.json()?)?;
+    let svc = st.svc.clone();
+    // The precheck reads every row: blocking work.
+    let job = blocking(move || Ok(svc.start_train_job(&c, req)?)).await?;
+    Ok((StatusCode::ACCEPTED, Json(job)))
+}
+
+async fn use_embedder(
+    State(st): State<AppState>,
+    Path(c): Path<String>,
+    body: Body,
+) -> Result<Json<EmbedderChoice>, ApiError> {
+    let req = api::train::parse_use_embedder(body.json()?)?;
+    let svc = st.svc.clone();
+    let embedder = blocking(move || Ok(svc.collection(&c)?.use_embedder(&req.model)?)).await?;
+    Ok(Json(EmbedderChoice { embedder }))
+}
+
+async fn list_jobs(State(st): State<AppState>) -> Json<JobList> {
+    Json(JobList {
+        jobs: st.svc.jobs.list(),
+    })
+}
+
+async fn get_job(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<JobStatus>, ApiError> {
+    Ok(Json(st.svc.jobs.get(job_id(&id, "id")?)?))
+}
+
+async fn train_status(
+    State(st): State<AppState>,
+    Path((c, job)): Path<(String, String)>,
+) -> Result<Json<JobStatus>, ApiError> {
+    Ok(Json(st.svc.jobs.get_for(
+        job_id(&job, "job")?,
+        JobKind::Train,
+        &c,
+    )?))
+}
+
+async fn cancel_job(
+    State(st): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Cancelling>, ApiError> {
+    let id = job_id(&id, "id")?;
+    st.svc.jobs.cancel(id)?;
+    Ok(Json(Cancelling { cancelling: id }))
+}

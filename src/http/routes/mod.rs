@@ -1,0 +1,8 @@
+//! The route handlers, one file per resource. Each handler parses its input, calls one
+//! function of the collection or drive layer, and renders the answer.
+
+pub mod collections;
+pub mod jobs;
+pub mod pipeline;
+pub mod points;
+pub mod search;

@@ -1,0 +1,27 @@
+//! safeauto-storage: what an experience is and how it is kept.
+//!
+//! - [`schema`]: dataset schemas (modalities, dimensions, predicate and action vocabularies);
+//! - [`experience`]: the validated [`Experience`] and its validation against a schema, with errors
+//!   that name the field;
+//! - [`wal`], [`segment`], [`collection`], [`database`]: the write-ahead log, immutable
+//!   memory-mapped segments, a collection (log + segments + in-memory tail) and a directory of
+//!   collections.
+//!
+//! The crate knows nothing of embeddings, indexes or HTTP: it builds and its crash and replay tests
+//! run without candle, faer or axum.
+
+pub mod collection;
+pub mod database;
+pub mod durable;
+pub mod error;
+pub mod experience;
+pub mod schema;
+pub mod segment;
+pub mod wal;
+
+pub use collection::{Collection, CollectionStats, Loc, RowRef, State};
+pub use database::Database;
+pub use durable::{fsync_dir, write_atomic};
+pub use error::StoreError;
+pub use experience::{Experience, FieldError};
+pub use schema::{Schema, SchemaError};
