@@ -17,15 +17,33 @@ pub enum CollectionError {
     #[error(transparent)]
     Schema(#[from] SchemaError),
     #[error(transparent)]
-    Search(#[from] SearchError),
+    Search(Box<SearchError>),
     #[error(transparent)]
-    Generation(#[from] GenerationError),
+    Generation(Box<GenerationError>),
     #[error(transparent)]
-    Model(#[from] ModelError),
+    Model(Box<ModelError>),
     #[error(transparent)]
-    Train(#[from] TrainError),
+    Train(Box<TrainError>),
     #[error(transparent)]
     Job(#[from] JobError),
     #[error("experience {id:?} not found in collection {collection:?}")]
     ExperienceNotFound { collection: String, id: String },
 }
+
+// The large causes travel boxed, so every `Result` of the layer stays small.
+macro_rules! boxed_from {
+    ($($variant:ident($t:ty)),*) => {$(
+        impl From<$t> for CollectionError {
+            fn from(e: $t) -> Self {
+                CollectionError::$variant(Box::new(e))
+            }
+        }
+    )*};
+}
+
+boxed_from!(
+    Search(SearchError),
+    Generation(GenerationError),
+    Model(ModelError),
+    Train(TrainError)
+);

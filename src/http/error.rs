@@ -192,25 +192,26 @@ impl From<CollectionError> for ApiError {
             CollectionError::Store(s) => s.into(),
             CollectionError::Field(f) => f.into(),
             CollectionError::Schema(s) => s.into(),
-            CollectionError::Search(SearchError::Field(f)) => f.into(),
-            CollectionError::Search(e) => ApiError::internal("embedding_failed", &e),
-            CollectionError::Generation(GenerationError::Empty) => ApiError::new(
-                StatusCode::CONFLICT,
-                "conflict",
-                GenerationError::Empty.to_string(),
-                None,
-            ),
-            CollectionError::Generation(GenerationError::Store(s)) => s.into(),
-            CollectionError::Generation(e) => ApiError::internal("index_error", &e),
-            CollectionError::Model(m) => m.into(),
-            CollectionError::Train(TrainError::Invalid(f)) => f.into(),
-            CollectionError::Train(TrainError::Model(m)) => m.into(),
-            CollectionError::Train(e @ TrainError::Cancelled(_)) => {
-                ApiError::new(StatusCode::CONFLICT, "conflict", chain(&e), None)
-            }
-            CollectionError::Train(e @ TrainError::Failed(_)) => {
-                ApiError::internal("train_failed", &e)
-            }
+            CollectionError::Search(e) => match *e {
+                SearchError::Field(f) => f.into(),
+                e => ApiError::internal("embedding_failed", &e),
+            },
+            CollectionError::Generation(e) => match *e {
+                e @ GenerationError::Empty => {
+                    ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string(), None)
+                }
+                GenerationError::Store(s) => s.into(),
+                e => ApiError::internal("index_error", &e),
+            },
+            CollectionError::Model(m) => (*m).into(),
+            CollectionError::Train(e) => match *e {
+                TrainError::Invalid(f) => f.into(),
+                TrainError::Model(m) => m.into(),
+                e @ TrainError::Cancelled(_) => {
+                    ApiError::new(StatusCode::CONFLICT, "conflict", chain(&e), None)
+                }
+                e @ TrainError::Failed(_) => ApiError::internal("train_failed", &e),
+            },
             CollectionError::Job(j) => j.into(),
             e @ CollectionError::ExperienceNotFound { .. } => ApiError::new(
                 StatusCode::NOT_FOUND,

@@ -202,7 +202,8 @@ impl Embedder for Baseline {
 impl Baseline {
     /// Fit the statistics on every live row of a collection.
     pub fn fit_live(schema: &Schema, s: &State) -> Baseline {
-        let rows: Vec<(Vec<Option<&[f32]>>, &[u64])> = s
+        type RowInputs<'a> = (Vec<Option<&'a [f32]>>, &'a [u64]);
+        let rows: Vec<RowInputs<'_>> = s
             .live()
             .map(|(_, r)| {
                 let preds = match &r {
