@@ -1,7 +1,7 @@
 //! The connection, its deadlines and retries, and the collection-level (admin) operations.
 
 use std::future::Future;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -94,6 +94,9 @@ pub(crate) struct Inner {
     stub: MilvusServiceClient<Channel>,
     /// Largest timestamp of a write this client made; `Session` reads wait for it.
     last_write_ts: AtomicU64,
+    /// A write answered without its timestamp (Milvus 2.3 deletes): `Session` reads are
+    /// `Strong` until a later write reports one, which is then larger than the unknown one.
+    unknown_write_ts: AtomicBool,
 }
 
 /// A Milvus connection (cheap to clone; all clones share one HTTP/2 channel).
@@ -218,8 +221,11 @@ impl Inner {
             if remaining.is_zero() {
                 return Err(call.timeout(started.elapsed()));
             }
-            let result = match tokio::time::timeout(remaining, attempt(self.stub.clone(), remaining))
-                .await
+            let result = match tokio::time::timeout(
+                remaining,
+                attempt(self.stub.clone(), remaining),
+            )
+            .await
             {
                 Ok(r) => r,
                 Err(_) => Err(call.timeout(started.elapsed())),
@@ -242,13 +248,23 @@ impl Inner {
     }
 
     pub(crate) fn note_write(&self, ts: u64) {
-        self.last_write_ts.fetch_max(ts, Ordering::AcqRel);
+        if ts == 0 {
+            self.unknown_write_ts.store(true, Ordering::Release);
+        } else {
+            self.last_write_ts.fetch_max(ts, Ordering::AcqRel);
+            self.unknown_write_ts.store(false, Ordering::Release);
+        }
     }
 
     /// (guarantee timestamp, consistency level) for a read at `c`. The server reads the
     /// timestamp as: 0 = now (strong), 1 = any (eventually), 2 = now minus its grace time
     /// (bounded), else a write timestamp to wait for (session).
     pub(crate) fn read_guarantee(&self, c: Consistency) -> (u64, i32) {
+        let c = if c == Consistency::Session && self.unknown_write_ts.load(Ordering::Acquire) {
+            Consistency::Strong
+        } else {
+            c
+        };
         let ts = match c {
             Consistency::Strong => 0,
             Consistency::Eventually => 1,
@@ -313,6 +329,7 @@ impl MilvusClient {
                 cfg,
                 stub,
                 last_write_ts: AtomicU64::new(0),
+                unknown_write_ts: AtomicBool::new(false),
             }),
         })
     }
@@ -358,7 +375,10 @@ impl MilvusClient {
         }
     }
 
-    async fn describe_raw(&self, name: &str) -> Result<pb::DescribeCollectionResponse, MilvusError> {
+    async fn describe_raw(
+        &self,
+        name: &str,
+    ) -> Result<pb::DescribeCollectionResponse, MilvusError> {
         let inner = &*self.inner;
         rpc!(
             inner,
@@ -384,19 +404,35 @@ impl MilvusClient {
             .schema
             .as_ref()
             .ok_or_else(|| call.decode("no schema"))?;
-        let mut spec = CollectionSpec::from_proto(schema).map_err(|m| MilvusError::SchemaMismatch {
-            name: name.to_string(),
-            difference: m,
-        })?;
+        let mut spec =
+            CollectionSpec::from_proto(schema).map_err(|m| MilvusError::SchemaMismatch {
+                name: name.to_string(),
+                difference: m,
+            })?;
         spec.shards = u32::try_from(resp.shards_num).unwrap_or(1);
         if let Some(p) = self.index_params(name).await? {
             spec.index = p;
         }
+        // Asked through an alias, Milvus 2.3 answers with the alias as the name: find the
+        // collection by id.
+        let real = if resp.aliases.iter().any(|a| a == name) {
+            self.collection_name_of(resp.collection_id).await?
+        } else {
+            None
+        };
         Ok(CollectionInfo {
-            name: resp.collection_name,
+            name: real.unwrap_or(resp.collection_name),
             spec,
             aliases: resp.aliases,
         })
+    }
+
+    async fn collection_name_of(&self, id: i64) -> Result<Option<String>, MilvusError> {
+        let r = self.show_collections().await?;
+        Ok(r.collection_ids
+            .iter()
+            .position(|&i| i == id)
+            .and_then(|p| r.collection_names.get(p).cloned()))
     }
 
     /// The HNSW parameters of the embedding index, if one exists.
@@ -445,7 +481,9 @@ impl MilvusClient {
     ) -> Result<Collection, MilvusError> {
         spec.validate()?;
         if self.exists(name).await? {
-            return Err(MilvusError::Spec(format!("collection {name:?} already exists")));
+            return Err(MilvusError::Spec(format!(
+                "collection {name:?} already exists"
+            )));
         }
         self.ensure_collection(name, spec).await
     }
@@ -488,7 +526,9 @@ impl MilvusClient {
                 match created {
                     Ok(_) => {}
                     // A retry after a lost answer, or a concurrent creator: fine if it matches.
-                    Err(MilvusError::Server { message, .. }) if message.contains("already exist") => {
+                    Err(MilvusError::Server { message, .. })
+                        if message.contains("already exist") =>
+                    {
                         let info = self.describe(name).await?;
                         if let Some(d) = spec.schema_difference(&info.spec) {
                             return Err(MilvusError::SchemaMismatch {
@@ -560,8 +600,7 @@ impl MilvusClient {
             indexed_rows: d.indexed_rows,
             total_rows: d.total_rows,
             pending_rows: d.pending_index_rows,
-            finished: d.state == IndexState::Finished as i32
-                && d.indexed_rows >= d.total_rows,
+            finished: d.state == IndexState::Finished as i32 && d.indexed_rows >= d.total_rows,
         })
     }
 
@@ -645,8 +684,12 @@ impl MilvusClient {
 
     /// Names of the collections on the server.
     pub async fn list_collections(&self) -> Result<Vec<String>, MilvusError> {
+        Ok(self.show_collections().await?.collection_names)
+    }
+
+    async fn show_collections(&self) -> Result<pb::ShowCollectionsResponse, MilvusError> {
         let inner = &*self.inner;
-        let r = rpc!(
+        rpc!(
             inner,
             "show_collections",
             "",
@@ -656,8 +699,7 @@ impl MilvusClient {
                 base: base(MsgType::ShowCollections),
                 ..Default::default()
             }
-        )?;
-        Ok(r.collection_names)
+        )
     }
 
     /// Point `alias` at `collection`, creating the alias if needed. The switch is atomic: a read
@@ -670,7 +712,14 @@ impl MilvusClient {
             alias: alias.to_string(),
             ..Default::default()
         };
-        let altered = rpc!(inner, "alter_alias", alias, inner.admin_deadline(), alter_alias, req);
+        let altered = rpc!(
+            inner,
+            "alter_alias",
+            alias,
+            inner.admin_deadline(),
+            alter_alias,
+            req
+        );
         match altered {
             Ok(_) => Ok(()),
             // No such alias yet (servers word this differently): create it.

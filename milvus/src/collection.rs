@@ -157,7 +157,11 @@ impl Collection {
         let refs: Vec<&str> = ids.iter().map(String::as_str).collect();
         let before = self.before_image(&refs).await?;
         let existing: Vec<String> = match &before {
-            Some(b) => ids.iter().filter(|id| b.contains_key(id.as_str())).cloned().collect(),
+            Some(b) => ids
+                .iter()
+                .filter(|id| b.contains_key(id.as_str()))
+                .cloned()
+                .collect(),
             None => {
                 let found: HashSet<String> = self
                     .get_at(&refs, Fields::ID_ONLY, Consistency::Strong)
@@ -165,7 +169,10 @@ impl Collection {
                     .into_iter()
                     .map(|r| r.id)
                     .collect();
-                ids.iter().filter(|id| found.contains(*id)).cloned().collect()
+                ids.iter()
+                    .filter(|id| found.contains(*id))
+                    .cloned()
+                    .collect()
             }
         };
         let mut done = 0;
@@ -191,8 +198,10 @@ impl Collection {
                     done += chunk.len();
                 }
                 Err(e) => {
-                    let attempted: Vec<&str> =
-                        existing[..done + chunk.len()].iter().map(String::as_str).collect();
+                    let attempted: Vec<&str> = existing[..done + chunk.len()]
+                        .iter()
+                        .map(String::as_str)
+                        .collect();
                     return Err(self.abort(existing.len(), &attempted, before, e).await);
                 }
             }
@@ -207,7 +216,13 @@ impl Collection {
         let mut after: Option<String> = None;
         loop {
             let page = self
-                .scroll_at(filter, Fields::ID_ONLY, MAX_WINDOW, after.as_deref(), Consistency::Strong)
+                .scroll_at(
+                    filter,
+                    Fields::ID_ONLY,
+                    MAX_WINDOW,
+                    after.as_deref(),
+                    Consistency::Strong,
+                )
                 .await?;
             ids.extend(page.rows.into_iter().map(|r| r.id));
             match page.next {
@@ -221,7 +236,8 @@ impl Collection {
     /// Rows by id, in the order given; missing ids are skipped.
     pub async fn get(&self, ids: &[String], fields: Fields) -> Result<Vec<Row>, MilvusError> {
         let refs: Vec<&str> = ids.iter().map(String::as_str).collect();
-        self.get_at(&refs, fields, self.inner().cfg.consistency).await
+        self.get_at(&refs, fields, self.inner().cfg.consistency)
+            .await
     }
 
     async fn get_at(
@@ -249,8 +265,13 @@ impl Collection {
         offset: usize,
     ) -> Result<Vec<Row>, MilvusError> {
         let expr = filter.render(&self.spec)?;
-        self.query_raw(&expr, fields, Some((limit, offset)), self.inner().cfg.consistency)
-            .await
+        self.query_raw(
+            &expr,
+            fields,
+            Some((limit, offset)),
+            self.inner().cfg.consistency,
+        )
+        .await
     }
 
     /// A page of rows in id order, starting after `after`: every row that exists for the whole
@@ -262,8 +283,14 @@ impl Collection {
         page_size: usize,
         after: Option<&str>,
     ) -> Result<Page, MilvusError> {
-        self.scroll_at(filter, fields, page_size, after, self.inner().cfg.consistency)
-            .await
+        self.scroll_at(
+            filter,
+            fields,
+            page_size,
+            after,
+            self.inner().cfg.consistency,
+        )
+        .await
     }
 
     async fn scroll_at(
@@ -277,7 +304,11 @@ impl Collection {
         use crate::filter::{CmpOp, Field, Literal};
         let page_size = page_size.clamp(1, MAX_WINDOW);
         // Ids are non-empty, so `id > ""` starts at the first row.
-        let cursor = Expr::Cmp(Field::Id, CmpOp::Gt, Literal::Str(after.unwrap_or("").into()));
+        let cursor = Expr::Cmp(
+            Field::Id,
+            CmpOp::Gt,
+            Literal::Str(after.unwrap_or("").into()),
+        );
         let expr = cursor.and(filter.clone()).render(&self.spec)?;
         // Milvus returns a limited query's rows in primary-key order (it merges segments by
         // key), so the first `page_size` rows past the cursor are the next page.
@@ -299,8 +330,7 @@ impl Collection {
             filter.render(&self.spec)?
         };
         let inner = self.inner();
-        let (guarantee_timestamp, consistency_level) =
-            inner.read_guarantee(inner.cfg.consistency);
+        let (guarantee_timestamp, consistency_level) = inner.read_guarantee(inner.cfg.consistency);
         let r = rpc!(
             inner,
             "count",
@@ -391,7 +421,11 @@ impl Collection {
             if q.len() != self.spec.dim {
                 return Err(MilvusError::InvalidRow {
                     id: "<query>".into(),
-                    message: format!("query has {} values, the collection {}", q.len(), self.spec.dim),
+                    message: format!(
+                        "query has {} values, the collection {}",
+                        q.len(),
+                        self.spec.dim
+                    ),
                 });
             }
         }
@@ -421,8 +455,7 @@ impl Collection {
             value: v,
         };
         let inner = self.inner();
-        let (guarantee_timestamp, consistency_level) =
-            inner.read_guarantee(inner.cfg.consistency);
+        let (guarantee_timestamp, consistency_level) = inner.read_guarantee(inner.cfg.consistency);
         let mut output = params.fields.names(&self.spec);
         // Hits carry their ids already.
         output.retain(|f| f != crate::schema::ID);
@@ -456,11 +489,7 @@ impl Collection {
         self.decode_hits(r, queries.len())
     }
 
-    fn decode_hits(
-        &self,
-        r: pb::SearchResults,
-        nq: usize,
-    ) -> Result<Vec<Vec<Hit>>, MilvusError> {
+    fn decode_hits(&self, r: pb::SearchResults, nq: usize) -> Result<Vec<Vec<Hit>>, MilvusError> {
         let call = self.call("search");
         let Some(data) = r.results else {
             return Ok(vec![vec![]; nq]);
@@ -547,7 +576,10 @@ impl Collection {
 
     /// Build (or rebuild with new parameters) the HNSW index over every row and wait for it.
     /// Rebuilding with other parameters releases the collection while the index is replaced.
-    pub async fn build_index(&self, params: Option<HnswParams>) -> Result<IndexProgress, MilvusError> {
+    pub async fn build_index(
+        &self,
+        params: Option<HnswParams>,
+    ) -> Result<IndexProgress, MilvusError> {
         let client = &self.client;
         let want = params.unwrap_or(self.spec.index);
         let current = client.describe_index(&self.name).await?;
@@ -626,7 +658,10 @@ impl Collection {
     }
 
     /// With atomic batches, the current rows of `ids` (read strongly, every field).
-    async fn before_image(&self, ids: &[&str]) -> Result<Option<HashMap<String, Row>>, MilvusError> {
+    async fn before_image(
+        &self,
+        ids: &[&str],
+    ) -> Result<Option<HashMap<String, Row>>, MilvusError> {
         if !self.inner().cfg.atomic_batches {
             return Ok(None);
         }

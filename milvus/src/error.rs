@@ -166,6 +166,9 @@ impl Call<'_> {
     /// Classify a gRPC-level failure (the request never got a Milvus status back).
     pub fn grpc(&self, status: tonic::Status, after: Duration) -> MilvusError {
         use tonic::Code;
+        if is_client_timeout(&status) {
+            return self.timeout(after);
+        }
         match status.code() {
             Code::DeadlineExceeded => self.timeout(after),
             // Refused connections, resets and "transport error"s arrive as Unavailable or Unknown
@@ -221,8 +224,13 @@ impl Call<'_> {
         ]
         .iter()
         .any(|c| *c as i32 == legacy);
-        let transient = transient_legacy || MERR_TRANSIENT.contains(&status.code) || status.retriable;
-        let code = if status.code != 0 { status.code } else { legacy };
+        let transient =
+            transient_legacy || MERR_TRANSIENT.contains(&status.code) || status.retriable;
+        let code = if status.code != 0 {
+            status.code
+        } else {
+            legacy
+        };
         if transient {
             return Err(MilvusError::Unavailable {
                 url: self.url.to_string(),
@@ -245,6 +253,19 @@ impl Call<'_> {
 const MERR_COLLECTION_NOT_FOUND: i32 = 100;
 /// 1 service not ready, 2 service unavailable, 4 request limit exceeded (rate limited).
 const MERR_TRANSIENT: [i32; 3] = [1, 2, 4];
+
+/// tonic enforces the request's gRPC deadline itself and reports it as `Cancelled` with a
+/// `TimeoutExpired` source.
+fn is_client_timeout(status: &tonic::Status) -> bool {
+    let mut src = std::error::Error::source(status);
+    while let Some(e) = src {
+        if e.downcast_ref::<tonic::TimeoutExpired>().is_some() {
+            return true;
+        }
+        src = e.source();
+    }
+    status.code() == tonic::Code::Cancelled && status.message().contains("Timeout expired")
+}
 
 /// The message of a gRPC status and of its source chain ("tcp connect error: Connection refused").
 fn describe_status(status: &tonic::Status) -> String {

@@ -130,8 +130,8 @@ impl CmpOp {
     }
 }
 
-/// A filter. Comparisons on a payload key that a row lacks are false (so `Not(Eq)` keeps such
-/// rows while `Ne` drops them), as in Milvus.
+/// A filter. On a payload key that a row lacks, Milvus (2.3) makes `Ne` and `NotIn` true and
+/// every other comparison false, so `Ne` and `Not(Eq)` agree.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Expr {
     /// Every row.

@@ -110,16 +110,24 @@ impl Row {
                 return bad(format!("text is longer than {} bytes", spec.text_max_len));
             }
         }
-        let payload_len = serde_json::to_vec(&self.payload).map(|v| v.len()).unwrap_or(0);
+        let payload_len = serde_json::to_vec(&self.payload)
+            .map(|v| v.len())
+            .unwrap_or(0);
         if payload_len > MAX_JSON_BYTES {
-            return bad(format!("payload is {payload_len} bytes, Milvus stores at most {MAX_JSON_BYTES}"));
+            return bad(format!(
+                "payload is {payload_len} bytes, Milvus stores at most {MAX_JSON_BYTES}"
+            ));
         }
         for (name, v) in &self.raw {
             let Some(r) = spec.raw.iter().find(|r| r.name == *name) else {
                 return bad(format!("unknown raw modality {name:?}"));
             };
             if v.len() != r.dim {
-                return bad(format!("raw {name} has {} values, expected {}", v.len(), r.dim));
+                return bad(format!(
+                    "raw {name} has {} values, expected {}",
+                    v.len(),
+                    r.dim
+                ));
             }
             if v.iter().any(|x| !x.is_finite()) {
                 return bad(format!("raw {name} has a non-finite value"));
@@ -260,7 +268,10 @@ pub(crate) fn encode<'a>(rows: &'a [Row], spec: &CollectionSpec) -> Vec<FieldDat
             field: Some(field_data::Field::Vectors(VectorField {
                 dim: spec.dim as i64,
                 data: Some(vector_field::Data::FloatVector(FloatArray {
-                    data: rows.iter().flat_map(|r| r.embedding.iter().copied()).collect(),
+                    data: rows
+                        .iter()
+                        .flat_map(|r| r.embedding.iter().copied())
+                        .collect(),
                 })),
                 ..Default::default()
             })),
@@ -281,14 +292,20 @@ pub(crate) fn encode<'a>(rows: &'a [Row], spec: &CollectionSpec) -> Vec<FieldDat
             PAYLOAD,
             DataType::Json,
             scalar_field::Data::JsonData(JsonArray {
-                data: rows.iter().map(|r| r.payload.to_string().into_bytes()).collect(),
+                data: rows
+                    .iter()
+                    .map(|r| r.payload.to_string().into_bytes())
+                    .collect(),
             }),
         ),
         scalar_column_data(
             TEXT,
             DataType::VarChar,
             scalar_field::Data::StringData(StringArray {
-                data: rows.iter().map(|r| r.text.clone().unwrap_or_default()).collect(),
+                data: rows
+                    .iter()
+                    .map(|r| r.text.clone().unwrap_or_default())
+                    .collect(),
             }),
         ),
         scalar_column_data(
@@ -524,4 +541,112 @@ pub(crate) fn column_rows(cols: &[FieldData]) -> usize {
             _ => None,
         })
         .unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn spec() -> CollectionSpec {
+        CollectionSpec::new(3, 10)
+            .scalar("video_id", ScalarKind::VarChar { max_len: 16 })
+            .scalar("frame", ScalarKind::Int64)
+            .scalar("speed", ScalarKind::Double)
+            .scalar("night", ScalarKind::Bool)
+            .raw("control", 2)
+            .raw("video", 4)
+    }
+
+    fn sample() -> Vec<Row> {
+        let mut a = Row::new("a", vec![1.0, 0.0, -0.5]);
+        a.predicates = vec![0, 9];
+        a.scalars = BTreeMap::from([
+            ("video_id".into(), Scalar::Str("v".into())),
+            ("frame".into(), Scalar::Int(-3)),
+            ("speed".into(), Scalar::Float(2.5)),
+            ("night".into(), Scalar::Bool(true)),
+        ]);
+        a.payload = json!({"x": [1, {"y": null}], "s": "é\"\\"});
+        a.text = Some(String::new());
+        a.raw = BTreeMap::from([
+            ("control".into(), vec![0.25, 8.0]),
+            ("video".into(), vec![1.0; 4]),
+        ]);
+        a.lsn = 7;
+        let mut b = Row::new("b", vec![0.0, 1.0, 0.0]);
+        b.scalars = BTreeMap::from([
+            ("video_id".into(), Scalar::Str(String::new())),
+            ("frame".into(), Scalar::Int(0)),
+            ("speed".into(), Scalar::Float(0.0)),
+            ("night".into(), Scalar::Bool(false)),
+        ]);
+        b.raw = BTreeMap::from([("control".into(), vec![1.0, 2.0])]);
+        vec![a, b]
+    }
+
+    #[test]
+    fn encode_then_decode_is_identity() {
+        let spec = spec();
+        let rows = sample();
+        for r in &rows {
+            r.validate(&spec).unwrap();
+        }
+        let cols = encode(&rows, &spec);
+        assert_eq!(column_rows(&cols), 2);
+        // Some("") and None stay distinct; a missing raw modality stays missing.
+        assert_eq!(decode(&cols, 2, &spec).unwrap(), rows);
+    }
+
+    #[test]
+    fn decode_rejects_short_columns() {
+        let spec = spec();
+        let cols = encode(&sample(), &spec);
+        assert!(decode(&cols, 3, &spec).is_err());
+    }
+
+    #[test]
+    fn validation_names_the_row_and_the_problem() {
+        let spec = spec();
+        let bad = |f: &dyn Fn(&mut Row)| {
+            let mut r = sample().remove(0);
+            f(&mut r);
+            match r.validate(&spec) {
+                Err(MilvusError::InvalidRow { id, message }) => {
+                    assert_eq!(id, r.id);
+                    message
+                }
+                other => panic!("expected an invalid row, got {other:?}"),
+            }
+        };
+        assert!(bad(&|r| r.embedding.push(0.0)).contains("embedding"));
+        assert!(bad(&|r| r.embedding[0] = f32::NAN).contains("non-finite"));
+        assert!(bad(&|r| r.predicates = vec![3, 3]).contains("ascending"));
+        assert!(bad(&|r| r.predicates = vec![10]).contains("out of range"));
+        assert!(bad(&|r| r.id = "x".repeat(513)).contains("id"));
+        assert!(bad(&|r| r.id.clear()).contains("id"));
+        assert!(bad(&|r| {
+            r.scalars
+                .insert("video_id".into(), Scalar::Str("x".repeat(17)));
+        })
+        .contains("longer"));
+        assert!(bad(&|r| {
+            r.scalars.insert("frame".into(), Scalar::Str("1".into()));
+        })
+        .contains("does not fit"));
+        assert!(bad(&|r| {
+            r.scalars.insert("nope".into(), Scalar::Int(1));
+        })
+        .contains("unknown scalar"));
+        assert!(bad(&|r| {
+            r.raw.insert("video".into(), vec![0.0; 3]);
+        })
+        .contains("raw video"));
+        assert!(bad(&|r| {
+            r.raw.insert("audio".into(), vec![0.0; 3]);
+        })
+        .contains("unknown raw"));
+        assert!(bad(&|r| r.payload = json!("x".repeat(70_000))).contains("payload"));
+        assert!(bad(&|r| r.lsn = u64::MAX).contains("lsn"));
+    }
 }

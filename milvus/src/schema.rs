@@ -125,7 +125,10 @@ impl CollectionSpec {
             ));
         }
         if self.shards == 0 || self.shards > MAX_SHARDS {
-            return err(format!("shards must be 1..={MAX_SHARDS}, got {}", self.shards));
+            return err(format!(
+                "shards must be 1..={MAX_SHARDS}, got {}",
+                self.shards
+            ));
         }
         if self.text_max_len == 0 || self.text_max_len > MAX_VARCHAR {
             return err(format!("text_max_len must be 1..={MAX_VARCHAR}"));
@@ -138,7 +141,10 @@ impl CollectionSpec {
             check_name(&s.name)?;
             if let ScalarKind::VarChar { max_len } = s.kind {
                 if max_len == 0 || max_len > MAX_VARCHAR {
-                    return err(format!("scalar {}: max_len must be 1..={MAX_VARCHAR}", s.name));
+                    return err(format!(
+                        "scalar {}: max_len must be 1..={MAX_VARCHAR}",
+                        s.name
+                    ));
                 }
             }
             if !names.insert(scalar_column(&s.name)) {
@@ -168,9 +174,14 @@ impl CollectionSpec {
     /// The Milvus schema. Field order is the order rows are encoded in.
     pub(crate) fn to_proto(&self, name: &str) -> CollectionSchema {
         let mut fields = vec![
-            field(ID, DataType::VarChar, &[("max_length", MAX_ID_BYTES.to_string())], |f| {
-                f.is_primary_key = true;
-            }),
+            field(
+                ID,
+                DataType::VarChar,
+                &[("max_length", MAX_ID_BYTES.to_string())],
+                |f| {
+                    f.is_primary_key = true;
+                },
+            ),
             field(
                 EMBEDDING,
                 DataType::FloatVector,
@@ -276,7 +287,13 @@ impl CollectionSpec {
 
     /// How `self` differs from `other` in what rows look like (index parameters aside), or None.
     pub fn schema_difference(&self, other: &CollectionSpec) -> Option<String> {
-        let a = (self.dim, self.predicates.max(1), &self.scalars, &self.raw, self.text_max_len);
+        let a = (
+            self.dim,
+            self.predicates.max(1),
+            &self.scalars,
+            &self.raw,
+            self.text_max_len,
+        );
         let b = (
             other.dim,
             other.predicates.max(1),
@@ -355,21 +372,106 @@ pub(crate) fn index_params(p: &HnswParams) -> Vec<KeyValuePair> {
 
 /// Read HNSW parameters back from an index description.
 pub(crate) fn parse_index_params(params: &[KeyValuePair]) -> Option<HnswParams> {
-    let get = |k: &str| params.iter().find(|kv| kv.key == k).map(|kv| kv.value.as_str());
+    let get = |k: &str| {
+        params
+            .iter()
+            .find(|kv| kv.key == k)
+            .map(|kv| kv.value.as_str())
+    };
     // Servers report the parameters either flat or inside a `params` JSON object.
-    let nested: Option<serde_json::Value> = get("params").and_then(|p| serde_json::from_str(p).ok());
+    let nested: Option<serde_json::Value> =
+        get("params").and_then(|p| serde_json::from_str(p).ok());
     let num = |k: &str| -> Option<u32> {
-        get(k)
-            .and_then(|v| v.parse().ok())
-            .or_else(|| {
-                let v = nested.as_ref()?.get(k)?;
-                v.as_u64()
-                    .or_else(|| v.as_str().and_then(|s| s.parse().ok()))
-                    .and_then(|n| u32::try_from(n).ok())
-            })
+        get(k).and_then(|v| v.parse().ok()).or_else(|| {
+            let v = nested.as_ref()?.get(k)?;
+            v.as_u64()
+                .or_else(|| v.as_str().and_then(|s| s.parse().ok()))
+                .and_then(|n| u32::try_from(n).ok())
+        })
     };
     Some(HnswParams {
         m: num("M")?,
         ef_construction: num("efConstruction")?,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn proto_round_trip_recovers_the_spec() {
+        let spec = CollectionSpec::new(256, 20)
+            .scalar("video_id", ScalarKind::VarChar { max_len: 128 })
+            .scalar("speed", ScalarKind::Double)
+            .scalar("frame", ScalarKind::Int64)
+            .scalar("night", ScalarKind::Bool)
+            .raw("video", 1024)
+            .raw("control", 28);
+        spec.validate().unwrap();
+        let proto = spec.to_proto("fleet");
+        assert_eq!(proto.fields.iter().filter(|f| f.is_primary_key).count(), 1);
+        let vectors = proto
+            .fields
+            .iter()
+            .filter(|f| f.data_type == DataType::FloatVector as i32)
+            .count();
+        assert_eq!(vectors, 1, "Milvus 2.3 allows one vector field");
+        let mut back = CollectionSpec::from_proto(&proto).unwrap();
+        back.shards = spec.shards;
+        back.index = spec.index;
+        assert_eq!(back, spec);
+        assert_eq!(spec.schema_difference(&back), None);
+        assert!(spec
+            .schema_difference(&CollectionSpec::new(255, 20))
+            .is_some());
+    }
+
+    #[test]
+    fn limits_are_checked_before_the_server_sees_them() {
+        let ok = CollectionSpec::new(8, 4);
+        ok.validate().unwrap();
+        let bad = [
+            CollectionSpec::new(0, 4),
+            CollectionSpec::new(MAX_DIM + 1, 4),
+            CollectionSpec::new(8, MAX_ARRAY + 1),
+            ok.clone().shards(0),
+            ok.clone().shards(MAX_SHARDS + 1),
+            ok.clone().raw("video", MAX_ARRAY + 1),
+            ok.clone().raw("bad-name", 4),
+            ok.clone().raw("x", 4).raw("x", 4),
+            ok.clone().scalar("1st", ScalarKind::Int64),
+            ok.clone().scalar("s", ScalarKind::VarChar { max_len: 0 }),
+        ];
+        for s in bad {
+            assert!(matches!(s.validate(), Err(MilvusError::Spec(_))), "{s:?}");
+        }
+        let mut too_many = ok.clone();
+        for i in 0..60 {
+            too_many = too_many.scalar(format!("f{i}"), ScalarKind::Int64);
+        }
+        assert!(too_many.validate().is_err());
+    }
+
+    #[test]
+    fn index_parameters_parse_flat_or_nested() {
+        let p = HnswParams {
+            m: 8,
+            ef_construction: 64,
+        };
+        assert_eq!(parse_index_params(&index_params(&p)), Some(p));
+        let flat = vec![
+            kv("M", "12"),
+            kv("efConstruction", "90"),
+            kv("index_type", "HNSW"),
+        ];
+        assert_eq!(
+            parse_index_params(&flat),
+            Some(HnswParams {
+                m: 12,
+                ef_construction: 90
+            })
+        );
+        assert_eq!(parse_index_params(&[kv("index_type", "FLAT")]), None);
+    }
 }
