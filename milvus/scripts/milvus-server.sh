@@ -11,10 +11,14 @@
 # Environment:
 #   MILVUS_VENV        venv path (default /work/venvs/milvus)
 #   MILVUS_VERSION     PyPI version of `milvus` (default 2.3.5)
-#   MILVUS_PORT        gRPC/REST port (default 19530); the server's internal ports are
-#                      MILVUS_PORT+1 .. MILVUS_PORT+9, so two servers coexist 10 ports apart
+#   MILVUS_PORT        gRPC/REST port (default 19530); the server's internal ports (embedded
+#                      etcd included) are MILVUS_PORT+1 .. MILVUS_PORT+10, so two servers
+#                      coexist 11 or more ports apart
 #   MILVUS_START_SECS  how long to wait for /healthz before giving up (default 180)
-#   MILVUS_STOP_SECS   how long SIGTERM gets before SIGKILL (default 20)
+#   MILVUS_STOP_SECS   how long SIGTERM gets before SIGKILL (default 20; 3 for `run`, whose
+#                      data is thrown away)
+#   MILVUS_EXTRA_ARGS  more milvus-server arguments, e.g.
+#                      "--extra-config proxy.timeTickInterval=50"
 set -euo pipefail
 
 VENV=${MILVUS_VENV:-/work/venvs/milvus}
@@ -22,8 +26,11 @@ VERSION=${MILVUS_VERSION:-2.3.5}
 PORT=${MILVUS_PORT:-19530}
 START_SECS=${MILVUS_START_SECS:-180}
 STOP_SECS=${MILVUS_STOP_SECS:-20}
+[[ ${1:-} == run && -z ${MILVUS_STOP_SECS:-} ]] && STOP_SECS=3
+read -r -a EXTRA <<<"${MILVUS_EXTRA_ARGS:-}"
 
-log() { echo "milvus-server.sh: $*" >&2; }
+# Never fails: a closed stderr must not stop a cleanup half-way.
+log() { echo "milvus-server.sh: $*" >&2 2>/dev/null || true; }
 
 install() {
     local have=""
@@ -39,15 +46,24 @@ install() {
 
 # The metrics/health port is chosen by the wrapper (first free port from 9091), not by a flag:
 # read it from the environment of the server process itself so we never poll another server.
-health_port() {
-    local pgid=$1 pid
+# Prints "PID PORT" of the `milvus run standalone` child once it exists.
+server_process() {
+    local pgid=$1 pid port
     for pid in $(pgrep -g "$pgid" 2>/dev/null); do
-        if [[ -r /proc/$pid/environ ]] && tr '\0' '\n' <"/proc/$pid/environ" 2>/dev/null | grep -q '^DEPLOY_MODE=STANDALONE$'; then
-            tr '\0' '\n' <"/proc/$pid/environ" | sed -n 's/^METRICS_PORT=//p'
+        port=$({ tr '\0' '\n' <"/proc/$pid/environ" | sed -n 's/^METRICS_PORT=//p'; } 2>/dev/null || true)
+        if [[ -n $port ]]; then
+            echo "$pid $port"
             return 0
         fi
     done
     return 1
+}
+
+# Alive and not a zombie.
+alive() {
+    local state
+    state=$({ awk '{print $3}' "/proc/$1/stat"; } 2>/dev/null || true)
+    [[ -n $state && $state != Z ]]
 }
 
 start() {
@@ -59,25 +75,40 @@ start() {
         log "a server is already running for $dir (process group $(cat "$dir/server.pgid"))"
         return 1
     fi
-    # setsid: the server and its child form their own process group, which stop() signals.
-    setsid "$VENV/bin/milvus-server" --data "$dir" \
+    # The embedded etcd listens on etcd's default client and peer ports (2379, 2380) unless
+    # given a config file; Milvus reads `etcd.config.path` from ETCD_CONFIG_PATH.
+    local etcd_client="http://127.0.0.1:$((PORT + 2))" etcd_peer="http://127.0.0.1:$((PORT + 10))"
+    cat >"$dir/etcd.yaml" <<YAML
+name: default
+listen-client-urls: $etcd_client
+advertise-client-urls: $etcd_client
+listen-peer-urls: $etcd_peer
+initial-advertise-peer-urls: $etcd_peer
+initial-cluster: default=$etcd_peer
+YAML
+    # setsid: the wrapper and the server it spawns form their own process group, which stop()
+    # signals as a whole.
+    ETCD_CONFIG_PATH="$dir/etcd.yaml" setsid "$VENV/bin/milvus-server" --data "$dir" \
         --proxy-port "$PORT" --proxy-internal-port $((PORT + 1)) --etcd-port $((PORT + 2)) \
         --root-coord-port $((PORT + 3)) --query-coord-port $((PORT + 4)) \
         --query-node-port $((PORT + 5)) --index-coord-port $((PORT + 6)) \
         --index-node-port $((PORT + 7)) --data-coord-port $((PORT + 8)) \
-        --data-node-port $((PORT + 9)) \
+        --data-node-port $((PORT + 9)) "${EXTRA[@]}" \
         >"$dir/server.log" 2>&1 </dev/null &
     local pid=$!
     echo "$pid" >"$dir/server.pgid"
-    local deadline=$((SECONDS + START_SECS)) hport=""
+    local deadline=$((SECONDS + START_SECS)) proc="" mpid="" hport=""
     while ((SECONDS < deadline)); do
-        if ! kill -0 "$pid" 2>/dev/null; then
+        if [[ -z $proc ]] && proc=$(server_process "$pid"); then
+            read -r mpid hport <<<"$proc"
+        fi
+        # The wrapper outlives a server that died (say, on a port in use): watch both.
+        if ! alive "$pid" || { [[ -n $mpid ]] && ! alive "$mpid"; }; then
             log "server exited during start; last log lines:"
-            tail -n 20 "$dir/server.log" >&2 || true
-            rm -f "$dir/server.pgid"
+            tail -n 5 "$dir/server.log" "$dir/logs/milvus-stdout.log" >&2 2>/dev/null || true
+            stop "$dir"
             return 1
         fi
-        [[ -n $hport ]] || hport=$(health_port "$pid" || true)
         if [[ -n $hport ]] && [[ $(curl -s --max-time 2 "http://127.0.0.1:$hport/healthz" || true) == OK ]]; then
             echo "$hport" >"$dir/server.health-port"
             log "ready after ${SECONDS}s at http://127.0.0.1:$PORT (health port $hport)"
@@ -108,13 +139,17 @@ stop() {
     log "stopped"
 }
 
+RUN_DIR=""
 run() {
-    local dir url rc=0
-    dir=$(mktemp -d "${TMPDIR:-/tmp}/safeauto-milvus.XXXXXX")
-    # The trap stops the server on every exit path, including an interrupted CMD.
-    trap 'stop "$dir"; rm -rf "$dir"' EXIT
-    trap 'exit 130' INT TERM
-    url=$(start "$dir")
+    local url rc=0
+    RUN_DIR=$(mktemp -d "${TMPDIR:-/tmp}/safeauto-milvus.XXXXXX")
+    # The trap stops the server on every exit path, including an interrupted CMD (it runs after
+    # this function has returned, hence the global).
+    trap 'trap "" PIPE; set +e; stop "$RUN_DIR"; rm -rf "$RUN_DIR"' EXIT
+    # Signals (a closed pipe included) exit through the EXIT trap instead of killing the shell.
+    trap 'exit 130' INT TERM HUP
+    trap 'exit 141' PIPE
+    url=$(start "$RUN_DIR")
     SAFEAUTO_MILVUS_URL=$url "$@" || rc=$?
     return "$rc"
 }
@@ -131,7 +166,7 @@ run)
     run "$@"
     ;;
 *)
-    sed -n '2,17p' "$0" >&2
+    sed -n '2,19p' "$0" >&2
     exit 2
     ;;
 esac

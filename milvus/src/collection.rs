@@ -164,7 +164,7 @@ impl Collection {
                 .collect(),
             None => {
                 let found: HashSet<String> = self
-                    .get_at(&refs, Fields::ID_ONLY, Consistency::Strong)
+                    .get_at(&refs, Fields::ID_ONLY, self.own_reads())
                     .await?
                     .into_iter()
                     .map(|r| r.id)
@@ -209,8 +209,8 @@ impl Collection {
         Ok(existing)
     }
 
-    /// Delete the rows matching a filter; returns their ids. The matching ids are read first
-    /// (strongly), so rows written after that read are not deleted.
+    /// Delete the rows matching a filter; returns their ids. The matching ids are read first, so
+    /// rows written after that read are not deleted.
     pub async fn delete_where(&self, filter: &Expr) -> Result<Vec<String>, MilvusError> {
         let mut ids = Vec::new();
         let mut after: Option<String> = None;
@@ -657,7 +657,17 @@ impl Collection {
         out
     }
 
-    /// With atomic batches, the current rows of `ids` (read strongly, every field).
+    /// Consistency of the reads a write makes for itself (before images, which ids exist):
+    /// `Strong` when configured, else `Session`, which sees every write of this client. Writers
+    /// in other processes are only seen at `Strong`; batches are not isolated from them anyway.
+    fn own_reads(&self) -> Consistency {
+        match self.inner().cfg.consistency {
+            Consistency::Strong => Consistency::Strong,
+            _ => Consistency::Session,
+        }
+    }
+
+    /// With atomic batches, the current rows of `ids` (every field).
     async fn before_image(
         &self,
         ids: &[&str],
@@ -665,7 +675,7 @@ impl Collection {
         if !self.inner().cfg.atomic_batches {
             return Ok(None);
         }
-        let rows = self.get_at(ids, Fields::ALL, Consistency::Strong).await?;
+        let rows = self.get_at(ids, Fields::ALL, self.own_reads()).await?;
         Ok(Some(rows.into_iter().map(|r| (r.id.clone(), r)).collect()))
     }
 

@@ -7,7 +7,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use safeauto_milvus::{
-    ClientConfig, Collection, CollectionSpec, MilvusClient, Row, Scalar, ScalarKind,
+    ClientConfig, Collection, CollectionSpec, Consistency, MilvusClient, Row, Scalar, ScalarKind,
 };
 use serde_json::json;
 
@@ -28,8 +28,15 @@ pub fn server_url(test: &str) -> Option<String> {
     }
 }
 
+/// A client reading at `Session` consistency: it sees its own writes without waiting a server
+/// time tick per read (as `Strong` does), which keeps the suite fast. The tests of visibility,
+/// rollback and administration use the default (`Strong`) themselves.
 pub async fn client(url: &str) -> MilvusClient {
-    MilvusClient::connect(url, ClientConfig::default())
+    let cfg = ClientConfig {
+        consistency: Consistency::Session,
+        ..ClientConfig::default()
+    };
+    MilvusClient::connect(url, cfg)
         .await
         .expect("connect to the test server")
 }
