@@ -300,12 +300,7 @@ async fn hostile_strings_stay_literals() {
     let Some(url) = server_url("hostile_strings_stay_literals") else {
         return;
     };
-    // Session reads see this client's writes without waiting a time tick per query.
-    let cfg = ClientConfig {
-        consistency: Consistency::Session,
-        ..ClientConfig::default()
-    };
-    let c = MilvusClient::connect(&url, cfg).await.unwrap();
+    let c = client(&url).await;
     let col = fresh(&c, "hostile", &spec()).await;
     let strings = hostile_strings();
     let mut all = rows("plain", 5, 3);
@@ -631,7 +626,9 @@ async fn admin_spec_round_trip_index_rebuild_and_not_found() {
     let Some(url) = server_url("admin_spec_round_trip_index_rebuild_and_not_found") else {
         return;
     };
-    let c = client(&url).await;
+    let c = MilvusClient::connect(&url, ClientConfig::default())
+        .await
+        .unwrap();
     let s = spec().shards(2);
     let col = fresh(&c, "admin", &s).await;
     let info = c.describe(col.name()).await.unwrap();
