@@ -53,7 +53,7 @@ pub enum MilvusError {
         op: &'static str,
         message: String,
         #[source]
-        source: Option<tonic::Status>,
+        source: Option<Box<tonic::Status>>,
     },
     #[error("milvus at {url}: {op}: no answer within {after:?}")]
     Timeout {
@@ -177,7 +177,7 @@ impl Call<'_> {
                 url: self.url.to_string(),
                 op: self.op,
                 message: describe_status(&status),
-                source: Some(status),
+                source: Some(Box::new(status)),
             },
             code => MilvusError::Server {
                 url: self.url.to_string(),

@@ -342,7 +342,7 @@ async fn hostile_strings_stay_literals() {
         .await;
     assert_eq!(q.unwrap().len(), strings.len());
     // Hostile ids delete exactly themselves.
-    let gone = col.delete(&strings[..3].to_vec()).await.unwrap();
+    let gone = col.delete(&strings[..3]).await.unwrap();
     assert_eq!(gone, strings[..3].to_vec());
     assert_eq!(col.count(&Expr::All).await.unwrap(), (all.len() - 3) as u64);
     c.drop_collection(col.name()).await.unwrap();
@@ -490,7 +490,7 @@ async fn alias_switches_atomically_between_collections() {
     assert_eq!(c.describe(&alias).await.unwrap().name, blue.name());
     let q = rows("x", 1, 33).remove(0).embedding;
     let hits = via
-        .search(&[q.clone()], &SearchParams::top(20))
+        .search(std::slice::from_ref(&q), &SearchParams::top(20))
         .await
         .unwrap();
     assert_eq!(hits[0].len(), 10);
@@ -542,19 +542,28 @@ async fn acknowledged_writes_are_visible_to_the_next_read() {
                 .await
                 .unwrap();
             // Right after the acknowledgement: by id, by search and in counts.
-            let got = col.get(&[row.id.clone()], Fields::ID_ONLY).await.unwrap();
+            let got = col
+                .get(std::slice::from_ref(&row.id), Fields::ID_ONLY)
+                .await
+                .unwrap();
             assert_eq!(got.len(), 1, "{level:?}: get missed write {i}");
             let p = SearchParams {
                 filter: Expr::eq(Field::Id, row.id.as_str()),
                 ..SearchParams::top(1)
             };
-            let hits = col.search(&[row.embedding.clone()], &p).await.unwrap();
+            let hits = col
+                .search(std::slice::from_ref(&row.embedding), &p)
+                .await
+                .unwrap();
             assert_eq!(hits[0].len(), 1, "{level:?}: search missed write {i}");
             assert_eq!(col.count(&Expr::All).await.unwrap(), 21 + i as u64);
             // And deletes: gone for the next read.
             if i % 2 == 0 {
-                col.delete(&[row.id.clone()]).await.unwrap();
-                let after = col.get(&[row.id.clone()], Fields::ID_ONLY).await.unwrap();
+                col.delete(std::slice::from_ref(&row.id)).await.unwrap();
+                let after = col
+                    .get(std::slice::from_ref(&row.id), Fields::ID_ONLY)
+                    .await
+                    .unwrap();
                 assert!(after.is_empty(), "{level:?}: get saw deleted row {i}");
                 col.upsert(std::slice::from_ref(&row), |_, _| {})
                     .await
