@@ -160,7 +160,7 @@ has_status!(
 
 /// One RPC with the client's deadline and retries: `rpc!(inner, "op", name, deadline, method, req)`.
 macro_rules! rpc {
-    ($inner:expr, $op:literal, $name:expr, $deadline:expr, $method:ident, $req:expr) => {{
+    ($inner:expr, $op:expr, $name:expr, $deadline:expr, $method:ident, $req:expr) => {{
         let inner: &Inner = $inner;
         let call = Call {
             url: &inner.url,
@@ -179,7 +179,7 @@ macro_rules! rpc {
                         .await
                         .map_err(|s| call.grpc(s, t))?
                         .into_inner();
-                    call.check(HasStatus::status(&resp), name)?;
+                    call.check(HasStatus::status(&resp), name, t)?;
                     Ok(resp)
                 }
             })

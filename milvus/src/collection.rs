@@ -177,26 +177,8 @@ impl Collection {
         };
         let mut done = 0;
         for chunk in existing.chunks(IDS_PER_EXPR) {
-            let expr = Expr::has_id(chunk).render(&self.spec)?;
-            let inner = self.inner();
-            let r = rpc!(
-                inner,
-                "delete",
-                &self.name,
-                inner.deadline(),
-                delete,
-                pb::DeleteRequest {
-                    base: base(MsgType::Delete),
-                    collection_name: self.name.clone(),
-                    expr,
-                    ..Default::default()
-                }
-            );
-            match r {
-                Ok(m) => {
-                    inner.note_write(m.timestamp);
-                    done += chunk.len();
-                }
+            match self.delete_request(chunk).await {
+                Ok(()) => done += chunk.len(),
                 Err(e) => {
                     let attempted: Vec<&str> = existing[..done + chunk.len()]
                         .iter()
@@ -329,25 +311,15 @@ impl Collection {
         } else {
             filter.render(&self.spec)?
         };
-        let inner = self.inner();
-        let (guarantee_timestamp, consistency_level) = inner.read_guarantee(inner.cfg.consistency);
-        let r = rpc!(
-            inner,
-            "count",
-            &self.name,
-            inner.deadline(),
-            query,
-            pb::QueryRequest {
-                base: base(MsgType::Retrieve),
-                collection_name: self.name.clone(),
+        let r = self
+            .query_request(
+                "count",
                 expr,
-                output_fields: vec!["count(*)".into()],
-                guarantee_timestamp,
-                consistency_level,
-                use_default_consistency: false,
-                ..Default::default()
-            }
-        )?;
+                vec!["count(*)".into()],
+                vec![],
+                self.inner().cfg.consistency,
+            )
+            .await?;
         let n = r.fields_data.iter().find_map(|f| match &f.field {
             Some(field_data::Field::Scalars(ScalarField {
                 data: Some(scalar_field::Data::LongData(l)),
@@ -359,6 +331,36 @@ impl Collection {
             .ok_or_else(|| self.call("count").decode("no count(*) in the answer"))
     }
 
+    async fn query_request(
+        &self,
+        op: &'static str,
+        expr: String,
+        output_fields: Vec<String>,
+        query_params: Vec<KeyValuePair>,
+        consistency: Consistency,
+    ) -> Result<pb::QueryResults, MilvusError> {
+        let inner = self.inner();
+        let (guarantee_timestamp, consistency_level) = inner.read_guarantee(consistency);
+        rpc!(
+            inner,
+            op,
+            &self.name,
+            inner.deadline(),
+            query,
+            pb::QueryRequest {
+                base: base(MsgType::Retrieve),
+                collection_name: self.name.clone(),
+                expr,
+                output_fields,
+                query_params,
+                guarantee_timestamp,
+                consistency_level,
+                use_default_consistency: false,
+                ..Default::default()
+            }
+        )
+    }
+
     async fn query_raw(
         &self,
         expr: &str,
@@ -366,8 +368,6 @@ impl Collection {
         window: Option<(usize, usize)>,
         consistency: Consistency,
     ) -> Result<Vec<Row>, MilvusError> {
-        let inner = self.inner();
-        let (guarantee_timestamp, consistency_level) = inner.read_guarantee(consistency);
         let mut query_params = vec![];
         if let Some((limit, offset)) = window {
             if limit == 0 {
@@ -389,24 +389,15 @@ impl Collection {
                 value: offset.to_string(),
             });
         }
-        let r = rpc!(
-            inner,
-            "query",
-            &self.name,
-            inner.deadline(),
-            query,
-            pb::QueryRequest {
-                base: base(MsgType::Retrieve),
-                collection_name: self.name.clone(),
-                expr: expr.to_string(),
-                output_fields: fields.names(&self.spec),
-                query_params: query_params.clone(),
-                guarantee_timestamp,
-                consistency_level,
-                use_default_consistency: false,
-                ..Default::default()
-            }
-        )?;
+        let r = self
+            .query_request(
+                "query",
+                expr.to_string(),
+                fields.names(&self.spec),
+                query_params,
+                consistency,
+            )
+            .await?;
         let n = column_rows(&r.fields_data);
         decode(&r.fields_data, n, &self.spec).map_err(|m| self.call("query").decode(m))
     }
@@ -636,6 +627,26 @@ impl Collection {
         Ok(m.timestamp)
     }
 
+    async fn delete_request(&self, ids: &[String]) -> Result<(), MilvusError> {
+        let expr = Expr::has_id(ids).render(&self.spec)?;
+        let inner = self.inner();
+        let m = rpc!(
+            inner,
+            "delete",
+            &self.name,
+            inner.deadline(),
+            delete,
+            pb::DeleteRequest {
+                base: base(MsgType::Delete),
+                collection_name: self.name.clone(),
+                expr,
+                ..Default::default()
+            }
+        )?;
+        inner.note_write(m.timestamp);
+        Ok(())
+    }
+
     /// Split rows into requests under the size limit.
     fn chunks<'a>(&self, rows: &'a [Row]) -> Vec<&'a [Row]> {
         let limit = self.inner().cfg.max_request_bytes.max(1);
@@ -714,22 +725,7 @@ impl Collection {
             .collect();
         let undo = async {
             for chunk in created.chunks(IDS_PER_EXPR) {
-                let expr = Expr::has_id(chunk).render(&self.spec)?;
-                let inner = self.inner();
-                let m = rpc!(
-                    inner,
-                    "rollback_delete",
-                    &self.name,
-                    inner.deadline(),
-                    delete,
-                    pb::DeleteRequest {
-                        base: base(MsgType::Delete),
-                        collection_name: self.name.clone(),
-                        expr,
-                        ..Default::default()
-                    }
-                )?;
-                inner.note_write(m.timestamp);
+                self.delete_request(chunk).await?;
             }
             for chunk in self.chunks(&restore) {
                 self.upsert_request(chunk).await?;

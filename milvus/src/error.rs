@@ -190,8 +190,13 @@ impl Call<'_> {
     }
 
     /// `Ok(())` for a success status, else the typed error. `name` is the collection or alias the
-    /// call addressed, for [`MilvusError::NotFound`].
-    pub fn check(&self, status: Option<&Status>, name: &str) -> Result<(), MilvusError> {
+    /// call addressed, for [`MilvusError::NotFound`]; `budget` the time the attempt had.
+    pub fn check(
+        &self,
+        status: Option<&Status>,
+        name: &str,
+        budget: Duration,
+    ) -> Result<(), MilvusError> {
         let Some(status) = status else {
             return Err(self.decode("response without a status"));
         };
@@ -207,6 +212,10 @@ impl Call<'_> {
             || status.code == MERR_COLLECTION_NOT_FOUND
             || reason.contains("collection not found")
             || reason.contains("can't find collection");
+        // The server stopped work at the deadline we sent along (gRPC `grpc-timeout`).
+        if reason.contains("deadline exceeded") {
+            return Err(self.timeout(budget));
+        }
         if not_found {
             return Err(MilvusError::NotFound {
                 url: self.url.to_string(),

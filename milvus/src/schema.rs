@@ -287,21 +287,21 @@ impl CollectionSpec {
 
     /// How `self` differs from `other` in what rows look like (index parameters aside), or None.
     pub fn schema_difference(&self, other: &CollectionSpec) -> Option<String> {
-        let a = (
+        let (a, b) = (self.row_shape(), other.row_shape());
+        (a != b).then(|| format!("expected {a:?}, found {b:?}"))
+    }
+
+    /// What decides the stored row layout. A collection without predicates still has a
+    /// one-element array, so 0 and 1 predicates store alike.
+    #[allow(clippy::type_complexity)]
+    fn row_shape(&self) -> (usize, usize, &[ScalarSpec], &[RawSpec], usize) {
+        (
             self.dim,
             self.predicates.max(1),
             &self.scalars,
             &self.raw,
             self.text_max_len,
-        );
-        let b = (
-            other.dim,
-            other.predicates.max(1),
-            &other.scalars,
-            &other.raw,
-            other.text_max_len,
-        );
-        (a != b).then(|| format!("expected {a:?}, found {b:?}"))
+        )
     }
 }
 
