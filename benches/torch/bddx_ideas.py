@@ -1,4 +1,4 @@
-"""Ideas beyond the paper for retrieval on bddx-real dev, explored in PyTorch (issue 5).
+"""Ideas beyond the paper for retrieval on bddx-real dev, explored in PyTorch.
 
 The candle crate implements the ideas that helped (label-shaped targets, kinematic features,
 sharper temperatures: the `contrastive` variant) and the yardsticks (`safeauto_embed::ceiling`).

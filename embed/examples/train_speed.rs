@@ -13,7 +13,9 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::sync::atomic::AtomicBool;
 
-use safeauto_embed::rng::SplitMix64;
+use rand::prelude::*;
+use rand_distr::StandardNormal;
+use rand_xoshiro::Xoshiro256PlusPlus;
 use safeauto_embed::synth::{generate, SynthConfig};
 use safeauto_embed::{train, ProjectorConfig, TrainConfig, TrainTargets};
 
@@ -41,8 +43,10 @@ fn main() -> Result<(), Box<dyn Error>> {
         &pcfg,
     );
     // Random unit 384-d text targets, as in the peer script (cost does not depend on the values).
-    let mut rng = SplitMix64::new(11);
-    let mut text: Vec<f32> = (0..rows * 384).map(|_| rng.normal()).collect();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(11);
+    let mut text: Vec<f32> = (0..rows * 384)
+        .map(|_| rng.sample::<f32, _>(StandardNormal))
+        .collect();
     for r in text.chunks_mut(384) {
         let n = r.iter().map(|x| x * x).sum::<f32>().sqrt();
         r.iter_mut().for_each(|x| *x /= n);

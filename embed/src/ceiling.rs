@@ -10,11 +10,15 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use serde::{Deserialize, Serialize};
 
+use rand::prelude::*;
+use rand_distr::StandardNormal;
+use rand_xoshiro::Xoshiro256PlusPlus;
+
 use crate::config::{ControlFeatures, ControlNorm, ProjectorConfig};
 use crate::error::EmbedError;
 use crate::features::{control_feature_dim, control_features, ControlStats};
 use crate::inputs::Inputs;
-use crate::rng::SplitMix64;
+use crate::model::dropout_mask;
 
 /// A small MLP classifier over the distinct label sets of the training rows.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -106,9 +110,16 @@ struct Layer {
     b: Var,
 }
 
-fn layer(i: usize, o: usize, rng: &mut SplitMix64, dev: &Device) -> Result<Layer, EmbedError> {
+fn layer(
+    i: usize,
+    o: usize,
+    rng: &mut Xoshiro256PlusPlus,
+    dev: &Device,
+) -> Result<Layer, EmbedError> {
     let std = (2.0 / i as f32).sqrt();
-    let w: Vec<f32> = (0..o * i).map(|_| rng.normal() * std).collect();
+    let w: Vec<f32> = (0..o * i)
+        .map(|_| rng.sample::<f32, _>(StandardNormal) * std)
+        .collect();
     Ok(Layer {
         w: Var::from_tensor(&Tensor::from_vec(w, (o, i), dev)?)?,
         b: Var::zeros(o, DType::F32, dev)?,
@@ -118,7 +129,7 @@ fn layer(i: usize, o: usize, rng: &mut SplitMix64, dev: &Device) -> Result<Layer
 fn forward(
     layers: &[Layer],
     x: &Tensor,
-    dropout: Option<(f32, &mut SplitMix64)>,
+    dropout: Option<(f32, &mut Xoshiro256PlusPlus)>,
 ) -> Result<Tensor, EmbedError> {
     let mut drop = dropout;
     let mut h = x.clone();
@@ -130,10 +141,8 @@ fn forward(
             h = h.relu()?;
             if let Some((p, rng)) = drop.as_mut() {
                 let (r, c) = h.dims2()?;
-                let keep = 1.0 / (1.0 - *p);
-                let mask: Vec<f32> = (0..r * c)
-                    .map(|_| if rng.uniform() < *p { 0.0 } else { keep })
-                    .collect();
+                let mut mask = vec![0f32; r * c];
+                dropout_mask(*p, rng, &mut mask);
                 h = h.mul(&Tensor::from_vec(mask, (r, c), h.device())?)?;
             }
         }
@@ -199,7 +208,7 @@ pub fn label_classifier(
         qy.iter().filter(|w| **w == majority).count() as f64 / qy.len().max(1) as f64;
 
     let dev = Device::Cpu;
-    let mut rng = SplitMix64::new(cfg.seed);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(cfg.seed);
     let layers = vec![
         layer(dim, cfg.hidden, &mut rng, &dev)?,
         layer(cfg.hidden, cfg.hidden, &mut rng, &dev)?,
@@ -220,7 +229,7 @@ pub fn label_classifier(
     let xt = Tensor::from_slice(train_x, (n, dim), &dev)?;
     let mut order: Vec<usize> = (0..n).collect();
     for _ in 0..cfg.epochs {
-        rng.shuffle(&mut order);
+        order.shuffle(&mut rng);
         for idx in order.chunks(cfg.batch_size) {
             let ix = Tensor::from_vec(
                 idx.iter().map(|&i| i as u32).collect::<Vec<_>>(),

@@ -10,25 +10,27 @@ pub mod ceiling;
 pub mod config;
 pub mod error;
 pub mod features;
+pub mod format;
 pub mod inputs;
 pub mod loss;
 mod model;
 pub mod pretrain;
 pub mod projector;
 pub mod quality;
-pub mod rng;
+pub mod retrieval;
 pub mod synth;
 pub mod text;
 pub mod train;
 
 pub use config::{ControlFeatures, ControlNorm, ModalityWeights, ProjectorConfig, TrainConfig};
 pub use error::EmbedError;
+pub use format::{ProjectorMeta, TrainSummary, FORMAT_VERSION, SCHEMA_NAME};
 pub use inputs::{stack_rows, Inputs, ModalityInput};
 pub use pretrain::PredicateRows;
-pub use projector::{Projector, FORMAT_VERSION, SCHEMA_NAME};
+pub use projector::Projector;
 pub use quality::{evaluate, label_oracle, EvalSet, LabelOracle, QualityAtK, QualityReport};
 pub use text::{minilm::MiniLm, provided::Provided, tfidf::TfIdf, TextEncoder};
-pub use train::{train, EpochProgress, TrainSummary, TrainTargets};
+pub use train::{train, EpochProgress, TrainTargets};
 
 /// Makes glibc keep freed memory in the heap instead of returning it to the OS. candle allocates
 /// a fresh buffer per tensor op; above glibc's mmap threshold each one is a new mapping that is

@@ -5,10 +5,13 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor, Var};
 
+use rand::prelude::*;
+use rand_distr::StandardNormal;
+use rand_xoshiro::Xoshiro256PlusPlus;
+
 use crate::config::ProjectorConfig;
 use crate::error::EmbedError;
 use crate::features::control_feature_dim;
-use crate::rng::SplitMix64;
 
 /// `sqrt(sum z^2 + EPS2)`: the epsilon sits inside the root so an all-zero ReLU output has a finite
 /// gradient (the released `||z|| + 1e-16` gives 0 * inf = NaN there).
@@ -24,12 +27,18 @@ pub(crate) struct Mlp {
 
 impl Mlp {
     /// Kaiming-normal init, fan_out mode, ReLU gain (std = sqrt(2 / out)); zero biases.
-    fn init(dims: &[usize], rng: &mut SplitMix64, dev: &Device) -> Result<Self, EmbedError> {
+    fn init(
+        dims: &[usize],
+        rng: &mut Xoshiro256PlusPlus,
+        dev: &Device,
+    ) -> Result<Self, EmbedError> {
         let mut layers = Vec::with_capacity(dims.len() - 1);
         for w in dims.windows(2) {
             let (i, o) = (w[0], w[1]);
             let std = (2.0 / o as f32).sqrt();
-            let wv: Vec<f32> = (0..o * i).map(|_| rng.normal() * std).collect();
+            let wv: Vec<f32> = (0..o * i)
+                .map(|_| rng.sample::<f32, _>(StandardNormal) * std)
+                .collect();
             layers.push((
                 Var::from_tensor(&Tensor::from_vec(wv, (o, i), dev)?)?,
                 Var::zeros(o, DType::F32, dev)?,
@@ -49,7 +58,7 @@ impl Mlp {
     pub(crate) fn forward(
         &self,
         x: &Tensor,
-        dropout: &mut Option<(f32, &mut SplitMix64)>,
+        dropout: &mut Option<(f32, &mut Xoshiro256PlusPlus)>,
     ) -> Result<Tensor, EmbedError> {
         let mut h = x.clone();
         let last = self.layers.len() - 1;
@@ -61,15 +70,22 @@ impl Mlp {
             if l < last {
                 if let Some((p, rng)) = dropout.as_mut() {
                     let (rows, cols) = h.dims2()?;
-                    let keep = 1.0 / (1.0 - *p);
-                    let mask: Vec<f32> = (0..rows * cols)
-                        .map(|_| if rng.uniform() < *p { 0.0 } else { keep })
-                        .collect();
+                    let mut mask = vec![0f32; rows * cols];
+                    dropout_mask(*p, rng, &mut mask);
                     h = h.mul(&Tensor::from_vec(mask, (rows, cols), h.device())?)?;
                 }
             }
         }
         Ok(h)
+    }
+}
+
+/// Inverted-dropout mask in row-major order: 0 with probability `p`, else `1 / (1 - p)`. Every
+/// training path draws its masks here, so equal seeds give equal masks.
+pub(crate) fn dropout_mask(p: f32, rng: &mut Xoshiro256PlusPlus, out: &mut [f32]) {
+    let keep = 1.0 / (1.0 - p);
+    for v in out {
+        *v = if rng.random::<f32>() < p { 0.0 } else { keep };
     }
 }
 
@@ -110,7 +126,7 @@ impl Net {
 
     pub(crate) fn init(
         cfg: &ProjectorConfig,
-        rng: &mut SplitMix64,
+        rng: &mut Xoshiro256PlusPlus,
         dev: &Device,
     ) -> Result<Self, EmbedError> {
         let h = cfg.hidden;
@@ -187,7 +203,7 @@ impl Net {
     pub(crate) fn forward(
         &self,
         batch: &Batch,
-        mut dropout: Option<(f32, &mut SplitMix64)>,
+        mut dropout: Option<(f32, &mut Xoshiro256PlusPlus)>,
     ) -> Result<Tensor, EmbedError> {
         let mut fused: Option<Tensor> = None;
         for (tower, part) in self.towers.iter().zip(&batch.parts) {

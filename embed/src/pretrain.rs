@@ -9,10 +9,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use candle_core::{Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 
+use rand::prelude::*;
+use rand_distr::StandardNormal;
+use rand_xoshiro::Xoshiro256PlusPlus;
+
 use crate::config::ProjectorConfig;
 use crate::error::EmbedError;
 use crate::model::{l2_normalise, Mlp};
-use crate::rng::SplitMix64;
 
 /// Cosine-softmax temperature of the throwaway head.
 const HEAD_TAU: f64 = 0.1;
@@ -52,7 +55,7 @@ pub(crate) fn pretrain_tower(
     rows: &PredicateRows,
     pcfg: &ProjectorConfig,
     epochs: usize,
-    rng: &mut SplitMix64,
+    rng: &mut Xoshiro256PlusPlus,
     cancel: &AtomicBool,
 ) -> Result<f32, EmbedError> {
     let (dim, hidden, dropout) = (pcfg.predicate_dim, pcfg.hidden, pcfg.dropout);
@@ -68,7 +71,7 @@ pub(crate) fn pretrain_tower(
         .collect();
     let std = (1.0 / hidden as f32).sqrt();
     let head: Vec<f32> = (0..ids.len() * hidden)
-        .map(|_| rng.normal() * std)
+        .map(|_| rng.sample::<f32, _>(StandardNormal) * std)
         .collect();
     let head = Var::from_tensor(&Tensor::from_vec(head, (ids.len(), hidden), &dev)?)?;
     let mut vars = tower.vars();
@@ -86,7 +89,7 @@ pub(crate) fn pretrain_tower(
     let mut order: Vec<usize> = (0..n).collect();
     let mut last = f32::NAN;
     for epoch in 0..epochs {
-        rng.shuffle(&mut order);
+        order.shuffle(rng);
         let mut sum = 0f64;
         for idx in order.chunks_exact(BATCH) {
             if cancel.load(Ordering::Relaxed) {

@@ -5,36 +5,16 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use serde::{Deserialize, Serialize};
 
 use crate::config::ProjectorConfig;
 use crate::error::EmbedError;
 use crate::features::{control_feature_dim, control_features, ControlStats};
+use crate::format::{ProjectorMeta, TrainSummary, WEIGHTS_FILE};
 use crate::inputs::{Inputs, Presence};
 use crate::model::{Batch, Net};
-use crate::train::TrainSummary;
 
-/// `schema` field of `projector.json`.
-pub const SCHEMA_NAME: &str = "safeauto-projector";
-/// Bumped whenever the file layout or the meaning of a field changes.
-pub const FORMAT_VERSION: u32 = 1;
-const WEIGHTS_FILE: &str = "model.safetensors";
-const META_FILE: &str = "projector.json";
 /// Rows per forward pass in `embed`: bounds memory on large collections.
 const EMBED_CHUNK: usize = 4096;
-
-/// Everything in `projector.json`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct ProjectorMeta {
-    pub schema: String,
-    pub format_version: u32,
-    pub config: ProjectorConfig,
-    /// Normalisation of the control features (identity for raw); `None` without control.
-    pub control_stats: Option<ControlStats>,
-    /// Name of the text encoder whose similarities the projector was trained to reproduce.
-    pub text_encoder: String,
-    pub summary: Option<TrainSummary>,
-}
 
 /// A trained ranking projector.
 pub struct Projector {
@@ -96,25 +76,43 @@ impl Prepared {
         }
     }
 
+    /// Rows `idx` of modality `m` into `x` (`idx.len() x width`) and their fusion coefficients
+    /// into `coeff`; false (buffers untouched) when no row of them has the modality.
+    pub(crate) fn gather(
+        &self,
+        m: usize,
+        idx: &[usize],
+        x: &mut Vec<f32>,
+        coeff: &mut Vec<f32>,
+    ) -> bool {
+        let Some((vals, d)) = &self.feats[m] else {
+            return false;
+        };
+        if idx.iter().all(|&r| self.coeff[m][r] == 0.0) {
+            return false;
+        }
+        coeff.clear();
+        coeff.extend(idx.iter().map(|&r| self.coeff[m][r]));
+        x.clear();
+        x.extend(
+            idx.iter()
+                .flat_map(|&r| vals[r * d..(r + 1) * d].iter().copied()),
+        );
+        true
+    }
+
     pub(crate) fn batch(&self, idx: &[usize], dev: &Device) -> Result<Batch, EmbedError> {
         let b = idx.len();
         let mut parts = [None, None, None];
-        for (m, (part, feats)) in parts.iter_mut().zip(&self.feats).enumerate() {
-            let Some((vals, d)) = feats else {
-                continue;
-            };
-            let c: Vec<f32> = idx.iter().map(|&r| self.coeff[m][r]).collect();
-            if c.iter().all(|&c| c == 0.0) {
-                continue;
+        for (m, part) in parts.iter_mut().enumerate() {
+            let (mut x, mut c) = (Vec::new(), Vec::new());
+            if self.gather(m, idx, &mut x, &mut c) {
+                let d = x.len() / b;
+                *part = Some((
+                    Tensor::from_vec(x, (b, d), dev)?,
+                    Tensor::from_vec(c, (b, 1), dev)?,
+                ));
             }
-            let x: Vec<f32> = idx
-                .iter()
-                .flat_map(|&r| vals[r * d..(r + 1) * d].iter().copied())
-                .collect();
-            *part = Some((
-                Tensor::from_vec(x, (b, *d), dev)?,
-                Tensor::from_vec(c, (b, 1), dev)?,
-            ));
         }
         Ok(Batch { parts })
     }
@@ -177,41 +175,12 @@ impl Projector {
             path: wpath.clone(),
             reason: e.to_string(),
         })?;
-        let mpath = dir.join(META_FILE);
-        let json =
-            serde_json::to_string_pretty(&self.meta).map_err(|e| EmbedError::json(&mpath, e))?;
-        std::fs::write(&mpath, json).map_err(|e| EmbedError::io(&mpath, e))
+        self.meta.write(dir)
     }
 
     /// Reads a projector written by [`Projector::save`], checking schema, version and every tensor.
     pub fn load(dir: &Path) -> Result<Self, EmbedError> {
-        let mpath = dir.join(META_FILE);
-        let text = std::fs::read_to_string(&mpath).map_err(|e| EmbedError::io(&mpath, e))?;
-        let meta: ProjectorMeta =
-            serde_json::from_str(&text).map_err(|e| EmbedError::json(&mpath, e))?;
-        let bad = |reason: String| EmbedError::Model {
-            path: mpath.clone(),
-            reason,
-        };
-        if meta.schema != SCHEMA_NAME {
-            return Err(bad(format!(
-                "schema is {:?}, expected {SCHEMA_NAME:?}",
-                meta.schema
-            )));
-        }
-        if meta.format_version != FORMAT_VERSION {
-            return Err(bad(format!(
-                "format version {} is not supported (this build reads {FORMAT_VERSION})",
-                meta.format_version
-            )));
-        }
-        meta.config.validate()?;
-        if meta.config.use_control
-            && meta.control_stats.as_ref().map(|s| s.mean.len())
-                != Some(control_feature_dim(&meta.config))
-        {
-            return Err(bad("control_stats do not match the control features".into()));
-        }
+        let meta = ProjectorMeta::read(dir)?;
         let wpath = dir.join(WEIGHTS_FILE);
         let tensors = candle_core::safetensors::load(&wpath, &Device::Cpu).map_err(|e| {
             EmbedError::Model {

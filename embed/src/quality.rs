@@ -1,4 +1,4 @@
-//! Retrieval quality of an embedding, measured against hidden texts and labels (issue 5):
+//! Retrieval quality of an embedding, measured against hidden texts and labels:
 //! `act@1` (top-1 neighbour's action-label set equals the query's), `sim@k` (mean text cosine of
 //! the k neighbours), and `gain@k = (sim@k - random) / (oracle@k - random)`, where `random` is the
 //! mean query-to-database text cosine and `oracle@k` retrieves by the query's own text.

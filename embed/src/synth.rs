@@ -7,9 +7,12 @@
 
 use std::collections::BTreeSet;
 
+use rand::prelude::*;
+use rand_distr::StandardNormal;
+use rand_xoshiro::Xoshiro256PlusPlus;
+
 use crate::config::ProjectorConfig;
 use crate::inputs::{Inputs, ModalityInput};
-use crate::rng::SplitMix64;
 
 #[derive(Clone, Debug)]
 pub struct SynthConfig {
@@ -50,15 +53,21 @@ pub struct SynthData {
 
 /// Generates `cfg.n` rows shaped like `shape` (video, control, predicate dims).
 pub fn generate(cfg: &SynthConfig, shape: &ProjectorConfig) -> SynthData {
-    let mut world = SplitMix64::new(cfg.world_seed);
+    let mut world = Xoshiro256PlusPlus::seed_from_u64(cfg.world_seed);
     let (vd, cd, pd) = (shape.video_dim, shape.control_dim, shape.predicate_dim);
     let latent = cfg.actions + cfg.scenes + cfg.views;
     let profiles: Vec<Vec<f32>> = (0..cfg.actions)
-        .map(|_| (0..cd).map(|_| world.normal() * 2.0).collect())
+        .map(|_| {
+            (0..cd)
+                .map(|_| world.sample::<f32, _>(StandardNormal) * 2.0)
+                .collect()
+        })
         .collect();
     // Video: the view dominates, action and scene leak in weakly.
-    let proj: Vec<f32> = (0..vd * latent).map(|_| world.normal()).collect();
-    let mut rng = SplitMix64::new(cfg.seed);
+    let proj: Vec<f32> = (0..vd * latent)
+        .map(|_| world.sample::<f32, _>(StandardNormal))
+        .collect();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(cfg.seed);
     let weight = |j: usize| {
         if j >= cfg.actions + cfg.scenes {
             1.0
@@ -69,22 +78,26 @@ pub fn generate(cfg: &SynthConfig, shape: &ProjectorConfig) -> SynthData {
     let (mut video, mut control, mut preds) = (Vec::new(), Vec::new(), Vec::new());
     let (mut texts, mut labels) = (Vec::new(), Vec::new());
     for _ in 0..cfg.n {
-        let a = rng.below(cfg.actions);
-        let s = rng.below(cfg.scenes);
-        let v = rng.below(cfg.views);
-        control.extend(profiles[a].iter().map(|&m| m + cfg.noise * rng.normal()));
+        let a = rng.random_range(0..cfg.actions);
+        let s = rng.random_range(0..cfg.scenes);
+        let v = rng.random_range(0..cfg.views);
+        control.extend(
+            profiles[a]
+                .iter()
+                .map(|&m| m + cfg.noise * rng.sample::<f32, _>(StandardNormal)),
+        );
         let mut p = vec![0f32; pd];
         for (bit, on) in [
             ((2 * s) % pd, 0.9),
             ((2 * s + 1) % pd, 0.9),
             ((pd - 1 - a % pd) % pd, 0.6),
         ] {
-            if rng.uniform() < on {
+            if rng.random::<f32>() < on {
                 p[bit] = 1.0;
             }
         }
         for b in p.iter_mut() {
-            if rng.uniform() < 0.03 {
+            if rng.random::<f32>() < 0.03 {
                 *b = 1.0 - *b;
             }
         }
@@ -95,7 +108,7 @@ pub fn generate(cfg: &SynthConfig, shape: &ProjectorConfig) -> SynthData {
                 hot.iter()
                     .map(|&j| weight(j) * proj[i * latent + j])
                     .sum::<f32>()
-                    + cfg.noise * 2.0 * rng.normal()
+                    + cfg.noise * 2.0 * rng.sample::<f32, _>(StandardNormal)
             })
             .collect();
         let norm = x.iter().map(|t| t * t).sum::<f32>().sqrt().max(1e-12);
@@ -103,7 +116,7 @@ pub fn generate(cfg: &SynthConfig, shape: &ProjectorConfig) -> SynthData {
         video.extend(x);
         texts.push(format!(
             "action{a} because scene{s} seen from view{v} filler{}",
-            rng.below(20)
+            rng.random_range(0..20)
         ));
         labels.push(BTreeSet::from([format!("action{a}")]));
     }

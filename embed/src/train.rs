@@ -6,18 +6,20 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use rand::prelude::*;
+use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ProjectorConfig, TrainConfig};
 use crate::error::EmbedError;
 use crate::features::{control_feature_dim, control_features, ControlStats};
+use crate::format::{ProjectorMeta, TrainSummary};
 use crate::inputs::Inputs;
 use crate::loss::{kl_rows, softmax_rows};
 use crate::model::Net;
 use crate::pretrain::{pretrain_tower, PredicateRows};
-use crate::projector::{Prepared, Projector, ProjectorMeta, FORMAT_VERSION, SCHEMA_NAME};
-use crate::rng::SplitMix64;
+use crate::projector::{Prepared, Projector};
 
 /// Fewer rows than this make a similarity distribution too coarse to learn from.
 pub const MIN_ROWS: usize = 8;
@@ -45,23 +47,6 @@ pub struct EpochProgress {
     /// Mean batch loss of the epoch.
     pub loss: f32,
     pub examples_per_s: f64,
-}
-
-/// Saved in the model and returned by [`train`].
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TrainSummary {
-    pub rows: usize,
-    pub text_dim: usize,
-    /// Effective batch size (`min(batch_size, rows)`).
-    pub batch_size: usize,
-    pub epochs: usize,
-    pub steps: usize,
-    pub loss_per_epoch: Vec<f32>,
-    pub final_loss: f32,
-    pub seconds: f64,
-    pub examples_per_s: f64,
-    pub parameters: usize,
-    pub train_config: TrainConfig,
 }
 
 fn validate_targets(n: usize, t: &TrainTargets) -> Result<usize, EmbedError> {
@@ -205,7 +190,7 @@ pub fn train(
             .collect()
     });
 
-    let mut rng = SplitMix64::new(tcfg.seed);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(tcfg.seed);
     let net = Net::init(pcfg, &mut rng, &dev)?;
     if let (Some((epochs, rows)), Some(tower)) = (pretrain, net.towers[2].as_ref()) {
         let loss = pretrain_tower(tower, &rows, pcfg, epochs, &mut rng, cancel)?;
@@ -242,7 +227,7 @@ pub fn train(
     for epoch in 1..=tcfg.epochs {
         let t0 = Instant::now();
         if !full_batch {
-            rng.shuffle(&mut order);
+            order.shuffle(&mut rng);
         }
         let mut sum = 0f64;
         let batches = n / b;
@@ -297,14 +282,7 @@ pub fn train(
     }
     let seconds = start.elapsed().as_secs_f64();
     let mut projector = Projector {
-        meta: ProjectorMeta {
-            schema: SCHEMA_NAME.into(),
-            format_version: FORMAT_VERSION,
-            config: pcfg.clone(),
-            control_stats,
-            text_encoder: targets.text_encoder.to_string(),
-            summary: None,
-        },
+        meta: ProjectorMeta::new(pcfg.clone(), control_stats, targets.text_encoder),
         net,
     };
     let summary = TrainSummary {
@@ -349,7 +327,7 @@ mod tests {
         );
         let prep = Prepared::new(&cfg, Some(&stats), &d.inputs, &presence);
         let dev = Device::Cpu;
-        let net = Net::init(&cfg, &mut SplitMix64::new(1), &dev).unwrap();
+        let net = Net::init(&cfg, &mut Xoshiro256PlusPlus::seed_from_u64(1), &dev).unwrap();
         let idx: Vec<usize> = (0..16).collect();
         let z = net.forward(&prep.batch(&idx, &dev).unwrap(), None).unwrap();
         let zd = z.detach();

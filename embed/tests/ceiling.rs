@@ -2,8 +2,10 @@
 
 use std::collections::BTreeSet;
 
+use rand::prelude::*;
+use rand_distr::StandardNormal;
+use rand_xoshiro::Xoshiro256PlusPlus;
 use safeauto_embed::ceiling::{label_classifier, ClassifierConfig};
-use safeauto_embed::rng::SplitMix64;
 use safeauto_embed::{label_oracle, EvalSet};
 
 fn set(s: &str) -> BTreeSet<String> {
@@ -48,7 +50,7 @@ fn label_oracle_reads_the_label_sets() {
 /// count as a miss.
 #[test]
 fn label_classifier_learns_a_separable_rule_and_counts_unseen_sets_as_misses() {
-    let mut rng = SplitMix64::new(7);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
     let label = |x: f32, y: f32| match (x > 0.0, y > 0.0) {
         (true, true) => set("Accelerate"),
         (true, false) => set("Decelerate+Stop"),
@@ -58,8 +60,11 @@ fn label_classifier_learns_a_separable_rule_and_counts_unseen_sets_as_misses() {
         let mut xs = Vec::new();
         let mut ls = Vec::new();
         for _ in 0..n {
-            let (x, y) = (rng.normal(), rng.normal());
-            xs.extend_from_slice(&[x, y, rng.normal()]);
+            let (x, y) = (
+                rng.sample::<f32, _>(StandardNormal),
+                rng.sample::<f32, _>(StandardNormal),
+            );
+            xs.extend_from_slice(&[x, y, rng.sample::<f32, _>(StandardNormal)]);
             ls.push(label(x, y));
         }
         (xs, ls)
