@@ -143,6 +143,19 @@ impl ProjectorConfig {
     }
 }
 
+/// Which implementation computes the training gradients. Both train the same network from the
+/// same initial weights with the same dropout masks and agree to rounding; inference is candle's
+/// either way.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// The hand-written forward/backward on faer GEMMs with fused element-wise passes.
+    #[default]
+    Fused,
+    /// candle's autograd: the reference the fused path is tested against (about twice as slow).
+    Candle,
+}
+
 /// Optimisation settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ProjectorConfig, TrainConfig};
+use crate::config::{Backend, ProjectorConfig, TrainConfig};
 use crate::error::EmbedError;
 use crate::features::{control_feature_dim, ControlStats};
 
@@ -46,6 +46,9 @@ pub struct TrainSummary {
     pub examples_per_s: f64,
     pub parameters: usize,
     pub train_config: TrainConfig,
+    /// Which implementation computed the gradients (`None` in files from before the choice).
+    #[serde(default)]
+    pub backend: Option<Backend>,
 }
 
 impl ProjectorMeta {

@@ -11,6 +11,7 @@ pub mod config;
 pub mod error;
 pub mod features;
 pub mod format;
+mod fused;
 pub mod inputs;
 pub mod loss;
 mod model;
@@ -22,7 +23,9 @@ pub mod synth;
 pub mod text;
 pub mod train;
 
-pub use config::{ControlFeatures, ControlNorm, ModalityWeights, ProjectorConfig, TrainConfig};
+pub use config::{
+    Backend, ControlFeatures, ControlNorm, ModalityWeights, ProjectorConfig, TrainConfig,
+};
 pub use error::EmbedError;
 pub use format::{ProjectorMeta, TrainSummary, FORMAT_VERSION, SCHEMA_NAME};
 pub use inputs::{stack_rows, Inputs, ModalityInput};
@@ -30,7 +33,7 @@ pub use pretrain::PredicateRows;
 pub use projector::Projector;
 pub use quality::{evaluate, label_oracle, EvalSet, LabelOracle, QualityAtK, QualityReport};
 pub use text::{minilm::MiniLm, provided::Provided, tfidf::TfIdf, TextEncoder};
-pub use train::{train, EpochProgress, TrainTargets};
+pub use train::{train, train_with, EpochProgress, TrainTargets};
 
 /// Makes glibc keep freed memory in the heap instead of returning it to the OS. candle allocates
 /// a fresh buffer per tensor op; above glibc's mmap threshold each one is a new mapping that is

@@ -11,6 +11,12 @@ use rayon::prelude::*;
 /// Row-wise softmax of `logits * scale` (`b x b` row-major).
 pub fn softmax_rows(logits: &[f32], b: usize, scale: f32) -> Vec<f32> {
     let mut out = vec![0f32; b * b];
+    softmax_rows_into(logits, b, scale, &mut out);
+    out
+}
+
+/// [`softmax_rows`] into `out` (`b x b`).
+pub fn softmax_rows_into(logits: &[f32], b: usize, scale: f32, out: &mut [f32]) {
     out.par_chunks_mut(b)
         .zip(logits.par_chunks(b))
         .for_each(|(o, l)| {
@@ -23,13 +29,18 @@ pub fn softmax_rows(logits: &[f32], b: usize, scale: f32) -> Vec<f32> {
             let inv = (1.0 / s) as f32;
             o.iter_mut().for_each(|v| *v *= inv);
         });
-    out
 }
 
 /// KL(q || softmax(logits)) averaged over the `b` rows, and its gradient with respect to the
 /// logits, `(softmax(logits) - q) / b`.
 pub fn kl_rows(q: &[f32], logits: &[f32], b: usize) -> (f32, Vec<f32>) {
     let mut grad = vec![0f32; b * b];
+    let loss = kl_rows_into(q, logits, b, &mut grad);
+    (loss, grad)
+}
+
+/// [`kl_rows`] writing the gradient into `grad` (`b x b`).
+pub fn kl_rows_into(q: &[f32], logits: &[f32], b: usize, grad: &mut [f32]) -> f32 {
     let total: f64 = grad
         .par_chunks_mut(b)
         .zip(q.par_chunks(b).zip(logits.par_chunks(b)))
@@ -48,7 +59,16 @@ pub fn kl_rows(q: &[f32], logits: &[f32], b: usize) -> (f32, Vec<f32>) {
             kl
         })
         .sum();
-    ((total / b as f64) as f32, grad)
+    (total / b as f64) as f32
+}
+
+/// `out = g + g^T` for a `b x b` row-major `g` (`dL/dZ = (G + G^T) Z`).
+pub fn symmetrise_into(g: &[f32], b: usize, out: &mut [f32]) {
+    out.par_chunks_mut(b).enumerate().for_each(|(i, row)| {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = g[i * b + j] + g[j * b + i];
+        }
+    });
 }
 
 /// Dense `a (r x k) * b^T (c x k)` in f32 with f64 accumulation; for the small matrices of tests

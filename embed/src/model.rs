@@ -15,7 +15,7 @@ use crate::features::control_feature_dim;
 
 /// `sqrt(sum z^2 + EPS2)`: the epsilon sits inside the root so an all-zero ReLU output has a finite
 /// gradient (the released `||z|| + 1e-16` gives 0 * inf = NaN there).
-const NORM_EPS2: f64 = 1e-24;
+pub(crate) const NORM_EPS2: f64 = 1e-24;
 
 /// Modality names, in the fixed order video, control, predicates (also the safetensors prefixes).
 pub(crate) const MODALITIES: [&str; 3] = ["video", "control", "predicates"];
@@ -45,6 +45,11 @@ impl Mlp {
             ));
         }
         Ok(Mlp { layers })
+    }
+
+    /// `(weight out x in, bias out)` per layer.
+    pub(crate) fn layers(&self) -> &[(Var, Var)] {
+        &self.layers
     }
 
     pub(crate) fn vars(&self) -> Vec<Var> {

@@ -6,17 +6,19 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
-use rand::prelude::*;
-use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ProjectorConfig, TrainConfig};
+use rand::prelude::*;
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+use crate::config::{Backend, ProjectorConfig, TrainConfig};
 use crate::error::EmbedError;
 use crate::features::{control_feature_dim, control_features, ControlStats};
 use crate::format::{ProjectorMeta, TrainSummary};
+use crate::fused::{matmul, Adam, FusedNet};
 use crate::inputs::Inputs;
-use crate::loss::{kl_rows, softmax_rows};
+use crate::loss::{kl_rows, softmax_rows_into, symmetrise_into};
 use crate::model::Net;
 use crate::pretrain::{pretrain_tower, PredicateRows};
 use crate::projector::{Prepared, Projector};
@@ -89,52 +91,111 @@ fn validate_targets(n: usize, t: &TrainTargets) -> Result<usize, EmbedError> {
     Ok(dim)
 }
 
-/// Target similarity of the rows `idx`: text cosine, blended with label agreement when asked.
+/// Reused buffers of [`target_probs`].
+#[derive(Default)]
+struct TargetBuffers {
+    rows: Vec<f32>,
+    sim: Vec<f32>,
+    q: Vec<f32>,
+}
+
+/// Target probabilities of the rows `idx` (in `buf.q`, `b x b`): the row softmax at `tau` of the
+/// text cosines, blended with label agreement when asked.
 fn target_probs(
     text: &[f32],
     dim: usize,
     labels: Option<&[u32]>,
     idx: &[usize],
     cfg: &TrainConfig,
-    dev: &Device,
-) -> Result<Vec<f32>, EmbedError> {
+    buf: &mut TargetBuffers,
+) {
     let b = idx.len();
-    let rows: Vec<f32> = idx
-        .iter()
-        .flat_map(|&r| text[r * dim..(r + 1) * dim].iter().copied())
-        .collect();
-    let t = Tensor::from_vec(rows, (b, dim), dev)?;
-    let mut s = t.matmul(&t.t()?)?.flatten_all()?.to_vec1::<f32>()?;
+    buf.rows.clear();
+    buf.rows.extend(
+        idx.iter()
+            .flat_map(|&r| text[r * dim..(r + 1) * dim].iter().copied()),
+    );
+    buf.sim.resize(b * b, 0.0);
+    buf.q.resize(b * b, 0.0);
+    matmul(&mut buf.sim, &buf.rows, false, &buf.rows, true, b, dim, b);
     if let (Some(l), a) = (labels, cfg.label_weight) {
         if a > 0.0 {
-            for (i, row) in s.chunks_exact_mut(b).enumerate() {
-                for (j, v) in row.iter_mut().enumerate() {
-                    let same = (l[idx[i]] == l[idx[j]]) as u8 as f32;
-                    *v = (1.0 - a) * *v + a * same;
-                }
-            }
+            buf.sim
+                .par_chunks_exact_mut(b)
+                .enumerate()
+                .for_each(|(i, row)| {
+                    for (j, v) in row.iter_mut().enumerate() {
+                        let same = (l[idx[i]] == l[idx[j]]) as u8 as f32;
+                        *v = (1.0 - a) * *v + a * same;
+                    }
+                });
         }
     }
-    Ok(softmax_rows(&s, b, 1.0 / cfg.tau))
+    softmax_rows_into(&buf.sim, b, 1.0 / cfg.tau, &mut buf.q);
 }
 
-/// `g + g^T` for a `b x b` row-major matrix (`dL/dZ = (G + G^T) Z`); done here because candle's
-/// element-wise ops on a transposed view walk a strided index one element at a time.
-pub(crate) fn symmetrise(g: &[f32], b: usize) -> Vec<f32> {
-    let mut out = vec![0f32; b * b];
-    out.par_chunks_mut(b).enumerate().for_each(|(i, row)| {
-        for (j, v) in row.iter_mut().enumerate() {
-            *v = g[i * b + j] + g[j * b + i];
-        }
-    });
-    out
+/// One step of candle's autograd (the reference path): forward, the analytic loss gradient at
+/// the fused embedding, backward through the MLPs, Adam.
+#[allow(clippy::too_many_arguments)]
+fn candle_step(
+    net: &Net,
+    opt: &mut AdamW,
+    prep: &Prepared,
+    idx: &[usize],
+    q: &[f32],
+    fused_tau: f32,
+    dropout: Option<(f32, &mut Xoshiro256PlusPlus)>,
+) -> Result<f32, EmbedError> {
+    let dev = Device::Cpu;
+    let b = idx.len();
+    let batch = prep.batch(idx, &dev)?;
+    let z = net.forward(&batch, dropout)?;
+    let zd = z.detach();
+    let su = (zd.matmul(&zd.t()?)? / fused_tau as f64)?;
+    let (loss, g) = kl_rows(q, &su.flatten_all()?.to_vec1::<f32>()?, b);
+    // Logits are S_u / fused_tau, so dL/dS_u = G / fused_tau. G + G^T is formed outside candle:
+    // its element-wise ops on a transposed view walk a strided index one element at a time.
+    let mut sym = vec![0f32; b * b];
+    symmetrise_into(&g, b, &mut sym);
+    let grad_z = (Tensor::from_vec(sym, (b, b), &dev)?.matmul(&zd)? / fused_tau as f64)?;
+    // d/dtheta sum(Z * stop_grad(dL/dZ)) = dL/dtheta: candle backpropagates only the MLPs.
+    let surrogate = z.mul(&grad_z)?.sum_all()?;
+    opt.backward_step(&surrogate)?;
+    Ok(loss)
 }
 
-/// Trains a projector on `inputs` to reproduce the similarity structure of `targets`.
+enum Engine {
+    Candle(AdamW),
+    Fused(Box<FusedNet>),
+}
+
+/// Trains a projector on `inputs` to reproduce the similarity structure of `targets`, with the
+/// default [`Backend`].
 ///
 /// All input checks run before any work. `progress` is called after every epoch; setting `cancel`
 /// stops at the next batch with [`EmbedError::Cancelled`] (the caller keeps its old model).
 pub fn train(
+    inputs: &Inputs,
+    targets: &TrainTargets,
+    pcfg: &ProjectorConfig,
+    tcfg: &TrainConfig,
+    progress: &mut dyn FnMut(EpochProgress),
+    cancel: &AtomicBool,
+) -> Result<(Projector, TrainSummary), EmbedError> {
+    train_with(
+        Backend::default(),
+        inputs,
+        targets,
+        pcfg,
+        tcfg,
+        progress,
+        cancel,
+    )
+}
+
+/// [`train`] with the given [`Backend`].
+pub fn train_with(
+    backend: Backend,
     inputs: &Inputs,
     targets: &TrainTargets,
     pcfg: &ProjectorConfig,
@@ -196,32 +257,40 @@ pub fn train(
         let loss = pretrain_tower(tower, &rows, pcfg, epochs, &mut rng, cancel)?;
         tracing::info!(epochs, loss, "predicate projector pre-trained");
     }
-    let mut opt = AdamW::new(
-        net.vars(),
-        ParamsAdamW {
-            lr: tcfg.lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.0,
-        },
-    )?;
+    let adam = Adam {
+        lr: tcfg.lr,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+    };
+    let mut engine = match backend {
+        Backend::Candle => Engine::Candle(AdamW::new(
+            net.vars(),
+            ParamsAdamW {
+                lr: adam.lr,
+                beta1: adam.beta1,
+                beta2: adam.beta2,
+                eps: adam.eps,
+                weight_decay: 0.0,
+            },
+        )?),
+        Backend::Fused => Engine::Fused(Box::new(FusedNet::from_candle(&net, pcfg.hidden, adam)?)),
+    };
     let b = tcfg.batch_size.min(n);
     let full_batch = b == n;
     let mut order: Vec<usize> = (0..n).collect();
+    let mut buf = TargetBuffers::default();
     // With one batch holding every row the target never changes: compute it once.
-    let fixed_q = if full_batch {
-        Some(target_probs(
+    if full_batch {
+        target_probs(
             targets.text,
             text_dim,
             label_ids.as_deref(),
             &order,
             tcfg,
-            &dev,
-        )?)
-    } else {
-        None
-    };
+            &mut buf,
+        );
+    }
     let mut losses = Vec::with_capacity(tcfg.epochs);
     let mut steps = 0;
     for epoch in 1..=tcfg.epochs {
@@ -237,33 +306,27 @@ pub fn train(
                     epochs_done: epoch - 1,
                 });
             }
-            let q_owned;
-            let q = match &fixed_q {
-                Some(q) => q,
-                None => {
-                    q_owned = target_probs(
-                        targets.text,
-                        text_dim,
-                        label_ids.as_deref(),
-                        idx,
-                        tcfg,
-                        &dev,
-                    )?;
-                    &q_owned
+            if !full_batch {
+                target_probs(
+                    targets.text,
+                    text_dim,
+                    label_ids.as_deref(),
+                    idx,
+                    tcfg,
+                    &mut buf,
+                );
+            }
+            let drop = (pcfg.dropout > 0.0).then_some((pcfg.dropout, &mut rng));
+            let loss = match &mut engine {
+                Engine::Candle(opt) => {
+                    candle_step(&net, opt, &prep, idx, &buf.q, tcfg.fused_tau, drop)?
+                }
+                Engine::Fused(f) => {
+                    let loss = f.loss_and_grads(&prep, idx, &buf.q, tcfg.fused_tau, drop)?;
+                    f.adam_step();
+                    loss
                 }
             };
-            let batch = prep.batch(idx, &dev)?;
-            let drop = (pcfg.dropout > 0.0).then_some((pcfg.dropout, &mut rng));
-            let z = net.forward(&batch, drop)?;
-            let zd = z.detach();
-            let su = (zd.matmul(&zd.t()?)? / tcfg.fused_tau as f64)?;
-            let (loss, g) = kl_rows(q, &su.flatten_all()?.to_vec1::<f32>()?, b);
-            // Logits are S_u / fused_tau, so dL/dS_u = G / fused_tau.
-            let grad_z = (Tensor::from_vec(symmetrise(&g, b), (b, b), &dev)?.matmul(&zd)?
-                / tcfg.fused_tau as f64)?;
-            // d/dtheta sum(Z * stop_grad(dL/dZ)) = dL/dtheta: candle backpropagates only the MLPs.
-            let surrogate = z.mul(&grad_z)?.sum_all()?;
-            opt.backward_step(&surrogate)?;
             sum += loss as f64;
             steps += 1;
         }
@@ -279,6 +342,9 @@ pub fn train(
             loss,
             examples_per_s: (batches * b) as f64 / t0.elapsed().as_secs_f64(),
         });
+    }
+    if let Engine::Fused(f) = &engine {
+        f.store(&net)?;
     }
     let seconds = start.elapsed().as_secs_f64();
     let mut projector = Projector {
@@ -297,6 +363,7 @@ pub fn train(
         examples_per_s: (steps * b) as f64 / seconds,
         parameters: projector.parameter_count(),
         train_config: tcfg.clone(),
+        backend: Some(backend),
     };
     projector.meta.summary = Some(summary.clone());
     Ok((projector, summary))
@@ -333,9 +400,11 @@ mod tests {
         let zd = z.detach();
         let su = zd.matmul(&zd.t().unwrap()).unwrap();
         let su = su.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let q = softmax_rows(&vec![0.0; 256], 16, 2.0);
+        let q = crate::loss::softmax_rows(&vec![0.0; 256], 16, 2.0);
         let (_, g) = kl_rows(&q, &su, 16);
-        let gz = Tensor::from_vec(symmetrise(&g, 16), (16, 16), &dev)
+        let mut sym = vec![0f32; 256];
+        symmetrise_into(&g, 16, &mut sym);
+        let gz = Tensor::from_vec(sym, (16, 16), &dev)
             .unwrap()
             .matmul(&zd)
             .unwrap();

@@ -374,3 +374,58 @@ fn predicate_pretraining_runs_and_is_checked() {
         Err(EmbedError::Config(_))
     ));
 }
+
+/// The fused training path and candle's autograd train the same model: from the same seed
+/// (same initial weights, shuffles and dropout masks) their loss curves agree to 1e-4 over 10
+/// epochs of two batches each, with video. The paths round differently (faer's GEMMs against
+/// candle's, other summation orders) and Adam amplifies that: with 4 batches per epoch the
+/// difference grows about 3x per epoch from 1e-9 after the second and passes 1e-4 in the eighth.
+#[test]
+fn fused_and_candle_backends_give_the_same_loss_curve() {
+    let (d, t, _) = data(256, 6);
+    let tcfg = TrainConfig {
+        epochs: 10,
+        batch_size: 128,
+        seed: 8,
+        ..TrainConfig::default()
+    };
+    let targets = TrainTargets {
+        predicate_rows: None,
+        text: &t,
+        text_encoder: "tfidf",
+        labels: None,
+    };
+    let run = |backend| {
+        safeauto_embed::train_with(
+            backend,
+            &d.inputs,
+            &targets,
+            &ProjectorConfig::bddx(),
+            &tcfg,
+            &mut |_| {},
+            &AtomicBool::new(false),
+        )
+        .unwrap()
+    };
+    let (fp, fused) = run(safeauto_embed::Backend::Fused);
+    let (cp, candle) = run(safeauto_embed::Backend::Candle);
+    assert_eq!(fused.backend, Some(safeauto_embed::Backend::Fused));
+    let (f, c) = (&fused.loss_per_epoch, &candle.loss_per_epoch);
+    assert_eq!(f.len(), 10);
+    for (e, (x, y)) in f.iter().zip(c).enumerate() {
+        assert!(
+            (x - y).abs() < 1e-4,
+            "epoch {}: fused {x}, candle {y}\nfused  {f:?}\ncandle {c:?}",
+            e + 1
+        );
+    }
+    assert!(f[9] < f[0], "loss did not fall: {f:?}");
+    // Both models embed alike too (the weights went back into candle for inference).
+    let (fe, ce) = (fp.embed(&d.inputs).unwrap(), cp.embed(&d.inputs).unwrap());
+    let worst = fe
+        .chunks(128)
+        .zip(ce.chunks(128))
+        .map(|(x, y)| x.iter().zip(y).map(|(a, b)| a * b).sum::<f32>())
+        .fold(1f32, f32::min);
+    assert!(worst > 0.999, "lowest row cosine between the models: {worst}");
+}
