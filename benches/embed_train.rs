@@ -1,11 +1,14 @@
 //! Criterion: one training epoch of the BDD-X-shaped projector (with video) on 16,384 synthetic
-//! rows at batch 2048. The PyTorch comparison is `--example train_speed` (it needs a venv).
+//! rows at batch 2048, with the fused path (the default) and candle's autograd (the reference).
+//! The PyTorch comparison is `--example train_speed` (it needs a venv).
 
 use std::sync::atomic::AtomicBool;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use safeauto_embed::synth::{generate, SynthConfig};
-use safeauto_embed::{train, ProjectorConfig, TextEncoder, TfIdf, TrainConfig, TrainTargets};
+use safeauto_embed::{
+    train_with, Backend, ProjectorConfig, TextEncoder, TfIdf, TrainConfig, TrainTargets,
+};
 
 fn epoch(c: &mut Criterion) {
     let pcfg = ProjectorConfig::bddx();
@@ -33,19 +36,25 @@ fn epoch(c: &mut Criterion) {
     };
     let mut g = c.benchmark_group("embed_train");
     g.sample_size(10);
-    g.bench_function("epoch_16384x2048_video", |b| {
-        b.iter(|| {
-            train(
-                &data.inputs,
-                &targets,
-                &pcfg,
-                &tcfg,
-                &mut |_| {},
-                &AtomicBool::new(false),
-            )
-            .expect("training runs")
-        })
-    });
+    for (name, backend) in [
+        ("epoch_16384x2048_video_fused", Backend::Fused),
+        ("epoch_16384x2048_video_candle", Backend::Candle),
+    ] {
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                train_with(
+                    backend,
+                    &data.inputs,
+                    &targets,
+                    &pcfg,
+                    &tcfg,
+                    &mut |_| {},
+                    &AtomicBool::new(false),
+                )
+                .expect("training runs")
+            })
+        });
+    }
     g.finish();
 }
 

@@ -476,6 +476,15 @@ impl FusedNet {
         self.fusion.adam(&a, scale_m, scale_v);
     }
 
+    /// Every parameter in [`Net::named`] order.
+    #[cfg(test)]
+    fn params_mut(&mut self) -> Vec<&mut Param> {
+        let mlps = self.towers.iter_mut().flatten().chain([&mut self.fusion]);
+        mlps.flat_map(|m| m.layers.iter_mut())
+            .flat_map(|l| [&mut l.weight, &mut l.bias])
+            .collect()
+    }
+
     /// Gradients by safetensors name (`video.0.weight`, ...), for comparing with candle.
     #[cfg(test)]
     pub(crate) fn grads(&self) -> Vec<(String, &[f32])> {
@@ -612,8 +621,8 @@ mod tests {
         }
     }
 
-    /// After an Adam step the fused weights equal candle's after its own step from the same
-    /// gradients (checked on the weights written back into candle variables).
+    /// Given the same gradients, the fused Adam step moves every weight as candle's `AdamW`
+    /// (three steps, checked on the weights written back into candle variables).
     #[test]
     fn fused_adam_step_matches_candle_adamw() {
         use candle_nn::{AdamW, Optimizer, ParamsAdamW};
@@ -640,23 +649,28 @@ mod tests {
         let net = Net::init(&cfg, &mut Xoshiro256PlusPlus::seed_from_u64(3), &dev).unwrap();
         let mut fused = FusedNet::from_candle(&net, cfg.hidden, adam).unwrap();
         for _ in 0..3 {
-            // No dropout: both see the same network, so both steps start from equal gradients.
             let z = reference
                 .forward(&prep.batch(&idx, &dev).unwrap(), None)
                 .unwrap();
             let zd = z.detach();
             let su = zd.matmul(&zd.t().unwrap()).unwrap();
-            let (_, g) =
-                crate::loss::kl_rows(&q, &su.flatten_all().unwrap().to_vec1::<f32>().unwrap(), n);
+            let su = su.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let (_, g) = crate::loss::kl_rows(&q, &su, n);
             let mut sym = vec![0f32; n * n];
             symmetrise_into(&g, n, &mut sym);
             let gz = Tensor::from_vec(sym, (n, n), &dev)
                 .unwrap()
                 .matmul(&zd)
                 .unwrap();
-            opt.backward_step(&z.mul(&gz).unwrap().sum_all().unwrap())
-                .unwrap();
+            let grads = z.mul(&gz).unwrap().sum_all().unwrap().backward().unwrap();
+            opt.step(&grads).unwrap();
+            // Marks every tower as used by the batch, then takes candle's gradients.
             fused.loss_and_grads(&prep, &idx, &q, 1.0, None).unwrap();
+            let named = reference.named();
+            for (param, (_, var)) in fused.params_mut().into_iter().zip(&named) {
+                let g = grads.get(var.as_tensor()).unwrap();
+                param.grad = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            }
             fused.adam_step();
         }
         fused.store(&net).unwrap();
@@ -677,9 +691,7 @@ mod tests {
                 .iter()
                 .zip(&g)
                 .fold(0f32, |a, (w, g)| a.max((w - g).abs()));
-            // Three steps of at most lr each: a sign flip of a vanishing gradient would show as
-            // ~1e-3; rounding stays far below.
-            assert!(err < 1e-5, "{name}: max |fused - candle| = {err:e}");
+            assert!(err < 1e-6, "{name}: max |fused - candle| = {err:e}");
         }
     }
 }

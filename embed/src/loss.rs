@@ -7,6 +7,7 @@
 //! fast `softmax_last_dim` has no backward at all.
 
 use rayon::prelude::*;
+use wide::f32x8;
 
 /// Row-wise softmax of `logits * scale` (`b x b` row-major).
 pub fn softmax_rows(logits: &[f32], b: usize, scale: f32) -> Vec<f32> {
@@ -20,15 +21,54 @@ pub fn softmax_rows_into(logits: &[f32], b: usize, scale: f32, out: &mut [f32]) 
     out.par_chunks_mut(b)
         .zip(logits.par_chunks(b))
         .for_each(|(o, l)| {
-            let m = l.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v)) * scale;
-            let mut s = 0f64;
-            for (o, &v) in o.iter_mut().zip(l) {
-                *o = (v * scale - m).exp();
-                s += *o as f64;
-            }
+            let m = row_max(l) * scale;
+            let s = exp_into(l, scale, m, o);
             let inv = (1.0 / s) as f32;
             o.iter_mut().for_each(|v| *v *= inv);
         });
+}
+
+fn row_max(l: &[f32]) -> f32 {
+    l.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v))
+}
+
+/// `out[j] = exp(l[j] * scale - shift)`, eight lanes at a time (libm's scalar `exp` made the
+/// row softmaxes the most expensive part of a training step); returns the sum.
+fn exp_into(l: &[f32], scale: f32, shift: f32, out: &mut [f32]) -> f64 {
+    let (sc, sh) = (f32x8::splat(scale), f32x8::splat(shift));
+    let mut acc = f32x8::ZERO;
+    let mut lc = l.chunks_exact(8);
+    let mut oc = out.chunks_exact_mut(8);
+    for (l, o) in (&mut lc).zip(&mut oc) {
+        let x = f32x8::new([l[0], l[1], l[2], l[3], l[4], l[5], l[6], l[7]]);
+        let e = (x * sc - sh).exp();
+        o.copy_from_slice(&e.to_array());
+        acc += e;
+    }
+    let mut sum = acc.to_array().iter().map(|&v| v as f64).sum::<f64>();
+    for (&l, o) in lc.remainder().iter().zip(oc.into_remainder()) {
+        *o = (l * scale - shift).exp();
+        sum += *o as f64;
+    }
+    sum
+}
+
+/// `sum q ln q` of one row (0 ln 0 = 0).
+fn neg_entropy(q: &[f32]) -> f64 {
+    let tiny = f32x8::splat(f32::MIN_POSITIVE);
+    let mut acc = f32x8::ZERO;
+    let mut qc = q.chunks_exact(8);
+    for q in &mut qc {
+        let x = f32x8::new([q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[7]]);
+        acc += x * x.max(tiny).ln();
+    }
+    let tail: f64 = qc
+        .remainder()
+        .iter()
+        .filter(|&&q| q > 0.0)
+        .map(|&q| q as f64 * (q as f64).ln())
+        .sum();
+    acc.to_array().iter().map(|&v| v as f64).sum::<f64>() + tail
 }
 
 /// KL(q || softmax(logits)) averaged over the `b` rows, and its gradient with respect to the
@@ -45,18 +85,20 @@ pub fn kl_rows_into(q: &[f32], logits: &[f32], b: usize, grad: &mut [f32]) -> f3
         .par_chunks_mut(b)
         .zip(q.par_chunks(b).zip(logits.par_chunks(b)))
         .map(|(g, (q, l))| {
-            let m = l.iter().fold(f32::NEG_INFINITY, |a, &v| a.max(v));
-            let s: f64 = l.iter().map(|&v| ((v - m) as f64).exp()).sum();
+            let m = row_max(l);
+            // g = exp(l - m) first, then the gradient in place.
+            let s = exp_into(l, 1.0, m, g);
             let lse = m as f64 + s.ln();
-            let mut kl = 0f64;
+            // KL = sum q ln q - sum q (l - lse)
+            let (mut ql, mut qs) = (0f64, 0f64);
+            let inv = (1.0 / s) as f32;
+            let inv_b = 1.0 / b as f32;
             for ((g, &q), &l) in g.iter_mut().zip(q).zip(l) {
-                let logp = l as f64 - lse;
-                if q > 0.0 {
-                    kl += q as f64 * ((q as f64).ln() - logp);
-                }
-                *g = ((logp.exp() - q as f64) / b as f64) as f32;
+                ql += (q * l) as f64;
+                qs += q as f64;
+                *g = (*g * inv - q) * inv_b;
             }
-            kl
+            neg_entropy(q) - (ql - lse * qs)
         })
         .sum();
     (total / b as f64) as f32
