@@ -1,9 +1,12 @@
-//! Creating collections.
+//! Creating collections, and experiences as the API returns them.
 
-use serde::Deserialize;
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use safeauto_storage::{FieldError, Schema, SchemaError};
+use safeauto_storage::experience::predicate_names;
+use safeauto_storage::{Experience, FieldError, Schema, SchemaError};
 
 use super::decode;
 
@@ -44,4 +47,32 @@ pub fn parse_create(bytes: &[u8]) -> Result<(String, Schema), CreateError> {
         }
     };
     Ok((name, schema))
+}
+
+/// An experience as `GET .../experiences/{id}` returns it: the ingest format.
+#[derive(Debug, Serialize)]
+pub struct ExperienceOut {
+    pub id: String,
+    #[serde(flatten)]
+    pub vectors: BTreeMap<String, Vec<f32>>,
+    pub predicates: Vec<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub text: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub text_embedding: Option<Vec<f32>>,
+    pub payload: Value,
+}
+
+impl ExperienceOut {
+    pub fn new(e: Experience, schema: &Schema) -> ExperienceOut {
+        let payload = serde_json::from_str(&e.payload).unwrap_or(Value::Null);
+        ExperienceOut {
+            predicates: predicate_names(&e.predicates, schema),
+            id: e.id,
+            vectors: e.vectors,
+            text: e.text,
+            text_embedding: e.text_embedding,
+            payload,
+        }
+    }
 }

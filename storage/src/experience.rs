@@ -365,32 +365,6 @@ pub fn parse_experience(
     validate(draft, prefix, schema)
 }
 
-impl Experience {
-    /// The experience as the JSON the REST API returns.
-    pub fn to_json(&self, schema: &Schema) -> Value {
-        let mut obj = Map::new();
-        obj.insert("id".into(), Value::String(self.id.clone()));
-        for (name, v) in &self.vectors {
-            obj.insert(name.clone(), serde_json::json!(v));
-        }
-        obj.insert(
-            "predicates".into(),
-            serde_json::json!(predicate_names(&self.predicates, schema)),
-        );
-        if let Some(t) = &self.text {
-            obj.insert("text".into(), Value::String(t.clone()));
-        }
-        if let Some(t) = &self.text_embedding {
-            obj.insert("text_embedding".into(), serde_json::json!(t));
-        }
-        obj.insert(
-            "payload".into(),
-            serde_json::from_str(&self.payload).unwrap_or(Value::Null),
-        );
-        Value::Object(obj)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -4,8 +4,8 @@ use axum::extract::{Path, State};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::Serialize;
-use serde_json::Value;
 
+use crate::api::collections::ExperienceOut;
 use crate::http::error::ApiError;
 use crate::http::extract::Body;
 use crate::http::metrics::CollectionLabels;
@@ -54,12 +54,12 @@ async fn ingest(
 async fn get_experience(
     State(st): State<AppState>,
     Path((c, id)): Path<(String, String)>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<ExperienceOut>, ApiError> {
     let svc = st.svc.clone();
     Ok(Json(
         blocking(move || {
             let coll = svc.collection(&c)?;
-            Ok(coll.get(&id)?.to_json(coll.schema()))
+            Ok(ExperienceOut::new(coll.get(&id)?, coll.schema()))
         })
         .await?,
     ))
