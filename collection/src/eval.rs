@@ -8,8 +8,11 @@ use std::sync::atomic::AtomicBool;
 
 use serde::Serialize;
 
-use safeauto_embed::ceiling::{self, ClassifierReport};
-use safeauto_embed::{EvalSet, LabelOracle, QualityReport, TrainTargets};
+use safeauto_embed::ceiling::{ClassifierConfig, ClassifierReport};
+use safeauto_embed::retrieval::{
+    self, Embeddings, Method, RetrievalRequest, Side as EvalSide, Variant, Yardsticks,
+};
+use safeauto_embed::{LabelOracle, QualityReport};
 use safeauto_storage::{Experience, FieldError, Schema};
 
 use crate::collection::Collection;
@@ -39,27 +42,21 @@ pub enum EvalError {
     Baseline(#[from] EmbedError),
     #[error("embedding or scoring failed")]
     Embed(#[source] safeauto_embed::EmbedError),
-    #[error("training variant {variant}")]
-    Train {
-        variant: String,
-        #[source]
-        source: safeauto_embed::EmbedError,
-    },
-    #[error("the label-set classifier failed")]
-    Classifier(#[source] safeauto_embed::EmbedError),
+    #[error("the evaluation produced no yardsticks")]
+    NoYardsticks,
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct VariantReport {
     pub variant: String,
-    pub note: &'static str,
+    pub note: String,
     pub seconds: f64,
     pub report: QualityReport,
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct References {
-    pub note: &'static str,
+    pub note: String,
     pub classifier: ClassifierReport,
     pub label_oracle: LabelOracle,
 }
@@ -80,26 +77,6 @@ fn source_video(conv: &dyn PayloadConventions, payload: &str) -> Option<String> 
     let p = parse_payload(payload);
     conv.source_video(&p)
         .and_then(|(_, v)| v.as_str().map(str::to_string))
-}
-
-/// The compared embedders; the projector ones train on the collection itself.
-fn variant_request(name: &str, seed: u64) -> Option<(TrainRequest, &'static str)> {
-    let base = TrainRequest {
-        seed,
-        activate: false,
-        ..TrainRequest::default()
-    };
-    Some(match name {
-        "paper" => (base, "the paper's projector (RAG w/ EP): standardised control, 100 epochs, batch 2048"),
-        "paper-raw" => (TrainRequest { raw_control: true, ..base }, "as released: raw control values"),
-        "no-predicates" => (TrainRequest { no_predicates: true, ..base }, "RAG w/o EP: no predicate projector"),
-        "control-only" => (TrainRequest { no_predicates: true, no_video: true, ..base }, "control signals only"),
-        "contrastive" => (
-            TrainRequest { kinematic: true, batch: 512, label_weight: 0.8, tau: 0.1, fused_tau: 0.1, epochs: 300, ..base },
-            "beyond the paper: kinematic features, batch 512, label-shaped targets (0.8, training only), tau 0.1, fused tau 0.1, 300 epochs",
-        ),
-        _ => return None,
-    })
 }
 
 struct Side {
@@ -194,9 +171,6 @@ pub fn evaluate(
     let q_vecs = side_inputs(&schema, &q.exps);
     let db_in = with_predicates(&db_vecs, &db.exps);
     let q_in = with_predicates(&q_vecs, &q.exps);
-    let exclude = |qi: usize, di: usize| {
-        a.exclude_same_video && q.videos[qi].is_some() && q.videos[qi] == db.videos[di]
-    };
     let video_at = schema.modality_names().position(|n| n == "video");
     let control_at = schema.modality_names().position(|n| n == "control");
     // The baseline is a variant and the yardsticks' nearest-row reference: embed once.
@@ -207,143 +181,103 @@ pub fn evaluate(
         b.embed_into(&as_embed(&q_in), &mut qe)?;
         (de, qe, b.dim())
     };
-    let mut rows = Vec::new();
-    for (vi, name) in a.variants.iter().enumerate() {
-        let t0 = std::time::Instant::now();
-        let (db_e, q_e, dim, note) = if name == "baseline" {
-            (
-                base.0.clone(),
-                base.1.clone(),
-                base.2,
-                "z-scored modalities + predicates, weighted concatenation (no training)",
-            )
-        } else {
-            let (req, note) = variant_request(name, a.seed).ok_or_else(|| {
-                FieldError::new(
-                    "invalid_value",
-                    "variants",
-                    format!("unknown variant {name:?} (baseline, paper, paper-raw, no-predicates, control-only, contrastive)"),
-                )
-            })?;
-            let (pcfg, tcfg) = req.configs(&schema);
-            let train_in = to_inputs(
-                &as_embed(&db_in),
-                video_at,
-                control_at,
-                pcfg.video_dim,
-                pcfg.control_dim,
-                pcfg.predicate_dim,
-            );
-            let targets = TrainTargets {
-                predicate_rows: None,
-                text: &db_t,
-                text_encoder: encoder.name(),
-                labels: (req.label_weight > 0.0).then_some(db.labels.as_slice()),
-            };
-            let (model, _) = safeauto_embed::train(
-                &train_in,
-                &targets,
-                &pcfg,
-                &tcfg,
-                &mut |_| {},
-                &AtomicBool::new(false),
-            )
-            .map_err(|source| EvalError::Train {
-                variant: name.clone(),
-                source,
-            })?;
-            let q_inputs = to_inputs(
-                &as_embed(&q_in),
-                video_at,
-                control_at,
-                pcfg.video_dim,
-                pcfg.control_dim,
-                pcfg.predicate_dim,
-            );
-            let de = model.embed(&train_in).map_err(EvalError::Embed)?;
-            let qe = model.embed(&q_inputs).map_err(EvalError::Embed)?;
-            (de, qe, model.dim(), note)
-        };
-        let report: QualityReport = safeauto_embed::evaluate(
-            &EvalSet {
-                emb: &q_e,
-                text: &q_t,
-                labels: &q.labels,
-            },
-            &EvalSet {
-                emb: &db_e,
-                text: &db_t,
-                labels: &db.labels,
-            },
-            dim,
-            a.k,
-            &exclude,
+    let (shape, _) = TrainRequest::default().configs(&schema);
+    let inputs = |side: &[RowIn]| {
+        to_inputs(
+            &as_embed(side),
+            video_at,
+            control_at,
+            shape.video_dim,
+            shape.control_dim,
+            shape.predicate_dim,
         )
-        .map_err(EvalError::Embed)?;
-        rows.push(VariantReport {
-            variant: name.clone(),
-            note,
-            seconds: t0.elapsed().as_secs_f64(),
-            report,
-        });
-        progress(vi + 1, a.variants.len());
-    }
-    let refs = {
-        let oracle = safeauto_embed::label_oracle(
-            &EvalSet {
-                emb: &base.1,
-                text: &q_t,
-                labels: &q.labels,
-            },
-            &EvalSet {
-                emb: &base.0,
-                text: &db_t,
-                labels: &db.labels,
-            },
-            base.2,
-            &exclude,
-        )
-        .map_err(EvalError::Embed)?;
-        let (pcfg, _) = TrainRequest::default().configs(&schema);
-        let inputs = |side: &[RowIn]| {
-            to_inputs(
-                &as_embed(side),
-                video_at,
-                control_at,
-                pcfg.video_dim,
-                pcfg.control_dim,
-                pcfg.predicate_dim,
-            )
-        };
-        let (db_x, q_x) = (inputs(&db_in), inputs(&q_in));
-        let stats = ceiling::classifier_stats(&pcfg, &db_x);
-        let xt = ceiling::classifier_features(&pcfg, &stats, &db_x);
-        let clf = ceiling::label_classifier(
-            &xt,
-            &db.labels,
-            &ceiling::classifier_features(&pcfg, &stats, &q_x),
-            &q.labels,
-            xt.len() / db_x.n.max(1),
-            &ceiling::ClassifierConfig {
-                seed: a.seed,
-                ..Default::default()
-            },
-        )
-        .map_err(EvalError::Classifier)?;
-        References {
-            note: "these read the hidden labels: yardsticks for what retrieval on these inputs could reach, not methods",
-            classifier: clf,
-            label_oracle: oracle,
-        }
     };
+    let (db_x, q_x) = (inputs(&db_in), inputs(&q_in));
+    let mut variants = Vec::with_capacity(a.variants.len());
+    for name in &a.variants {
+        variants.push(if name == "baseline" {
+            Variant {
+                name: name.clone(),
+                note: "z-scored modalities + predicates, weighted concatenation (no training)".into(),
+                method: Method::Embeddings(Embeddings {
+                    database: &base.0,
+                    queries: &base.1,
+                    dim: base.2,
+                }),
+            }
+        } else {
+            retrieval::preset(name)
+                .filter(|p| !p.other_text_targets)
+                .ok_or_else(|| {
+                    FieldError::new(
+                        "invalid_value",
+                        "variants",
+                        format!(
+                            "unknown variant {name:?} (baseline, {})",
+                            retrieval::preset_names().join(", ")
+                        ),
+                    )
+                })?
+                .variant(&shape)
+        });
+    }
+    let videos = |v: &[Option<String>]| v.to_vec();
+    let (db_videos, q_videos) = (videos(&db.videos), videos(&q.videos));
+    let req = RetrievalRequest {
+        database: EvalSide {
+            inputs: &db_x,
+            text: &db_t,
+            labels: &db.labels,
+            videos: Some(&db_videos),
+        },
+        queries: EvalSide {
+            inputs: &q_x,
+            text: &q_t,
+            labels: &q.labels,
+            videos: Some(&q_videos),
+        },
+        text_encoder: encoder.name(),
+        k: a.k,
+        exclude_same_video: a.exclude_same_video,
+        variants,
+        seeds: vec![a.seed],
+        predicate_rows: None,
+        yardsticks: Some(Yardsticks {
+            shape: shape.clone(),
+            classifier: ClassifierConfig::default(),
+            nearest_by: "baseline".into(),
+        }),
+    };
+    let r = retrieval::run(
+        &req,
+        &mut |p| progress(p.runs_done, p.runs),
+        &AtomicBool::new(false),
+    )
+    .map_err(EvalError::Embed)?;
+    let y = r.yardsticks.ok_or(EvalError::NoYardsticks)?;
     Ok(RetrievalReport {
         collection: coll.name().to_string(),
-        queries: q.exps.len(),
-        database: db.exps.len(),
-        k: a.k,
+        queries: r.queries,
+        database: r.database,
+        k: r.k,
         text_encoder: encoder_note,
-        exclude_same_video: a.exclude_same_video,
-        variants: rows,
-        references: refs,
+        exclude_same_video: r.exclude_same_video,
+        variants: r
+            .variants
+            .into_iter()
+            .filter_map(|v| {
+                Some(VariantReport {
+                    report: v.reports.into_iter().next()?,
+                    variant: v.name,
+                    note: v.note,
+                    seconds: v.seconds,
+                })
+            })
+            .collect(),
+        references: References {
+            note: y.note,
+            classifier: y.classifier.into_iter().next().ok_or(EvalError::NoYardsticks)?,
+            label_oracle: y.label_oracle,
+        },
     })
 }
