@@ -106,9 +106,16 @@ impl From<StoreError> for ApiError {
             StoreError::TooLarge(_) => {
                 ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "body_too_large", msg, None)
             }
-            StoreError::Io { .. } | StoreError::Corrupt { .. } | StoreError::Encode { .. } => {
-                ApiError::internal("storage_error", &e)
-            }
+            StoreError::StorageFull { .. } => ApiError::new(
+                StatusCode::INSUFFICIENT_STORAGE,
+                "insufficient_storage",
+                e.client_message(),
+                None,
+            ),
+            StoreError::Io { .. }
+            | StoreError::Corrupt { .. }
+            | StoreError::WalCorrupt { .. }
+            | StoreError::Encode { .. } => ApiError::internal("storage_error", &e),
         }
     }
 }

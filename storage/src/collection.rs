@@ -13,9 +13,10 @@ use std::sync::Arc;
 use parking_lot::{Mutex, RwLock};
 use serde::{Deserialize, Serialize};
 
-use crate::durable::{fsync_dir, write_atomic};
+use crate::durable::{fsync_dir, replace_file, write_atomic, ReplaceError};
 use crate::error::StoreError;
 use crate::experience::Experience;
+use crate::faults::fault;
 use crate::schema::Schema;
 use crate::segment::{self, RowIn, Segment};
 use crate::wal::{self, Op, Wal};
@@ -32,19 +33,19 @@ pub enum Loc {
     Mem(u32),
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, Default)]
-struct Manifest {
-    format: u32,
-    segments: Vec<u64>,
-    wal: u64,
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq)]
+pub(crate) struct Manifest {
+    pub(crate) format: u32,
+    pub(crate) segments: Vec<u64>,
+    pub(crate) wal: u64,
     /// Every op with an LSN up to this one is in the segments.
-    flushed_lsn: u64,
+    pub(crate) flushed_lsn: u64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
-struct CollectionFile {
-    name: String,
-    schema: Schema,
+pub(crate) struct CollectionFile {
+    pub(crate) name: String,
+    pub(crate) schema: Schema,
     created_unix: u64,
 }
 
@@ -323,14 +324,84 @@ pub struct Collection {
     _lock: File,
 }
 
-fn manifest_path(dir: &Path) -> PathBuf {
+pub(crate) fn manifest_path(dir: &Path) -> PathBuf {
     dir.join("MANIFEST.json")
 }
-fn wal_path(dir: &Path, seq: u64) -> PathBuf {
+pub(crate) fn wal_path(dir: &Path, seq: u64) -> PathBuf {
     dir.join(format!("wal-{seq:06}.log"))
 }
-fn segment_path(dir: &Path, id: u64) -> PathBuf {
+pub(crate) fn segment_path(dir: &Path, id: u64) -> PathBuf {
     dir.join("segments").join(format!("seg-{id:06}"))
+}
+
+/// Take a collection's `LOCK` (held until the returned file is dropped).
+pub(crate) fn lock(dir: &Path) -> Result<File, StoreError> {
+    let lock_path = dir.join("LOCK");
+    let lock = File::create(&lock_path).map_err(|e| StoreError::io(&lock_path, e))?;
+    if lock.try_lock().is_err() {
+        return Err(StoreError::Locked(dir.to_path_buf()));
+    }
+    Ok(lock)
+}
+
+/// Read and parse a collection's `collection.json`.
+pub(crate) fn read_collection_file(dir: &Path) -> Result<CollectionFile, StoreError> {
+    let cpath = dir.join("collection.json");
+    let cbytes = fs::read(&cpath).map_err(|e| StoreError::io(&cpath, e))?;
+    serde_json::from_slice(&cbytes).map_err(|e| StoreError::Corrupt {
+        path: cpath,
+        reason: e.to_string(),
+    })
+}
+
+/// Read and parse a collection's `MANIFEST.json`.
+pub(crate) fn read_manifest(dir: &Path) -> Result<Manifest, StoreError> {
+    let mpath = manifest_path(dir);
+    let mbytes = fs::read(&mpath).map_err(|e| StoreError::io(&mpath, e))?;
+    serde_json::from_slice(&mbytes).map_err(|e| StoreError::Corrupt {
+        path: mpath,
+        reason: e.to_string(),
+    })
+}
+
+fn file_name(p: &Path) -> &str {
+    p.file_name().and_then(|n| n.to_str()).unwrap_or("")
+}
+
+/// Leftovers of interrupted work that the manifest does not name: temporary files of atomic
+/// writes (`*.tmp`), unfinished segments (`segments/*.tmp`), segments written by a compaction
+/// whose manifest never committed, and logs older or newer than the current one.
+pub(crate) fn leftovers(dir: &Path, manifest: &Manifest) -> Vec<PathBuf> {
+    let current = wal_path(dir, manifest.wal);
+    let mut out = Vec::new();
+    for e in fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        let n = file_name(&p);
+        if (n.starts_with("wal-") && p != current) || n.ends_with(".tmp") {
+            out.push(p);
+        }
+    }
+    let live: BTreeSet<PathBuf> = manifest
+        .segments
+        .iter()
+        .map(|&id| segment_path(dir, id))
+        .collect();
+    for e in fs::read_dir(dir.join("segments")).into_iter().flatten().flatten() {
+        let p = e.path();
+        if file_name(&p).starts_with("seg-") && !live.contains(&p) {
+            out.push(p);
+        }
+    }
+    out.sort();
+    out
+}
+
+fn remove_path(p: &Path) -> std::io::Result<()> {
+    if p.is_dir() {
+        fs::remove_dir_all(p)
+    } else {
+        fs::remove_file(p)
+    }
 }
 
 pub fn valid_name(name: &str) -> bool {
@@ -351,7 +422,23 @@ impl Collection {
         if tmp.exists() {
             fs::remove_dir_all(&tmp).map_err(|e| StoreError::io(&tmp, e))?;
         }
-        fs::create_dir_all(tmp.join("segments")).map_err(|e| StoreError::io(&tmp, e))?;
+        if let Err(e) = Self::create_in(&tmp, dir, name, schema) {
+            // A failed create (a full disk, most likely) leaves nothing behind.
+            let _ = fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+        if let Some(p) = dir.parent() {
+            fsync_dir(p)?;
+        }
+        Collection::open(dir)
+    }
+
+    fn create_in(tmp: &Path, dir: &Path, name: &str, schema: Schema) -> Result<(), StoreError> {
+        let mkdir = |p: &Path| -> std::io::Result<()> {
+            fault!("collection.create");
+            fs::create_dir_all(p)
+        };
+        mkdir(&tmp.join("segments")).map_err(|e| StoreError::io(tmp, e))?;
         let created_unix = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_secs())
@@ -370,35 +457,23 @@ impl Collection {
         };
         let mjson =
             serde_json::to_vec_pretty(&manifest).map_err(|e| StoreError::encode("manifest", e))?;
-        write_atomic(&manifest_path(&tmp), &mjson)?;
-        fs::rename(&tmp, dir).map_err(|e| StoreError::io(dir, e))?;
-        if let Some(p) = dir.parent() {
-            fsync_dir(p)?;
-        }
-        Collection::open(dir)
+        write_atomic(&manifest_path(tmp), &mjson)?;
+        fs::rename(tmp, dir).map_err(|e| StoreError::io(dir, e))
     }
 
-    /// Open a collection: map its segments and replay its log.
+    /// Open a collection: map its segments and replay its log. Leftovers of interrupted work
+    /// (temporary files, uncommitted segments, old logs) are removed first; a torn log tail is
+    /// cut; a corrupt log, segment or manifest is refused with an error naming the file.
     pub fn open(dir: &Path) -> Result<Collection, StoreError> {
-        let lock_path = dir.join("LOCK");
-        let lock = File::create(&lock_path).map_err(|e| StoreError::io(&lock_path, e))?;
-        if lock.try_lock().is_err() {
-            return Err(StoreError::Locked(dir.to_path_buf()));
+        let lock = lock(dir)?;
+        let cfile = read_collection_file(dir)?;
+        let manifest = read_manifest(dir)?;
+        for p in leftovers(dir, &manifest) {
+            match remove_path(&p) {
+                Ok(()) => tracing::info!(path = %p.display(), "removed a leftover of interrupted work"),
+                Err(e) => tracing::warn!(path = %p.display(), error = %e, "could not remove a leftover"),
+            }
         }
-        let cpath = dir.join("collection.json");
-        let cbytes = fs::read(&cpath).map_err(|e| StoreError::io(&cpath, e))?;
-        let cfile: CollectionFile =
-            serde_json::from_slice(&cbytes).map_err(|e| StoreError::Corrupt {
-                path: cpath.clone(),
-                reason: e.to_string(),
-            })?;
-        let mpath = manifest_path(dir);
-        let mbytes = fs::read(&mpath).map_err(|e| StoreError::io(&mpath, e))?;
-        let manifest: Manifest =
-            serde_json::from_slice(&mbytes).map_err(|e| StoreError::Corrupt {
-                path: mpath.clone(),
-                reason: e.to_string(),
-            })?;
         let mut state = State {
             segments: Vec::new(),
             seg_live: Vec::new(),
@@ -415,26 +490,12 @@ impl Collection {
             let seg = Segment::open(&segment_path(dir, id), id)?;
             state.push_segment(Arc::new(seg));
         }
-        let (wal, replay) = Wal::open(&wal_path(dir, manifest.wal))?;
+        let (wal, replay) = Wal::open(&wal_path(dir, manifest.wal), manifest.flushed_lsn)?;
         let mut replayed = 0usize;
         for (lsn, op) in replay.ops {
             if lsn > manifest.flushed_lsn {
                 state.apply(lsn, op);
                 replayed += 1;
-            }
-        }
-        // Logs from before the last compaction are fully in segments; a crash may have left them.
-        if let Ok(rd) = fs::read_dir(dir) {
-            let current = wal_path(dir, manifest.wal);
-            for e in rd.flatten() {
-                let p = e.path();
-                let is_wal = p
-                    .file_name()
-                    .and_then(|n| n.to_str())
-                    .is_some_and(|n| n.starts_with("wal-"));
-                if is_wal && p != current {
-                    let _ = fs::remove_file(&p);
-                }
             }
         }
         tracing::info!(
@@ -546,6 +607,21 @@ impl Collection {
         };
         let seg_id = w.manifest.segments.last().map_or(1, |l| l + 1);
         let seg_dir = segment_path(&self.dir, seg_id);
+        let new_wal_seq = w.manifest.wal + 1;
+        let new_wal_path = wal_path(&self.dir, new_wal_seq);
+        // Neither is named by the manifest, so both can only be leftovers of a failed attempt.
+        for p in [&seg_dir, &new_wal_path] {
+            if p.exists() {
+                remove_path(p).map_err(|e| StoreError::io(p, e))?;
+            }
+        }
+        // Until the manifest commits, a failure removes what this attempt wrote: on a full disk
+        // the space comes back and the next write retries.
+        let abandon = |e: StoreError| {
+            let _ = remove_path(&seg_dir);
+            let _ = fs::remove_file(&new_wal_path);
+            e
+        };
         let modalities: BTreeMap<String, usize> = self
             .schema
             .modalities
@@ -563,17 +639,31 @@ impl Collection {
             &modalities,
             self.schema.predicate_words(),
         )?;
-        let seg = Arc::new(Segment::open(&seg_dir, seg_id)?);
-        let new_wal_seq = w.manifest.wal + 1;
-        let (new_wal, _) = Wal::open(&wal_path(&self.dir, new_wal_seq))?;
+        let seg = Arc::new(Segment::open(&seg_dir, seg_id).map_err(abandon)?);
+        let (new_wal, _) = Wal::open(&new_wal_path, flushed_lsn).map_err(abandon)?;
         let mut manifest = w.manifest.clone();
         manifest.segments.push(seg_id);
         manifest.wal = new_wal_seq;
         manifest.flushed_lsn = flushed_lsn;
-        let mjson =
-            serde_json::to_vec_pretty(&manifest).map_err(|e| StoreError::encode("manifest", e))?;
+        let mjson = serde_json::to_vec_pretty(&manifest)
+            .map_err(|e| abandon(StoreError::encode("manifest", e)))?;
         // The manifest rename is the commit point: before it the old log and segments rule.
-        write_atomic(&manifest_path(&self.dir), &mjson)?;
+        let keep_old_wal = match replace_file(&manifest_path(&self.dir), &mjson) {
+            Ok(()) => false,
+            Err(ReplaceError {
+                renamed: false,
+                error,
+            }) => return Err(abandon(error)),
+            Err(ReplaceError {
+                renamed: true,
+                error,
+            }) => {
+                // Committed, but the rename may not be durable yet: keep the old log until the
+                // next open finds the new manifest (it then removes the old log itself).
+                tracing::warn!(collection = %self.name, error = %error, "manifest renamed but its directory fsync failed; keeping the old log");
+                true
+            }
+        };
         let old_wal = std::mem::replace(&mut w.wal, new_wal);
         w.manifest = manifest;
         {
@@ -583,7 +673,9 @@ impl Collection {
             s.mem_epoch += 1;
             s.push_segment(seg);
         }
-        let _ = fs::remove_file(old_wal.path());
+        if !keep_old_wal {
+            let _ = fs::remove_file(old_wal.path());
+        }
         tracing::info!(collection = %self.name, segment = seg_id, rows = rows.len(), deleted = deleted.len(), "compacted");
         Ok(true)
     }

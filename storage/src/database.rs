@@ -8,10 +8,11 @@
 //!                           wal-000001.log    the log since the last compaction
 //!                           segments/seg-000001/...   column files (see `segment`)
 //!                           LOCK              held by the process that has it open
+//! <data>/LOCK                                 held by the process serving the directory
 //! ```
 
 use std::collections::BTreeMap;
-use std::fs;
+use std::fs::{self, File};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -25,16 +26,42 @@ use crate::schema::Schema;
 pub struct Database {
     root: PathBuf,
     open: RwLock<BTreeMap<String, Arc<Collection>>>,
+    // Held for the database's lifetime: one process serves a data directory (each collection
+    // also has its own LOCK, for tools that open one collection).
+    _lock: File,
 }
 
 impl Database {
+    /// Open (creating if needed) a data directory and take its `LOCK`; a second opener, in this
+    /// process or another, gets [`StoreError::Locked`]. Collections whose creation was cut short
+    /// (`collections/<name>.creating`) are removed.
     pub fn open(root: &Path) -> Result<Database, StoreError> {
         let cdir = root.join("collections");
         fs::create_dir_all(&cdir).map_err(|e| StoreError::io(&cdir, e))?;
+        let lock_path = root.join("LOCK");
+        let lock = File::create(&lock_path).map_err(|e| StoreError::io(&lock_path, e))?;
+        if lock.try_lock().is_err() {
+            return Err(StoreError::Locked(root.to_path_buf()));
+        }
+        for e in fs::read_dir(&cdir).map_err(|e| StoreError::io(&cdir, e))?.flatten() {
+            let p = e.path();
+            if p.extension().is_some_and(|x| x == "creating") {
+                match fs::remove_dir_all(&p) {
+                    Ok(()) => tracing::info!(path = %p.display(), "removed an unfinished create"),
+                    Err(e) => tracing::warn!(path = %p.display(), error = %e, "could not remove an unfinished create"),
+                }
+            }
+        }
         Ok(Database {
             root: root.to_path_buf(),
             open: RwLock::new(BTreeMap::new()),
+            _lock: lock,
         })
+    }
+
+    /// The directory of a collection (whether or not it exists).
+    pub fn collection_dir(&self, name: &str) -> PathBuf {
+        self.dir_of(name)
     }
 
     pub fn root(&self) -> &Path {
@@ -184,5 +211,27 @@ mod tests {
             Err(StoreError::Exists(_))
         ));
         assert!(matches!(db.get("nope"), Err(StoreError::NotFound(_))));
+    }
+
+    #[test]
+    fn one_process_holds_a_data_directory() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = Database::open(dir.path()).unwrap();
+        match Database::open(dir.path()) {
+            Err(StoreError::Locked(p)) => assert_eq!(p, dir.path()),
+            other => panic!("second open must be refused, got {:?}", other.err()),
+        }
+        drop(db);
+        Database::open(dir.path()).unwrap();
+    }
+
+    #[test]
+    fn an_unfinished_create_is_removed_at_open() {
+        let dir = tempfile::tempdir().unwrap();
+        let stale = dir.path().join("collections/bx.creating/segments");
+        fs::create_dir_all(&stale).unwrap();
+        let db = Database::open(dir.path()).unwrap();
+        assert!(!dir.path().join("collections/bx.creating").exists());
+        db.create("bx", Schema::builtin("bddx").unwrap()).unwrap();
     }
 }

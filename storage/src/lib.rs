@@ -5,16 +5,21 @@
 //!   that name the field;
 //! - [`wal`], [`segment`], [`collection`], [`database`]: the write-ahead log, immutable
 //!   memory-mapped segments, a collection (log + segments + in-memory tail) and a directory of
-//!   collections.
+//!   collections;
+//! - [`check`], [`repair`]: verify every file of a collection without changing anything, and
+//!   salvage a damaged log (keep every intact record, move the damaged bytes aside).
 //!
 //! The crate knows nothing of embeddings, indexes or HTTP: it builds and its crash and replay tests
 //! run without candle, faer or axum.
 
+pub mod check;
 pub mod collection;
 pub mod database;
 pub mod durable;
 pub mod error;
 pub mod experience;
+mod faults;
+pub mod repair;
 pub mod schema;
 pub mod segment;
 pub mod wal;
@@ -22,6 +27,6 @@ pub mod wal;
 pub use collection::{Collection, CollectionStats, Loc, RowRef, State};
 pub use database::Database;
 pub use durable::{fsync_dir, write_atomic};
-pub use error::StoreError;
+pub use error::{client_path, is_storage_full, StoreError};
 pub use experience::{Experience, FieldError};
 pub use schema::{Schema, SchemaError};

@@ -24,6 +24,7 @@ use serde::{Deserialize, Serialize};
 use crate::durable::fsync_dir;
 use crate::error::StoreError;
 use crate::experience::Experience;
+use crate::faults::fault;
 
 #[cfg(not(target_endian = "little"))]
 compile_error!("segment files are little-endian and mapped in place");
@@ -53,6 +54,13 @@ pub struct RowIn<'a> {
     pub lsn: u64,
 }
 
+fn write_file(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    fault!("segment.write");
+    let mut w = BufWriter::new(File::create(path)?);
+    w.write_all(bytes)?;
+    w.into_inner().map_err(|e| e.into_error())?.sync_all()
+}
+
 struct Sink {
     dir: PathBuf,
     files: BTreeMap<String, FileMeta>,
@@ -61,14 +69,7 @@ struct Sink {
 impl Sink {
     fn write(&mut self, name: &str, bytes: &[u8]) -> Result<(), StoreError> {
         let path = self.dir.join(name);
-        let io = |e| StoreError::io(&path, e);
-        let f = File::create(&path).map_err(io)?;
-        let mut w = BufWriter::new(f);
-        w.write_all(bytes).map_err(io)?;
-        let f = w
-            .into_inner()
-            .map_err(|e| StoreError::io(&path, e.into_error()))?;
-        f.sync_all().map_err(io)?;
+        write_file(&path, bytes).map_err(|e| StoreError::io(&path, e))?;
         self.files.insert(
             name.to_string(),
             FileMeta {
@@ -103,7 +104,9 @@ impl Sink {
     }
 }
 
-/// Write rows and deleted ids as a new segment at `dir` (which must not exist yet).
+/// Write rows and deleted ids as a new segment at `dir` (which must not exist yet). The segment
+/// is written into `<dir>.tmp` and renamed into place; on any failure the temporary directory is
+/// removed, so a full disk gets its space back.
 pub fn write(
     dir: &Path,
     rows: &[RowIn<'_>],
@@ -115,9 +118,33 @@ pub fn write(
     if tmp.exists() {
         fs::remove_dir_all(&tmp).map_err(|e| StoreError::io(&tmp, e))?;
     }
-    fs::create_dir_all(&tmp).map_err(|e| StoreError::io(&tmp, e))?;
+    let written = write_into(&tmp, rows, deleted, modalities, predicate_words).and_then(|meta| {
+        fs::rename(&tmp, dir).map_err(|e| StoreError::io(dir, e))?;
+        Ok(meta)
+    });
+    let meta = match written {
+        Ok(meta) => meta,
+        Err(e) => {
+            let _ = fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+    };
+    if let Some(parent) = dir.parent() {
+        fsync_dir(parent)?;
+    }
+    Ok(meta)
+}
+
+fn write_into(
+    tmp: &Path,
+    rows: &[RowIn<'_>],
+    deleted: &[String],
+    modalities: &BTreeMap<String, usize>,
+    predicate_words: usize,
+) -> Result<SegmentMeta, StoreError> {
+    fs::create_dir_all(tmp).map_err(|e| StoreError::io(tmp, e))?;
     let mut sink = Sink {
-        dir: tmp.clone(),
+        dir: tmp.to_path_buf(),
         files: BTreeMap::new(),
     };
     let n = rows.len();
@@ -174,15 +201,11 @@ pub fn write(
     let meta_json =
         serde_json::to_vec_pretty(&meta).map_err(|e| StoreError::encode("segment meta", e))?;
     let mut sink2 = Sink {
-        dir: tmp.clone(),
+        dir: tmp.to_path_buf(),
         files: BTreeMap::new(),
     };
     sink2.write("meta.json", &meta_json)?;
-    fsync_dir(&tmp)?;
-    fs::rename(&tmp, dir).map_err(|e| StoreError::io(dir, e))?;
-    if let Some(parent) = dir.parent() {
-        fsync_dir(parent)?;
-    }
+    fsync_dir(tmp)?;
     Ok(meta)
 }
 
