@@ -1,11 +1,14 @@
 //! The collection layer's error: each cause keeps its own typed error as its source.
 
+use std::sync::Arc;
+
 use safeauto_storage::{FieldError, SchemaError, StoreError};
 
 use crate::generation::GenerationError;
 use crate::jobs::JobError;
 use crate::models::ModelError;
 use crate::search::SearchError;
+use crate::service::CollectionStatus;
 use crate::train::TrainError;
 
 #[derive(Debug, thiserror::Error)]
@@ -28,6 +31,15 @@ pub enum CollectionError {
     Job(#[from] JobError),
     #[error("experience {id:?} not found in collection {collection:?}")]
     ExperienceNotFound { collection: String, id: String },
+    /// The collection is on disk but did not open (its files are damaged, or opening failed);
+    /// the others serve. The message is safe to show a client (paths relative to the data
+    /// directory); `source` keeps the original error with full paths for logs.
+    #[error("collection {:?} is {}: {}", status.name, status.state.as_str(), status.error.as_deref().unwrap_or("not open"))]
+    Unavailable {
+        status: Box<CollectionStatus>,
+        #[source]
+        source: Arc<CollectionError>,
+    },
 }
 
 // The large causes travel boxed, so every `Result` of the layer stays small.

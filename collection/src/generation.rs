@@ -274,7 +274,7 @@ fn sidecar_path(index_file: &Path) -> PathBuf {
         .unwrap_or_else(|| PathBuf::from(SIDECAR))
 }
 
-fn read_sidecar(index_file: &Path) -> Result<Sidecar, GenerationError> {
+pub(crate) fn read_sidecar(index_file: &Path) -> Result<Sidecar, GenerationError> {
     let path = sidecar_path(index_file);
     let bytes = std::fs::read(&path).map_err(|source| GenerationError::Sidecar {
         path: path.clone(),

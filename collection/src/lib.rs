@@ -10,6 +10,7 @@
 //! Dependencies point down: this crate knows the store, the index and the embed crates; HTTP,
 //! the CLI and the driving pipeline sit above it.
 
+pub mod check;
 pub mod collection;
 pub mod conventions;
 pub mod embedder;
@@ -27,5 +28,5 @@ pub use conventions::{Payload, PayloadConventions};
 pub use error::CollectionError;
 pub use jobs::{JobKind, JobOutput, JobState, JobStatus, Jobs};
 pub use search::{Answered, Filter, Hit, Query, QueryResult, SearchError};
-pub use service::Service;
+pub use service::{CollectionState, CollectionStatus, Service};
 pub use train::{TextSource, TrainOutcome, TrainRequest};

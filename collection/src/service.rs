@@ -2,26 +2,134 @@
 //! that build their indexes and train their projectors.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use parking_lot::RwLock;
+use serde::Serialize;
 
-use safeauto_index::IndexParams;
-use safeauto_storage::{Database, Schema};
+use safeauto_index::{IndexError, IndexParams};
+use safeauto_storage::{Database, Schema, StoreError};
 
 use crate::collection::Collection;
 use crate::conventions::{Opaque, PayloadConventions};
 use crate::error::CollectionError;
-use crate::generation::chain;
+use crate::generation::{chain, GenerationError};
 use crate::jobs::{JobKind, JobOutput, JobStatus, Jobs};
+use crate::models::ModelError;
 use crate::train::TrainRequest;
 
 pub struct Service {
     db: Database,
     conventions: Arc<dyn PayloadConventions>,
     collections: RwLock<BTreeMap<String, Arc<Collection>>>,
+    /// Collections on disk that failed to open, with why; the others serve.
+    failed: RwLock<BTreeMap<String, Failure>>,
     pub jobs: Jobs,
+}
+
+/// Whether a collection on disk is served.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CollectionState {
+    Open,
+    /// A file is damaged (log, segment, manifest, index directory, model): it stays closed until
+    /// it is repaired (`safeauto-db check`, `repair --salvage`) and reopened.
+    Corrupt,
+    /// Opening failed for another reason (an I/O error, a lock held elsewhere).
+    Unavailable,
+}
+
+impl CollectionState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CollectionState::Open => "open",
+            CollectionState::Corrupt => "corrupt",
+            CollectionState::Unavailable => "unavailable",
+        }
+    }
+}
+
+/// A collection's state as a client may see it: paths are relative to the data directory.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct CollectionStatus {
+    pub name: String,
+    pub state: CollectionState,
+    /// Why it is not open (the error and its causes).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// The file at fault, relative to the data directory.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub file: Option<String>,
+}
+
+struct Failure {
+    status: CollectionStatus,
+    /// The error as it happened (full paths, for logs and `source()`).
+    error: Arc<CollectionError>,
+}
+
+fn store_state(s: &StoreError) -> (CollectionState, Option<PathBuf>) {
+    let state = if s.is_corrupt() {
+        CollectionState::Corrupt
+    } else {
+        CollectionState::Unavailable
+    };
+    (state, s.path().map(Path::to_path_buf))
+}
+
+fn index_state(i: &IndexError) -> (CollectionState, Option<PathBuf>) {
+    match i {
+        IndexError::BadMagic { path }
+        | IndexError::UnsupportedVersion { path, .. }
+        | IndexError::Truncated { path, .. }
+        | IndexError::Checksum { path, .. }
+        | IndexError::Corrupt { path, .. }
+        | IndexError::Manifest { path, .. } => (CollectionState::Corrupt, Some(path.clone())),
+        IndexError::Io { path, .. } => (CollectionState::Unavailable, Some(path.clone())),
+        _ => (CollectionState::Unavailable, None),
+    }
+}
+
+/// Whether an open failure says the data is damaged, and the file it names. The layer's
+/// wrappers are transparent (their `source()` skips the wrapped error), so they are matched.
+fn diagnose(e: &CollectionError) -> (CollectionState, Option<PathBuf>) {
+    match e {
+        CollectionError::Store(s) => store_state(s),
+        CollectionError::Generation(g) => match &**g {
+            GenerationError::Store(s) => store_state(s),
+            GenerationError::Dir(i) | GenerationError::Build(i) | GenerationError::Commit(i) => {
+                index_state(i)
+            }
+            GenerationError::Sidecar { path, .. } => {
+                (CollectionState::Unavailable, Some(path.clone()))
+            }
+            GenerationError::SidecarFormat { path, .. } => {
+                (CollectionState::Corrupt, Some(path.clone()))
+            }
+            GenerationError::Embedder(m) => model_state(m),
+            _ => (CollectionState::Unavailable, None),
+        },
+        CollectionError::Model(m) => model_state(m),
+        _ => (CollectionState::Unavailable, None),
+    }
+}
+
+fn model_state(m: &ModelError) -> (CollectionState, Option<PathBuf>) {
+    match m {
+        ModelError::Store(s) => store_state(s),
+        ModelError::Load { .. } | ModelError::Unknown { .. } => (CollectionState::Corrupt, None),
+        _ => (CollectionState::Unavailable, None),
+    }
+}
+
+impl Failure {
+    fn unavailable(&self) -> CollectionError {
+        CollectionError::Unavailable {
+            status: Box::new(self.status.clone()),
+            source: self.error.clone(),
+        }
+    }
 }
 
 impl Service {
@@ -31,7 +139,11 @@ impl Service {
         Service::open_with(dir, Arc::new(Opaque))
     }
 
-    /// Open a database directory with a dataset's payload conventions.
+    /// Open a database directory with a dataset's payload conventions, and every collection in
+    /// it. A collection that fails to open does not stop the others: it is recorded with its
+    /// state and error ([`Service::statuses`]) and [`Service::collection`] answers
+    /// [`CollectionError::Unavailable`] for it. Only the directory itself failing (its lock
+    /// held by another process, no permission) fails the whole open.
     pub fn open_with(
         dir: &Path,
         conventions: Arc<dyn PayloadConventions>,
@@ -40,12 +152,19 @@ impl Service {
             db: Database::open(dir)?,
             conventions,
             collections: RwLock::new(BTreeMap::new()),
+            failed: RwLock::new(BTreeMap::new()),
             jobs: Jobs::default(),
         };
         for name in svc.db.list()? {
-            svc.collection(&name)?;
+            // A failure is recorded (and logged) by `collection`; the rest go on opening.
+            let _ = svc.collection(&name);
         }
         Ok(svc)
+    }
+
+    /// The data directory.
+    pub fn root(&self) -> &Path {
+        self.db.root()
     }
 
     /// Create a collection.
@@ -56,19 +175,96 @@ impl Service {
         Ok(c)
     }
 
-    /// A collection by name (opened on first use if it is on disk but not yet open).
+    /// A collection by name (opened on first use if it is on disk but not yet open). One that
+    /// failed to open answers [`CollectionError::Unavailable`] until [`Service::reopen`]
+    /// succeeds.
     pub fn collection(&self, name: &str) -> Result<Arc<Collection>, CollectionError> {
         if let Some(c) = self.collections.read().get(name) {
             return Ok(c.clone());
         }
-        let store = self.db.get(name)?;
-        let mut open = self.collections.write();
-        if let Some(c) = open.get(name) {
+        if let Some(f) = self.failed.read().get(name) {
+            return Err(f.unavailable());
+        }
+        self.open_collection(name)
+    }
+
+    /// Try again to open a collection that failed to open (after `repair`, or once a disk is
+    /// back); an open collection is returned as it is.
+    pub fn reopen(&self, name: &str) -> Result<Arc<Collection>, CollectionError> {
+        if let Some(c) = self.collections.read().get(name) {
             return Ok(c.clone());
         }
-        let c = Arc::new(Collection::open(store, self.conventions.clone())?);
-        open.insert(name.to_string(), c.clone());
-        Ok(c)
+        self.failed.write().remove(name);
+        self.open_collection(name)
+    }
+
+    fn open_collection(&self, name: &str) -> Result<Arc<Collection>, CollectionError> {
+        let opened = self
+            .db
+            .get(name)
+            .map_err(CollectionError::from)
+            .and_then(|store| Collection::open(store, self.conventions.clone()));
+        match opened {
+            Ok(c) => {
+                let c = Arc::new(c);
+                let mut open = self.collections.write();
+                Ok(open.entry(name.to_string()).or_insert(c).clone())
+            }
+            Err(CollectionError::Store(StoreError::NotFound(n))) => {
+                Err(CollectionError::Store(StoreError::NotFound(n)))
+            }
+            Err(e) => {
+                let f = self.failure(name, e);
+                tracing::error!(collection = name, state = f.status.state.as_str(), error = %chain(f.error.as_ref()), "collection not opened; the others serve");
+                let err = f.unavailable();
+                self.failed.write().insert(name.to_string(), f);
+                Err(err)
+            }
+        }
+    }
+
+    fn failure(&self, name: &str, e: CollectionError) -> Failure {
+        let (state, file) = diagnose(&e);
+        let root = self.db.root();
+        // Paths in messages become relative to the data directory: a client never sees where
+        // the server keeps its data.
+        let prefix = format!("{}/", root.display());
+        Failure {
+            status: CollectionStatus {
+                name: name.to_string(),
+                state,
+                error: Some(chain(&e).replace(&prefix, "")),
+                file: file.map(|p| safeauto_storage::check::relative(root, &p)),
+            },
+            error: Arc::new(e),
+        }
+    }
+
+    /// Every collection on disk this service knows, open or not, sorted by name.
+    pub fn statuses(&self) -> Vec<CollectionStatus> {
+        let mut v: Vec<CollectionStatus> = self
+            .collections
+            .read()
+            .keys()
+            .map(|n| CollectionStatus {
+                name: n.clone(),
+                state: CollectionState::Open,
+                error: None,
+                file: None,
+            })
+            .collect();
+        v.extend(self.failed.read().values().map(|f| f.status.clone()));
+        v.sort_by(|a, b| a.name.cmp(&b.name));
+        v
+    }
+
+    /// The collections that failed to open (empty when every collection serves).
+    pub fn failed(&self) -> Vec<CollectionStatus> {
+        self.failed
+            .read()
+            .values()
+            .map(|f| f.status.clone())
+            .collect()
     }
 
     /// Names of the open collections, sorted.

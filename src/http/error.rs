@@ -226,6 +226,14 @@ impl From<CollectionError> for ApiError {
                 e.to_string(),
                 Some("id"),
             ),
+            // Its message is client-safe (paths relative to the data directory); its source
+            // chain is not, so it is not rendered with `chain`.
+            e @ CollectionError::Unavailable { .. } => ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "collection_unavailable",
+                e.to_string(),
+                Some("collection"),
+            ),
         }
     }
 }
