@@ -16,6 +16,10 @@ use crate::http::{RunningServer, ServerConfig};
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCmd {
+    /// Crash campaign: kill -9 a child `serve` at random moments of ingest, overwrite, delete,
+    /// compaction and index build; after each restart every acknowledged write must be there and
+    /// identical and no unacknowledged batch partly visible.
+    Crash(super::crash::CrashArgs),
     /// ANN recall@k vs exact, QPS, p50/p99, build time, index size, open time, cold/warm first
     /// query, exact scan vs memory bandwidth; peers (hnswlib, FAISS) in the same run with --python.
     Recall(Box<super::index::RecallArgs>),
@@ -69,6 +73,10 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
     if let BenchCmd::Recall(a) = cmd {
         return super::index::bench_recall(*a);
     }
+    // A blocking HTTP client driving a child process: no async runtime.
+    if let BenchCmd::Crash(a) = cmd {
+        return super::crash::run(a);
+    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -108,7 +116,7 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
                 )
                 .await
             }
-            BenchCmd::Recall(_) => Ok(()),
+            BenchCmd::Recall(_) | BenchCmd::Crash(_) => Ok(()),
         }
     })
 }

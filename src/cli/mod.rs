@@ -7,7 +7,9 @@ mod demo;
 mod demo_ml;
 mod index;
 mod pipeline;
+mod crash;
 mod progress;
+mod repair;
 mod train;
 
 use std::net::SocketAddr;
@@ -33,6 +35,9 @@ pub enum CliError {
     Input(String),
     #[error("{0}")]
     Other(String),
+    /// `check` (or `repair`) found damaged files; the report was printed.
+    #[error("{0}")]
+    Damaged(String),
 }
 
 impl CliError {
@@ -193,6 +198,31 @@ pub enum Cmd {
     },
     /// The main job on an embedded default: build a database, ingest, query, print a report.
     Demo(demo::DemoArgs),
+    /// Verify every file of a data directory (log records, segment CRCs, manifests, index
+    /// generations, models) without changing anything; exit status 1 when a file is damaged.
+    Check {
+        #[command(flatten)]
+        data: DataDir,
+        /// Only this collection.
+        #[arg(long)]
+        collection: Option<String>,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+    /// Repair a collection whose log is damaged: `--salvage` keeps every intact record on both
+    /// sides of the damage, moves the damaged bytes aside into `<collection>/salvage/` and says
+    /// which acknowledged records were lost. Runs beside a server that could not open the
+    /// collection (which then reopens it); refused while a process has it open.
+    Repair {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long)]
+        collection: String,
+        #[arg(long)]
+        salvage: bool,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
     /// Measurements (all report JSON with --json).
     Bench {
         #[command(subcommand)]
@@ -327,6 +357,17 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             collection,
             model,
         } => train::use_embedder(&data, &collection, &model),
+        Cmd::Check {
+            data,
+            collection,
+            json,
+        } => repair::check(&data.data, collection.as_deref(), json.json),
+        Cmd::Repair {
+            data,
+            collection,
+            salvage,
+            json,
+        } => repair::repair(&data.data, &collection, salvage, json.json),
         Cmd::Demo(a) => demo::run(a),
         Cmd::Bench { what } => bench::run(what),
     }
