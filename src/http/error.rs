@@ -106,9 +106,16 @@ impl From<StoreError> for ApiError {
             StoreError::TooLarge(_) => {
                 ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "body_too_large", msg, None)
             }
-            StoreError::Io { .. } | StoreError::Corrupt { .. } | StoreError::Encode { .. } => {
-                ApiError::internal("storage_error", &e)
-            }
+            StoreError::StorageFull { .. } => ApiError::new(
+                StatusCode::INSUFFICIENT_STORAGE,
+                "insufficient_storage",
+                e.client_message(),
+                None,
+            ),
+            StoreError::Io { .. }
+            | StoreError::Corrupt { .. }
+            | StoreError::WalCorrupt { .. }
+            | StoreError::Encode { .. } => ApiError::internal("storage_error", &e),
         }
     }
 }
@@ -218,6 +225,14 @@ impl From<CollectionError> for ApiError {
                 "experience_not_found",
                 e.to_string(),
                 Some("id"),
+            ),
+            // Its message is client-safe (paths relative to the data directory); its source
+            // chain is not, so it is not rendered with `chain`.
+            e @ CollectionError::Unavailable { .. } => ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "collection_unavailable",
+                e.to_string(),
+                Some("collection"),
             ),
         }
     }
