@@ -10,8 +10,9 @@
 
 use std::path::PathBuf;
 
-use safeauto_mln::simulate::SplitMix64;
 use safeauto_mln::{Engine, Evidence, MlnError};
+use rand::{Rng, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
 use serde_json::json;
 
 fn run() -> Result<(), MlnError> {
@@ -29,7 +30,7 @@ fn run() -> Result<(), MlnError> {
     let worlds = schemas.join(format!("{name}.worlds"));
     let (all, _) = Engine::from_files(&rules, None, None, true)?;
     let (listed, _) = Engine::from_files(&rules, Some(&worlds), None, true)?;
-    let mut rng = SplitMix64::new(2025);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(2025);
     let weights: Vec<f64> = if bddx {
         let shipped = schemas.join("bddx.weights");
         Engine::from_files(&rules, Some(&worlds), Some(&shipped), true)?
@@ -38,7 +39,7 @@ fn run() -> Result<(), MlnError> {
     } else {
         all.soft_weights()
             .iter()
-            .map(|_| rng.unit() * 4.0 - 2.0)
+            .map(|_| rng.random_range(-2.0..2.0))
             .collect()
     };
     let mut engines = [all, listed];
@@ -86,7 +87,7 @@ fn run() -> Result<(), MlnError> {
     for _ in 0..n {
         let truths: Vec<(String, bool)> = observed
             .iter()
-            .map(|o| (o.clone(), rng.unit() < 0.2))
+            .map(|o| (o.clone(), rng.random_bool(0.2)))
             .collect();
         let mut ev = Evidence::default();
         truths.iter().for_each(|(k, v)| ev.push(k, *v));

@@ -1,6 +1,6 @@
 //! Seeded simulated scenarios that cover rare, dangerous situations (the paper mixes such data in).
 //!
-//! Per sample, with a SplitMix64 stream seeded by `seed` (reproducible on every platform):
+//! Per sample, with a Xoshiro256++ stream seeded by `seed` (the same on every platform):
 //! 1. Environment predicates (observed, not `HCS*`, not `MLLM*`): each true with probability
 //!    `env_probability`, independently.
 //! 2. Control signals: for each HCS group (by default the direction group
@@ -15,6 +15,8 @@
 //!    control signal and the MLLM where those rules allow it. Samples with no admissible world are
 //!    dropped and counted.
 
+use rand::{Rng, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;
 
 use crate::compile::bit;
@@ -43,29 +45,6 @@ impl SimConfig {
             mllm_probability: 0.8,
             hcs_groups: None,
         }
-    }
-}
-
-/// SplitMix64 (Steele et al. 2014): tiny, seedable, identical output everywhere.
-pub struct SplitMix64(u64);
-
-impl SplitMix64 {
-    pub fn new(seed: u64) -> Self {
-        SplitMix64(seed)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn unit(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.unit() * n as f64) as usize % n.max(1)
     }
 }
 
@@ -107,19 +86,19 @@ pub fn simulate(engine: &Engine, config: &SimConfig) -> Result<(Vec<Example>, us
     for &f in &engine.soft {
         unit[f] = 1.0;
     }
-    let mut rng = SplitMix64::new(config.seed);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(config.seed);
     let (mut out, mut dropped) = (Vec::with_capacity(config.n), 0);
     for i in 0..config.n {
         let mut evidence: Vec<String> = env
             .iter()
-            .filter(|_| rng.unit() < config.env_probability)
+            .filter(|_| rng.random::<f64>() < config.env_probability)
             .map(|s| s.to_string())
             .collect();
-        for g in &groups {
-            evidence.push(g[rng.below(g.len())].clone());
+        for g in groups.iter().filter(|g| !g.is_empty()) {
+            evidence.push(g[rng.random_range(0..g.len())].clone());
         }
-        if rng.unit() < config.mllm_probability {
-            let w = rng.below(engine.worlds.len());
+        if rng.random::<f64>() < config.mllm_probability && !engine.worlds.is_empty() {
+            let w = rng.random_range(0..engine.worlds.len());
             for &a in &engine.worlds[w] {
                 let name = format!("MLLM{}", actions[a]);
                 if observed.contains(&name) {
@@ -146,7 +125,7 @@ pub fn simulate(engine: &Engine, config: &SimConfig) -> Result<(Vec<Example>, us
             .into_iter()
             .filter(|&k| scores[k] == best)
             .collect();
-        let k = top[rng.below(top.len())];
+        let k = top[rng.random_range(0..top.len())];
         out.push(Example {
             source: format!("simulated:{}:{i}", config.seed),
             label: engine.world_name(k),
