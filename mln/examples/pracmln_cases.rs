@@ -10,9 +10,9 @@
 
 use std::path::PathBuf;
 
-use safeauto_mln::{Engine, Evidence, MlnError};
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
+use safeauto_mln::{Engine, Evidence, MlnError};
 use serde_json::json;
 
 fn run() -> Result<(), MlnError> {

@@ -7,6 +7,12 @@ use std::path::Path;
 
 use candle_core::{DType, Device, Tensor, Var, D};
 use candle_nn::{Linear, Module, Optimizer};
+use rand::distr::weighted::WeightedIndex;
+use rand::distr::Distribution;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 
 use crate::eval::{signal_metrics, SignalMetrics};
@@ -137,32 +143,6 @@ pub struct ExperimentReport {
     pub distribution: SampledDistribution,
 }
 
-/// SplitMix64: tiny, seeded, identical on every platform.
-struct Rng(u64);
-
-impl Rng {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn normal(&mut self) -> f64 {
-        let u = self.uniform().max(1e-12);
-        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * self.uniform()).cos()
-    }
-    fn shuffle<T>(&mut self, v: &mut [T]) {
-        for i in (1..v.len()).rev() {
-            let j = (self.next_u64() % (i as u64 + 1)) as usize;
-            v.swap(i, j);
-        }
-    }
-}
-
 fn tokens(speed: f32) -> [u32; STEPS] {
     let s = crate::format::number(f64::from(speed.clamp(0.0, 99.999)), 2, 3);
     let mut t = [0u32; STEPS];
@@ -210,12 +190,12 @@ struct Decoder {
 
 impl Decoder {
     /// Kaiming-normal init from the experiment's own RNG, so both models start identical.
-    fn new(hidden: usize, rng: &mut Rng) -> Result<Self, ExperimentError> {
+    fn new(hidden: usize, rng: &mut Xoshiro256PlusPlus) -> Result<Self, ExperimentError> {
         let mut vars = Vec::new();
         let mut layer = |fan_in: usize, fan_out: usize| -> Result<Linear, ExperimentError> {
             let scale = (2.0 / fan_in as f64).sqrt();
             let w: Vec<f32> = (0..fan_in * fan_out)
-                .map(|_| (rng.normal() * scale) as f32)
+                .map(|_| (rng.sample::<f64, _>(StandardNormal) * scale) as f32)
                 .collect();
             let w = Var::from_tensor(&Tensor::from_vec(w, (fan_out, fan_in), &Device::Cpu)?)?;
             let b = Var::from_tensor(&Tensor::zeros(fan_out, DType::F32, &Device::Cpu)?)?;
@@ -266,7 +246,7 @@ fn train(
     pdce: bool,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(Decoder, f32), ExperimentError> {
-    let mut rng = Rng(cfg.seed);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(cfg.seed);
     let model = Decoder::new(cfg.hidden, &mut rng)?;
     let mut opt = candle_nn::AdamW::new(
         model.vars.clone(),
@@ -284,7 +264,7 @@ fn train(
     let mut step = 0;
     let mut last = f32::NAN;
     for epoch in 0..cfg.epochs {
-        rng.shuffle(&mut order);
+        order.shuffle(&mut rng);
         let mut sum = 0f32;
         for chunk in order.chunks(cfg.batch.max(1)) {
             let mut x = Vec::with_capacity(chunk.len() * STEPS * FEATURES);
@@ -324,7 +304,7 @@ fn train(
 fn decode(
     model: &Decoder,
     inputs: &[[f32; INPUT]],
-    mut rng: Option<&mut Rng>,
+    mut rng: Option<&mut Xoshiro256PlusPlus>,
 ) -> Result<Vec<f64>, ExperimentError> {
     let n = inputs.len();
     let mut seqs = vec![[0u32; STEPS]; n];
@@ -341,25 +321,17 @@ fn decode(
         let digit_logits = model.forward(&x)?.narrow(1, 0, 10)?;
         let probs = candle_nn::ops::softmax(&digit_logits, D::Minus1)?.to_vec2::<f32>()?;
         for (s, p) in seqs.iter_mut().zip(&probs) {
-            s[t] = match rng.as_deref_mut() {
-                None => p
-                    .iter()
+            let greedy = || {
+                p.iter()
                     .enumerate()
                     .max_by(|a, b| a.1.total_cmp(b.1))
-                    .map_or(0, |(k, _)| k as u32),
-                Some(r) => {
-                    let u = r.uniform() as f32;
-                    let mut acc = 0.0;
-                    let mut pick = 9;
-                    for (k, &pk) in p.iter().enumerate() {
-                        acc += pk;
-                        if u < acc {
-                            pick = k as u32;
-                            break;
-                        }
-                    }
-                    pick
-                }
+                    .map_or(0, |(k, _)| k as u32)
+            };
+            s[t] = match rng.as_deref_mut() {
+                None => greedy(),
+                // A softmax row always has a positive weight; greedy only if it were degenerate.
+                Some(r) => WeightedIndex::new(p.iter().copied())
+                    .map_or_else(|_| greedy(), |w| w.sample(r) as u32),
             };
         }
     }
@@ -423,7 +395,7 @@ pub fn run(
             final_train_loss: final_loss,
             speed: signal_metrics(&pairs),
         });
-        let mut rng = Rng(cfg.seed ^ 0xD1CE);
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(cfg.seed ^ 0xD1CE);
         let many = vec![inputs[plot_row]; cfg.samples];
         samples.push(decode(&model, &many, Some(&mut rng))?);
     }
@@ -553,11 +525,11 @@ mod tests {
     fn tiny_run_learns_something() -> Result<(), ExperimentError> {
         // Synthetic rows whose next speed equals the last speed: the decoder must beat a
         // constant guess after a short budget.
-        let mut rng = Rng(1);
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(1);
         let rows: Vec<Row> = (0..256)
             .map(|i| {
                 let mut control = [0f32; INPUT];
-                let v = (rng.uniform() * 20.0) as f32;
+                let v: f32 = rng.random_range(0.0..20.0);
                 control[..7].fill(v);
                 Row {
                     id: format!("r{i}"),
