@@ -3,6 +3,7 @@
 
 use std::path::Path;
 
+use serde::de::DeserializeOwned;
 use serde::Deserialize;
 
 use crate::view::{ExperienceView, QueryView};
@@ -94,9 +95,12 @@ impl BddxRow {
     }
 }
 
-/// Reads a JSONL file, naming file and line on any bad row (including a channel that is not
-/// 7 values long).
-pub fn load_bddx(path: &Path) -> Result<Vec<BddxRow>, DatasetError> {
+/// Reads a JSONL file of `T`, naming file and line on any row that does not parse or that
+/// `check` refuses.
+pub fn load_jsonl_with<T: DeserializeOwned>(
+    path: &Path,
+    check: impl Fn(&T) -> Result<(), String>,
+) -> Result<Vec<T>, DatasetError> {
     let file = path.display().to_string();
     let text = std::fs::read_to_string(path).map_err(|source| DatasetError::Io {
         file: file.clone(),
@@ -112,7 +116,22 @@ pub fn load_bddx(path: &Path) -> Result<Vec<BddxRow>, DatasetError> {
             line: i + 1,
             detail,
         };
-        let row: BddxRow = serde_json::from_str(line).map_err(|e| bad(e.to_string()))?;
+        let row: T = serde_json::from_str(line).map_err(|e| bad(e.to_string()))?;
+        check(&row).map_err(bad)?;
+        rows.push(row);
+    }
+    Ok(rows)
+}
+
+/// The labelled action texts of a bddx-real file (what the action parsers are scored on).
+pub fn load_action_texts(path: &Path) -> Result<Vec<crate::parser::ParserRow>, DatasetError> {
+    load_jsonl_with(path, |_| Ok(()))
+}
+
+/// Reads a bddx-real JSONL file, naming file and line on any bad row (including a channel that
+/// is not 7 values long).
+pub fn load_bddx(path: &Path) -> Result<Vec<BddxRow>, DatasetError> {
+    load_jsonl_with(path, |row: &BddxRow| {
         let c = &row.control;
         for (name, ch) in [
             ("speed", &c.speed),
@@ -121,15 +140,11 @@ pub fn load_bddx(path: &Path) -> Result<Vec<BddxRow>, DatasetError> {
             ("course", &c.course),
         ] {
             if ch.len() != 7 {
-                return Err(bad(format!(
-                    "control.{name} has {} values, want 7",
-                    ch.len()
-                )));
+                return Err(format!("control.{name} has {} values, want 7", ch.len()));
             }
         }
-        rows.push(row);
-    }
-    Ok(rows)
+        Ok(())
+    })
 }
 
 #[cfg(test)]

@@ -7,9 +7,9 @@ use serde_json::{json, Value};
 
 use safeauto_mln::commands as mln_cmd;
 use safeauto_mln::learn::LearnConfig;
-use safeauto_pipeline::eval::ParserRow;
-use safeauto_pipeline::eval::SignalMetrics;
+use safeauto_pipeline::eval::{ControlOptions, Duplicates, ParserRow, SignalMetrics};
 use safeauto_pipeline::mllm::VoteMode;
+use safeauto_pipeline::parser::{ActionClassifier, ActionParser};
 
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
 use crate::drive::{self, DriveOptions, DriveRequest, MllmChoice};
@@ -213,11 +213,22 @@ pub enum MlnCmd {
 pub enum EvalCmd {
     /// Retrieval quality (act@1, sim@k, gain@k) of the baseline and projector variants.
     Retrieval(super::train::RetrievalArgs),
-    /// Exact-set accuracy of the action-text parser against `action_predicates`.
+    /// Exact-set accuracy of the action-text parsers (rules alone, the learned classifier alone,
+    /// and their combination) against `action_predicates`, per file and over all rows.
+    ///
+    /// Which numbers are honest (held-out): the classifier and the combination on any file other
+    /// than bddx-real train.jsonl, which the compiled-in classifier was trained on (its C and tau
+    /// were chosen by cross-validation on train.jsonl alone; the report flags the training file
+    /// and prints those cross-validated numbers). Not held-out: the rules on bddx-real
+    /// train.jsonl and dev.jsonl, which they were written from, and so the rules' share of the
+    /// combination there; every number on train.jsonl.
     Parser {
         /// bddx-real JSONL files (repeatable).
         #[arg(long, required = true)]
         queries: Vec<PathBuf>,
+        /// The parser whose confusions are listed and whose numbers are the report's top level.
+        #[arg(long, value_enum, default_value = "combined")]
+        parser: ParserChoice,
         /// Confusions to list.
         #[arg(long, default_value_t = 10)]
         top: usize,
@@ -251,9 +262,53 @@ pub enum EvalCmd {
         /// Both files hold halved course (SafeAuto's convention): compare x2.
         #[arg(long)]
         halved_course: bool,
+        /// A predictions file that repeats an image_id: refuse it (error), score the first or the
+        /// last row of each id, or score every row (what a peer that loops over its predictions
+        /// reports).
+        #[arg(long, value_enum, default_value = "error")]
+        duplicates: DuplicatesChoice,
         #[command(flatten)]
         json: JsonFlag,
     },
+}
+
+#[derive(ValueEnum, Debug, Clone, Copy)]
+pub enum ParserChoice {
+    /// The keyword grammar alone.
+    Rules,
+    /// The learned text classifier alone.
+    Classifier,
+    /// The rules, overruled by the classifier where they are unsure.
+    Combined,
+}
+
+impl From<ParserChoice> for ActionParser {
+    fn from(c: ParserChoice) -> Self {
+        match c {
+            ParserChoice::Rules => ActionParser::Rules,
+            ParserChoice::Classifier => ActionParser::Classifier,
+            ParserChoice::Combined => ActionParser::Combined,
+        }
+    }
+}
+
+#[derive(ValueEnum, Debug, Clone, Copy)]
+pub enum DuplicatesChoice {
+    Error,
+    First,
+    Last,
+    All,
+}
+
+impl From<DuplicatesChoice> for Duplicates {
+    fn from(c: DuplicatesChoice) -> Self {
+        match c {
+            DuplicatesChoice::Error => Duplicates::Error,
+            DuplicatesChoice::First => Duplicates::First,
+            DuplicatesChoice::Last => Duplicates::Last,
+            DuplicatesChoice::All => Duplicates::All,
+        }
+    }
 }
 
 /// `safeauto-db drive`: drive bddx-real rows or one request body against a collection.
@@ -414,18 +469,7 @@ pub fn mln(cmd: MlnCmd) -> Result<(), CliError> {
 }
 
 fn signal_line(name: &str, m: &SignalMetrics) -> String {
-    let a: Vec<String> = m
-        .a_delta
-        .iter()
-        .map(|(d, p)| format!("A{d}={p:.1}%"))
-        .collect();
-    format!(
-        "  {name:<7} RMSE {}  {}  (failed {}/{})",
-        m.rmse.map_or("n/a".into(), |r| format!("{r:.3}")),
-        a.join(" "),
-        m.failed,
-        m.n
-    )
+    format!("  {name:<7} {m}")
 }
 
 fn ratio(r: Option<f64>) -> String {
@@ -481,33 +525,30 @@ impl EpochBar {
 pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
     match cmd {
         EvalCmd::Retrieval(a) => super::train::eval_retrieval(a)?,
-        EvalCmd::Parser { queries, top, json } => {
-            let mut rows = Vec::new();
+        EvalCmd::Parser {
+            queries,
+            parser,
+            top,
+            json,
+        } => {
+            let mut files = Vec::new();
             for f in &queries {
+                let mut rows = Vec::new();
                 for (i, v) in jsonl(f)?.into_iter().enumerate() {
                     let row: ParserRow = serde_json::from_value(v).map_err(|e| {
                         CliError::Input(format!("{} row {}: {e}", f.display(), i + 1))
                     })?;
                     rows.push(row);
                 }
+                files.push((f.display().to_string(), rows));
             }
-            let r = safeauto_pipeline::eval::parser(&rows, top);
-            emit(json.json, &to_json(&r), || {
-                let mut s = format!(
-                    "parser: {}/{} exact ({:.4}), unparsable {}\nmain confusions (gold -> predicted):\n",
-                    r.exact, r.n, r.accuracy, r.unparsable
-                );
-                for c in &r.confusions {
-                    s += &format!(
-                        "  {:>4}  {:?} -> {:?}  e.g. {:?}\n",
-                        c.count,
-                        c.gold,
-                        c.predicted,
-                        c.examples.first().map(String::as_str).unwrap_or("")
-                    );
-                }
-                s
-            });
+            let r = safeauto_pipeline::eval::compare_parsers(
+                &files,
+                top,
+                parser.into(),
+                ActionClassifier::embedded(),
+            );
+            emit(json.json, &to_json(&r), || r.to_string());
         }
         EvalCmd::Drive {
             data,
@@ -542,22 +583,16 @@ pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
             pred,
             gt,
             halved_course,
+            duplicates,
             json,
         } => {
-            let r = safeauto_pipeline::eval::control(&read(&pred)?, &read(&gt)?, halved_course)
+            let options = ControlOptions {
+                halved_course,
+                duplicates: duplicates.into(),
+            };
+            let r = safeauto_pipeline::eval::control(&read(&pred)?, &read(&gt)?, &options)
                 .map_err(|e| CliError::Input(e.to_string()))?;
-            emit(json.json, &to_json(&r), || {
-                format!(
-                    "control: n={} missing={} unparsable={} extra={} (course {})\n{}\n{}",
-                    r.n,
-                    r.missing,
-                    r.unparsable,
-                    r.extra,
-                    if r.halved_course { "x2" } else { "as given" },
-                    signal_line("speed", &r.speed),
-                    signal_line("course", &r.course)
-                )
-            });
+            emit(json.json, &to_json(&r), || r.to_string());
         }
     }
     Ok(())

@@ -1,9 +1,70 @@
-//! MLLM answer text -> predicates. BDD-X answers are free text, so a keyword grammar maps them to
-//! the 16 action predicates (the release used GPT-4o; this runs offline and is measured against
-//! the ground-truth labels, which GPT-4o produced from the same texts). DriveLM answers are
-//! fixed option sentences, mapped by the paper's table.
+//! MLLM answer text -> predicates. BDD-X answers are free text, mapped to the 16 action
+//! predicates offline (the release used GPT-4o, which also produced the ground-truth labels from
+//! the same texts) by two parsers: a keyword grammar ([`bddx_rule_actions`]) and a learned text
+//! classifier ([`classifier`], trained on bddx-real `train.jsonl`, compiled into the crate).
+//! [`bddx_actions`] combines them: the rules answer unless they find no action or the classifier
+//! is confident of another set. DriveLM answers are fixed option sentences, mapped by the paper's
+//! table.
 
 use std::collections::BTreeSet;
+
+pub mod classifier;
+
+pub use classifier::{ActionClassifier, ClassifierPrediction};
+
+/// One labelled BDD-X action text (the fields of a bddx-real row the parsers need).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ParserRow {
+    pub id: String,
+    pub action: String,
+    pub action_predicates: Vec<String>,
+}
+
+/// Which BDD-X action parser to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionParser {
+    /// The keyword grammar alone.
+    Rules,
+    /// The learned classifier alone.
+    Classifier,
+    /// The rules, overruled by the classifier where they are unsure.
+    Combined,
+}
+
+impl ActionParser {
+    pub const ALL: [ActionParser; 3] = [
+        ActionParser::Rules,
+        ActionParser::Classifier,
+        ActionParser::Combined,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ActionParser::Rules => "rules",
+            ActionParser::Classifier => "classifier",
+            ActionParser::Combined => "combined",
+        }
+    }
+
+    /// Parses `text` with this parser and the given classifier (`None`: the rules stand in).
+    pub fn parse(self, text: &str, model: Option<&ActionClassifier>) -> BTreeSet<&'static str> {
+        match (self, model) {
+            (ActionParser::Rules, _) | (_, None) => bddx_rule_actions(text),
+            (ActionParser::Classifier, Some(m)) => m.predict(text).set,
+            (ActionParser::Combined, Some(m)) => {
+                m.combine(bddx_rule_actions(text), &m.predict(text))
+            }
+        }
+    }
+}
+
+/// Maps a BDD-X action sentence ("The car slows down to a stop") to its action predicates with
+/// the combined parser (rules, overruled by the compiled-in classifier where they are unsure).
+/// An empty set means the text names no driving action (the answer counts as unparsable).
+pub fn bddx_actions(text: &str) -> BTreeSet<&'static str> {
+    ActionParser::Combined.parse(text, ActionClassifier::embedded())
+}
 
 /// The 16 BDD-X action predicates in the schema's order.
 pub const BDDX_ACTIONS: [&str; 16] = [
@@ -30,23 +91,26 @@ pub const DRIVELM_ACTIONS: [&str; 7] = [
     "Normal", "Fast", "Slow", "Stop", "Left", "Right", "Straight",
 ];
 
-/// Lower-cased, punctuation-free text padded with spaces so " word" matches word starts.
+/// Lower-cased words of a text, punctuation removed ("u-turn" -> "uturn", "n't" -> " not"): what
+/// both the rules and the classifier read.
+pub fn normalise(raw: &str) -> String {
+    let lowered = raw
+        .to_lowercase()
+        .replace("u-turn", "uturn")
+        .replace("n't", " not");
+    let cleaned: String = lowered
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { ' ' })
+        .collect();
+    cleaned.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// Normalised text padded with spaces so " word" matches word starts.
 struct Text(String);
 
 impl Text {
     fn new(raw: &str) -> Self {
-        let lowered = raw
-            .to_lowercase()
-            .replace("u-turn", "uturn")
-            .replace("n't", " not");
-        let cleaned: String = lowered
-            .chars()
-            .map(|c| if c.is_ascii_alphanumeric() { c } else { ' ' })
-            .collect();
-        Text(format!(
-            " {} ",
-            cleaned.split_whitespace().collect::<Vec<_>>().join(" ")
-        ))
+        Text(format!(" {} ", normalise(raw)))
     }
     fn has(&self, words: &[&str]) -> bool {
         words.iter().any(|w| self.0.contains(w))
@@ -58,9 +122,10 @@ impl Text {
     }
 }
 
-/// Maps a BDD-X action sentence ("The car slows down to a stop") to its action predicates.
-/// An empty set means the text names no driving action (the answer counts as unparsable).
-pub fn bddx_actions(text: &str) -> BTreeSet<&'static str> {
+/// The keyword grammar: a BDD-X action sentence to its action predicates (empty: no action
+/// named). Written by reading bddx-real train.jsonl and dev.jsonl, so its accuracy there is not a
+/// held-out measure.
+pub fn bddx_rule_actions(text: &str) -> BTreeSet<&'static str> {
     let mut t = Text::new(text);
     let mut s: BTreeSet<&'static str> = BTreeSet::new();
     // Phrases that mention an action word without performing it.
@@ -456,6 +521,10 @@ mod tests {
     use super::*;
 
     fn set(text: &str) -> Vec<&'static str> {
+        bddx_rule_actions(text).into_iter().collect()
+    }
+
+    fn combined(text: &str) -> Vec<&'static str> {
         bddx_actions(text).into_iter().collect()
     }
 
@@ -487,6 +556,39 @@ mod tests {
         }
         let both = bddx_phrase(&["Decelerate".into(), "Stop".into()]);
         assert_eq!(set(&both), vec!["Decelerate", "Stop"]);
+        // The drive loop parses the MLN's suggestion with the combined parser: same sets.
+        for a in BDDX_ACTIONS {
+            let phrase = bddx_phrase(&[a.to_string()]);
+            assert_eq!(combined(&phrase), set(&phrase), "{phrase}");
+        }
+        assert_eq!(combined(&both), vec!["Decelerate", "Stop"]);
+    }
+
+    #[test]
+    fn parsers_by_name() {
+        let model = ActionClassifier::embedded();
+        assert!(model.is_some());
+        let text = "The car slows down to a stop";
+        for p in ActionParser::ALL {
+            assert_eq!(
+                p.parse(text, model).into_iter().collect::<Vec<_>>(),
+                vec!["Decelerate", "Stop"],
+                "{}",
+                p.name()
+            );
+        }
+        // Without a classifier every parser is the rules.
+        assert_eq!(
+            ActionParser::Classifier.parse("The car turns right", None),
+            bddx_rule_actions("The car turns right")
+        );
+        // Answers that name no action stay unparsable with the combination too.
+        assert!(combined("I cannot tell from the video").is_empty());
+        assert!(combined("").is_empty());
+        assert_eq!(
+            serde_json::to_value(ActionParser::Combined).unwrap(),
+            "combined"
+        );
     }
 
     #[test]
