@@ -1,11 +1,11 @@
 //! PDCE vs plain CE (the same function at sigma 0) on a decoder-sized batch, forward + backward,
-//! and the BDD-X action parser's throughput. `cargo bench -p safeauto-pipeline --bench pipeline_pdce`
+//! and the BDD-X action parsers' throughput (rules alone and combined with the classifier). `cargo bench -p safeauto-pipeline --bench pipeline_pdce`
 
 use std::hint::black_box;
 
 use candle_core::{Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion};
-use safeauto_pipeline::parser::bddx_actions;
+use safeauto_pipeline::parser::{bddx_actions, bddx_rule_actions};
 use safeauto_pipeline::pdce::{loss_batch, DigitVocab};
 
 const VOCAB: DigitVocab = DigitVocab {
@@ -42,14 +42,22 @@ fn parser(c: &mut Criterion) {
         "The car is stopped at an intersection",
         "The car pulls into the right lane",
     ];
-    c.bench_function("bddx_actions_6_texts", |b| {
-        b.iter(|| {
-            texts
-                .iter()
-                .map(|t| bddx_actions(black_box(t)).len())
-                .sum::<usize>()
-        })
-    });
+    // The combined parser (rules + compiled-in classifier) next to the rules alone.
+    let mut g = c.benchmark_group("bddx_actions_6_texts");
+    for (name, parse) in [
+        ("combined", bddx_actions as fn(&str) -> _),
+        ("rules", bddx_rule_actions),
+    ] {
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                texts
+                    .iter()
+                    .map(|t| parse(black_box(t)).len())
+                    .sum::<usize>()
+            })
+        });
+    }
+    g.finish();
 }
 
 criterion_group!(benches, pdce_vs_ce, parser);

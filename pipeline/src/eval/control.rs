@@ -24,8 +24,8 @@ pub enum EvalError {
         source: serde_json::Error,
     },
     #[error(
-        "predictions: image_id {id} appears {count} times ({ids} ids repeated); choose which \
-         rows to score with --duplicates first|last|all"
+        "predictions: image_id {id} appears {count} times ({ids} repeated ids in all); choose \
+         which rows to score with --duplicates first|last|all"
     )]
     Duplicate {
         id: String,
@@ -277,11 +277,17 @@ impl fmt::Display for ControlReport {
         )?;
         writeln!(f, "  speed   {}", self.speed)?;
         writeln!(f, "  course  {}", self.course)?;
+        let repeats = self.all_rows.speed.n.saturating_sub(self.n);
         writeln!(
             f,
-            "over all {} ground-truth rows (missing or unparsable = a miss; RMSE undefined while \
-             any is):",
-            self.all_rows.speed.n
+            "over all {} ground-truth rows{} (missing or unparsable = a miss; RMSE undefined \
+             while any is):",
+            self.n,
+            if repeats > 0 {
+                format!(" and {repeats} repeated predictions")
+            } else {
+                String::new()
+            }
         )?;
         writeln!(f, "  speed   {}", self.all_rows.speed)?;
         write!(f, "  course  {}", self.all_rows.course)

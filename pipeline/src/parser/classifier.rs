@@ -480,12 +480,12 @@ impl Gradient for Logistic<'_> {
     }
 }
 
-/// Fits one model on `rows` with a fixed `C` (no model selection).
+/// Fits one model on `rows` with a fixed `C` (no model selection; no `tau` or CV report yet).
 fn fit(
     rows: &[&ParserRow],
     config: &TrainConfig,
     c: f64,
-) -> Result<(Vec<String>, Vec<f64>, Vec<f64>, Vec<Vec<f64>>), ClassifierError> {
+) -> Result<ActionClassifier, ClassifierError> {
     let texts: Vec<&str> = rows.iter().map(|r| r.action.as_str()).collect();
     let (terms, idf) = vocabulary(&texts, config.min_df);
     let index: HashMap<String, usize> = terms
@@ -524,15 +524,6 @@ fn fit(
         bias.push(theta.pop().unwrap_or(0.0));
         weights.push(theta);
     }
-    Ok((terms, idf, bias, weights))
-}
-
-fn model(
-    rows: &[&ParserRow],
-    config: &TrainConfig,
-    c: f64,
-) -> Result<ActionClassifier, ClassifierError> {
-    let (terms, idf, bias, weights) = fit(rows, config, c)?;
     ActionClassifier::from_file(ModelFile {
         format: MODEL_FORMAT.into(),
         trained_from: TrainingSet {
@@ -625,7 +616,7 @@ pub fn train(
                 .filter(|(_, &f)| f != k)
                 .map(|(r, _)| r)
                 .collect();
-            let m = model(&train_rows, config, c)?;
+            let m = fit(&train_rows, config, c)?;
             for (i, r) in rows.iter().enumerate().filter(|(i, _)| fold[*i] == k) {
                 preds[i] = Some(m.predict(&r.action));
             }
@@ -671,7 +662,7 @@ pub fn train(
         .filter(|(s, r)| **s == gold(r))
         .count();
     let all: Vec<&ParserRow> = rows.iter().collect();
-    let mut m = model(&all, config, chosen)?;
+    let mut m = fit(&all, config, chosen)?;
     progress(TrainProgress { done: total, total });
     m.file.trained_from = TrainingSet::of(source, rows);
     m.file.tau = tau;
