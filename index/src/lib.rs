@@ -9,7 +9,7 @@
 //! [`synth`]; with the `bench` feature, `bench` (recall sweeps against peers, plots).
 //!
 //! Why our own HNSW construction instead of hnsw_rs: measured on this machine hnsw_rs took 134 s
-//! for 100k x 256 (2 threads) and has an open bug orphaning points (#37); its graph also cannot
+//! for 100k x 256 (2 threads) and has an open upstream bug orphaning points (jean-pierreBoth/hnswlib-rs issue 37 on GitHub); its graph also cannot
 //! be mmap'ed. Our builder writes straight into the layout we serve, repairs orphans, and its
 //! build time is reported by `examples/recall.rs` next to hnswlib's in the same run.
 

@@ -12,7 +12,7 @@ pub enum Quantization {
     I8,
 }
 
-/// How to build an index. Defaults follow the issue: m 16, ef_construction 200.
+/// How to build an index. Defaults: m 16, ef_construction 200 (hnswlib's usual recall/speed balance).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct IndexParams {

@@ -319,7 +319,7 @@ pub struct BddxReport {
     /// The peer: a lookup table over the exact 20-bit evidence vector, restricted to the worlds
     /// the hard rules allow (the same ones every run uses).
     pub lookup_baseline: crate::eval::BaselineReport,
-    /// The same lookup table ignoring the hard rules (what the 0.49 / 0.62 measured).
+    /// The same lookup table ignoring the hard rules, so the rules' own effect on it shows.
     pub lookup_baseline_without_hard_rules: crate::eval::BaselineReport,
 }
 

@@ -207,7 +207,7 @@ fn damage_in_a_version_1_log_is_refused_too() {
     }
 }
 
-/// The scenario in terms any version of the store understands: 10 acknowledged batches,
+/// A flipped byte mid-log, in terms any version of the store understands: 10 acknowledged batches,
 /// one byte flipped in the middle of the log, reopen. Either every acknowledged row is there or
 /// the collection refuses to open; the log is never shortened.
 #[test]
