@@ -16,12 +16,7 @@ fn bin() -> Command {
 
 /// Run the binary; (exit success, stdout as JSON, stderr).
 fn run(args: &[&str], data: &Path) -> (bool, Value, String) {
-    let out = bin()
-        .args(args)
-        .arg("--data")
-        .arg(data)
-        .output()
-        .unwrap();
+    let out = bin().args(args).arg("--data").arg(data).output().unwrap();
     let v = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
     (
         out.status.success(),
@@ -78,7 +73,10 @@ fn check_finds_a_damaged_log_and_repair_salvages_it() {
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("ERROR") && text.contains("wal-000000.log"), "{text}");
+    assert!(
+        text.contains("ERROR") && text.contains("wal-000000.log"),
+        "{text}"
+    );
 
     let (ok, _, stderr) = run(&["repair", "--collection", "bx"], dir.path());
     assert!(!ok && stderr.contains("--salvage"), "{stderr}");
@@ -211,7 +209,13 @@ fn ten_crash_trials_lose_nothing() {
     );
     assert_eq!(rep["trials"], 10);
     assert!(rep["acked_batches"].as_u64().unwrap() > 0, "{rep}");
-    for k in ["lost", "corrupted", "half_visible", "unopenable", "index_errors"] {
+    for k in [
+        "lost",
+        "corrupted",
+        "half_visible",
+        "unopenable",
+        "index_errors",
+    ] {
         assert_eq!(rep[k], 0, "{k}: {rep}");
     }
     assert_eq!(rep["kills_by_phase"]["compaction"], 2);

@@ -16,7 +16,13 @@ use safeauto_storage::check::{relative, CollectionReport, DirReport, FileReport,
 use crate::error::CollectionError;
 use crate::generation::{chain, read_sidecar};
 
-fn report(root: &Path, path: &Path, kind: &'static str, status: Status, detail: String) -> FileReport {
+fn report(
+    root: &Path,
+    path: &Path,
+    kind: &'static str,
+    status: Status,
+    detail: String,
+) -> FileReport {
     let prefix = format!("{}/", root.display());
     FileReport {
         file: relative(root, path),
@@ -59,7 +65,12 @@ fn check_index(root: &Path, coll: &Path, rep: &mut CollectionReport) {
             &file,
             "index",
             Status::Ok,
-            format!("generation {}: {} rows x {} dims", m.generation, i.len(), i.dim()),
+            format!(
+                "generation {}: {} rows x {} dims",
+                m.generation,
+                i.len(),
+                i.dim()
+            ),
         )),
         Err(e) => {
             rep.push(report(
@@ -106,7 +117,11 @@ fn check_models(root: &Path, coll: &Path, rep: &mut CollectionReport) {
                 &p,
                 "model",
                 Status::Ok,
-                if is_current { "current".into() } else { String::new() },
+                if is_current {
+                    "current".into()
+                } else {
+                    String::new()
+                },
             ),
             Err(e) => report(
                 root,
@@ -118,7 +133,10 @@ fn check_models(root: &Path, coll: &Path, rep: &mut CollectionReport) {
                     Status::Warning
                 },
                 if is_current {
-                    format!("{} (the current model: the collection does not open)", chain(&e))
+                    format!(
+                        "{} (the current model: the collection does not open)",
+                        chain(&e)
+                    )
                 } else {
                     format!("{} (not the current model)", chain(&e))
                 },

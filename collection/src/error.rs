@@ -8,7 +8,7 @@ use crate::generation::GenerationError;
 use crate::jobs::JobError;
 use crate::models::ModelError;
 use crate::search::SearchError;
-use crate::service::CollectionStatus;
+use crate::status::CollectionStatus;
 use crate::train::TrainError;
 
 #[derive(Debug, thiserror::Error)]

@@ -198,7 +198,8 @@ pub fn evaluate(
         variants.push(if name == "baseline" {
             Variant {
                 name: name.clone(),
-                note: "z-scored modalities + predicates, weighted concatenation (no training)".into(),
+                note: "z-scored modalities + predicates, weighted concatenation (no training)"
+                    .into(),
                 method: Method::Embeddings(Embeddings {
                     database: &base.0,
                     queries: &base.1,
@@ -276,7 +277,11 @@ pub fn evaluate(
             .collect(),
         references: References {
             note: y.note,
-            classifier: y.classifier.into_iter().next().ok_or(EvalError::NoYardsticks)?,
+            classifier: y
+                .classifier
+                .into_iter()
+                .next()
+                .ok_or(EvalError::NoYardsticks)?,
             label_oracle: y.label_oracle,
         },
     })

@@ -21,6 +21,7 @@ pub mod jobs;
 pub mod models;
 pub mod search;
 pub mod service;
+pub mod status;
 pub mod train;
 
 pub use collection::{Collection, CollectionInfo, IndexInfo};
@@ -28,5 +29,6 @@ pub use conventions::{Payload, PayloadConventions};
 pub use error::CollectionError;
 pub use jobs::{JobKind, JobOutput, JobState, JobStatus, Jobs};
 pub use search::{Answered, Filter, Hit, Query, QueryResult, SearchError};
-pub use service::{CollectionState, CollectionStatus, Service};
+pub use service::Service;
+pub use status::{CollectionState, CollectionStatus};
 pub use train::{TextSource, TrainOutcome, TrainRequest};

@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use parking_lot::RwLock;
-use serde::Serialize;
 
 use safeauto_index::{IndexError, IndexParams};
 use safeauto_storage::{Database, Schema, StoreError};
@@ -17,6 +16,7 @@ use crate::error::CollectionError;
 use crate::generation::{chain, GenerationError};
 use crate::jobs::{JobKind, JobOutput, JobStatus, Jobs};
 use crate::models::ModelError;
+use crate::status::{CollectionState, CollectionStatus};
 use crate::train::TrainRequest;
 
 pub struct Service {
@@ -26,41 +26,6 @@ pub struct Service {
     /// Collections on disk that failed to open, with why; the others serve.
     failed: RwLock<BTreeMap<String, Failure>>,
     pub jobs: Jobs,
-}
-
-/// Whether a collection on disk is served.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum CollectionState {
-    Open,
-    /// A file is damaged (log, segment, manifest, index directory, model): it stays closed until
-    /// it is repaired (`safeauto-db check`, `repair --salvage`) and reopened.
-    Corrupt,
-    /// Opening failed for another reason (an I/O error, a lock held elsewhere).
-    Unavailable,
-}
-
-impl CollectionState {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            CollectionState::Open => "open",
-            CollectionState::Corrupt => "corrupt",
-            CollectionState::Unavailable => "unavailable",
-        }
-    }
-}
-
-/// A collection's state as a client may see it: paths are relative to the data directory.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
-pub struct CollectionStatus {
-    pub name: String,
-    pub state: CollectionState,
-    /// Why it is not open (the error and its causes).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<String>,
-    /// The file at fault, relative to the data directory.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub file: Option<String>,
 }
 
 struct Failure {

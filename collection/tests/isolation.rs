@@ -28,7 +28,9 @@ fn exp(id: &str, speed: f64) -> Experience {
 }
 
 fn rows(prefix: &str, n: usize) -> Vec<Experience> {
-    (0..n).map(|i| exp(&format!("{prefix}{i}"), i as f64)).collect()
+    (0..n)
+        .map(|i| exp(&format!("{prefix}{i}"), i as f64))
+        .collect()
 }
 
 /// Collections `good` and `bad` with a segment and a log tail each.
@@ -53,7 +55,9 @@ fn assert_isolated(root: &Path, file: &str) -> Service {
     let good = svc.collection("good").unwrap();
     assert_eq!(good.store().read().len(), 25);
     good.upsert(vec![exp("a0", 1.5)]).unwrap();
-    let hits = good.query(&Query::like(&exp("q", 3.0), &schema(), 3)).unwrap();
+    let hits = good
+        .query(&Query::like(&exp("q", 3.0), &schema(), 3))
+        .unwrap();
     assert_eq!(hits.hits.len(), 3);
     match svc.collection("bad") {
         Err(CollectionError::Unavailable { status, .. }) => {
@@ -88,9 +92,14 @@ fn assert_isolated(root: &Path, file: &str) -> Service {
 fn a_corrupt_segment_closes_only_its_collection() {
     let dir = tempfile::tempdir().unwrap();
     two_collections(dir.path());
-    let col = dir.path().join("collections/bad/segments/seg-000001/control.f32");
+    let col = dir
+        .path()
+        .join("collections/bad/segments/seg-000001/control.f32");
     flip(&col, 5);
-    let svc = assert_isolated(dir.path(), "collections/bad/segments/seg-000001/control.f32");
+    let svc = assert_isolated(
+        dir.path(),
+        "collections/bad/segments/seg-000001/control.f32",
+    );
     // Still closed on a second ask; open again once the file is whole.
     assert!(svc.collection("bad").is_err());
     flip(&col, 5);
@@ -123,7 +132,10 @@ fn a_corrupt_manifest_or_index_manifest_closes_only_its_collection() {
     let idx = dir.path().join("collections/bad/index");
     fs::create_dir_all(&idx).unwrap();
     fs::write(idx.join("MANIFEST"), b"not json").unwrap();
-    drop(assert_isolated(dir.path(), "collections/bad/index/MANIFEST"));
+    drop(assert_isolated(
+        dir.path(),
+        "collections/bad/index/MANIFEST",
+    ));
 }
 
 #[test]
@@ -147,7 +159,11 @@ fn check_reports_index_generations_and_models() {
             .unwrap()
     };
     let f = index(&rep);
-    assert!(f.file.starts_with("collections/bx/index/gen-"), "{}", f.file);
+    assert!(
+        f.file.starts_with("collections/bx/index/gen-"),
+        "{}",
+        f.file
+    );
     let file = dir.path().join(&f.file);
     let len = fs::metadata(&file).unwrap().len() as usize;
     flip(&file, len - 10);

@@ -47,7 +47,11 @@ pub fn wal_scan(data: &[u8]) {
     }
     assert_eq!(at, data.len() as u64, "spans must reach the end");
     if let Some(t) = &s.torn {
-        assert_eq!(t.offset + t.bytes, data.len() as u64, "a torn tail is at the end");
+        assert_eq!(
+            t.offset + t.bytes,
+            data.len() as u64,
+            "a torn tail is at the end"
+        );
     }
     assert!(s.records.windows(2).all(|w| w[0].lsn < w[1].lsn));
     for r in &s.records {
@@ -70,14 +74,14 @@ pub fn wal_scan(data: &[u8]) {
 fn row(i: usize) -> Experience {
     let mut vectors = BTreeMap::new();
     vectors.insert("control".to_string(), vec![i as f32 * 0.5; 3]);
-    if i % 2 == 0 {
+    if i.is_multiple_of(2) {
         vectors.insert("video".to_string(), vec![1.0 - i as f32; 4]);
     }
     Experience {
         id: format!("row-{i}"),
         vectors,
         predicates: vec![i as u64 | 4],
-        text: (i % 3 != 0).then(|| format!("text {i}")),
+        text: (!i.is_multiple_of(3)).then(|| format!("text {i}")),
         text_embedding: (i % 2 == 1).then(|| vec![0.5, -0.25]),
         payload: format!(r#"{{"i":{i}}}"#),
     }
@@ -288,13 +292,12 @@ fn schemas() -> &'static [Schema] {
 /// experiences or a field error, and every accepted experience names an id.
 pub fn ingest_parse(data: &[u8]) {
     for s in schemas() {
-        for r in [
+        let parsed = [
             safeauto_db::api::ingest::from_json(data, s),
             safeauto_db::api::ingest::from_ndjson(data, s),
-        ] {
-            if let Ok(exps) = r {
-                assert!(exps.iter().all(|e| !e.id.is_empty()));
-            }
+        ];
+        for exps in parsed.into_iter().flatten() {
+            assert!(exps.iter().all(|e| !e.id.is_empty()));
         }
     }
 }
@@ -349,10 +352,17 @@ pub fn seeds(repo: &Path) -> Vec<(&'static str, String, Vec<u8>)> {
     let mut whole = vec![0u8];
     whole.extend_from_slice(base_index());
     out.push(("index_open", "whole".into(), whole));
-    out.push(("index_open", "patched".into(), vec![1, 40, 0, 0x10, 0x00, 0x02, 0x01]));
+    out.push((
+        "index_open",
+        "patched".into(),
+        vec![1, 40, 0, 0x10, 0x00, 0x02, 0x01],
+    ));
     for (rules, weights) in [
         ("schemas/bddx.mln", Some("schemas/bddx.weights")),
-        ("schemas/bddx-improved.mln", Some("schemas/bddx-improved.weights")),
+        (
+            "schemas/bddx-improved.mln",
+            Some("schemas/bddx-improved.weights"),
+        ),
         ("schemas/drivelm.mln", None),
     ] {
         let mut b = read(rules);
@@ -377,7 +387,11 @@ pub fn seeds(repo: &Path) -> Vec<(&'static str, String, Vec<u8>)> {
     out.push(("query_parse", "query".into(), q.clone()));
     if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&q) {
         let batch = serde_json::json!({"queries": [v.clone(), v]});
-        out.push(("query_parse", "batch".into(), batch.to_string().into_bytes()));
+        out.push((
+            "query_parse",
+            "batch".into(),
+            batch.to_string().into_bytes(),
+        ));
     }
     out
 }

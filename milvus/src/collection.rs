@@ -10,11 +10,11 @@ use milvus::proto::milvus::{self as pb, search_request::SearchInput};
 use milvus::proto::schema::{field_data, i_ds, scalar_field, ScalarField};
 use prost::Message as _;
 
-use crate::client::{base, rpc, Consistency, HasStatus, IndexProgress, Inner, MilvusClient};
 use crate::error::{Call, ErrorKind, MilvusError};
 use crate::filter::Expr;
 use crate::row::{column_rows, decode, encode, Fields, Row};
 use crate::schema::{CollectionSpec, HnswParams, EMBEDDING};
+use crate::transport::{base, rpc, Consistency, HasStatus, IndexProgress, Inner, MilvusClient};
 
 /// Ids per `id in [...]` expression.
 const IDS_PER_EXPR: usize = 1_000;

@@ -5,8 +5,6 @@ use std::time::Duration;
 
 use milvus::proto::common::{ErrorCode, Status};
 
-use crate::filter::FilterError;
-
 /// What a caller should tell its own client; the HTTP mapping is a suggestion for a service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ErrorKind {
@@ -286,4 +284,21 @@ fn describe_status(status: &tonic::Status) -> String {
         src = e.source();
     }
     out
+}
+
+/// Why a filter cannot be rendered as a Milvus expression.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FilterError {
+    #[error("unknown scalar field {0:?}")]
+    UnknownField(String),
+    #[error("field {field}: {message}")]
+    TypeMismatch { field: String, message: String },
+    #[error("payload key {0:?} cannot be expressed in a Milvus filter (allowed: printable ASCII except quotes, backslash and brackets)")]
+    UnsupportedKey(String),
+    #[error("payload path is empty")]
+    EmptyPath,
+    #[error("value {0} cannot be expressed in a Milvus filter")]
+    UnsupportedValue(String),
+    #[error("predicate bit {bit} is out of range (the collection has {count} predicates)")]
+    PredicateOutOfRange { bit: u16, count: usize },
 }

@@ -10,21 +10,7 @@ use std::fmt::Write as _;
 
 use crate::schema::{CollectionSpec, ScalarKind, ID, LSN, PAYLOAD, PREDICATES};
 
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum FilterError {
-    #[error("unknown scalar field {0:?}")]
-    UnknownField(String),
-    #[error("field {field}: {message}")]
-    TypeMismatch { field: String, message: String },
-    #[error("payload key {0:?} cannot be expressed in a Milvus filter (allowed: printable ASCII except quotes, backslash and brackets)")]
-    UnsupportedKey(String),
-    #[error("payload path is empty")]
-    EmptyPath,
-    #[error("value {0} cannot be expressed in a Milvus filter")]
-    UnsupportedValue(String),
-    #[error("predicate bit {bit} is out of range (the collection has {count} predicates)")]
-    PredicateOutOfRange { bit: u16, count: usize },
-}
+pub use crate::error::FilterError;
 
 /// What an expression compares.
 #[derive(Debug, Clone, PartialEq)]

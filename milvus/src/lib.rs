@@ -17,8 +17,8 @@ mod error;
 pub mod filter;
 mod row;
 mod schema;
+mod transport;
 
-pub use client::{ClientConfig, CollectionInfo, Consistency, IndexProgress, MilvusClient};
 pub use collection::{Collection, Hit, Page, SearchParams, WriteOutcome, MAX_WINDOW};
 pub use error::{ErrorKind, MilvusError};
 pub use filter::{quote, CmpOp, Expr, Field, FilterError, Literal, PathSeg};
@@ -27,3 +27,4 @@ pub use schema::{
     CollectionSpec, HnswParams, RawSpec, ScalarKind, ScalarSpec, MAX_ARRAY, MAX_DIM, MAX_ID_BYTES,
     MAX_JSON_BYTES, MAX_SHARDS, MAX_VARCHAR,
 };
+pub use transport::{ClientConfig, CollectionInfo, Consistency, IndexProgress, MilvusClient};

@@ -2,12 +2,12 @@
 //! crates: parse flags, call, print a human report or (`--json`) the machine-readable one.
 
 mod bench;
+mod crash;
 mod data;
 mod demo;
 mod demo_ml;
 mod index;
 mod pipeline;
-mod crash;
 mod progress;
 mod repair;
 mod train;

@@ -113,7 +113,13 @@ pub fn relative_message(root: &Path, e: &StoreError) -> String {
     e.to_string().replace(&prefix, "")
 }
 
-fn file(root: &Path, path: &Path, kind: &'static str, status: Status, detail: String) -> FileReport {
+fn file(
+    root: &Path,
+    path: &Path,
+    kind: &'static str,
+    status: Status,
+    detail: String,
+) -> FileReport {
     FileReport {
         file: relative(root, path),
         kind,
@@ -255,7 +261,13 @@ pub fn check_collection(root: &Path, name: &str) -> CollectionReport {
                 Status::Ok,
                 format!("{} rows, {} deleted ids", s.rows(), s.meta.deleted),
             ),
-            Err(e) => file(root, &p, "segment", Status::Error, relative_message(root, &e)),
+            Err(e) => file(
+                root,
+                &p,
+                "segment",
+                Status::Error,
+                relative_message(root, &e),
+            ),
         });
     }
     rep.push(check_log(

@@ -386,7 +386,11 @@ pub(crate) fn leftovers(dir: &Path, manifest: &Manifest) -> Vec<PathBuf> {
         .iter()
         .map(|&id| segment_path(dir, id))
         .collect();
-    for e in fs::read_dir(dir.join("segments")).into_iter().flatten().flatten() {
+    for e in fs::read_dir(dir.join("segments"))
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
         let p = e.path();
         if file_name(&p).starts_with("seg-") && !live.contains(&p) {
             out.push(p);
@@ -470,8 +474,12 @@ impl Collection {
         let manifest = read_manifest(dir)?;
         for p in leftovers(dir, &manifest) {
             match remove_path(&p) {
-                Ok(()) => tracing::info!(path = %p.display(), "removed a leftover of interrupted work"),
-                Err(e) => tracing::warn!(path = %p.display(), error = %e, "could not remove a leftover"),
+                Ok(()) => {
+                    tracing::info!(path = %p.display(), "removed a leftover of interrupted work")
+                }
+                Err(e) => {
+                    tracing::warn!(path = %p.display(), error = %e, "could not remove a leftover")
+                }
             }
         }
         let mut state = State {

@@ -43,12 +43,17 @@ impl Database {
         if lock.try_lock().is_err() {
             return Err(StoreError::Locked(root.to_path_buf()));
         }
-        for e in fs::read_dir(&cdir).map_err(|e| StoreError::io(&cdir, e))?.flatten() {
+        for e in fs::read_dir(&cdir)
+            .map_err(|e| StoreError::io(&cdir, e))?
+            .flatten()
+        {
             let p = e.path();
             if p.extension().is_some_and(|x| x == "creating") {
                 match fs::remove_dir_all(&p) {
                     Ok(()) => tracing::info!(path = %p.display(), "removed an unfinished create"),
-                    Err(e) => tracing::warn!(path = %p.display(), error = %e, "could not remove an unfinished create"),
+                    Err(e) => {
+                        tracing::warn!(path = %p.display(), error = %e, "could not remove an unfinished create")
+                    }
                 }
             }
         }

@@ -207,11 +207,15 @@ mod tests {
     #[test]
     fn client_paths_are_relative_to_the_data_directory() {
         assert_eq!(
-            client_path(Path::new("/srv/db/collections/bx/segments/seg-000001/ids.blob")),
+            client_path(Path::new(
+                "/srv/db/collections/bx/segments/seg-000001/ids.blob"
+            )),
             "collections/bx/segments/seg-000001/ids.blob"
         );
         assert_eq!(
-            client_path(Path::new("/home/collections/db/collections/bx/wal-000001.log")),
+            client_path(Path::new(
+                "/home/collections/db/collections/bx/wal-000001.log"
+            )),
             "collections/bx/wal-000001.log"
         );
         assert_eq!(

@@ -153,7 +153,10 @@ pub fn salvage(root: &Path, name: &str) -> Result<SalvageReport, StoreError> {
         write_atomic(&dpath, &damaged)?;
         let json = serde_json::to_vec_pretty(&report.set_aside)
             .map_err(|e| StoreError::encode("salvage report", e))?;
-        write_atomic(&sdir.join(format!("{log_name}.{stamp}.damaged.json")), &json)?;
+        write_atomic(
+            &sdir.join(format!("{log_name}.{stamp}.damaged.json")),
+            &json,
+        )?;
         fsync_dir(&dir)?;
         report.damaged_file = Some(relative(root, &dpath));
     }
@@ -163,6 +166,11 @@ pub fn salvage(root: &Path, name: &str) -> Result<SalvageReport, StoreError> {
         .collect();
     write_atomic(&path, &log)?;
     report.changed = true;
-    tracing::warn!(collection = name, kept = kept.len(), set_aside = report.bytes_set_aside, "log salvaged");
+    tracing::warn!(
+        collection = name,
+        kept = kept.len(),
+        set_aside = report.bytes_set_aside,
+        "log salvaged"
+    );
     Ok(report)
 }

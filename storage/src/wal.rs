@@ -190,7 +190,10 @@ enum Bad {
     /// The header is believable but the body runs past the end of the file.
     PastEnd,
     BodyCrc,
-    LsnOrder { prev: u64, lsn: u64 },
+    LsnOrder {
+        prev: u64,
+        lsn: u64,
+    },
 }
 
 impl Bad {

@@ -130,9 +130,13 @@ fn check_names_damaged_segments_manifests_and_leftovers() {
     };
     let seg = by_kind("segment");
     assert_eq!(seg[0].status, Status::Error);
-    assert!(seg[0].file.starts_with("collections/bx/segments/seg-000001"));
+    assert!(seg[0]
+        .file
+        .starts_with("collections/bx/segments/seg-000001"));
     assert!(
-        seg[0].detail.contains("collections/bx/segments/seg-000001/control.f32")
+        seg[0]
+            .detail
+            .contains("collections/bx/segments/seg-000001/control.f32")
             && !seg[0].detail.contains(&*dir.path().to_string_lossy()),
         "{}",
         seg[0].detail

@@ -58,7 +58,11 @@ fn a_failed_append_leaves_no_partial_record_and_the_next_write_succeeds() {
     fail::cfg("wal.append", "return(partial)").unwrap();
     let e = full(c.upsert(batch(7, 3)));
     assert!(!e.client_message().contains(&*dir.path().to_string_lossy()));
-    assert_eq!(fs::read(&log).unwrap(), before, "the partial record was cut back");
+    assert_eq!(
+        fs::read(&log).unwrap(),
+        before,
+        "the partial record was cut back"
+    );
     assert!(c.get("b7-0").is_none(), "a failed batch is not applied");
     fail::remove("wal.append");
     c.upsert(batch(8, 3)).unwrap();
@@ -82,7 +86,11 @@ fn a_compaction_that_fails_at_any_step_removes_what_it_wrote_and_retries() {
         fail::cfg(point, "return").unwrap();
         full(c.compact());
         fail::remove(point);
-        assert_eq!(walk(&coll), files_before, "{point}: leftovers after a failed compaction");
+        assert_eq!(
+            walk(&coll),
+            files_before,
+            "{point}: leftovers after a failed compaction"
+        );
         assert_eq!(rows(&c), expected(3, 4, &[]), "{point}");
         // The log still takes writes, and the next compaction succeeds.
         c.upsert(batch(3, 4)).unwrap();
@@ -108,7 +116,10 @@ fn a_failed_create_leaves_no_creating_directory() {
         assert!(temporaries(dir.path()).is_empty(), "{point}");
         assert!(!dir.path().join("collections/bx").exists(), "{point}");
     }
-    db.create("bx", schema()).unwrap().upsert(batch(0, 1)).unwrap();
+    db.create("bx", schema())
+        .unwrap()
+        .upsert(batch(0, 1))
+        .unwrap();
     scenario.teardown();
 }
 
@@ -174,7 +185,9 @@ fn a_full_tmpfs_fails_writes_cleanly_and_they_resume_once_space_returns() {
     let fs_ = match Tmpfs::mount(4 << 20) {
         Ok(t) => t,
         Err(why) => {
-            println!("skipped: no tmpfs to fill ({why}); the fault-point tests cover the same paths");
+            println!(
+                "skipped: no tmpfs to fill ({why}); the fault-point tests cover the same paths"
+            );
             return;
         }
     };

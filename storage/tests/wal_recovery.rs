@@ -59,7 +59,11 @@ fn damage_in_every_field_of_the_first_a_middle_and_the_last_record_is_refused() 
                 Err(e) => panic!("record {pos}, {field}: wrong error {e}"),
                 Ok(_) => panic!("record {pos}, {field}: a damaged log opened"),
             }
-            assert_eq!(fs::read(&log).unwrap(), bytes, "record {pos}, {field}: file changed");
+            assert_eq!(
+                fs::read(&log).unwrap(),
+                bytes,
+                "record {pos}, {field}: file changed"
+            );
         }
     }
     fs::write(&log, &pristine).unwrap();
@@ -98,7 +102,11 @@ fn torn_tails_are_cut_and_the_log_goes_on() {
         let c = Collection::open(&coll).unwrap_or_else(|e| panic!("cut at {cut}: {e}"));
         assert_eq!(c.read().len(), (BATCHES - 1) * PER, "cut at {cut}");
         drop(c);
-        assert_eq!(fs::metadata(&log).unwrap().len(), last.offset, "cut at {cut}");
+        assert_eq!(
+            fs::metadata(&log).unwrap().len(),
+            last.offset,
+            "cut at {cut}"
+        );
     }
     // Zeros after the last record (a file extended without its data by a power loss).
     let mut zeros = pristine.clone();
@@ -174,7 +182,10 @@ fn a_version_1_log_opens_and_is_rewritten_as_version_2() {
     assert_eq!(now[..4], MAGIC);
     let s = wal::scan(&now, 0);
     assert_eq!((s.format, s.records.len()), (Format::V2, BATCHES + 1));
-    assert_eq!(Collection::open(&coll).unwrap().read().len(), BATCHES * PER + 1);
+    assert_eq!(
+        Collection::open(&coll).unwrap().read().len(),
+        BATCHES * PER + 1
+    );
 }
 
 #[test]

@@ -27,7 +27,9 @@ pub fn exp(id: &str, version: u64) -> Experience {
 
 /// Batch `b` of `per` experiences: ids `b<b>-<i>`.
 pub fn batch(b: usize, per: usize) -> Vec<Experience> {
-    (0..per).map(|i| exp(&format!("b{b}-{i}"), b as u64)).collect()
+    (0..per)
+        .map(|i| exp(&format!("b{b}-{i}"), b as u64))
+        .collect()
 }
 
 /// A collection `bx` under `root` with `batches` batches of `per` rows, never compacted. Returns
