@@ -212,6 +212,13 @@ fn write_into(
 /// A mapped file (an empty file has no mapping: mmap of length 0 is an error on Linux).
 struct Mapped(Option<Mmap>);
 
+/// A column file's bytes as words. An empty file maps to no memory (its slice is not aligned) and
+/// a damaged one may have a length that is not a whole number of words: both read as no words
+/// rather than panicking (`open` has already checked every length and CRC against `meta.json`).
+fn words<T: bytemuck::Pod>(bytes: &[u8]) -> &[T] {
+    bytemuck::try_cast_slice(bytes).unwrap_or(&[])
+}
+
 impl Mapped {
     fn bytes(&self) -> &[u8] {
         self.0.as_deref().unwrap_or(&[])
@@ -226,14 +233,14 @@ struct Blob {
 
 impl Blob {
     fn get(&self, row: usize) -> Option<&[u8]> {
-        let present: &[u64] = bytemuck::cast_slice(self.present.bytes());
+        let present: &[u64] = words(self.present.bytes());
         if present
             .get(row / 64)
             .is_none_or(|w| w & (1 << (row % 64)) == 0)
         {
             return None;
         }
-        let off: &[u64] = bytemuck::cast_slice(self.off.bytes());
+        let off: &[u64] = words(self.off.bytes());
         let (a, b) = (*off.get(row)? as usize, *off.get(row + 1)? as usize);
         self.blob.bytes().get(a..b)
     }
@@ -343,7 +350,7 @@ impl Segment {
     }
 
     pub fn lsn_of(&self, row: usize) -> u64 {
-        bytemuck::cast_slice::<u8, u64>(self.lsn.bytes())
+        words::<u64>(self.lsn.bytes())
             .get(row)
             .copied()
             .unwrap_or(0)
@@ -352,7 +359,7 @@ impl Segment {
     /// The row's vector of a modality, if the row has it.
     pub fn vector(&self, modality: &str, row: usize) -> Option<&[f32]> {
         let (col, present) = self.vectors.get(modality)?;
-        let bits: &[u64] = bytemuck::cast_slice(present.bytes());
+        let bits: &[u64] = words(present.bytes());
         if bits
             .get(row / 64)
             .is_none_or(|w| w & (1 << (row % 64)) == 0)
@@ -360,12 +367,12 @@ impl Segment {
             return None;
         }
         let dim = *self.meta.modalities.get(modality)?;
-        bytemuck::cast_slice::<u8, f32>(col.bytes()).get(row * dim..(row + 1) * dim)
+        words::<f32>(col.bytes()).get(row * dim..(row + 1) * dim)
     }
 
     pub fn predicates(&self, row: usize) -> &[u64] {
         let w = self.meta.predicate_words;
-        bytemuck::cast_slice::<u8, u64>(self.predicates.bytes())
+        words::<u64>(self.predicates.bytes())
             .get(row * w..(row + 1) * w)
             .unwrap_or(&[])
     }

@@ -79,9 +79,26 @@ pub fn encode(op: &Op) -> Result<Vec<u8>, StoreError> {
 
 /// Decode a record body.
 pub fn decode(bytes: &[u8]) -> Result<Op, String> {
-    bincode::serde::decode_from_slice(bytes, bincode::config::standard())
-        .map(|(op, _)| op)
-        .map_err(|e| e.to_string())
+    // A damaged length inside a body must not allocate gigabytes before the read fails: the
+    // decoder may claim at most about 64 bytes of memory per input byte (a valid record claims
+    // under 25: a 24-byte `String` per one-byte empty id is the worst case). bincode's limit is a
+    // const generic, hence the tiers.
+    macro_rules! limited {
+        ($limit:expr) => {
+            bincode::serde::decode_from_slice(
+                bytes,
+                bincode::config::standard().with_limit::<{ $limit }>(),
+            )
+        };
+    }
+    let decoded = match bytes.len() {
+        n if n <= 1 << 12 => limited!(64 << 12),
+        n if n <= 1 << 16 => limited!(64 << 16),
+        n if n <= 1 << 20 => limited!(64 << 20),
+        n if n <= 1 << 24 => limited!(64 << 24),
+        _ => limited!(64 * MAX_RECORD),
+    };
+    decoded.map(|(op, _)| op).map_err(|e| e.to_string())
 }
 
 /// A version-2 record (header + body) for `lsn`.
