@@ -270,6 +270,11 @@ fn experience_view(id: &str, payload: &Value) -> Result<ExperienceView, DriveSer
             .to_string(),
         next_speed: num("speed").ok_or_else(|| bad("next.speed", "a number"))? as f32,
         next_course: num("course").ok_or_else(|| bad("next.course", "a number"))? as f32,
+        action_predicates: payload
+            .get("action_predicates")
+            .and_then(Value::as_array)
+            .map(|a| a.iter().filter_map(|x| x.as_str().map(str::to_string)).collect())
+            .unwrap_or_default(),
     })
 }
 
@@ -325,6 +330,7 @@ pub fn prepare(
             video_ref: video_ref(&payload),
             control: parsed.vectors.get("control").cloned().unwrap_or_default(),
             predicates,
+            video: parsed.vectors.get("video").cloned(),
         },
         retrieved,
         family,

@@ -75,6 +75,7 @@ impl BddxRow {
             justification: self.justification.clone(),
             next_speed: self.next.speed,
             next_course: self.next.course,
+            action_predicates: self.action_predicates.clone(),
         }
     }
 
@@ -90,6 +91,7 @@ impl BddxRow {
                 .chain(&self.cs_predicates)
                 .cloned()
                 .collect(),
+            video: None,
         }
     }
 }

@@ -3,13 +3,22 @@
 //! world differs (or a hard rule breaks) insert the MLN's suggestion before the action question
 //! and ask again; then ask the justification and control questions. DriveLM removes the options
 //! the MLN rules out and asks again.
+//!
+//! When the MLLM reports probabilities over action sets (the learned policy does) and the
+//! verifier can score worlds, the re-prompt suggests the product of experts' world instead of
+//! the MAP world ([`crate::verify::combine`]): the MLN's rules and evidence reweigh what the
+//! policy believes rather than overrule it, and hard rules still remove every world that breaks
+//! them.
 
 use serde::{Deserialize, Serialize};
 
 use crate::mllm::{Mllm, MllmError, MllmRequest, Question};
 use crate::parser::{self, bddx_actions};
 use crate::prompt::{self, Turn};
-use crate::verify::{ActionVerifier, Verification, VerifyError};
+use crate::verify::{
+    combined_view, ActionVerifier, CombineConfig, CombineError, Combined, ProbabilitiesError,
+    Verification, VerifyError,
+};
 use crate::view::{DriveLmExperienceView, DriveLmQueryView, ExperienceView, QueryView, ViewError};
 
 /// Where a drive failed (the REST layer reports it with the trace so far).
@@ -34,6 +43,10 @@ pub struct DriveConfig {
     /// DriveLM: an option is ruled out when its world probability is below this fraction of the
     /// best option's (or it breaks a hard rule).
     pub option_min_ratio: f64,
+    /// Combine the MLLM's action probabilities with the MLN when it reports them; `false`
+    /// always adopts the MAP world, as the paper does.
+    pub product_of_experts: bool,
+    pub combine: CombineConfig,
 }
 
 impl Default for DriveConfig {
@@ -41,6 +54,8 @@ impl Default for DriveConfig {
         DriveConfig {
             reprompts: 1,
             option_min_ratio: 0.1,
+            product_of_experts: true,
+            combine: CombineConfig::default(),
         }
     }
 }
@@ -62,6 +77,10 @@ pub struct Trace {
     pub reprompted: bool,
     /// Stages whose answer could not be parsed (kept, never dropped).
     pub unparsable: Vec<Stage>,
+    /// The product of experts of the first action answer's probabilities and the MLN, when the
+    /// MLLM reported probabilities and the verifier scores worlds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub combined: Option<Combined>,
 }
 
 /// The final BDD-X answer.
@@ -85,6 +104,18 @@ pub enum DriveFailure {
     Mllm(#[from] MllmError),
     #[error(transparent)]
     Verify(#[from] VerifyError),
+    /// The MLLM's action probabilities are unusable (negative, not finite, all zero).
+    #[error("MLLM action probabilities: {0}")]
+    Probabilities(#[from] ProbabilitiesError),
+}
+
+impl From<CombineError> for DriveFailure {
+    fn from(e: CombineError) -> Self {
+        match e {
+            CombineError::Verify(v) => DriveFailure::Verify(v),
+            CombineError::Probabilities(p) => DriveFailure::Probabilities(p),
+        }
+    }
 }
 
 /// A failed drive: the stage, the cause and the trace up to the failure.
@@ -116,7 +147,7 @@ impl DriveError {
     pub fn kind(&self) -> DriveErrorKind {
         match &self.source {
             DriveFailure::Mllm(e) if e.is_timeout() => DriveErrorKind::MllmTimeout,
-            DriveFailure::Mllm(_) => DriveErrorKind::MllmFailed,
+            DriveFailure::Mllm(_) | DriveFailure::Probabilities(_) => DriveErrorKind::MllmFailed,
             DriveFailure::View(_) => DriveErrorKind::InvalidInput,
             DriveFailure::Verify(_) => DriveErrorKind::Verification,
         }
@@ -130,6 +161,7 @@ struct Session<'a> {
     trace: Trace,
     mllm: &'a dyn Mllm,
     retrieved: &'a [(ExperienceView, f32)],
+    query: Option<&'a QueryView>,
 }
 
 impl Session<'_> {
@@ -156,6 +188,7 @@ impl Session<'_> {
             media: &self.media,
             retrieved: self.retrieved,
             suggested_actions: suggested,
+            query: self.query,
         };
         let answer = self
             .mllm
@@ -181,6 +214,42 @@ impl Session<'_> {
         self.trace.verdicts.push(v.clone());
         Ok(v)
     }
+
+    /// The product of experts for the action question as first asked (turn 0 before any
+    /// suggestion), when the MLLM reports probabilities and the verifier scores worlds.
+    async fn combined(
+        &mut self,
+        verifier: &dyn ActionVerifier,
+        predicates: &[String],
+        config: &CombineConfig,
+    ) -> Result<Option<Combined>, DriveError> {
+        let request = MllmRequest {
+            question: Question::Action,
+            turns: &self.turns[..1],
+            media: &self.media,
+            retrieved: self.retrieved,
+            suggested_actions: None,
+            query: self.query,
+        };
+        let Some(probabilities) = self
+            .mllm
+            .action_probabilities(request)
+            .await
+            .map_err(|e| self.fail(Stage::Action, e))?
+        else {
+            return Ok(None);
+        };
+        let combined = combined_view(verifier, predicates, &probabilities, config)
+            .map_err(|e| self.fail(Stage::Verify, e))?;
+        self.trace.combined.clone_from(&combined);
+        Ok(combined)
+    }
+}
+
+fn same_set(a: &[String], b: &[String]) -> bool {
+    let a: std::collections::BTreeSet<&String> = a.iter().collect();
+    let b: std::collections::BTreeSet<&String> = b.iter().collect();
+    a == b
 }
 
 fn predicate_list(text: &str) -> Vec<String> {
@@ -218,18 +287,33 @@ pub async fn run(
         trace,
         mllm,
         retrieved,
+        query: Some(query),
     };
 
     let mut action = s.ask(0, Question::Action, Stage::Action, None).await?;
     let mut actions = predicate_list(&action);
     s.trace.predicates_before = actions.clone();
     let mut verdict = s.verify(verifier, &actions, &query.predicates, Stage::Verify)?;
+    let combined = if config.product_of_experts {
+        s.combined(verifier, &query.predicates, &config.combine)
+            .await?
+    } else {
+        None
+    };
+    // With a combined view the answer must be its world; without, the MLN's MAP world.
+    let wrong = |actions: &[String], v: &Verification| match &combined {
+        Some(c) => v.hard_violation || !same_set(actions, &c.world),
+        None => !v.consistent || v.hard_violation,
+    };
     let mut attempts = 0;
-    while (!verdict.consistent || verdict.hard_violation) && attempts < config.reprompts {
+    while wrong(&actions, &verdict) && attempts < config.reprompts {
         attempts += 1;
         s.trace.reprompted = true;
-        s.turns[0].value = prompt::with_suggestion(&original_question, &verdict.suggestion);
-        let world = verdict.map_world.clone();
+        let (suggestion, world) = match &combined {
+            Some(c) => (c.suggestion.clone(), c.world.clone()),
+            None => (verdict.suggestion.clone(), verdict.map_world.clone()),
+        };
+        s.turns[0].value = prompt::with_suggestion(&original_question, &suggestion);
         action = s
             .ask(0, Question::Action, Stage::Reprompt, Some(&world))
             .await?;
@@ -300,6 +384,7 @@ pub async fn run_drivelm(
         trace,
         mllm,
         retrieved: &[],
+        query: None,
     };
     let safe_actions = s
         .ask(0, Question::SafeActions, Stage::SafeActions, None)

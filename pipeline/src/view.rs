@@ -36,6 +36,10 @@ pub struct ExperienceView {
     pub next_speed: f32,
     /// Halved, like the history.
     pub next_course: f32,
+    /// The experience's stored action labels (its own ground truth, not the query's). Empty when
+    /// unknown: the learned policy then maps `action` through the parser.
+    #[serde(default)]
+    pub action_predicates: Vec<String>,
 }
 
 /// The current BDD-X situation to drive.
@@ -47,6 +51,9 @@ pub struct QueryView {
     pub control: Vec<f32>,
     /// Observed environment + HCS predicates (never ground-truth actions).
     pub predicates: Vec<String>,
+    /// The query's video embedding, when the collection stores video.
+    #[serde(default)]
+    pub video: Option<Vec<f32>>,
 }
 
 /// Splits a 28-value BDD-X control vector into its 4 channels, naming the experience on error.

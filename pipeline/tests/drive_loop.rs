@@ -22,6 +22,7 @@ fn experience(id: &str, action: &str, speed: f32) -> ExperienceView {
         justification: format!("because of {id}."),
         next_speed: speed,
         next_course: 0.5,
+        action_predicates: Vec::new(),
     }
 }
 
@@ -31,6 +32,7 @@ fn query(preds: &[&str]) -> QueryView {
         video_ref: Some("q.mp4".into()),
         control: vec![2.0; 28],
         predicates: preds.iter().map(|s| s.to_string()).collect(),
+        video: None,
     }
 }
 

@@ -24,6 +24,7 @@ fn bddx_views() -> (QueryView, ExperienceView) {
             video_ref: Some("data/BDDX_Test/videos/2928d862-0c83725e_24934.mp4".into()),
             control: q,
             predicates: vec!["SolidRedLight".into()],
+            video: None,
         },
         ExperienceView {
             id: "train-x".into(),
@@ -33,6 +34,7 @@ fn bddx_views() -> (QueryView, ExperienceView) {
             justification: "because the left turn light is red.".into(),
             next_speed: 0.04,
             next_course: 0.0,
+            action_predicates: vec!["Stop".into()],
         },
     )
 }

@@ -1,7 +1,9 @@
 //! MLLM back-ends behind one object-safe async trait: an OpenAI-compatible HTTP client (how a
-//! user plugs in a fine-tuned Video-LLaVA behind vLLM, SGLang or llama.cpp) and the offline
-//! retrieval policy that is the embedded default.
+//! user plugs in a fine-tuned Video-LLaVA behind vLLM, SGLang or llama.cpp), the offline
+//! retrieval policy that is the embedded default, and the learned policy
+//! ([`crate::policy::LearnedPolicy`]), which also reports its probabilities over action sets.
 
+mod learned;
 mod openai;
 mod retrieval;
 
@@ -14,7 +16,8 @@ pub use openai::{MediaMode, OpenAiClient, OpenAiConfig};
 pub use retrieval::{RetrievalPolicy, VoteMode};
 
 use crate::prompt::Turn;
-use crate::view::ExperienceView;
+use crate::verify::ActionProbabilities;
+use crate::view::{ExperienceView, QueryView};
 
 /// A boxed future, so `&dyn Mllm` works without an async-trait macro.
 pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
@@ -42,8 +45,10 @@ pub struct MllmRequest<'a> {
     pub media: &'a [String],
     /// The retrieved experiences with their similarity, best first.
     pub retrieved: &'a [(ExperienceView, f32)],
-    /// The MLN's MAP world when this is a re-prompt.
+    /// The world the re-prompt suggests (the MLN's MAP world, or the product of experts).
     pub suggested_actions: Option<&'a [String]>,
+    /// The query situation itself, for back-ends that read inputs rather than prompt text.
+    pub query: Option<&'a QueryView>,
 }
 
 /// Why a back-end gave no usable answer.
@@ -88,4 +93,13 @@ pub trait Mllm: Send + Sync {
     /// A short name for traces and reports ("retrieval", "openai:<model>").
     fn name(&self) -> String;
     fn answer<'a>(&'a self, request: MllmRequest<'a>) -> BoxFuture<'a, Result<String, MllmError>>;
+
+    /// The back-end's probabilities over action sets for the action question of `request`, when
+    /// it has them (a chat model does not). The drive combines them with the MLN.
+    fn action_probabilities<'a>(
+        &'a self,
+        _request: MllmRequest<'a>,
+    ) -> BoxFuture<'a, Result<Option<ActionProbabilities>, MllmError>> {
+        Box::pin(async { Ok(None) })
+    }
 }
