@@ -13,6 +13,7 @@ use safeauto_pipeline::dataset::{load_bddx, BddxRow};
 use safeauto_pipeline::drive::run;
 use safeauto_pipeline::eval::{drive as eval_drive, DriveEvalItem};
 use safeauto_pipeline::mllm::{BoxFuture, Question};
+use safeauto_pipeline::parser::bddx_phrase;
 use safeauto_pipeline::policy::{train, PolicyFileError, FORMAT_VERSION};
 use safeauto_pipeline::verify::ActionSetProbability;
 use safeauto_pipeline::{
@@ -114,7 +115,6 @@ fn trains_deterministically_learns_the_signal_and_reloads_identically() {
     for e in held {
         let p = policy.predict(&e.query, &e.retrieved).unwrap();
         hits += usize::from(p.actions() == e.action_predicates.as_slice());
-        if p.actions() != e.action_predicates.as_slice() { eprintln!("DBG {:?} {:?} {:?} {:?}", e.action_predicates, &p.posterior[..2], &e.query.control[14..16], e.query.predicates); }
         err += (p.speed - f64::from(e.next_speed)).powi(2);
         let total: f64 = p.posterior.iter().map(|(_, q)| q).sum();
         assert!((total - 1.0).abs() < 1e-5, "{total}");
@@ -202,7 +202,7 @@ impl Mllm for Eager {
         Box::pin(async move {
             Ok(match (r.question, r.suggested_actions) {
                 (Question::Action, None) => "The car accelerates".into(),
-                (Question::Action, Some(world)) => format!("The car {}", world.join(" and ")),
+                (Question::Action, Some(world)) => bddx_phrase(world),
                 (Question::Justification, _) => "because it can.".into(),
                 _ => "Speed: 01.000 Course: 00.000".into(),
             })

@@ -7,7 +7,9 @@ mod demo;
 mod demo_ml;
 mod index;
 mod pipeline;
+mod crash;
 mod progress;
+mod repair;
 mod train;
 
 use std::net::SocketAddr;
@@ -20,7 +22,9 @@ pub use progress::Progress;
 #[derive(Debug, thiserror::Error)]
 pub enum CliError {
     #[error(transparent)]
-    Service(#[from] crate::service::ServiceError),
+    Collection(#[from] safeauto_collection::CollectionError),
+    #[error(transparent)]
+    Drive(#[from] safeauto_drive::DriveServiceError),
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,
@@ -31,6 +35,9 @@ pub enum CliError {
     Input(String),
     #[error("{0}")]
     Other(String),
+    /// `check` (or `repair`) found damaged files; the report was printed.
+    #[error("{0}")]
+    Damaged(String),
 }
 
 impl CliError {
@@ -42,15 +49,21 @@ impl CliError {
     }
 }
 
-impl From<crate::store::StoreError> for CliError {
-    fn from(e: crate::store::StoreError) -> Self {
-        CliError::Service(e.into())
+impl From<safeauto_storage::StoreError> for CliError {
+    fn from(e: safeauto_storage::StoreError) -> Self {
+        CliError::Collection(e.into())
     }
 }
 
-impl From<crate::experience::FieldError> for CliError {
-    fn from(e: crate::experience::FieldError) -> Self {
-        CliError::Service(e.into())
+impl From<safeauto_storage::FieldError> for CliError {
+    fn from(e: safeauto_storage::FieldError) -> Self {
+        CliError::Collection(e.into())
+    }
+}
+
+impl From<safeauto_storage::SchemaError> for CliError {
+    fn from(e: safeauto_storage::SchemaError) -> Self {
+        CliError::Collection(e.into())
     }
 }
 
@@ -185,6 +198,31 @@ pub enum Cmd {
     },
     /// The main job on an embedded default: build a database, ingest, query, print a report.
     Demo(demo::DemoArgs),
+    /// Verify every file of a data directory (log records, segment CRCs, manifests, index
+    /// generations, models) without changing anything; exit status 1 when a file is damaged.
+    Check {
+        #[command(flatten)]
+        data: DataDir,
+        /// Only this collection.
+        #[arg(long)]
+        collection: Option<String>,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
+    /// Repair a collection whose log is damaged: `--salvage` keeps every intact record on both
+    /// sides of the damage, moves the damaged bytes aside into `<collection>/salvage/` and says
+    /// which acknowledged records were lost. Runs beside a server that could not open the
+    /// collection (which then reopens it); refused while a process has it open.
+    Repair {
+        #[command(flatten)]
+        data: DataDir,
+        #[arg(long)]
+        collection: String,
+        #[arg(long)]
+        salvage: bool,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
     /// Measurements (all report JSON with --json).
     Bench {
         #[command(subcommand)]
@@ -242,17 +280,22 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             if cli.log == "warn" {
                 init_tracing("info");
             }
-            let pipe = crate::http::pipeline::PipelineConfig::new(&mllm.choice())
+            let pipeline = crate::http::PipelineConfig::new(&mllm.choice())
                 .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
-            let svc = std::sync::Arc::new(crate::service::Service::open(&data.data)?);
+            let svc = std::sync::Arc::new(crate::data::open(&data.data)?);
             let rt = tokio::runtime::Runtime::new()
                 .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
+            let cfg = crate::http::ServerConfig {
+                max_body: max_body_mb << 20,
+                pipeline,
+            };
             rt.block_on(async move {
-                let shutdown = async {
-                    let _ = tokio::signal::ctrl_c().await;
-                    tracing::info!("shutting down");
-                };
-                crate::http::serve(svc, addr, max_body_mb << 20, pipe, shutdown).await
+                let server = crate::http::start(svc, addr, cfg).await?;
+                // Tests and scripts read this line to learn the port when binding to :0.
+                println!("listening on {}", server.base_url());
+                let _ = tokio::signal::ctrl_c().await;
+                tracing::info!("shutting down");
+                server.stop().await
             })
             .map_err(|e| CliError::Other(format!("server on {addr}: {e}")))
         }
@@ -282,8 +325,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Cmd::Query(a) => data::query(a),
         Cmd::Synth(a) => data::synth(a),
         Cmd::Compact { data, collection } => {
-            let svc = crate::service::Service::open(&data.data)?;
-            let did = svc.compact(&collection)?;
+            let svc = crate::data::open(&data.data)?;
+            let did = svc.collection(&collection)?.compact()?;
             println!(
                 "{}",
                 if did {
@@ -314,6 +357,17 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             collection,
             model,
         } => train::use_embedder(&data, &collection, &model),
+        Cmd::Check {
+            data,
+            collection,
+            json,
+        } => repair::check(&data.data, collection.as_deref(), json.json),
+        Cmd::Repair {
+            data,
+            collection,
+            salvage,
+            json,
+        } => repair::repair(&data.data, &collection, salvage, json.json),
         Cmd::Demo(a) => demo::run(a),
         Cmd::Bench { what } => bench::run(what),
     }

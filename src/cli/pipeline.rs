@@ -7,14 +7,20 @@ use serde_json::{json, Value};
 
 use safeauto_mln::commands as mln_cmd;
 use safeauto_mln::learn::LearnConfig;
-use safeauto_pipeline::eval::ParserRow;
-use safeauto_pipeline::eval::SignalMetrics;
+use safeauto_pipeline::eval::{ControlOptions, Duplicates, ParserRow, SignalMetrics};
 use safeauto_pipeline::mllm::VoteMode;
+use safeauto_pipeline::parser::{ActionClassifier, ActionParser};
+
+use std::sync::Arc;
+
+use safeauto_drive::drive::{MAX_K, MAX_REPROMPTS};
+use safeauto_drive::{
+    CollectionRetriever, DriveOptions, DriveRequest, LabelledSituation, MllmChoice, Situation,
+};
 
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
-use crate::drive::{self, DriveOptions, DriveRequest, MllmChoice};
-use crate::service::Service;
-use crate::verify::RuleSet;
+use crate::api;
+use crate::data::bddx::{self, Bddx};
 
 impl From<safeauto_mln::MlnError> for CliError {
     fn from(e: safeauto_mln::MlnError) -> Self {
@@ -22,13 +28,35 @@ impl From<safeauto_mln::MlnError> for CliError {
     }
 }
 
-impl From<drive::DriveServiceError> for CliError {
-    fn from(e: drive::DriveServiceError) -> Self {
-        match e {
-            drive::DriveServiceError::Service(s) => CliError::Service(s),
-            other => CliError::Input(other.to_string()),
+/// The BDD-X rule sets, as a flag.
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RuleSet {
+    /// The paper's 35 formulas (`schemas/bddx.mln`) with learned weights.
+    Paper,
+    /// Same hard rules plus learned evidence-combining formulas (`schemas/bddx-improved.mln`).
+    Improved,
+}
+
+impl From<RuleSet> for safeauto_drive::RuleSet {
+    fn from(r: RuleSet) -> Self {
+        match r {
+            RuleSet::Paper => safeauto_drive::RuleSet::Paper,
+            RuleSet::Improved => safeauto_drive::RuleSet::Improved,
         }
     }
+}
+
+/// Retrieval from a collection of `svc`, read with the BDD-X conventions.
+fn retriever(
+    svc: &safeauto_collection::Service,
+    name: &str,
+) -> Result<CollectionRetriever, CliError> {
+    let collection = svc.collection(name)?;
+    safeauto_drive::drive::supported(collection.schema())?;
+    Ok(CollectionRetriever {
+        collection,
+        reader: Arc::new(Bddx),
+    })
 }
 
 #[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -77,7 +105,7 @@ impl MllmArgs {
                 Vote::Weighted => VoteMode::WeightedVote,
                 Vote::Best => VoteMode::BestNeighbour,
             }),
-            MllmKind::Openai => MllmChoice::OpenAi(drive::openai_config(
+            MllmKind::Openai => MllmChoice::OpenAi(safeauto_drive::openai_config(
                 &self.mllm_url,
                 &self.mllm_model,
                 self.mllm_api_key_env.clone(),
@@ -104,16 +132,13 @@ pub struct DriveFlags {
 
 impl DriveFlags {
     fn options(&self) -> Result<DriveOptions, CliError> {
-        if self.k == 0 || self.k > drive::MAX_K {
-            return Err(CliError::Input(format!(
-                "--k must be in 1..={}",
-                drive::MAX_K
-            )));
+        if self.k == 0 || self.k > MAX_K {
+            return Err(CliError::Input(format!("--k must be in 1..={MAX_K}")));
         }
         Ok(DriveOptions {
             k: self.k,
-            rules: self.rules,
-            reprompts: self.reprompts.min(drive::MAX_REPROMPTS),
+            rules: self.rules.into(),
+            reprompts: self.reprompts.min(MAX_REPROMPTS),
             exclude_same_video: true,
         })
     }
@@ -213,11 +238,22 @@ pub enum MlnCmd {
 pub enum EvalCmd {
     /// Retrieval quality (act@1, sim@k, gain@k) of the baseline and projector variants.
     Retrieval(super::train::RetrievalArgs),
-    /// Exact-set accuracy of the action-text parser against `action_predicates`.
+    /// Exact-set accuracy of the action-text parsers (rules alone, the learned classifier alone,
+    /// and their combination) against `action_predicates`, per file and over all rows.
+    ///
+    /// Which numbers are honest (held-out): the classifier and the combination on any file other
+    /// than bddx-real train.jsonl, which the compiled-in classifier was trained on (its C and tau
+    /// were chosen by cross-validation on train.jsonl alone; the report flags the training file
+    /// and prints those cross-validated numbers). Not held-out: the rules on bddx-real
+    /// train.jsonl and dev.jsonl, which they were written from, and so the rules' share of the
+    /// combination there; every number on train.jsonl.
     Parser {
         /// bddx-real JSONL files (repeatable).
         #[arg(long, required = true)]
         queries: Vec<PathBuf>,
+        /// The parser whose confusions are listed and whose numbers are the report's top level.
+        #[arg(long, value_enum, default_value = "combined")]
+        parser: ParserChoice,
         /// Confusions to list.
         #[arg(long, default_value_t = 10)]
         top: usize,
@@ -251,9 +287,53 @@ pub enum EvalCmd {
         /// Both files hold halved course (SafeAuto's convention): compare x2.
         #[arg(long)]
         halved_course: bool,
+        /// A predictions file that repeats an image_id: refuse it (error), score the first or the
+        /// last row of each id, or score every row (what a peer that loops over its predictions
+        /// reports).
+        #[arg(long, value_enum, default_value = "error")]
+        duplicates: DuplicatesChoice,
         #[command(flatten)]
         json: JsonFlag,
     },
+}
+
+#[derive(ValueEnum, Debug, Clone, Copy)]
+pub enum ParserChoice {
+    /// The keyword grammar alone.
+    Rules,
+    /// The learned text classifier alone.
+    Classifier,
+    /// The rules, overruled by the classifier where they are unsure.
+    Combined,
+}
+
+impl From<ParserChoice> for ActionParser {
+    fn from(c: ParserChoice) -> Self {
+        match c {
+            ParserChoice::Rules => ActionParser::Rules,
+            ParserChoice::Classifier => ActionParser::Classifier,
+            ParserChoice::Combined => ActionParser::Combined,
+        }
+    }
+}
+
+#[derive(ValueEnum, Debug, Clone, Copy)]
+pub enum DuplicatesChoice {
+    Error,
+    First,
+    Last,
+    All,
+}
+
+impl From<DuplicatesChoice> for Duplicates {
+    fn from(c: DuplicatesChoice) -> Self {
+        match c {
+            DuplicatesChoice::Error => Duplicates::Error,
+            DuplicatesChoice::First => Duplicates::First,
+            DuplicatesChoice::Last => Duplicates::Last,
+            DuplicatesChoice::All => Duplicates::All,
+        }
+    }
 }
 
 /// `safeauto-db drive`: drive bddx-real rows or one request body against a collection.
@@ -414,25 +494,14 @@ pub fn mln(cmd: MlnCmd) -> Result<(), CliError> {
 }
 
 fn signal_line(name: &str, m: &SignalMetrics) -> String {
-    let a: Vec<String> = m
-        .a_delta
-        .iter()
-        .map(|(d, p)| format!("A{d}={p:.1}%"))
-        .collect();
-    format!(
-        "  {name:<7} RMSE {}  {}  (failed {}/{})",
-        m.rmse.map_or("n/a".into(), |r| format!("{r:.3}")),
-        a.join(" "),
-        m.failed,
-        m.n
-    )
+    format!("  {name:<7} {m}")
 }
 
 fn ratio(r: Option<f64>) -> String {
     r.map_or("n/a".into(), |r| format!("{r:.3}"))
 }
 
-fn drive_human(r: &drive::EvalDriveReport) -> String {
+fn drive_human(r: &safeauto_drive::EvalDriveReport) -> String {
     let d = &r.report;
     format!(
         "drive eval on {} with {} (k={}, rules {:?}): n={} failed={} unparsable actions={}\n  \
@@ -481,33 +550,30 @@ impl EpochBar {
 pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
     match cmd {
         EvalCmd::Retrieval(a) => super::train::eval_retrieval(a)?,
-        EvalCmd::Parser { queries, top, json } => {
-            let mut rows = Vec::new();
+        EvalCmd::Parser {
+            queries,
+            parser,
+            top,
+            json,
+        } => {
+            let mut files = Vec::new();
             for f in &queries {
+                let mut rows = Vec::new();
                 for (i, v) in jsonl(f)?.into_iter().enumerate() {
                     let row: ParserRow = serde_json::from_value(v).map_err(|e| {
                         CliError::Input(format!("{} row {}: {e}", f.display(), i + 1))
                     })?;
                     rows.push(row);
                 }
+                files.push((f.display().to_string(), rows));
             }
-            let r = safeauto_pipeline::eval::parser(&rows, top);
-            emit(json.json, &to_json(&r), || {
-                let mut s = format!(
-                    "parser: {}/{} exact ({:.4}), unparsable {}\nmain confusions (gold -> predicted):\n",
-                    r.exact, r.n, r.accuracy, r.unparsable
-                );
-                for c in &r.confusions {
-                    s += &format!(
-                        "  {:>4}  {:?} -> {:?}  e.g. {:?}\n",
-                        c.count,
-                        c.gold,
-                        c.predicted,
-                        c.examples.first().map(String::as_str).unwrap_or("")
-                    );
-                }
-                s
-            });
+            let r = safeauto_pipeline::eval::compare_parsers(
+                &files,
+                top,
+                parser.into(),
+                ActionClassifier::embedded(),
+            );
+            emit(json.json, &to_json(&r), || r.to_string());
         }
         EvalCmd::Drive {
             data,
@@ -523,14 +589,33 @@ pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
             if let Some(n) = limit {
                 rows.truncate(n);
             }
-            let svc = Service::open(&data.data)?;
-            let backend = drive::build_mllm(&mllm.choice())
+            let svc = crate::data::open(&data.data)?;
+            let retriever = retriever(&svc, &collection)?;
+            let schema = retriever.collection.schema().clone();
+            let situations = rows
+                .iter()
+                .enumerate()
+                .map(|(i, row)| {
+                    Ok(LabelledSituation {
+                        situation: Situation {
+                            id: row.get("id").and_then(Value::as_str).map(str::to_string),
+                            experience: bddx::bddx_real_experience(
+                                row,
+                                &format!("queries[{i}]"),
+                                &schema,
+                            )?,
+                        },
+                        labels: bddx::labels(row),
+                    })
+                })
+                .collect::<Result<Vec<_>, CliError>>()?;
+            let backend = safeauto_drive::build_mllm(&mllm.choice())
                 .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
             let bar = Progress::new(rows.len() as u64, "drive");
-            let r = runtime()?.block_on(drive::eval_drive(
-                &svc,
+            let r = runtime()?.block_on(safeauto_drive::eval_drive(
+                &retriever,
                 &collection,
-                &rows,
+                &situations,
                 backend.as_ref(),
                 &options,
                 &mut |i| bar.set(i as u64),
@@ -542,22 +627,16 @@ pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
             pred,
             gt,
             halved_course,
+            duplicates,
             json,
         } => {
-            let r = safeauto_pipeline::eval::control(&read(&pred)?, &read(&gt)?, halved_course)
+            let options = ControlOptions {
+                halved_course,
+                duplicates: duplicates.into(),
+            };
+            let r = safeauto_pipeline::eval::control(&read(&pred)?, &read(&gt)?, &options)
                 .map_err(|e| CliError::Input(e.to_string()))?;
-            emit(json.json, &to_json(&r), || {
-                format!(
-                    "control: n={} missing={} unparsable={} extra={} (course {})\n{}\n{}",
-                    r.n,
-                    r.missing,
-                    r.unparsable,
-                    r.extra,
-                    if r.halved_course { "x2" } else { "as given" },
-                    signal_line("speed", &r.speed),
-                    signal_line("course", &r.course)
-                )
-            });
+            emit(json.json, &to_json(&r), || r.to_string());
         }
     }
     Ok(())
@@ -566,6 +645,9 @@ pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
 /// `safeauto-db drive`.
 pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
     let options = a.drive.options()?;
+    let svc = crate::data::open(&a.data.data)?;
+    let retriever = retriever(&svc, &a.collection)?;
+    let schema = retriever.collection.schema().clone();
     let bodies: Vec<DriveRequest> = match (&a.bddx_real, &a.body) {
         (Some(f), _) => jsonl(f)?
             .into_iter()
@@ -573,18 +655,22 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
             .enumerate()
             .map(|(i, row)| {
                 Ok(DriveRequest {
-                    experience: drive::bddx_real_experience(
-                        &row,
-                        &format!("{} row {}", f.display(), i + 1),
-                    )?,
+                    situation: Situation {
+                        id: row.get("id").and_then(Value::as_str).map(str::to_string),
+                        experience: bddx::bddx_real_experience(
+                            &row,
+                            &format!("{} row {}", f.display(), i + 1),
+                            &schema,
+                        )?,
+                    },
                     options: options.clone(),
                 })
             })
             .collect::<Result<_, CliError>>()?,
         (None, Some(b)) => {
-            let v: Value = serde_json::from_str(&read(b)?)
+            let bytes = std::fs::read(b).map_err(|e| CliError::io(b, e))?;
+            let mut req = api::drive::parse_drive(&bytes, &schema)
                 .map_err(|e| CliError::Input(format!("{}: {e}", b.display())))?;
-            let mut req = DriveRequest::parse(&v)?;
             // Flags given on the command line win over the file's defaults only for k/rules.
             req.options.k = options.k;
             req.options.rules = options.rules;
@@ -596,16 +682,19 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
             ))
         }
     };
-    let svc = Service::open(&a.data.data)?;
-    let backend =
-        drive::build_mllm(&a.mllm.choice()).map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
+    let backend = safeauto_drive::build_mllm(&a.mllm.choice())
+        .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
     let rt = runtime()?;
     let bar = Progress::new(bodies.len() as u64, "drive");
     let mut out = Vec::new();
     let mut failures = 0;
     for req in &bodies {
-        let p = drive::prepare(&svc, &a.collection, req)?;
-        match rt.block_on(drive::drive(&p, backend.as_ref(), &req.options))? {
+        let p = safeauto_drive::prepare(&retriever, req)?;
+        match rt.block_on(safeauto_drive::drive::drive(
+            &p,
+            backend.as_ref(),
+            &req.options,
+        ))? {
             Ok(o) => out.push(json!(o)),
             Err(e) => {
                 failures += 1;
