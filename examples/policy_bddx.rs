@@ -1,6 +1,7 @@
 //! The learned policy's dev table on bddx-real, offline: database = train.jsonl, queries =
-//! dev.jsonl, retrieval through the service's own drive path (`safeauto_db::drive::prepare`:
-//! baseline embedder, exact scan, never the query itself or a clip of its source video).
+//! dev.jsonl, retrieval through the service's own drive path (`safeauto_drive::prepare` over a
+//! collection read with the BDD-X conventions: baseline embedder, exact scan, never the query
+//! itself or a clip of its source video).
 //!
 //! The policy trains on train.jsonl with honest neighbours (each training row retrieves with
 //! itself and its video excluded, as a query will), then drives every dev row through the
@@ -23,21 +24,27 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use serde_json::{json, Value};
 
-use safeauto_db::drive::{bddx_real_experience, prepare, DriveOptions, DriveRequest, Prepared};
-use safeauto_db::import::bddx_real_row;
-use safeauto_db::schema::Schema;
-use safeauto_db::service::Service;
-use safeauto_db::verify::{engine, Family, MlnVerifier, RuleSet};
-use safeauto_mln::{Evidence, MlnError};
+use safeauto_db::data::bddx::{bddx_real_experience, bddx_real_row, Bddx};
+use safeauto_drive::rules::engine;
+use safeauto_drive::{
+    prepare, CollectionRetriever, DriveOptions, DriveRequest, Family, MlnVerifier, Prepared,
+    RuleSet, Situation,
+};
+use safeauto_mln::MlnError;
 use safeauto_pipeline::dataset::{load_bddx, BddxRow};
 use safeauto_pipeline::drive::run;
-use safeauto_pipeline::eval::{drive as eval_drive, signal_metrics, DriveEvalItem, DriveReport, SignalMetrics};
-use safeauto_pipeline::policy::{cross_fit, ridge_fit, train, Prediction, TrainProgress, FOLDS};
-use safeauto_pipeline::verify::{choose_mln_weight, CalibrationRow, MlnWeightChoice, MLN_WEIGHT_GRID};
-use safeauto_pipeline::{
-    ActionVerifier, CombineConfig, DriveConfig, Mllm, PolicyConfig, PolicyExample,
-    RetrievalPolicy, Verification, VerifyError, WorldProbability,
+use safeauto_pipeline::eval::{
+    drive as eval_drive, signal_metrics, DriveEvalItem, DriveReport, SignalMetrics,
 };
+use safeauto_pipeline::policy::{cross_fit, ridge_fit, train, Prediction, TrainProgress, FOLDS};
+use safeauto_pipeline::verify::{
+    choose_mln_weight, CalibrationRow, MlnWeightChoice, MLN_WEIGHT_GRID,
+};
+use safeauto_pipeline::{
+    ActionVerifier, CombineConfig, DriveConfig, Mllm, PolicyConfig, PolicyExample, RetrievalPolicy,
+};
+use safeauto_storage::experience::parse_experience;
+use safeauto_storage::{Experience, Schema};
 
 #[derive(Parser, Debug)]
 #[command(about = "Learned policy vs baselines on bddx-real dev, before/after the MLN")]
@@ -82,47 +89,6 @@ struct Args {
     json: bool,
 }
 
-/// The MLN verifier plus world probabilities given the evidence: what the service's
-/// `MlnVerifier` needs for the product of experts (to move there when the drive is wired).
-struct PoeVerifier {
-    inner: MlnVerifier,
-}
-
-fn verify_error(e: MlnError) -> VerifyError {
-    match e {
-        MlnError::UnknownName { value, .. } => VerifyError::UnknownPredicate(value),
-        other => VerifyError::Engine(other.to_string()),
-    }
-}
-
-impl ActionVerifier for PoeVerifier {
-    fn verify(&self, actions: &[String], predicates: &[String]) -> Result<Verification, VerifyError> {
-        self.inner.verify(actions, predicates)
-    }
-
-    fn world_probabilities(
-        &self,
-        predicates: &[String],
-    ) -> Result<Option<Vec<WorldProbability>>, VerifyError> {
-        let inf = self
-            .inner
-            .engine
-            .infer(&Evidence::from_true_names(predicates).with_field("predicates"))
-            .map_err(verify_error)?;
-        Ok(Some(
-            inf.world_probabilities
-                .into_iter()
-                .map(|w| WorldProbability {
-                    suggestion: safeauto_mln::suggestion::sentence(&w.world),
-                    world: w.world,
-                    probability: w.probability,
-                    admissible: w.admissible,
-                })
-                .collect(),
-        ))
-    }
-}
-
 type Error = Box<dyn std::error::Error>;
 
 fn read_values(path: &Path) -> Result<Vec<Value>, Error> {
@@ -131,7 +97,8 @@ fn read_values(path: &Path) -> Result<Vec<Value>, Error> {
         .filter(|l| !l.trim().is_empty())
         .enumerate()
         .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| format!("{} line {}: {e}", path.display(), i + 1).into())
+            serde_json::from_str(l)
+                .map_err(|e| format!("{} line {}: {e}", path.display(), i + 1).into())
         })
         .collect()
 }
@@ -150,14 +117,24 @@ fn bar(n: usize, label: &str, hidden: bool) -> ProgressBar {
 }
 
 /// Every row's situation and its top-`k` experiences, as the service's drive retrieves them.
-fn retrieve(svc: &Service, rows: &[Value], k: usize, label: &str, quiet: bool) -> Result<Vec<Prepared>, Error> {
+fn retrieve(
+    retriever: &CollectionRetriever,
+    rows: &[Value],
+    k: usize,
+    label: &str,
+    quiet: bool,
+) -> Result<Vec<Prepared>, Error> {
+    let schema = retriever.collection.schema().clone();
     let b = bar(rows.len(), label, quiet);
     let out = rows
         .iter()
         .enumerate()
         .map(|(i, row)| {
             let req = DriveRequest {
-                experience: bddx_real_experience(row, &format!("rows[{i}]"))?,
+                situation: Situation {
+                    id: row.get("id").and_then(Value::as_str).map(str::to_string),
+                    experience: bddx_real_experience(row, &format!("rows[{i}]"), &schema)?,
+                },
                 options: DriveOptions {
                     k,
                     exclude_same_video: true,
@@ -165,7 +142,7 @@ fn retrieve(svc: &Service, rows: &[Value], k: usize, label: &str, quiet: bool) -
                 },
             };
             b.inc(1);
-            Ok(prepare(svc, "bx", &req)?)
+            Ok(prepare(retriever, &req)?)
         })
         .collect::<Result<Vec<_>, Error>>();
     b.finish_and_clear();
@@ -232,7 +209,11 @@ fn changes(rows: &[Value]) -> Value {
     let set = |v: &Value| {
         let mut s: Vec<String> = v
             .as_array()
-            .map(|a| a.iter().filter_map(|x| x.as_str().map(str::to_string)).collect())
+            .map(|a| {
+                a.iter()
+                    .filter_map(|x| x.as_str().map(str::to_string))
+                    .collect()
+            })
             .unwrap_or_default();
         s.sort();
         s
@@ -262,10 +243,24 @@ struct Baselines {
 
 fn baselines(train_rows: &[BddxRow], dev: &[BddxRow], lambda: f64) -> Result<Baselines, Error> {
     let x: Vec<f32> = train_rows.iter().flat_map(BddxRow::control_vec).collect();
-    let speed = ridge_fit(&x, 28, &train_rows.iter().map(|r| r.next.speed).collect::<Vec<_>>(), lambda)?;
-    let course = ridge_fit(&x, 28, &train_rows.iter().map(|r| r.next.course).collect::<Vec<_>>(), lambda)?;
+    let speed = ridge_fit(
+        &x,
+        28,
+        &train_rows.iter().map(|r| r.next.speed).collect::<Vec<_>>(),
+        lambda,
+    )?;
+    let course = ridge_fit(
+        &x,
+        28,
+        &train_rows.iter().map(|r| r.next.course).collect::<Vec<_>>(),
+        lambda,
+    )?;
     let s = |f: &dyn Fn(&BddxRow) -> f64| {
-        signal_metrics(&dev.iter().map(|r| (f64::from(r.next.speed), Some(f(r)))).collect::<Vec<_>>())
+        signal_metrics(
+            &dev.iter()
+                .map(|r| (f64::from(r.next.speed), Some(f(r))))
+                .collect::<Vec<_>>(),
+        )
     };
     // Course is compared un-halved (x2), as the drive report does.
     let c = |f: &dyn Fn(&BddxRow) -> f64| {
@@ -304,7 +299,7 @@ fn a_delta(m: &SignalMetrics) -> String {
 
 /// The MLN weight that makes the combined world most often right on these predictions.
 fn calibration_rows<'a>(
-    verifier: &PoeVerifier,
+    verifier: &MlnVerifier,
     predictions: &[Prediction],
     rows: impl Iterator<Item = (&'a Vec<String>, &'a Vec<String>)>,
 ) -> Result<MlnWeightChoice, Error> {
@@ -321,11 +316,15 @@ fn calibration_rows<'a>(
             })
         })
         .collect::<Result<Vec<_>, Error>>()?;
-    Ok(choose_mln_weight(&rows, &MLN_WEIGHT_GRID, &CombineConfig::default())?)
+    Ok(choose_mln_weight(
+        &rows,
+        &MLN_WEIGHT_GRID,
+        &CombineConfig::default(),
+    )?)
 }
 
 fn calibration(
-    verifier: &PoeVerifier,
+    verifier: &MlnVerifier,
     predictions: &[Prediction],
     prepared: &[Prepared],
     rows: &[BddxRow],
@@ -333,7 +332,10 @@ fn calibration(
     calibration_rows(
         verifier,
         predictions,
-        prepared.iter().map(|p| &p.query.predicates).zip(rows.iter().map(|r| &r.action_predicates)),
+        prepared
+            .iter()
+            .map(|p| &p.query.predicates)
+            .zip(rows.iter().map(|r| &r.action_predicates)),
     )
 }
 
@@ -346,7 +348,10 @@ struct Table {
 async fn dev_table(args: &Args) -> Result<Table, Error> {
     let (train_path, dev_path) = if args.excerpt {
         let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/data");
-        (d.join("bddx-real-excerpt-train.jsonl"), d.join("bddx-real-excerpt-dev.jsonl"))
+        (
+            d.join("bddx-real-excerpt-train.jsonl"),
+            d.join("bddx-real-excerpt-dev.jsonl"),
+        )
     } else {
         (args.data.join("train.jsonl"), args.data.join("dev.jsonl"))
     };
@@ -370,18 +375,31 @@ async fn dev_table(args: &Args) -> Result<Table, Error> {
     let dev_rows = load_bddx(&dev_path)?;
 
     let dir = tempfile::tempdir()?;
-    let svc = Service::open(dir.path())?;
-    svc.create("bx", Schema::builtin("bddx")?)?;
-    let items = train_values
+    let svc = safeauto_db::data::open(dir.path())?;
+    let collection = svc.create("bx", Schema::builtin("bddx")?)?;
+    let experiences = train_values
         .iter()
         .enumerate()
-        .map(|(i, v)| bddx_real_row(v, i + 1))
-        .collect::<Result<Vec<_>, _>>()?;
-    svc.ingest("bx", &items)?;
+        .map(|(i, v)| {
+            let item = bddx_real_row(v, i + 1)?;
+            parse_experience(&item, &format!("train line {}", i + 1), collection.schema())
+        })
+        .collect::<Result<Vec<Experience>, _>>()?;
+    collection.upsert(experiences)?;
+    let retriever = CollectionRetriever {
+        collection,
+        reader: std::sync::Arc::new(Bddx),
+    };
 
     let t0 = Instant::now();
-    let train_prep = retrieve(&svc, &train_values, cfg.k, "train hits", quiet)?;
-    let dev_prep = retrieve(&svc, &dev_values, cfg.k.max(args.retrieval_k), "dev hits", quiet)?;
+    let train_prep = retrieve(&retriever, &train_values, cfg.k, "train hits", quiet)?;
+    let dev_prep = retrieve(
+        &retriever,
+        &dev_values,
+        cfg.k.max(args.retrieval_k),
+        "dev hits",
+        quiet,
+    )?;
     let retrieval_seconds = t0.elapsed().as_secs_f64();
     // Both rule sets share the paper's hard rules and worlds.
     let rules_engine = engine(Family::Bddx, RuleSet::Paper)?;
@@ -464,16 +482,14 @@ async fn dev_table(args: &Args) -> Result<Table, Error> {
     let mut policy = policy;
     let mut weights = serde_json::Map::new();
     for rules in [RuleSet::Paper, RuleSet::Improved] {
-        let verifier = PoeVerifier {
-            inner: MlnVerifier {
-                engine: engine(Family::Bddx, rules)?,
-            },
-        };
+        let verifier = MlnVerifier::new(Family::Bddx, rules)?;
         let dev_choice = calibration(&verifier, &dev_predictions, &dev_prep, &dev_rows)?;
         let (weight, train_choice) = match (&oof, args.mln_weight) {
             (_, Some(w)) => (w, None),
             (Some((p, _)), None) => {
-                let labels = examples.iter().map(|e| (&e.query.predicates, &e.action_predicates));
+                let labels = examples
+                    .iter()
+                    .map(|e| (&e.query.predicates, &e.action_predicates));
                 let c = calibration_rows(&verifier, p, labels)?;
                 (c.weight, Some(c))
             }
@@ -496,11 +512,7 @@ async fn dev_table(args: &Args) -> Result<Table, Error> {
     let mut lines = Vec::new();
     let mut row_lines = Vec::new();
     for rules in [RuleSet::Paper, RuleSet::Improved] {
-        let verifier = PoeVerifier {
-            inner: MlnVerifier {
-                engine: engine(Family::Bddx, rules)?,
-            },
-        };
+        let verifier = MlnVerifier::new(Family::Bddx, rules)?;
         let poe = DriveConfig {
             combine: CombineConfig {
                 mln_weight: policy.mln_weight(rules.name()).unwrap_or(1.0),
@@ -509,9 +521,22 @@ async fn dev_table(args: &Args) -> Result<Table, Error> {
             ..DriveConfig::default()
         };
         let learned = drive_all(&dev_rows, &dev_prep, cfg.k, &policy, &verifier, &poe).await;
-        let learned_map = drive_all(&dev_rows, &dev_prep, cfg.k, &policy, &verifier, &map_only).await;
-        let retr = drive_all(&dev_rows, &dev_prep, args.retrieval_k, &retrieval, &verifier, &poe).await;
-        for (name, r) in [("learned", &learned), ("learned_map_world", &learned_map), ("retrieval", &retr)] {
+        let learned_map =
+            drive_all(&dev_rows, &dev_prep, cfg.k, &policy, &verifier, &map_only).await;
+        let retr = drive_all(
+            &dev_rows,
+            &dev_prep,
+            args.retrieval_k,
+            &retrieval,
+            &verifier,
+            &poe,
+        )
+        .await;
+        for (name, r) in [
+            ("learned", &learned),
+            ("learned_map_world", &learned_map),
+            ("retrieval", &retr),
+        ] {
             for mut l in r.rows.iter().cloned() {
                 l["rules"] = json!(rules.name());
                 l["run"] = json!(name);
@@ -592,7 +617,11 @@ async fn dev_table(args: &Args) -> Result<Table, Error> {
         "{dev_labels_forbidden} dev labels are empty, no allowed world or break a hard rule: no answer matches them after the MLN"
     )?;
     for (rules, v) in &by_rules {
-        writeln!(out, "MLN stage changes ({rules}, learned policy): {}", v["learned_changes"])?;
+        writeln!(
+            out,
+            "MLN stage changes ({rules}, learned policy): {}",
+            v["learned_changes"]
+        )?;
     }
     for (rules, w) in &weights {
         writeln!(
@@ -614,7 +643,11 @@ async fn dev_table(args: &Args) -> Result<Table, Error> {
         rmse(&base.kinematic_speed),
         rmse(&base.last_course)
     )?;
-    writeln!(out, "| - | zero course | - | - | - | - | {:.3} | - |", rmse(&base.zero_course))?;
+    writeln!(
+        out,
+        "| - | zero course | - | - | - | - | {:.3} | - |",
+        rmse(&base.zero_course)
+    )?;
     writeln!(
         out,
         "| - | ridge on the 28 control values (lambda {}) | - | - | - | {:.3} | {:.3} | - |",
@@ -634,10 +667,7 @@ async fn dev_table(args: &Args) -> Result<Table, Error> {
             )?;
         }
     }
-    Ok(Table {
-        report,
-        human: out,
-    })
+    Ok(Table { report, human: out })
 }
 
 #[tokio::main(flavor = "current_thread")]
@@ -658,24 +688,45 @@ mod tests {
 
     /// The committed excerpt (380 train, 140 dev rows), both shipped rule sets, the MLN weight
     /// chosen on cross-fitted train predictions: the combined re-prompt removes every hard-rule
-    /// violation and loses no exact-set accuracy.
+    /// violation and keeps more right answers than adopting the MAP world. (It does not always
+    /// keep all of them: a right answer whose label breaks a hard rule must be overruled, and
+    /// the improved rules' soft part moves some; the README's dev table counts both.)
     #[tokio::test]
-    async fn combined_reprompt_never_lowers_accuracy_on_the_excerpt() {
+    async fn combined_reprompt_removes_violations_and_beats_the_map_world_on_the_excerpt() {
         let args = Args::parse_from(["policy_bddx", "--excerpt", "--json", "--ensemble", "1"]);
         let table = dev_table(&args).await.unwrap();
         for rules in ["paper", "improved"] {
-            let rep = &table.report["rules"][rules]["learned"]["report"];
-            let num = |k: &str| rep[k].as_f64().unwrap();
+            let run = &table.report["rules"][rules];
+            let num = |r: &str, k: &str| run[r]["report"][k].as_f64().unwrap();
             println!(
-                "{rules}: accuracy {:.3} -> {:.3}, hard violations {:.3} -> {:.3}",
-                num("action_accuracy_before"),
-                num("action_accuracy_after"),
-                num("violation_rate_before"),
-                num("violation_rate_after")
+                "{rules}: accuracy {:.3} -> {:.3} (MAP world {:.3}), hard violations {:.3} -> {:.3}, {}",
+                num("learned", "action_accuracy_before"),
+                num("learned", "action_accuracy_after"),
+                num("learned_map_world", "action_accuracy_after"),
+                num("learned", "violation_rate_before"),
+                num("learned", "violation_rate_after"),
+                run["learned_changes"]
             );
-            assert!(num("action_accuracy_after") >= num("action_accuracy_before"), "{rules}");
-            assert!(num("violation_rate_before") > 0.0, "{rules}: some first answers break a rule");
-            assert_eq!(num("violation_rate_after"), 0.0, "{rules}");
+            assert!(
+                num("learned", "violation_rate_before") > 0.0,
+                "{rules}: some first answers break a rule"
+            );
+            assert_eq!(num("learned", "violation_rate_after"), 0.0, "{rules}");
+            assert!(
+                num("learned", "action_accuracy_after")
+                    > num("learned_map_world", "action_accuracy_after"),
+                "{rules}"
+            );
+            // Every answer the product changed for the worse was right and lost to a hard rule
+            // or to the soft part; the answers it fixed are counted too.
+            let changes = &run["learned_changes"];
+            let n = table.report["dev_rows"].as_f64().unwrap();
+            let count = |k: &str| changes[k].as_f64().unwrap();
+            let net =
+                (count("fixed") - count("lost_to_hard_rules") - count("lost_to_soft_rules")) / n;
+            let delta =
+                num("learned", "action_accuracy_after") - num("learned", "action_accuracy_before");
+            assert!((net - delta).abs() < 1e-9, "{rules}: {net} vs {delta}");
         }
     }
 }

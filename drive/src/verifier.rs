@@ -1,7 +1,9 @@
-//! The MLN as the drive loop's [`ActionVerifier`].
+//! The MLN as the drive loop's [`ActionVerifier`]: it judges one answer and scores every world
+//! given the evidence, so an answer that carries probabilities (the learned policy) is combined
+//! with the MLN as a product of experts instead of being replaced by the MAP world.
 
 use safeauto_mln::{Engine, Evidence, MlnError};
-use safeauto_pipeline::{ActionVerifier, Verification, VerifyError};
+use safeauto_pipeline::{ActionVerifier, Verification, VerifyError, WorldProbability};
 
 use crate::rules::{engine, hard_violation, Family, RuleSet, RulesError};
 
@@ -64,6 +66,27 @@ impl ActionVerifier for MlnVerifier {
             suggestion: v.suggestion,
         })
     }
+
+    fn world_probabilities(
+        &self,
+        predicates: &[String],
+    ) -> Result<Option<Vec<WorldProbability>>, VerifyError> {
+        let inf = self
+            .engine
+            .infer(&Evidence::from_true_names(predicates).with_field("predicates"))
+            .map_err(verify_error)?;
+        Ok(Some(
+            inf.world_probabilities
+                .into_iter()
+                .map(|w| WorldProbability {
+                    suggestion: safeauto_mln::suggestion::sentence(&w.world),
+                    world: w.world,
+                    probability: w.probability,
+                    admissible: w.admissible,
+                })
+                .collect(),
+        ))
+    }
 }
 
 #[cfg(test)]
@@ -89,5 +112,23 @@ mod tests {
             .verify(&["Keep".into()], &["NoSuchLight".into()])
             .unwrap_err();
         assert_eq!(e, VerifyError::UnknownPredicate("NoSuchLight".into()));
+    }
+
+    #[test]
+    fn world_probabilities_remove_what_a_hard_rule_forbids() {
+        for rules in [RuleSet::Paper, RuleSet::Improved] {
+            let v = MlnVerifier::new(Family::Bddx, rules).unwrap();
+            let worlds = v
+                .world_probabilities(&["SolidRedLight".into()])
+                .unwrap()
+                .unwrap();
+            let total: f64 = worlds.iter().map(|w| w.probability).sum();
+            assert!((total - 1.0).abs() < 1e-9, "{rules:?}: {total}");
+            let accelerate = worlds.iter().find(|w| w.world == ["Accelerate"]).unwrap();
+            assert!(!accelerate.admissible && accelerate.probability == 0.0);
+            assert!(worlds
+                .iter()
+                .any(|w| w.admissible && w.world.contains(&"Stop".to_string())));
+        }
     }
 }

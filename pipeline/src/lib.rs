@@ -18,8 +18,8 @@ pub mod view;
 
 pub use drive::{DriveConfig, DriveError, DriveErrorKind, DriveOutcome, Stage, Trace};
 pub use mllm::{Mllm, MllmError, MllmRequest, OpenAiClient, OpenAiConfig, RetrievalPolicy};
-pub use prompt::{Conversation, Role, Turn};
 pub use policy::{LearnedPolicy, PolicyConfig, PolicyExample, Prediction};
+pub use prompt::{Conversation, Role, Turn};
 pub use verify::{
     ActionProbabilities, ActionVerifier, CombineConfig, Combined, Verification, VerifyError,
     WorldProbability,

@@ -345,14 +345,26 @@ mod tests {
             w(&["Keep"], 0.1, true),
         ];
         // The answer prefers Accelerate (ruled out), then Stop; the MLN prefers Decelerate+Stop.
-        let a = answer(&[(&["Accelerate"], 0.5), (&["Stop"], 0.45), (&["Stop", "Decelerate"], 0.05)]);
-        let c = combine(&worlds, &a, &CombineConfig::default()).unwrap().unwrap();
+        let a = answer(&[
+            (&["Accelerate"], 0.5),
+            (&["Stop"], 0.45),
+            (&["Stop", "Decelerate"], 0.05),
+        ]);
+        let c = combine(&worlds, &a, &CombineConfig::default())
+            .unwrap()
+            .unwrap();
         // 0.45 * 0.2 = 0.09 beats 0.05 * 0.7 = 0.035.
         assert_eq!(c.world, vec!["Stop"]);
         assert_eq!(c.suggestion, "The ego vehicle should Stop.");
-        assert!(c.top.iter().all(|t| t.world != vec!["Accelerate".to_string()]));
+        assert!(c
+            .top
+            .iter()
+            .all(|t| t.world != vec!["Accelerate".to_string()]));
         let sum: f64 = c.top.iter().map(|t| t.probability).sum();
-        assert!((sum - 1.0).abs() < 1e-9, "3 admissible worlds, all listed: {sum}");
+        assert!(
+            (sum - 1.0).abs() < 1e-9,
+            "3 admissible worlds, all listed: {sum}"
+        );
         // A heavier MLN flips it.
         let heavy = CombineConfig {
             mln_weight: 3.0,
@@ -366,7 +378,9 @@ mod tests {
     fn smoothing_lets_an_unnamed_world_win_and_mass_outside_is_reported() {
         let worlds = vec![w(&["Accelerate"], 0.0, false), w(&["Stop"], 1.0, true)];
         let a = answer(&[(&["Accelerate"], 0.7), (&["Keep", "Yield"], 0.3)]);
-        let c = combine(&worlds, &a, &CombineConfig::default()).unwrap().unwrap();
+        let c = combine(&worlds, &a, &CombineConfig::default())
+            .unwrap()
+            .unwrap();
         assert_eq!(c.world, vec!["Stop"]);
         assert!((c.answer_mass_outside_worlds - 0.3).abs() < 1e-12);
         let none = vec![w(&["Accelerate"], 0.0, false)];
@@ -382,12 +396,17 @@ mod tests {
             Err(ProbabilitiesError::BadProbability { index: 1, .. })
         ));
         assert_eq!(
-            combine(&worlds, &answer(&[(&["Stop"], 0.0)]), &CombineConfig::default()),
+            combine(
+                &worlds,
+                &answer(&[(&["Stop"], 0.0)]),
+                &CombineConfig::default()
+            ),
             Err(ProbabilitiesError::NoMass)
         );
-        let parsed: ActionProbabilities =
-            serde_json::from_str(r#"[{"actions": ["Stop"], "probability": 2}, {"actions": ["Stop"], "probability": 2}]"#)
-                .unwrap();
+        let parsed: ActionProbabilities = serde_json::from_str(
+            r#"[{"actions": ["Stop"], "probability": 2}, {"actions": ["Stop"], "probability": 2}]"#,
+        )
+        .unwrap();
         let n = parsed.normalised().unwrap();
         assert_eq!(n.len(), 1, "a set listed twice adds up");
     }
@@ -413,6 +432,10 @@ mod tests {
         // Weight 0.1 already flips row 1 (0.55 * 0.1^0.1 < 0.45 * 0.9^0.1) and keeps row 2;
         // larger weights fix no more, so the smallest wins.
         assert_eq!(c.weight, 0.1);
-        assert!(c.accuracy[1..].iter().all(|&(_, a)| a == 1.0), "{:?}", c.accuracy);
+        assert!(
+            c.accuracy[1..].iter().all(|&(_, a)| a == 1.0),
+            "{:?}",
+            c.accuracy
+        );
     }
 }

@@ -102,7 +102,11 @@ fn trains_deterministically_learns_the_signal_and_reloads_identically() {
     let cfg = small_config();
     let mut epochs = 0;
     let policy = train(&examples[..200], &cfg, &mut |_| epochs += 1).unwrap();
-    assert_eq!(epochs, 2 * cfg.epochs * cfg.ensemble + 1, "every epoch and the course fit");
+    assert_eq!(
+        epochs,
+        2 * cfg.epochs * cfg.ensemble + 1,
+        "every epoch and the course fit"
+    );
     let again = train(&examples[..200], &cfg, &mut |_| {}).unwrap();
     assert_eq!(policy.id(), again.id(), "same data and seed, same model");
     assert!(policy.id().starts_with("policy-"));
@@ -123,8 +127,15 @@ fn trains_deterministically_learns_the_signal_and_reloads_identically() {
         .iter()
         .map(|e| (f64::from(e.query.control[6]) - f64::from(e.next_speed)).powi(2))
         .sum();
-    assert!(hits as f64 >= 0.9 * held.len() as f64, "{hits}/{}", held.len());
-    assert!(err < persistence, "speed SSE {err} vs last-speed {persistence}");
+    assert!(
+        hits as f64 >= 0.9 * held.len() as f64,
+        "{hits}/{}",
+        held.len()
+    );
+    assert!(
+        err < persistence,
+        "speed SSE {err} vs last-speed {persistence}"
+    );
 
     let dir = tempfile::tempdir().unwrap();
     let path = policy.save_in(dir.path()).unwrap();
@@ -247,10 +258,17 @@ async fn product_of_experts_picks_a_world_without_hard_violation() {
     )
     .await
     .unwrap();
-    let c = out.trace.combined.clone().expect("probabilities and worlds give a combined view");
+    let c = out
+        .trace
+        .combined
+        .clone()
+        .expect("probabilities and worlds give a combined view");
     // Accelerate breaks the red-light rule; of the rest the MLLM prefers Stop (uniform MLN).
     assert_eq!(c.world, vec!["Stop"]);
-    assert!(c.top.iter().all(|w| !w.world.contains(&"Accelerate".to_string())));
+    assert!(c
+        .top
+        .iter()
+        .all(|w| !w.world.contains(&"Accelerate".to_string())));
     assert!(out.trace.reprompted);
     assert_eq!(out.trace.predicates_before, vec!["Accelerate"]);
     assert_eq!(out.trace.predicates_after, vec!["Stop"]);
@@ -297,7 +315,9 @@ fn excerpt(name: &str) -> Vec<BddxRow> {
 fn honest(db: &[BddxRow], row: &BddxRow, k: usize) -> Vec<(ExperienceView, f32)> {
     let vecs: Vec<Vec<f32>> = db.iter().map(BddxRow::control_vec).collect();
     let n = vecs.len() as f32;
-    let mean: Vec<f32> = (0..28).map(|j| vecs.iter().map(|v| v[j]).sum::<f32>() / n).collect();
+    let mean: Vec<f32> = (0..28)
+        .map(|j| vecs.iter().map(|v| v[j]).sum::<f32>() / n)
+        .collect();
     let std: Vec<f32> = (0..28)
         .map(|j| {
             (vecs.iter().map(|v| (v[j] - mean[j]).powi(2)).sum::<f32>() / n)
@@ -372,10 +392,14 @@ async fn combined_reprompt_loses_only_answers_the_rules_forbid_on_the_excerpt() 
         // The action sentence parses back to the set the policy chose.
         let chosen: BTreeSet<&String> = p.actions().iter().collect();
         let set = |v: &[String]| v.iter().cloned().collect::<BTreeSet<String>>();
-        texts_match += usize::from(set(&out.trace.predicates_before) == chosen.into_iter().cloned().collect());
+        texts_match +=
+            usize::from(set(&out.trace.predicates_before) == chosen.into_iter().cloned().collect());
         assert!(out.trace.combined.is_some());
         assert!(!out.justification.is_empty());
-        assert!((out.speed.unwrap() - p.speed).abs() < 1e-3, "the control answer is the prediction");
+        assert!(
+            (out.speed.unwrap() - p.speed).abs() < 1e-3,
+            "the control answer is the prediction"
+        );
         let label = set(&row.action_predicates);
         if set(&out.trace.predicates_before) == label && set(&out.trace.predicates_after) != label {
             lost += 1;
@@ -404,9 +428,19 @@ async fn combined_reprompt_loses_only_answers_the_rules_forbid_on_the_excerpt() 
         report.speed.rmse
     );
     // LeftPass alone has no sentence of its own (the parser reads "passes" as both sides).
-    assert!(texts_match + 2 >= dev_rows.len(), "{texts_match}/{}", dev_rows.len());
-    assert_eq!(lost, forbidden_lost, "only answers whose labels the rules forbid are lost");
-    assert!(report.violation_rate_before > 0.0, "the excerpt has answers to fix");
+    assert!(
+        texts_match + 2 >= dev_rows.len(),
+        "{texts_match}/{}",
+        dev_rows.len()
+    );
+    assert_eq!(
+        lost, forbidden_lost,
+        "only answers whose labels the rules forbid are lost"
+    );
+    assert!(
+        report.violation_rate_before > 0.0,
+        "the excerpt has answers to fix"
+    );
     assert_eq!(report.violation_rate_after, 0.0);
     // Far above the majority label set (Keep, about 0.29 of the excerpt's dev rows).
     assert!(report.action_accuracy_before > 0.4, "{report:?}");

@@ -18,10 +18,7 @@ use crate::verify::ActionProbabilities;
 use crate::view::ExperienceView;
 
 fn parsed(text: &str) -> BTreeSet<String> {
-    bddx_actions(text)
-        .into_iter()
-        .map(str::to_string)
-        .collect()
+    bddx_actions(text).into_iter().map(str::to_string).collect()
 }
 
 /// An action sentence that the parser maps back to `set`.
@@ -88,7 +85,12 @@ impl Mllm for LearnedPolicy {
                         // A re-prompt's world already weighs this policy's own posterior (the
                         // product of experts) or is the MLN's correction: it is followed.
                         Some(world) => world.iter().cloned().collect(),
-                        None => self.prediction(&request)?.actions().iter().cloned().collect(),
+                        None => self
+                            .prediction(&request)?
+                            .actions()
+                            .iter()
+                            .cloned()
+                            .collect(),
                     };
                     action_text(&set, retrieved)
                 }

@@ -35,7 +35,9 @@ pub enum PolicyFileError {
     },
     #[error("not a policy file: metadata `format` is {found:?}, want {FORMAT_NAME:?}")]
     NotAPolicy { found: Option<String> },
-    #[error("policy file format version {found:?} is not supported (this build reads {FORMAT_VERSION})")]
+    #[error(
+        "policy file format version {found:?} is not supported (this build reads {FORMAT_VERSION})"
+    )]
     UnsupportedVersion { found: String },
     #[error("policy file header: {source}")]
     Header {
@@ -178,12 +180,13 @@ impl LearnedPolicy {
             ("version".to_string(), FORMAT_VERSION.to_string()),
             ("header".to_string(), head),
         ]);
-        safetensors::serialize(views, Some(meta)).map_err(|source| PolicyFileError::Serialize { source })
+        safetensors::serialize(views, Some(meta))
+            .map_err(|source| PolicyFileError::Serialize { source })
     }
 
     pub fn from_bytes(buf: &[u8]) -> Result<LearnedPolicy, PolicyFileError> {
-        let st =
-            SafeTensors::deserialize(buf).map_err(|source| PolicyFileError::NotSafetensors { source })?;
+        let st = SafeTensors::deserialize(buf)
+            .map_err(|source| PolicyFileError::NotSafetensors { source })?;
         let (_, meta) = SafeTensors::read_metadata(buf)
             .map_err(|source| PolicyFileError::NotSafetensors { source })?;
         let meta = meta.metadata().clone().unwrap_or_default();
@@ -212,12 +215,7 @@ impl LearnedPolicy {
             if t.dtype() != Dtype::F32 || t.shape() != shape {
                 return Err(PolicyFileError::BadTensor {
                     name: name.to_string(),
-                    detail: format!(
-                        "{:?} {:?}, want F32 {:?}",
-                        t.dtype(),
-                        t.shape(),
-                        shape
-                    ),
+                    detail: format!("{:?} {:?}, want F32 {:?}", t.dtype(), t.shape(), shape),
                 });
             }
             Ok(t.data()

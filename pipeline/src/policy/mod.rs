@@ -323,7 +323,15 @@ fn fit(
             let task = net::Task::Speed {
                 delta: &speed_delta,
             };
-            let mlp = net::train(&x, dim, task, config.speed_dropout, config, seed, &mut on_epoch)?;
+            let mlp = net::train(
+                &x,
+                dim,
+                task,
+                config.speed_dropout,
+                config,
+                seed,
+                &mut on_epoch,
+            )?;
             speed_members.push(mlp);
         }
     }
@@ -337,7 +345,11 @@ fn fit(
         .collect();
     let groups = example_groups(examples);
     let (course, course_lambda, course_cv_rmse) = match (heads, config.course_lambda) {
-        (Heads::ActionOnly, _) => (ridge_fit(&raw, dim, &course_y, ridge::LAMBDA_GRID[0])?, 0.0, None),
+        (Heads::ActionOnly, _) => (
+            ridge_fit(&raw, dim, &course_y, ridge::LAMBDA_GRID[0])?,
+            0.0,
+            None,
+        ),
         (Heads::All, Some(l)) => (ridge_fit(&raw, dim, &course_y, l)?, l, None),
         (Heads::All, None) => {
             let truth: Vec<f32> = examples.iter().map(|e| e.next_course).collect();
@@ -398,8 +410,11 @@ pub fn group_folds(groups: &[String], folds: usize, seed: u64) -> Vec<usize> {
     let mut names: Vec<&String> = groups.iter().collect::<BTreeSet<_>>().into_iter().collect();
     names.shuffle(&mut Xoshiro256PlusPlus::seed_from_u64(seed));
     let folds = folds.clamp(1, names.len().max(1));
-    let fold_of: BTreeMap<&String, usize> =
-        names.iter().enumerate().map(|(i, g)| (*g, i % folds)).collect();
+    let fold_of: BTreeMap<&String, usize> = names
+        .iter()
+        .enumerate()
+        .map(|(i, g)| (*g, i % folds))
+        .collect();
     groups.iter().map(|g| fold_of[g]).collect()
 }
 
@@ -429,7 +444,9 @@ pub fn cross_fit(
             .filter(|(_, &g)| g != f)
             .map(|(e, _)| e.clone())
             .collect();
-        let policy = fit(&train_rows, config, Heads::ActionOnly, &mut |p| progress(f, p))?;
+        let policy = fit(&train_rows, config, Heads::ActionOnly, &mut |p| {
+            progress(f, p)
+        })?;
         for (i, e) in examples.iter().enumerate().filter(|(i, _)| fold[*i] == f) {
             out[i] = Some(policy.predict(&e.query, &e.retrieved)?);
         }
@@ -449,7 +466,9 @@ fn check_config(c: &PolicyConfig) -> Result<(), PolicyError> {
     if !(c.lr > 0.0 && c.lr.is_finite() && c.huber > 0.0) {
         return bad("lr and huber must be > 0");
     }
-    if c.course_lambda.is_some_and(|l| !(l >= 0.0 && l.is_finite())) {
+    if c.course_lambda
+        .is_some_and(|l| !(l >= 0.0 && l.is_finite()))
+    {
         return bad("course_lambda must be finite and >= 0");
     }
     if c.course_clip.is_some_and(|v| !(v > 0.0)) {
@@ -512,7 +531,10 @@ impl LearnedPolicy {
         let n = self.action_members.len() as f64;
         for m in &self.action_members {
             let p = m.probabilities(x);
-            probs.iter_mut().zip(&p).for_each(|(a, b)| *a += f64::from(*b) / n);
+            probs
+                .iter_mut()
+                .zip(&p)
+                .for_each(|(a, b)| *a += f64::from(*b) / n);
         }
         let n = self.speed_members.len() as f64;
         let speed: f64 = self

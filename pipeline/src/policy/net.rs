@@ -93,7 +93,9 @@ pub(crate) enum Task<'a> {
         classes: &'a [Option<u32>],
         n_classes: usize,
     },
-    Speed { delta: &'a [f32] },
+    Speed {
+        delta: &'a [f32],
+    },
 }
 
 struct Layer {
@@ -190,7 +192,13 @@ pub(crate) fn train(
                 h = linear(&h, l)?.relu()?;
                 if dropout > 0.0 {
                     let mask: Vec<f32> = (0..b * l.out)
-                        .map(|_| if rng.random::<f32>() < dropout { 0.0 } else { keep })
+                        .map(|_| {
+                            if rng.random::<f32>() < dropout {
+                                0.0
+                            } else {
+                                keep
+                            }
+                        })
                         .collect();
                     h = h.mul(&Tensor::from_vec(mask, (b, l.out), &dev)?)?;
                 }
@@ -216,7 +224,10 @@ pub(crate) fn train(
         on_epoch(epoch + 1);
     }
     Ok(Mlp {
-        hidden: hidden.iter().map(dense).collect::<candle_core::Result<_>>()?,
+        hidden: hidden
+            .iter()
+            .map(dense)
+            .collect::<candle_core::Result<_>>()?,
         head: dense(&head)?,
     })
 }

@@ -16,7 +16,9 @@ pub struct Ridge {
 
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]
 pub enum RidgeError {
-    #[error("ridge: {rows} rows of {dim} values do not match {values} inputs and {targets} targets")]
+    #[error(
+        "ridge: {rows} rows of {dim} values do not match {values} inputs and {targets} targets"
+    )]
     Shape {
         rows: usize,
         dim: usize,

@@ -119,13 +119,18 @@ impl WorldsVerifier {
 }
 
 impl ActionVerifier for WorldsVerifier {
-    fn verify(&self, actions: &[String], predicates: &[String]) -> Result<Verification, VerifyError> {
+    fn verify(
+        &self,
+        actions: &[String],
+        predicates: &[String],
+    ) -> Result<Verification, VerifyError> {
         let scores = self.scores(predicates);
         let total: f64 = scores.iter().sum();
-        let (best, _) = scores
-            .iter()
-            .enumerate()
-            .fold((0, f64::MIN), |b, (i, &s)| if s > b.1 { (i, s) } else { b });
+        let (best, _) =
+            scores
+                .iter()
+                .enumerate()
+                .fold((0, f64::MIN), |b, (i, &s)| if s > b.1 { (i, s) } else { b });
         let mut mine = actions.to_vec();
         mine.sort();
         mine.dedup();
@@ -138,7 +143,10 @@ impl ActionVerifier for WorldsVerifier {
             mllm_world_probability: k.map(|k| scores[k] / total),
             violated_rules: if hard { vec!["hard".into()] } else { vec![] },
             hard_violation: hard,
-            suggestion: format!("The ego vehicle should {}.", self.worlds[best].join(" and ")),
+            suggestion: format!(
+                "The ego vehicle should {}.",
+                self.worlds[best].join(" and ")
+            ),
         })
     }
 
