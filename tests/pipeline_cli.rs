@@ -296,3 +296,134 @@ fn eval_drive_and_drive_on_bddx_real() {
         "{text}"
     );
 }
+
+/// `train-policy` saves a policy under the collection's models directory; `eval drive` and
+/// `drive --mllm learned` load it (the newest, or by id) and answer through the MLN loop.
+#[test]
+fn train_policy_then_drive_with_it() {
+    let ex = repo().join("examples/data");
+    let (train, dev) = (
+        ex.join("bddx-real-excerpt-train.jsonl"),
+        ex.join("bddx-real-excerpt-dev.jsonl"),
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().to_str().unwrap();
+    common::import_bddx(data, &train);
+    let missing = output(&[
+        "eval",
+        "drive",
+        "--data",
+        data,
+        "--collection",
+        "bx",
+        "--queries",
+        dev.to_str().unwrap(),
+        "--mllm",
+        "learned",
+    ]);
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("train-policy"));
+
+    let t = run(&[
+        "train-policy",
+        "--data",
+        data,
+        "--collection",
+        "bx",
+        "--epochs",
+        "10",
+        "--ensemble",
+        "1",
+        "--json",
+    ]);
+    let id = t["policy"].as_str().unwrap().to_string();
+    assert_eq!(
+        t["rows"].as_u64(),
+        Some(lines(10_000, &train) as u64 - t["skipped"].as_u64().unwrap())
+    );
+    let path = std::path::PathBuf::from(t["path"].as_str().unwrap());
+    assert!(
+        path.starts_with(dir.path()) && path.parent().unwrap().ends_with("models"),
+        "{t}"
+    );
+    assert!(path.exists());
+    for rules in ["paper", "improved"] {
+        assert!(t["mln_weights"][rules]["weight"].as_f64().is_some(), "{t}");
+    }
+
+    let drive = |rules: &str, mllm: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "drive",
+            "--data",
+            data,
+            "--collection",
+            "bx",
+            "--queries",
+            dev.to_str().unwrap(),
+            "--rules",
+            rules,
+            "--json",
+        ];
+        args.extend_from_slice(mllm);
+        run(&args)
+    };
+    for rules in ["paper", "improved"] {
+        let learned = drive(rules, &["--mllm", "learned", "--policy", &id]);
+        let retrieval = drive(rules, &["--mllm", "retrieval"]);
+        assert_eq!(
+            learned["mllm"].as_str(),
+            Some(format!("learned:{id}").as_str())
+        );
+        assert_eq!(
+            learned["options"]["k"].as_u64(),
+            Some(8),
+            "the policy's own k: {learned}"
+        );
+        assert_eq!(
+            (learned["n"].as_u64(), learned["failed"].as_u64()),
+            (Some(140), Some(0))
+        );
+        assert_eq!(
+            learned["violation_rate_after"].as_f64(),
+            Some(0.0),
+            "{learned}"
+        );
+        let f = |r: &Value, k: &str| r[k].as_f64().unwrap();
+        // Combined with the MLN, not overruled by its MAP world as the retrieval policy is.
+        assert!(
+            f(&learned, "reprompt_rate") < f(&retrieval, "reprompt_rate"),
+            "{rules}"
+        );
+        assert!(
+            learned["speed"]["rmse"].as_f64().unwrap()
+                < retrieval["speed"]["rmse"].as_f64().unwrap(),
+            "{rules}: {learned}"
+        );
+    }
+
+    let r = run(&[
+        "drive",
+        "--data",
+        data,
+        "--collection",
+        "bx",
+        "--bddx-real",
+        dev.to_str().unwrap(),
+        "--limit",
+        "2",
+        "--mllm",
+        "learned",
+        "--json",
+    ]);
+    assert_eq!(
+        r["mllm"].as_str(),
+        Some(format!("learned:{id}").as_str()),
+        "the newest policy"
+    );
+    for o in r["results"].as_array().unwrap() {
+        assert!(o["trace"]["combined"]["world"].is_array(), "{o}");
+        assert!(!o["justification"].as_str().unwrap().is_empty());
+        assert_eq!(o["trace"]["retrieved_ids"].as_array().unwrap().len(), 8);
+    }
+}

@@ -130,10 +130,13 @@ pub async fn drive(
     options: &DriveOptions,
 ) -> Result<Result<DriveOutcome, Box<DriveError>>, DriveServiceError> {
     let verifier = MlnVerifier::new(p.family, options.rules)?;
-    let cfg = DriveConfig {
+    let mut cfg = DriveConfig {
         reprompts: options.reprompts,
         ..DriveConfig::default()
     };
+    if let Some(w) = mllm.mln_weight(options.rules.name()) {
+        cfg.combine.mln_weight = w;
+    }
     Ok(
         safeauto_pipeline::drive::run(&p.query, &p.retrieved, mllm, &verifier, &cfg)
             .await

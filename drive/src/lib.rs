@@ -5,12 +5,14 @@
 //! - [`retrieve`]: the [`Retriever`] seam between the pipeline and a collection;
 //! - [`drive`]: prepare (retrieve), prompt and drive one situation;
 //! - [`eval`]: drive labelled situations and score them;
-//! - [`mllm`]: which MLLM answers.
+//! - [`mllm`]: which MLLM answers;
+//! - [`policy`]: training the learned policy on a collection, and loading it.
 
 pub mod drive;
 pub mod error;
 pub mod eval;
 pub mod mllm;
+pub mod policy;
 pub mod retrieve;
 pub mod rules;
 pub mod verifier;
@@ -19,6 +21,9 @@ pub use drive::{prepare, prompt, DriveOptions, DriveRequest, Prepared, PromptRes
 pub use error::DriveServiceError;
 pub use eval::{eval_drive, EvalDriveReport, LabelledSituation, Labels};
 pub use mllm::{build_mllm, openai_config, MllmChoice};
+pub use policy::{
+    load_policy, train_policy, PolicyTrainError, PolicyTrainProgress, PolicyTrainReport,
+};
 pub use retrieve::{CollectionRetriever, ExperienceReader, Retriever, Situation};
 pub use rules::{Family, RuleSet, VerifyRequest, VerifyResponse, VerifyServiceError};
 pub use verifier::MlnVerifier;

@@ -4,7 +4,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use safeauto_pipeline::mllm::VoteMode;
-use safeauto_pipeline::{Mllm, MllmError, OpenAiClient, OpenAiConfig, RetrievalPolicy};
+use safeauto_pipeline::{
+    LearnedPolicy, Mllm, MllmError, OpenAiClient, OpenAiConfig, RetrievalPolicy,
+};
 
 /// Which MLLM answers.
 #[derive(Debug, Clone)]
@@ -13,6 +15,8 @@ pub enum MllmChoice {
     Retrieval(VoteMode),
     /// An OpenAI-compatible chat-completions endpoint (vLLM, SGLang, llama.cpp...).
     OpenAi(OpenAiConfig),
+    /// A policy trained on a collection (`train-policy`), loaded from its models directory.
+    Learned(Arc<LearnedPolicy>),
 }
 
 impl Default for MllmChoice {
@@ -26,6 +30,7 @@ pub fn build_mllm(choice: &MllmChoice) -> Result<Arc<dyn Mllm>, MllmError> {
     Ok(match choice {
         MllmChoice::Retrieval(mode) => Arc::new(RetrievalPolicy::new(*mode)),
         MllmChoice::OpenAi(cfg) => Arc::new(OpenAiClient::new(cfg.clone())?),
+        MllmChoice::Learned(policy) => Arc::clone(policy) as Arc<dyn Mllm>,
     })
 }
 

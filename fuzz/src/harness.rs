@@ -70,14 +70,14 @@ pub fn wal_scan(data: &[u8]) {
 fn row(i: usize) -> Experience {
     let mut vectors = BTreeMap::new();
     vectors.insert("control".to_string(), vec![i as f32 * 0.5; 3]);
-    if i % 2 == 0 {
+    if i.is_multiple_of(2) {
         vectors.insert("video".to_string(), vec![1.0 - i as f32; 4]);
     }
     Experience {
         id: format!("row-{i}"),
         vectors,
         predicates: vec![i as u64 | 4],
-        text: (i % 3 != 0).then(|| format!("text {i}")),
+        text: (!i.is_multiple_of(3)).then(|| format!("text {i}")),
         text_embedding: (i % 2 == 1).then(|| vec![0.5, -0.25]),
         payload: format!(r#"{{"i":{i}}}"#),
     }
@@ -288,13 +288,14 @@ fn schemas() -> &'static [Schema] {
 /// experiences or a field error, and every accepted experience names an id.
 pub fn ingest_parse(data: &[u8]) {
     for s in schemas() {
-        for r in [
+        for exps in [
             safeauto_db::api::ingest::from_json(data, s),
             safeauto_db::api::ingest::from_ndjson(data, s),
-        ] {
-            if let Ok(exps) = r {
-                assert!(exps.iter().all(|e| !e.id.is_empty()));
-            }
+        ]
+        .into_iter()
+        .flatten()
+        {
+            assert!(exps.iter().all(|e| !e.id.is_empty()));
         }
     }
 }

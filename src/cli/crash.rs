@@ -241,7 +241,7 @@ fn drive(
                 let b = w.overwrite_batch(20)?;
                 upsert_request(&http, &coll, w.rng.random_bool(0.5), b)
             }
-            Phase::Delete if !w.model.is_empty() && step % 4 != 0 => {
+            Phase::Delete if !w.model.is_empty() && !step.is_multiple_of(4) => {
                 let ids: Vec<&String> = w.model.keys().collect();
                 let id = ids
                     .choose(&mut w.rng)
@@ -252,7 +252,7 @@ fn drive(
                     Pending::Delete(id),
                 )
             }
-            Phase::Compaction if step % 2 == 0 => {
+            Phase::Compaction if step.is_multiple_of(2) => {
                 (http.post(format!("{coll}/compact")), Pending::NoRowChange)
             }
             Phase::IndexBuild if step % 12 == 1 && !w.model.is_empty() => (

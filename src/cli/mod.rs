@@ -2,12 +2,12 @@
 //! crates: parse flags, call, print a human report or (`--json`) the machine-readable one.
 
 mod bench;
+mod crash;
 mod data;
 mod demo;
 mod demo_ml;
 mod index;
 mod pipeline;
-mod crash;
 mod progress;
 mod repair;
 mod train;
@@ -172,6 +172,9 @@ pub enum Cmd {
     },
     /// Drive situations through retrieval, the MLLM and MLN verification; print outcome + trace.
     Drive(pipeline::DriveArgs),
+    /// Train the learned driving policy on a collection (saved under its models directory; use
+    /// it with `drive --mllm learned` and `eval drive --mllm learned`).
+    TrainPolicy(pipeline::TrainPolicyArgs),
     /// Evaluators: parser, drive, control, retrieval.
     Eval {
         #[command(subcommand)]
@@ -280,7 +283,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             if cli.log == "warn" {
                 init_tracing("info");
             }
-            let pipeline = crate::http::PipelineConfig::new(&mllm.choice())
+            let pipeline = crate::http::PipelineConfig::new(&mllm.choice()?)
                 .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
             let svc = std::sync::Arc::new(crate::data::open(&data.data)?);
             let rt = tokio::runtime::Runtime::new()
@@ -345,6 +348,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         } => index::build_index(&data, &collection, &index, &json),
         Cmd::Mln { cmd } => pipeline::mln(cmd),
         Cmd::Drive(a) => pipeline::drive_cmd(a),
+        Cmd::TrainPolicy(a) => pipeline::train_policy(a),
         Cmd::Eval { what } => pipeline::eval(what),
         Cmd::Train {
             data,

@@ -10,6 +10,8 @@ use safeauto_mln::learn::LearnConfig;
 use safeauto_pipeline::eval::{ControlOptions, Duplicates, ParserRow, SignalMetrics};
 use safeauto_pipeline::mllm::VoteMode;
 use safeauto_pipeline::parser::{ActionClassifier, ActionParser};
+use safeauto_pipeline::policy::TrainProgress;
+use safeauto_pipeline::{Mllm, PolicyConfig};
 
 use std::sync::Arc;
 
@@ -65,6 +67,9 @@ pub enum MllmKind {
     Retrieval,
     /// An OpenAI-compatible chat-completions endpoint.
     Openai,
+    /// The policy trained on the collection with `train-policy` (its newest, or `--policy ID`);
+    /// `drive` and `eval drive` only.
+    Learned,
 }
 
 #[derive(ValueEnum, Debug, Clone, Copy)]
@@ -96,11 +101,21 @@ pub struct MllmArgs {
     /// How the retrieval policy answers.
     #[arg(long, value_enum, default_value = "weighted")]
     pub vote: Vote,
+    /// With `--mllm learned`: the policy id (default: the collection's newest).
+    #[arg(long)]
+    pub policy: Option<String>,
 }
 
 impl MllmArgs {
-    pub fn choice(&self) -> MllmChoice {
-        match self.mllm {
+    /// The back-end for a server (one for every collection): the learned policy belongs to a
+    /// collection, so it is refused here.
+    pub fn choice(&self) -> Result<MllmChoice, CliError> {
+        Ok(match self.mllm {
+            MllmKind::Learned => {
+                return Err(CliError::Input(
+                    "--mllm learned: a policy belongs to one collection; use it with `drive` or `eval drive`".into(),
+                ))
+            }
             MllmKind::Retrieval => MllmChoice::Retrieval(match self.vote {
                 Vote::Weighted => VoteMode::WeightedVote,
                 Vote::Best => VoteMode::BestNeighbour,
@@ -112,14 +127,50 @@ impl MllmArgs {
                 self.mllm_timeout_s,
                 self.mllm_retries,
             )),
-        }
+        })
     }
+
+    /// The back-end that drives situations of `retriever`'s collection, and how many neighbours
+    /// it reads when it says (the learned policy reads the `k` it was trained with: fewer would
+    /// leave its inputs empty, so the drive retrieves at least that many).
+    fn backend(
+        &self,
+        retriever: &CollectionRetriever,
+    ) -> Result<(Arc<dyn Mllm>, Option<usize>), CliError> {
+        let (choice, k) = match self.mllm {
+            MllmKind::Learned => {
+                let policy = safeauto_drive::load_policy(retriever, self.policy.as_deref())
+                    .map_err(|e| CliError::Input(format!("--mllm learned: {}", chain(&e))))?;
+                let k = policy.config().k;
+                (MllmChoice::Learned(Arc::new(policy)), Some(k))
+            }
+            _ => (self.choice()?, None),
+        };
+        let backend = safeauto_drive::build_mllm(&choice)
+            .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
+        Ok((backend, k))
+    }
+}
+
+/// An error and its causes, one after the other.
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        // Some messages already quote their cause.
+        let text = c.to_string();
+        if !s.contains(&text) {
+            s += &format!(": {text}");
+        }
+        cur = c.source();
+    }
+    s
 }
 
 /// Drive options as flags.
 #[derive(Args, Debug, Clone)]
 pub struct DriveFlags {
-    /// Retrieved experiences per prompt.
+    /// Retrieved experiences per prompt (with `--mllm learned`, at least the policy's own k).
     #[arg(long, default_value_t = 2)]
     pub k: usize,
     /// BDD-X rule set of the MLN.
@@ -584,7 +635,7 @@ pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
             mllm,
             json,
         } => {
-            let options = flags.options()?;
+            let mut options = flags.options()?;
             let mut rows = jsonl(&queries)?;
             if let Some(n) = limit {
                 rows.truncate(n);
@@ -609,8 +660,8 @@ pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
                     })
                 })
                 .collect::<Result<Vec<_>, CliError>>()?;
-            let backend = safeauto_drive::build_mllm(&mllm.choice())
-                .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
+            let (backend, reads) = mllm.backend(&retriever)?;
+            options.k = options.k.max(reads.unwrap_or(0)).min(MAX_K);
             let bar = Progress::new(rows.len() as u64, "drive");
             let r = runtime()?.block_on(safeauto_drive::eval_drive(
                 &retriever,
@@ -648,7 +699,7 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
     let svc = crate::data::open(&a.data.data)?;
     let retriever = retriever(&svc, &a.collection)?;
     let schema = retriever.collection.schema().clone();
-    let bodies: Vec<DriveRequest> = match (&a.bddx_real, &a.body) {
+    let mut bodies: Vec<DriveRequest> = match (&a.bddx_real, &a.body) {
         (Some(f), _) => jsonl(f)?
             .into_iter()
             .take(a.limit)
@@ -682,12 +733,15 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
             ))
         }
     };
-    let backend = safeauto_drive::build_mllm(&a.mllm.choice())
-        .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
+    let (backend, reads) = a.mllm.backend(&retriever)?;
+    let reads = reads.unwrap_or(0).min(MAX_K);
     let rt = runtime()?;
     let bar = Progress::new(bodies.len() as u64, "drive");
     let mut out = Vec::new();
     let mut failures = 0;
+    for req in &mut bodies {
+        req.options.k = req.options.k.max(reads);
+    }
     for req in &bodies {
         let p = safeauto_drive::prepare(&retriever, req)?;
         match rt.block_on(safeauto_drive::drive::drive(
@@ -729,5 +783,92 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
             bodies.len()
         )));
     }
+    Ok(())
+}
+
+/// `safeauto-db train-policy` flags (the defaults are the policy's, chosen on folds of
+/// bddx-real train).
+#[derive(Args, Debug)]
+pub struct TrainPolicyArgs {
+    #[command(flatten)]
+    data: DataDir,
+    #[arg(long)]
+    collection: String,
+    /// Retrieved experiences the policy reads.
+    #[arg(long)]
+    k: Option<usize>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Networks per head, averaged.
+    #[arg(long)]
+    ensemble: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[command(flatten)]
+    json: JsonFlag,
+}
+
+/// `safeauto-db train-policy`: train the learned policy on a collection and save it in the
+/// collection's models directory.
+pub fn train_policy(a: TrainPolicyArgs) -> Result<(), CliError> {
+    let svc = crate::data::open(&a.data.data)?;
+    let retriever = retriever(&svc, &a.collection)?;
+    let defaults = PolicyConfig::default();
+    let config = PolicyConfig {
+        k: a.k.unwrap_or(defaults.k),
+        epochs: a.epochs.unwrap_or(defaults.epochs),
+        ensemble: a.ensemble.unwrap_or(defaults.ensemble),
+        seed: a.seed,
+        ..defaults
+    };
+    if config.k == 0 || config.k > MAX_K {
+        return Err(CliError::Input(format!("--k must be in 1..={MAX_K}")));
+    }
+    let t0 = std::time::Instant::now();
+    let bar = Progress::new(0, "neighbours");
+    let networks = (2 + safeauto_pipeline::policy::FOLDS) * config.ensemble * config.epochs;
+    let mut stage = 0;
+    let r = safeauto_drive::train_policy(&retriever, &config, &mut |p| match p {
+        safeauto_drive::PolicyTrainProgress::Retrieve { done, total } => {
+            bar.length(total as u64);
+            bar.set(done as u64);
+        }
+        safeauto_drive::PolicyTrainProgress::Train(TrainProgress::Epoch { .. })
+        | safeauto_drive::PolicyTrainProgress::CrossFit {
+            progress: TrainProgress::Epoch { .. },
+            ..
+        } => {
+            if stage == 0 {
+                stage = 1;
+                bar.message("train".into());
+                bar.length(networks as u64);
+                bar.set(0);
+            }
+            bar.inc(1);
+        }
+        _ => {}
+    })
+    .map_err(|e| CliError::Input(chain(&e)))?;
+    bar.finish();
+    let seconds = t0.elapsed().as_secs_f64();
+    let mut report = to_json(&r);
+    report["seconds"] = json!(seconds);
+    emit(a.json.json, &report, || {
+        let weights: Vec<String> = r
+            .mln_weights
+            .iter()
+            .map(|(rules, c)| format!("{rules} {}", c.weight))
+            .collect();
+        format!(
+            "trained {} on {} experiences of {:?} ({} skipped) in {seconds:.1}s: {} action sets, MLN weight {}; saved {}",
+            r.policy,
+            r.rows,
+            r.collection,
+            r.skipped,
+            r.train.classes,
+            weights.join(", "),
+            r.path.display()
+        )
+    });
     Ok(())
 }

@@ -25,6 +25,11 @@ impl Progress {
         self.0.inc(n);
     }
 
+    /// A new total (for work whose size is known only once it starts).
+    pub fn length(&self, total: u64) {
+        self.0.set_length(total);
+    }
+
     pub fn set(&self, pos: u64) {
         self.0.set_position(pos);
     }

@@ -124,4 +124,8 @@ impl Mllm for LearnedPolicy {
     ) -> BoxFuture<'a, Result<Option<ActionProbabilities>, MllmError>> {
         Box::pin(async move { Ok(Some(self.prediction(&request)?.probabilities())) })
     }
+
+    fn mln_weight(&self, rules: &str) -> Option<f64> {
+        LearnedPolicy::mln_weight(self, rules)
+    }
 }

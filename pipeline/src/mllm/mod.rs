@@ -102,4 +102,10 @@ pub trait Mllm: Send + Sync {
     ) -> BoxFuture<'a, Result<Option<ActionProbabilities>, MllmError>> {
         Box::pin(async { Ok(None) })
     }
+
+    /// The exponent on the MLN's world probabilities this back-end's probabilities were
+    /// calibrated with for the rule set `rules` (by name), if any.
+    fn mln_weight(&self, _rules: &str) -> Option<f64> {
+        None
+    }
 }

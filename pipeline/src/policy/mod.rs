@@ -471,7 +471,7 @@ fn check_config(c: &PolicyConfig) -> Result<(), PolicyError> {
     {
         return bad("course_lambda must be finite and >= 0");
     }
-    if c.course_clip.is_some_and(|v| !(v > 0.0)) {
+    if c.course_clip.is_some_and(|v| v.is_nan() || v <= 0.0) {
         return bad("course_clip must be > 0");
     }
     Ok(())
