@@ -76,6 +76,7 @@ impl BddxRow {
             justification: self.justification.clone(),
             next_speed: self.next.speed,
             next_course: self.next.course,
+            action_predicates: self.action_predicates.clone(),
         }
     }
 
@@ -91,6 +92,7 @@ impl BddxRow {
                 .chain(&self.cs_predicates)
                 .cloned()
                 .collect(),
+            video: None,
         }
     }
 }
