@@ -48,6 +48,7 @@ async fn server(
     let cfg = ServerConfig {
         max_body: 1 << 20,
         pipeline: pipe,
+        ..ServerConfig::default()
     };
     let mut running = safeauto_db::http::start(svc, "127.0.0.1:0".parse().unwrap(), cfg)
         .await

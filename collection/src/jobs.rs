@@ -193,6 +193,28 @@ impl Jobs {
         Ok(())
     }
 
+    /// Ask every running job to stop (a server shutting down); returns how many were running.
+    pub fn cancel_all(&self) -> usize {
+        let jobs = self.jobs.lock();
+        let mut n = 0;
+        for e in jobs.values() {
+            if e.status.lock().state == JobState::Running {
+                e.cancel.store(true, Ordering::Relaxed);
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// How many jobs are still running.
+    pub fn running(&self) -> usize {
+        self.jobs
+            .lock()
+            .values()
+            .filter(|e| e.status.lock().state == JobState::Running)
+            .count()
+    }
+
     pub fn list(&self) -> Vec<JobStatus> {
         self.jobs
             .lock()

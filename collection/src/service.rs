@@ -3,6 +3,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use parking_lot::RwLock;
@@ -26,7 +27,12 @@ pub struct Service {
     /// Collections on disk that failed to open, with why; the others serve.
     failed: RwLock<BTreeMap<String, Failure>>,
     pub jobs: Jobs,
+    /// Bytes one training job may hold (its estimate is checked before it starts).
+    job_memory_budget: AtomicU64,
 }
+
+/// The default job memory budget: 4 GiB.
+pub const DEFAULT_JOB_MEMORY: u64 = 4 << 30;
 
 struct Failure {
     status: CollectionStatus,
@@ -119,6 +125,7 @@ impl Service {
             collections: RwLock::new(BTreeMap::new()),
             failed: RwLock::new(BTreeMap::new()),
             jobs: Jobs::default(),
+            job_memory_budget: AtomicU64::new(DEFAULT_JOB_MEMORY),
         };
         for name in svc.db.list()? {
             // A failure is recorded (and logged) by `collection`; the rest go on opening.
@@ -232,6 +239,15 @@ impl Service {
             .collect()
     }
 
+    /// Set the memory budget of one training job, in bytes.
+    pub fn set_job_memory_budget(&self, bytes: u64) {
+        self.job_memory_budget.store(bytes, Ordering::Relaxed);
+    }
+
+    pub fn job_memory_budget(&self) -> u64 {
+        self.job_memory_budget.load(Ordering::Relaxed)
+    }
+
     /// Names of the open collections, sorted.
     pub fn names(&self) -> Vec<String> {
         self.collections.read().keys().cloned().collect()
@@ -274,7 +290,7 @@ impl Service {
         req: TrainRequest,
     ) -> Result<JobStatus, CollectionError> {
         let c = self.collection(name)?;
-        c.precheck_train(&req)?;
+        c.precheck_train_within(&req, self.job_memory_budget())?;
         Ok(self.jobs.spawn(JobKind::Train, name, move |h| {
             let cancel = h.cancel_flag();
             let mut progress = |p: safeauto_embed::EpochProgress| {

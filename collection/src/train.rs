@@ -24,6 +24,17 @@ pub enum TrainError {
     Cancelled(#[source] safeauto_embed::EmbedError),
     #[error("training failed")]
     Failed(#[source] safeauto_embed::EmbedError),
+    /// The run finished but its model ranks nothing (a non-finite loss, embeddings all zero or
+    /// all alike): it is not saved or activated.
+    #[error("training diverged: {0}")]
+    Collapsed(String),
+    /// The run's memory estimate is over the server's job budget.
+    #[error("the job needs about {needed_mb} MiB, over the server's budget of {budget_mb} MiB (--job-memory-mb); lower {field}")]
+    TooLarge {
+        field: &'static str,
+        needed_mb: u64,
+        budget_mb: u64,
+    },
     #[error(transparent)]
     Model(#[from] ModelError),
 }
@@ -93,7 +104,123 @@ impl Default for TrainRequest {
     }
 }
 
+/// The range of every training parameter: a request outside them is refused before any work,
+/// with the parameter named in the error.
+pub mod limits {
+    pub const EPOCHS: (usize, usize) = (1, 10_000);
+    pub const BATCH: (usize, usize) = (2, 8_192);
+    pub const HIDDEN: (usize, usize) = (1, 4_096);
+    pub const LR: (f64, f64) = (1e-7, 1.0);
+    pub const TAU: (f32, f32) = (1e-3, 100.0);
+    pub const FUSED_TAU: (f32, f32) = (1e-3, 100.0);
+    pub const LABEL_WEIGHT: (f32, f32) = (0.0, 1.0);
+    /// Longest `minilm_dir` a client may send, in bytes.
+    pub const MINILM_DIR_LEN: usize = 4_096;
+}
+
+/// all-MiniLM-L6-v2's embedding dimension.
+const MINILM_DIM: usize = 384;
+
+/// The files a sentence-transformers folder must hold for the MiniLM encoder.
+const MINILM_FILES: [&str; 3] = ["config.json", "tokenizer.json", "model.safetensors"];
+
+fn out_of_range<T: std::fmt::Display>(field: &str, v: T, lo: T, hi: T) -> FieldError {
+    FieldError::new(
+        "invalid_value",
+        field,
+        format!("{field} must be in [{lo}, {hi}], got {v}"),
+    )
+}
+
+fn in_range<T: PartialOrd + Copy + std::fmt::Display>(
+    field: &str,
+    v: T,
+    (lo, hi): (T, T),
+) -> Result<(), FieldError> {
+    // `!(lo..=hi).contains` is also true for NaN.
+    if (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        Err(out_of_range(field, v, lo, hi))
+    }
+}
+
+/// What a training run will hold in memory, by part, in bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct MemoryEstimate {
+    /// Model inputs and text targets of every row.
+    pub data: u64,
+    /// Weights, gradients and Adam's two moments.
+    pub parameters: u64,
+    /// One batch's activations and its similarity matrices.
+    pub batch: u64,
+}
+
+impl MemoryEstimate {
+    pub fn total(&self) -> u64 {
+        self.data + self.parameters + self.batch
+    }
+
+    /// The request parameter that drives the largest part.
+    pub fn largest(&self) -> &'static str {
+        if self.parameters >= self.data && self.parameters >= self.batch {
+            "hidden"
+        } else if self.batch >= self.data {
+            "batch"
+        } else {
+            "collection"
+        }
+    }
+}
+
+/// The shape of the data a training run will see, from the precheck.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TrainShape {
+    pub rows: usize,
+    /// Dimension of the text targets (for TF-IDF, an upper bound: the distinct words).
+    pub text_dim: usize,
+}
+
 impl TrainRequest {
+    /// Every parameter in its range ([`limits`]); errors name the parameter.
+    pub fn validate(&self) -> Result<(), FieldError> {
+        in_range("epochs", self.epochs, limits::EPOCHS)?;
+        in_range("batch", self.batch, limits::BATCH)?;
+        in_range("hidden", self.hidden, limits::HIDDEN)?;
+        in_range("lr", self.lr, limits::LR)?;
+        in_range("tau", self.tau, limits::TAU)?;
+        in_range("fused_tau", self.fused_tau, limits::FUSED_TAU)?;
+        in_range("label_weight", self.label_weight, limits::LABEL_WEIGHT)?;
+        if let Some(d) = &self.minilm_dir {
+            if d.as_os_str().len() > limits::MINILM_DIR_LEN {
+                return Err(FieldError::new(
+                    "invalid_value",
+                    "minilm_dir",
+                    format!("at most {} bytes", limits::MINILM_DIR_LEN),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// An estimate of the memory a run on data of `shape` holds at its peak.
+    pub fn memory_estimate(&self, schema: &Schema, shape: TrainShape) -> MemoryEstimate {
+        let (p, _) = self.configs(schema);
+        const F32: u64 = 4;
+        let n = shape.rows as u64;
+        let h = self.hidden as u64;
+        // Kinematic features and per-channel statistics add a few columns per control value.
+        let inputs = (p.video_dim + 3 * p.control_dim + p.predicate_dim) as u64;
+        let b = (self.batch as u64).min(n.max(1));
+        MemoryEstimate {
+            data: F32 * n * (inputs + shape.text_dim as u64),
+            // One layer per tower in, a fusion layer, the text head: 4 copies for Adam.
+            parameters: 4 * F32 * h * (inputs + 3 * h + shape.text_dim as u64),
+            // Activations of each tower (kept for the backward pass) and the b x b targets.
+            batch: F32 * (8 * b * h * 3 + 6 * b * b + b * shape.text_dim as u64),
+        }
+    }
+
     pub fn configs(&self, schema: &Schema) -> (ProjectorConfig, TrainConfig) {
         let mut p = if schema.name == "drivelm" {
             ProjectorConfig::drivelm()
@@ -168,10 +295,16 @@ pub fn text_encoder(
                 .map(Path::to_path_buf)
                 .or_else(|| std::env::var_os("SAFEAUTO_MINILM_DIR").map(PathBuf::from))
                 .ok_or_else(|| bad("minilm needs a model folder: minilm_dir or $SAFEAUTO_MINILM_DIR (see embed/README.md)".into()))?;
-            Ok(Box::new(
-                safeauto_embed::MiniLm::load(&dir)
-                    .map_err(|e| bad(format!("{}: {e}", dir.display())))?,
-            ))
+            // The cause names files under the folder: only the folder's own name is shown.
+            Ok(Box::new(safeauto_embed::MiniLm::load(&dir).map_err(
+                |_| {
+                    bad(format!(
+                        "{:?} could not be loaded as a sentence-transformers folder",
+                        minilm_dir
+                            .map_or("$SAFEAUTO_MINILM_DIR".into(), |d| d.display().to_string())
+                    ))
+                },
+            )?))
         }
         TextSource::Provided => Err(bad(
             "provided embeddings are read from the experiences, not encoded".into(),
@@ -208,35 +341,66 @@ fn embed_err(e: safeauto_embed::EmbedError) -> TrainError {
     }
 }
 
-/// The checks that must fail before a training job starts: enough experiences, a text (or a
-/// text embedding of one dimension) for every one of them, a valid configuration.
+/// Whether a MiniLM folder is usable, answering the same for a path that is missing, not a
+/// folder, unreadable or incomplete, so that the answer does not tell a client which server
+/// paths exist.
+fn check_minilm_dir(req: &TrainRequest) -> Result<(), FieldError> {
+    let (dir, field, shown) = match &req.minilm_dir {
+        Some(d) => (d.clone(), "minilm_dir", format!("{:?}", d.display().to_string())),
+        None => match std::env::var_os("SAFEAUTO_MINILM_DIR") {
+            Some(d) => (
+                PathBuf::from(d),
+                "text_encoder",
+                "the server's SAFEAUTO_MINILM_DIR".to_string(),
+            ),
+            None => {
+                return Err(FieldError::new(
+                    "invalid_training_data",
+                    "text_encoder",
+                    "minilm needs a model folder: minilm_dir or $SAFEAUTO_MINILM_DIR (see embed/README.md)",
+                ))
+            }
+        },
+    };
+    let usable = MINILM_FILES.iter().all(|f| {
+        std::fs::File::open(dir.join(f))
+            .and_then(|h| h.metadata())
+            .is_ok_and(|m| m.is_file())
+    });
+    if usable {
+        Ok(())
+    } else {
+        Err(FieldError::new(
+            "invalid_training_data",
+            field,
+            format!(
+                "{shown} is not a readable sentence-transformers folder with {}",
+                MINILM_FILES.join(", ")
+            ),
+        ))
+    }
+}
+
+/// The checks that must fail before a training job starts: every parameter in range, enough
+/// experiences, a text (or a text embedding of one dimension) for every one of them, a usable
+/// text encoder. Returns the shape of the data the run will see.
 pub fn precheck(
     store: &Store,
     conv: &dyn PayloadConventions,
     req: &TrainRequest,
-) -> Result<(), FieldError> {
+) -> Result<TrainShape, FieldError> {
+    req.validate()?;
     let bad = |m: String| FieldError::new("invalid_training_data", "collection", m);
-    let (pcfg, tcfg) = req.configs(&store.schema);
-    let cfg_bad = |m: String| FieldError::new("invalid_value", "config", m);
-    if tcfg.epochs == 0
-        || tcfg.batch_size < 2
-        || tcfg.lr.is_nan()
-        || tcfg.lr <= 0.0
-        || [tcfg.tau, tcfg.fused_tau]
-            .iter()
-            .any(|v| v.is_nan() || *v <= 0.0)
-    {
-        return Err(cfg_bad(
-            "epochs >= 1, batch >= 2, and lr, tau, fused_tau > 0 are required".into(),
+    let (pcfg, _) = req.configs(&store.schema);
+    if !(pcfg.use_video || pcfg.use_control || pcfg.use_predicates) {
+        return Err(FieldError::new(
+            "invalid_value",
+            "no_video",
+            "at least one modality must stay on (no_video, no_control, no_predicates)",
         ));
     }
-    if !(0.0..=1.0).contains(&tcfg.label_weight) {
-        return Err(cfg_bad("label_weight must be in [0, 1]".into()));
-    }
-    if !(pcfg.use_video || pcfg.use_control || pcfg.use_predicates) || pcfg.hidden == 0 {
-        return Err(cfg_bad(
-            "at least one modality and hidden >= 1 are required".into(),
-        ));
+    if req.text_encoder == TextSource::Minilm {
+        check_minilm_dir(req)?;
     }
     let s = store.read();
     if s.len() < safeauto_embed::train::MIN_ROWS {
@@ -247,7 +411,10 @@ pub fn precheck(
         )));
     }
     let mut dim = None;
+    let mut words = std::collections::HashSet::new();
+    let mut rows = 0;
     for (_, r) in s.live() {
+        rows += 1;
         match req.text_encoder {
             TextSource::Provided => {
                 let d = r
@@ -262,14 +429,71 @@ pub fn precheck(
                     )));
                 }
             }
-            _ => {
-                if row_text(conv, &r).is_none() {
+            src => {
+                let Some(t) = row_text(conv, &r) else {
                     return Err(bad(format!(
                         "experience {:?} has no text (and no payload action)",
                         r.id()
                     )));
+                };
+                if src == TextSource::Tfidf {
+                    words.extend(
+                        t.split(|c: char| !c.is_alphanumeric())
+                            .filter(|w| !w.is_empty())
+                            .map(str::to_lowercase),
+                    );
                 }
             }
+        }
+    }
+    let text_dim = match req.text_encoder {
+        TextSource::Provided => dim.unwrap_or(0),
+        TextSource::Minilm => MINILM_DIM,
+        TextSource::Tfidf => words.len(),
+    };
+    Ok(TrainShape { rows, text_dim })
+}
+
+/// A model whose embeddings are not finite, or all (nearly) the same, ranks nothing: such a run
+/// fails instead of replacing a working model.
+fn check_not_collapsed(
+    model: &safeauto_embed::Projector,
+    inputs: &safeauto_embed::Inputs,
+    summary: &safeauto_embed::TrainSummary,
+) -> Result<(), TrainError> {
+    let collapsed = |why: String| TrainError::Collapsed(why);
+    if !summary.final_loss.is_finite() || summary.loss_per_epoch.iter().any(|l| !l.is_finite()) {
+        return Err(collapsed(format!(
+            "the loss is not finite ({}); try a smaller lr",
+            summary.final_loss
+        )));
+    }
+    let z = model.embed(inputs).map_err(TrainError::Failed)?;
+    let h = model.dim().max(1);
+    if z.iter().any(|v| !v.is_finite()) {
+        return Err(collapsed("the model's embeddings are not finite".into()));
+    }
+    let rows: Vec<&[f32]> = z.chunks_exact(h).collect();
+    let zero = rows
+        .iter()
+        .filter(|r| r.iter().map(|v| v * v).sum::<f32>() < 1e-12)
+        .count();
+    if zero * 2 > rows.len() {
+        return Err(collapsed(format!(
+            "{zero} of {} embeddings are all zero; try a smaller lr",
+            rows.len()
+        )));
+    }
+    // Unit-norm rows that all point the same way score every pair alike.
+    let first = rows.iter().find(|r| r.iter().any(|v| *v != 0.0));
+    if let Some(f) = first {
+        let same = rows
+            .iter()
+            .all(|r| r.iter().zip(f.iter()).map(|(a, b)| a * b).sum::<f32>() > 1.0 - 1e-6);
+        if same && rows.len() > 1 {
+            return Err(collapsed(
+                "every experience embeds to the same vector; try a smaller lr".into(),
+            ));
         }
     }
     Ok(())
@@ -364,6 +588,7 @@ pub fn train(
     };
     let (model, summary) = safeauto_embed::train(&inputs, &targets, &pcfg, &tcfg, progress, cancel)
         .map_err(embed_err)?;
+    check_not_collapsed(&model, &inputs, &summary)?;
     let id = models::new_id();
     models::save(store, &id, &model)?;
     if req.activate {

@@ -95,11 +95,32 @@ pub fn validate_batch(
             ),
         ));
     }
-    drafts
+    let batch: Vec<Experience> = drafts
         .into_iter()
         .enumerate()
         .map(|(i, d)| validate(d, &format!("experiences[{i}]"), schema))
-        .collect()
+        .collect::<Result<_, _>>()?;
+    reject_duplicate_ids(&batch)?;
+    Ok(batch)
+}
+
+/// One id twice in a batch is refused: with last-wins, a batch of 2 would store 1 and the
+/// client would never learn which of its two experiences it lost.
+fn reject_duplicate_ids(batch: &[Experience]) -> Result<(), FieldError> {
+    let mut seen = std::collections::HashMap::with_capacity(batch.len());
+    for (i, e) in batch.iter().enumerate() {
+        if let Some(first) = seen.insert(e.id.as_str(), i) {
+            return Err(FieldError::new(
+                "duplicate_id",
+                format!("experiences[{i}].id"),
+                format!(
+                    "id {:?} is at experiences[{first}] and experiences[{i}]; an id may appear once per batch",
+                    e.id
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// A JSON ingest body.

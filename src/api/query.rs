@@ -17,6 +17,26 @@ use super::decode::{self, int_or, IntParam};
 pub const MAX_BATCH_QUERIES: usize = 10_000;
 /// Largest HNSW beam a query may ask for.
 pub const MAX_EF: u64 = 100_000;
+/// Most hits one batch request may ask for in all (the sum of its queries' `k`): each hit
+/// carries its payload, so this bounds the answer's memory.
+pub const MAX_BATCH_HITS: usize = 50_000;
+/// Most ids in `filter.exclude_ids`.
+pub const MAX_EXCLUDE_IDS: usize = 10_000;
+/// Most fields in `filter.exclude_payload`.
+pub const MAX_EXCLUDE_PAYLOAD: usize = 64;
+/// Most names in `predicates` or `filter.must_have`.
+pub const MAX_PREDICATE_NAMES: usize = 1_024;
+
+fn at_most(field: String, len: usize, max: usize) -> Result<(), FieldError> {
+    if len > max {
+        return Err(FieldError::new(
+            "too_many",
+            field,
+            format!("{len} entries; at most {max}"),
+        ));
+    }
+    Ok(())
+}
 
 /// The filter of a query: which rows it may return.
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -105,6 +125,26 @@ impl QueryBody {
                 check_vector(v, &at(name), Some(spec.dim))?;
             }
             vectors.push(v);
+        }
+        if let Some(p) = &self.predicates {
+            at_most(at("predicates"), p.len(), MAX_PREDICATE_NAMES)?;
+        }
+        if let Some(f) = &self.filter {
+            at_most(
+                at("filter.exclude_ids"),
+                f.exclude_ids.as_ref().map_or(0, Vec::len),
+                MAX_EXCLUDE_IDS,
+            )?;
+            at_most(
+                at("filter.exclude_payload"),
+                f.exclude_payload.as_ref().map_or(0, Map::len),
+                MAX_EXCLUDE_PAYLOAD,
+            )?;
+            at_most(
+                at("filter.must_have"),
+                f.must_have.as_ref().map_or(0, Vec::len),
+                MAX_PREDICATE_NAMES,
+            )?;
         }
         let predicates = self
             .predicates
@@ -224,11 +264,23 @@ pub fn parse_batch(bytes: &[u8], schema: &Schema) -> Result<Vec<Query>, FieldErr
             format!("at most {MAX_BATCH_QUERIES} queries per batch"),
         ));
     }
-    queries
+    let queries: Vec<Query> = queries
         .into_iter()
         .enumerate()
         .map(|(i, q)| q.into_query(schema, &format!("queries[{i}]")))
-        .collect()
+        .collect::<Result<_, _>>()?;
+    let hits: usize = queries.iter().map(|q| q.k).sum();
+    if hits > MAX_BATCH_HITS {
+        return Err(FieldError::new(
+            "batch_too_large",
+            "queries",
+            format!(
+                "{} queries ask for {hits} hits in all (the sum of k); at most {MAX_BATCH_HITS} per batch",
+                queries.len()
+            ),
+        ));
+    }
+    Ok(queries)
 }
 
 /// One hit as the API returns it; with `with_vectors`, the stored vectors ride in the payload

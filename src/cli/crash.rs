@@ -252,9 +252,10 @@ fn drive(
                     Pending::Delete(id),
                 )
             }
-            Phase::Compaction if step.is_multiple_of(2) => {
-                (http.post(format!("{coll}/compact")), Pending::NoRowChange)
-            }
+            Phase::Compaction if step.is_multiple_of(2) => (
+                http.post(format!("{coll}/compact")).json(&json!({})),
+                Pending::NoRowChange,
+            ),
             Phase::IndexBuild if step % 12 == 1 && !w.model.is_empty() => (
                 http.post(format!("{coll}/index"))
                     .json(&json!({"m": 8, "ef_construction": 32})),

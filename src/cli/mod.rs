@@ -96,6 +96,87 @@ pub struct JsonFlag {
     pub json: bool,
 }
 
+/// Timeouts, caps and the Host allow-list of `serve`.
+#[derive(Args, Debug, Clone)]
+pub struct ServeLimits {
+    /// Host names (or IP literals) the server answers for, comma-separated; `*` for any.
+    /// Default: the loopback names when bound to a loopback address, any host otherwise.
+    #[arg(long)]
+    pub allowed_hosts: Option<String>,
+    /// Seconds a connection may take to send a request head, counted from when it is accepted
+    /// or from the end of its previous answer (so it also closes idle keep-alive connections).
+    #[arg(long, default_value_t = 10.0)]
+    pub header_timeout_s: f64,
+    /// Seconds a request body may take to arrive in full (408 past it).
+    #[arg(long, default_value_t = 60.0)]
+    pub body_timeout_s: f64,
+    /// Seconds a query or batch query may run (503 `deadline_exceeded` past it).
+    #[arg(long, default_value_t = 30.0)]
+    pub query_timeout_s: f64,
+    /// Connections served at once; the next are answered 503 `overloaded` and closed.
+    #[arg(long, default_value_t = 512)]
+    pub max_connections: usize,
+    /// On SIGTERM or SIGINT, seconds to let in-flight requests and jobs finish.
+    #[arg(long, default_value_t = 30.0)]
+    pub shutdown_grace_s: f64,
+    /// Memory budget of one training job, in MiB: a job whose estimate is larger is refused
+    /// before it starts.
+    #[arg(long, default_value_t = 4096)]
+    pub job_memory_mb: u64,
+}
+
+fn seconds(flag: &str, s: f64) -> Result<std::time::Duration, CliError> {
+    std::time::Duration::try_from_secs_f64(s)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .ok_or_else(|| CliError::Input(format!("--{flag}: expected a positive number of seconds")))
+}
+
+impl ServeLimits {
+    fn limits(&self, addr: &SocketAddr) -> Result<crate::http::Limits, CliError> {
+        use crate::http::AllowedHosts;
+        if self.max_connections == 0 {
+            return Err(CliError::Input("--max-connections: at least 1".into()));
+        }
+        Ok(crate::http::Limits {
+            allowed_hosts: std::sync::Arc::new(
+                self.allowed_hosts
+                    .as_deref()
+                    .map_or_else(|| AllowedHosts::default_for(addr), AllowedHosts::parse),
+            ),
+            header_timeout: seconds("header-timeout-s", self.header_timeout_s)?,
+            body_timeout: seconds("body-timeout-s", self.body_timeout_s)?,
+            query_deadline: seconds("query-timeout-s", self.query_timeout_s)?,
+            max_connections: self.max_connections,
+            shutdown_grace: seconds("shutdown-grace-s", self.shutdown_grace_s)?,
+        })
+    }
+}
+
+/// Resolves on SIGTERM (how containers, systemd and Kubernetes stop a service) or SIGINT.
+async fn stop_signal() -> &'static str {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => tokio::select! {
+                _ = term.recv() => "SIGTERM",
+                _ = tokio::signal::ctrl_c() => "SIGINT",
+            },
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot listen for SIGTERM; only SIGINT stops the server");
+                let _ = tokio::signal::ctrl_c().await;
+                "SIGINT"
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+        "SIGINT"
+    }
+}
+
 #[derive(Subcommand, Debug)]
 pub enum Cmd {
     /// Run the REST API server.
@@ -107,6 +188,8 @@ pub enum Cmd {
         /// Largest accepted request body, in MiB.
         #[arg(long, default_value_t = 64)]
         max_body_mb: usize,
+        #[command(flatten)]
+        limits: ServeLimits,
         /// The MLLM `/drive` uses.
         #[command(flatten)]
         mllm: pipeline::MllmArgs,
@@ -275,6 +358,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             data,
             addr,
             max_body_mb,
+            limits,
             mllm,
         } => {
             if cli.log == "warn" {
@@ -282,22 +366,40 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             }
             let pipeline = crate::http::PipelineConfig::new(&mllm.choice())
                 .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
-            let svc = std::sync::Arc::new(crate::data::open(&data.data)?);
+            let server_limits = limits.limits(&addr)?;
+            let grace = server_limits.shutdown_grace;
+            let svc = crate::data::open(&data.data)?;
+            svc.set_job_memory_budget(limits.job_memory_mb.saturating_mul(1 << 20));
+            let svc = std::sync::Arc::new(svc);
             let rt = tokio::runtime::Runtime::new()
                 .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
             let cfg = crate::http::ServerConfig {
                 max_body: max_body_mb << 20,
                 pipeline,
+                limits: server_limits,
             };
+            let jobs_svc = svc.clone();
             rt.block_on(async move {
                 let server = crate::http::start(svc, addr, cfg).await?;
                 // Tests and scripts read this line to learn the port when binding to :0.
                 println!("listening on {}", server.base_url());
-                let _ = tokio::signal::ctrl_c().await;
-                tracing::info!("shutting down");
-                server.stop().await
+                let signal = stop_signal().await;
+                let cancelled = jobs_svc.jobs.cancel_all();
+                tracing::info!(signal, cancelled_jobs = cancelled, "shutting down");
+                let t0 = std::time::Instant::now();
+                server.stop().await?;
+                // Cancelled jobs stop at their next batch; a job past the grace is cut off by
+                // the exit, which leaves its collection as it was (nothing is activated).
+                while jobs_svc.jobs.running() > 0 && t0.elapsed() < grace {
+                    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+                }
+                tracing::info!("stopped");
+                Ok::<(), std::io::Error>(())
             })
-            .map_err(|e| CliError::Other(format!("server on {addr}: {e}")))
+            .map_err(|e| CliError::Other(format!("server on {addr}: {e}")))?;
+            // Dropping the last handle closes every collection (its log is fsync'ed per write).
+            drop(rt);
+            Ok(())
         }
         Cmd::Create {
             data,

@@ -218,6 +218,18 @@ impl From<CollectionError> for ApiError {
                     ApiError::new(StatusCode::CONFLICT, "conflict", chain(&e), None)
                 }
                 e @ TrainError::Failed(_) => ApiError::internal("train_failed", &e),
+                e @ TrainError::Collapsed(_) => ApiError::new(
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    "train_diverged",
+                    e.to_string(),
+                    None,
+                ),
+                ref e2 @ TrainError::TooLarge { field, .. } => ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    "job_too_large",
+                    e2.to_string(),
+                    Some(field),
+                ),
             },
             CollectionError::Job(j) => j.into(),
             e @ CollectionError::ExperienceNotFound { .. } => ApiError::new(

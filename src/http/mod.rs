@@ -6,9 +6,11 @@
 
 pub mod error;
 pub mod extract;
+pub mod guard;
 pub mod metrics;
 pub mod openapi;
 pub mod routes;
+mod serve;
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -26,6 +28,7 @@ use serde_json::Value;
 use safeauto_collection::Service;
 
 use error::ApiError;
+pub use guard::{AllowedHosts, Limits};
 use metrics::{Metrics, RequestLabels, RouteLabels};
 pub use routes::pipeline::PipelineConfig;
 
@@ -37,6 +40,7 @@ pub struct AppState {
     pub svc: Arc<Service>,
     pub metrics: Arc<Metrics>,
     pub pipeline: PipelineConfig,
+    pub limits: Limits,
 }
 
 /// How a server is configured.
@@ -46,6 +50,8 @@ pub struct ServerConfig {
     pub max_body: usize,
     /// The MLLM `/drive` uses.
     pub pipeline: PipelineConfig,
+    /// Timeouts, the connection cap and the Host allow-list.
+    pub limits: Limits,
 }
 
 impl Default for ServerConfig {
@@ -53,6 +59,7 @@ impl Default for ServerConfig {
         ServerConfig {
             max_body: DEFAULT_MAX_BODY,
             pipeline: PipelineConfig::default(),
+            limits: Limits::default(),
         }
     }
 }
@@ -79,6 +86,21 @@ struct Health {
 
 async fn healthz() -> Json<Health> {
     Json(Health { status: "ok" })
+}
+
+/// Ready when every collection on disk serves; otherwise 503 naming the ones that do not.
+async fn readyz(State(st): State<AppState>) -> Response {
+    let failed = st.svc.failed();
+    let status = if failed.is_empty() {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    let body = serde_json::json!({
+        "status": if failed.is_empty() { "ready" } else { "degraded" },
+        "failed": failed,
+    });
+    (status, Json(body)).into_response()
 }
 
 async fn metrics_text(State(st): State<AppState>) -> Response {
@@ -140,14 +162,23 @@ async fn track(
 pub fn router(state: AppState, max_body: usize) -> Router {
     Router::new()
         .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_text))
         .route("/openapi.json", get(openapi_json))
         .merge(routes::collections::routes())
         .merge(routes::points::routes())
-        .merge(routes::search::routes())
+        .merge(
+            routes::search::routes().route_layer(middleware::from_fn_with_state(
+                state.clone(),
+                guard::deadline,
+            )),
+        )
         .merge(routes::jobs::routes())
         .merge(routes::pipeline::routes())
         .fallback(not_found)
+        .layer(middleware::from_fn(guard::content_type))
+        .layer(middleware::from_fn_with_state(state.clone(), guard::hosts))
+        .layer(middleware::from_fn(guard::envelope))
         .layer(middleware::from_fn_with_state(state.clone(), track))
         .layer(DefaultBodyLimit::max(max_body))
         .layer(tower_http::trace::TraceLayer::new_for_http())
@@ -168,7 +199,8 @@ impl RunningServer {
         format!("http://{}", self.addr)
     }
 
-    /// Stop accepting, let in-flight requests finish, and wait for the server to end.
+    /// Stop accepting, let in-flight requests finish (within the shutdown grace), and wait for
+    /// the server to end.
     pub async fn stop(mut self) -> std::io::Result<()> {
         if let Some(tx) = self.stop.take() {
             let _ = tx.send(());
@@ -197,22 +229,18 @@ pub async fn start(
     addr: SocketAddr,
     cfg: ServerConfig,
 ) -> std::io::Result<RunningServer> {
+    let limits = cfg.limits.clone();
     let state = AppState {
         svc: svc.clone(),
         metrics: Arc::new(Metrics::new()),
         pipeline: cfg.pipeline,
+        limits: limits.clone(),
     };
     let listener = tokio::net::TcpListener::bind(addr).await?;
     let addr = listener.local_addr()?;
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let app = router(state, cfg.max_body);
-    let task = tokio::spawn(async move {
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async {
-                let _ = rx.await;
-            })
-            .await
-    });
+    let task = tokio::spawn(serve::accept_loop(listener, app, limits, rx));
     tracing::info!(%addr, "listening");
     Ok(RunningServer {
         addr,

@@ -17,6 +17,13 @@ pub const OPERATIONS: &[Operation] = &[
     ("get", "/healthz", "Liveness probe", None, None),
     (
         "get",
+        "/readyz",
+        "Readiness: 503 naming the collections that failed to open",
+        None,
+        None,
+    ),
+    (
+        "get",
         "/metrics",
         "Prometheus metrics (text exposition)",
         None,
@@ -82,6 +89,13 @@ pub const OPERATIONS: &[Operation] = &[
     ),
     (
         "post",
+        "/v1/collections/{c}/train",
+        "Start a projector training job; every parameter is range-checked and the job's memory estimated before it starts",
+        Some("TrainRequest"),
+        None,
+    ),
+    (
+        "post",
         "/v1/collections/{c}/compact",
         "Compact the write-ahead log into a segment",
         None,
@@ -142,6 +156,10 @@ pub fn components() -> Vec<(&'static str, &'static str)> {
             include_str!("../../schemas/query_response.schema.json"),
         ),
         ("Error", include_str!("../../schemas/error.schema.json")),
+        (
+            "TrainRequest",
+            include_str!("../../schemas/train.schema.json"),
+        ),
         ("Verify", include_str!("../../schemas/verify.schema.json")),
         ("Drive", include_str!("../../schemas/drive.schema.json")),
     ]

@@ -21,11 +21,15 @@ impl TestServer {
     }
 
     pub async fn start_with_limit(dir: &Path, max_body: usize) -> TestServer {
-        let svc = Arc::new(safeauto_db::data::open(dir).expect("open service"));
         let cfg = ServerConfig {
             max_body,
             ..ServerConfig::default()
         };
+        Self::start_with(dir, cfg).await
+    }
+
+    pub async fn start_with(dir: &Path, cfg: ServerConfig) -> TestServer {
+        let svc = Arc::new(safeauto_db::data::open(dir).expect("open service"));
         let running = safeauto_db::http::start(svc.clone(), "127.0.0.1:0".parse().unwrap(), cfg)
             .await
             .expect("bind");

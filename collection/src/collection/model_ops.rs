@@ -7,13 +7,32 @@ use super::Collection;
 use crate::embedder::Embedder;
 use crate::error::CollectionError;
 use crate::models;
-use crate::train::{self, TrainOutcome, TrainRequest};
+use crate::train::{self, MemoryEstimate, TrainError, TrainOutcome, TrainRequest, TrainShape};
 
 impl Collection {
     /// Validate a training request against the collection without training: bad input is a
     /// 4xx before a job starts.
-    pub fn precheck_train(&self, req: &TrainRequest) -> Result<(), CollectionError> {
+    pub fn precheck_train(&self, req: &TrainRequest) -> Result<TrainShape, CollectionError> {
         Ok(train::precheck(&self.store, self.conventions(), req)?)
+    }
+
+    /// [`Collection::precheck_train`], then the run's memory estimate against `budget` bytes.
+    pub fn precheck_train_within(
+        &self,
+        req: &TrainRequest,
+        budget: u64,
+    ) -> Result<MemoryEstimate, CollectionError> {
+        let shape = self.precheck_train(req)?;
+        let est = req.memory_estimate(self.schema(), shape);
+        if est.total() > budget {
+            return Err(TrainError::TooLarge {
+                field: est.largest(),
+                needed_mb: est.total().div_ceil(1 << 20),
+                budget_mb: budget >> 20,
+            }
+            .into());
+        }
+        Ok(est)
     }
 
     /// Train a projector on the collection; with `req.activate` it becomes the embedder

@@ -1,16 +1,16 @@
 //! `/v1/collections`: create, list, describe, compact.
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::StatusCode;
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::Serialize;
 
-use safeauto_collection::CollectionInfo;
+use safeauto_collection::{CollectionInfo, CollectionStatus};
 
 use crate::api;
 use crate::http::error::ApiError;
-use crate::http::extract::Body;
+use crate::http::extract::{Body, Path};
 use crate::http::{blocking, AppState};
 
 pub fn routes() -> Router<AppState> {
@@ -25,7 +25,11 @@ pub fn routes() -> Router<AppState> {
 
 #[derive(Serialize)]
 pub struct CollectionList {
+    /// Every collection on disk, served or not.
     pub collections: Vec<String>,
+    /// Each one's state; one that does not serve carries its error and the file at fault
+    /// (relative to the data directory).
+    pub status: Vec<CollectionStatus>,
 }
 
 #[derive(Serialize)]
@@ -44,8 +48,10 @@ async fn create_collection(
 }
 
 async fn list_collections(State(st): State<AppState>) -> Json<CollectionList> {
+    let status = st.svc.statuses();
     Json(CollectionList {
-        collections: st.svc.names(),
+        collections: status.iter().map(|s| s.name.clone()).collect(),
+        status,
     })
 }
 

@@ -1,6 +1,6 @@
 //! Background work: index builds, projector training, the embedder choice, and the job registry.
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::StatusCode;
 use axum::routing::{get, post, put};
 use axum::{Json, Router};
@@ -11,7 +11,7 @@ use safeauto_storage::FieldError;
 
 use crate::api;
 use crate::http::error::ApiError;
-use crate::http::extract::Body;
+use crate::http::extract::{Body, Path};
 use crate::http::{blocking, AppState};
 
 pub fn routes() -> Router<AppState> {

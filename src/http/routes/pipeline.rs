@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::response::{IntoResponse, Response};
 use axum::routing::post;
 use axum::{Json, Router};
@@ -20,7 +20,7 @@ use safeauto_pipeline::Mllm;
 use crate::api;
 use crate::data::bddx::Bddx;
 use crate::http::error::{drive_failure, ApiError};
-use crate::http::extract::Body;
+use crate::http::extract::{Body, Path};
 use crate::http::{blocking, AppState};
 
 /// What the pipeline routes drive with.

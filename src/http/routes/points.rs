@@ -1,13 +1,13 @@
 //! `/v1/collections/{c}/experiences`: ingest (JSON or NDJSON), get and delete by id.
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::Serialize;
 
 use crate::api::collections::ExperienceOut;
 use crate::http::error::ApiError;
-use crate::http::extract::Body;
+use crate::http::extract::{Body, Path};
 use crate::http::metrics::CollectionLabels;
 use crate::http::{blocking, AppState};
 

@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::routing::post;
 use axum::{Json, Router};
 
@@ -11,7 +11,7 @@ use safeauto_collection::CollectionError;
 use crate::api;
 use crate::api::query::{BatchResponse, QueryResponse};
 use crate::http::error::ApiError;
-use crate::http::extract::Body;
+use crate::http::extract::{Body, Path};
 use crate::http::{blocking, AppState};
 
 pub fn routes() -> Router<AppState> {
