@@ -2074,3 +2074,44 @@ async fn every_bad_input_is_refused_and_writes_nothing() {
     assert_eq!(get(&s.url("/v1/collections/bx")).await.1["experiences"], 20);
     s.stop().await;
 }
+
+/// Whatever a client names as `minilm_dir`, the answer says only that the folder is not usable:
+/// it does not tell which server paths exist, are folders, or are readable.
+#[tokio::test]
+async fn minilm_dir_answers_reveal_no_server_paths() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = TestServer::start(dir.path()).await;
+    let r = post(
+        &s.url("/v1/collections"),
+        &json!({"name": "bx", "schema": "bddx"}),
+    )
+    .await;
+    assert_eq!(r.0, 201, "{}", r.1);
+    let rows: Vec<Value> = (0..20)
+        .map(|i| exp(&format!("r{i}"), i as f64, &["HCSKeep"], "v"))
+        .collect();
+    assert_eq!(
+        post(&s.url(ING), &json!({ "experiences": rows })).await.0,
+        200
+    );
+    let mut answers = Vec::new();
+    for p in ["/etc", "/nonexistent", "/dev/zero", "/proc/self", "/root"] {
+        let r = post(
+            &s.url(TRAIN),
+            &json!({"text_encoder": "minilm", "minilm_dir": p}),
+        )
+        .await;
+        assert_error(&r, 400, "invalid_training_data", Some("minilm_dir"));
+        let msg = r.1["error"]["message"]
+            .as_str()
+            .unwrap()
+            .replace(p, "<dir>");
+        answers.push(msg);
+    }
+    assert!(answers.windows(2).all(|w| w[0] == w[1]), "{answers:#?}");
+    assert!(get(&s.url("/v1/jobs")).await.1["jobs"]
+        .as_array()
+        .unwrap()
+        .is_empty());
+    s.stop().await;
+}

@@ -209,6 +209,33 @@ pub async fn envelope(req: Request, next: Next) -> Response {
     out
 }
 
+/// A server-side error names files relative to the data directory: its absolute location is
+/// the server's business (and tells a client where to aim).
+pub async fn relative_paths(State(st): State<AppState>, req: Request, next: Next) -> Response {
+    let resp = next.run(req).await;
+    if !resp.status().is_server_error() {
+        return resp;
+    }
+    let (mut parts, body) = resp.into_parts();
+    let Ok(bytes) = axum::body::to_bytes(body, 1 << 20).await else {
+        return ApiError::new(parts.status, "internal", "error body unreadable", None)
+            .into_response();
+    };
+    let root = st.svc.root().display().to_string();
+    let text = String::from_utf8_lossy(&bytes);
+    let scrubbed = if root.is_empty() || !text.contains(&root) {
+        bytes
+    } else {
+        // Inside JSON strings a path's `/` stays as it is, so a plain replacement finds it.
+        let t = text
+            .replace(&format!("{root}/"), "")
+            .replace(&root, "<data>");
+        parts.headers.remove(header::CONTENT_LENGTH);
+        t.into_bytes().into()
+    };
+    Response::from_parts(parts, axum::body::Body::from(scrubbed))
+}
+
 /// The per-request deadline of the query routes: 503 `deadline_exceeded` past it.
 pub async fn deadline(State(st): State<AppState>, req: Request, next: Next) -> Response {
     let limit = st.limits.query_deadline;

@@ -178,6 +178,10 @@ pub fn router(state: AppState, max_body: usize) -> Router {
         .fallback(not_found)
         .layer(middleware::from_fn(guard::content_type))
         .layer(middleware::from_fn_with_state(state.clone(), guard::hosts))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            guard::relative_paths,
+        ))
         .layer(middleware::from_fn(guard::envelope))
         .layer(middleware::from_fn_with_state(state.clone(), track))
         .layer(DefaultBodyLimit::max(max_body))
