@@ -65,7 +65,7 @@ async fn train_serve_restart_choose_and_reject() {
         &post(&tr, &json!({"epochs": 0})).await,
         400,
         "invalid_value",
-        Some("config"),
+        Some("epochs"),
     );
 
     let q = json!({"control": synth(1, 9)[0]["control"], "predicates": ["HCSStop"], "k": 3});
@@ -129,7 +129,7 @@ async fn train_serve_restart_choose_and_reject() {
     // A cancelled job leaves the current embedder in service.
     let (_, long) = post(
         &s.url("/v1/collections/bx/train"),
-        &json!({"epochs": 100000, "batch": 64}),
+        &json!({"epochs": 10000, "batch": 64}),
     )
     .await;
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
@@ -141,5 +141,41 @@ async fn train_serve_restart_choose_and_reject() {
         get(&s.url("/v1/collections/bx")).await.1["embedder"],
         "baseline"
     );
+    s.stop().await;
+}
+
+/// A learning rate at the top of its range makes this seeded run collapse (every experience
+/// embeds alike): the job fails and the collection keeps its embedder, with no model saved.
+#[tokio::test]
+async fn a_collapsed_model_is_never_activated() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = TestServer::start(dir.path()).await;
+    let r = post(
+        &s.url("/v1/collections"),
+        &json!({"name": "bx", "schema": "bddx"}),
+    )
+    .await;
+    assert_eq!(r.0, 201, "{}", r.1);
+    let r = post(
+        &s.url("/v1/collections/bx/experiences"),
+        &json!({"experiences": synth(300, 1)}),
+    )
+    .await;
+    assert_eq!(r.0, 200, "{}", r.1);
+    let (st, job) = post(
+        &s.url("/v1/collections/bx/train"),
+        &json!({"lr": 1.0, "epochs": 30}),
+    )
+    .await;
+    assert_eq!(st, 202, "{job}");
+    let done = wait(&s, &job).await;
+    assert_eq!(done["state"], "failed", "{done}");
+    assert!(
+        done["error"].as_str().unwrap().contains("diverged"),
+        "{done}"
+    );
+    let info = get(&s.url("/v1/collections/bx")).await.1;
+    assert_eq!(info["embedder"], "baseline", "{info}");
+    assert_eq!(info["models"], json!([]), "{info}");
     s.stop().await;
 }
