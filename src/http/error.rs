@@ -201,6 +201,12 @@ impl From<CollectionError> for ApiError {
             CollectionError::Schema(s) => s.into(),
             CollectionError::Search(e) => match *e {
                 SearchError::Field(f) => f.into(),
+                e @ SearchError::DeadlineExceeded { .. } => ApiError::new(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "deadline_exceeded",
+                    format!("{e} (--query-timeout-s)"),
+                    None,
+                ),
                 e => ApiError::internal("embedding_failed", &e),
             },
             CollectionError::Generation(e) => match *e {

@@ -36,6 +36,25 @@ impl Collection {
     /// Run several queries under one snapshot. Exact, unfiltered queries against an index
     /// generation are scored together as one matrix product.
     pub fn query_batch(&self, qs: &[Query]) -> Result<Vec<QueryResult>, SearchError> {
+        self.query_batch_until(qs, None)
+    }
+
+    /// [`Collection::query_batch`] that stops between queries once `deadline` has passed, so a
+    /// caller that gave up does not leave the work running.
+    pub fn query_batch_until(
+        &self,
+        qs: &[Query],
+        deadline: Option<Instant>,
+    ) -> Result<Vec<QueryResult>, SearchError> {
+        let late = |done: usize| -> Result<(), SearchError> {
+            match deadline {
+                Some(d) if Instant::now() >= d => Err(SearchError::DeadlineExceeded {
+                    done,
+                    total: qs.len(),
+                }),
+                _ => Ok(()),
+            }
+        };
         let t0 = Instant::now();
         let schema = self.store.schema.clone();
         let s = self.store.read();
@@ -47,6 +66,7 @@ impl Collection {
             .iter()
             .map(|q| Self::embed_query(emb.as_ref(), q))
             .collect::<Result<_, _>>()?;
+        late(0)?;
         let generation = self.generation();
         // Batched exact scoring of the index's matrix for the queries that allow it.
         let mut batched: HashMap<usize, Vec<safeauto_index::Hit>> = HashMap::new();
@@ -72,6 +92,7 @@ impl Collection {
         }
         let mut out = Vec::with_capacity(qs.len());
         for (i, q) in qs.iter().enumerate() {
+            late(i)?;
             let tq = Instant::now();
             let qe = &embedded[i];
             let (mut cands, answered) = match &generation {

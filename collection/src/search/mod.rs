@@ -120,6 +120,9 @@ pub enum SearchError {
     Embed(#[from] EmbedError),
     #[error("index search failed")]
     Index(#[source] safeauto_index::IndexError),
+    /// The batch was stopped at its deadline after `done` of its queries.
+    #[error("the deadline passed after {done} of {total} queries")]
+    DeadlineExceeded { done: usize, total: usize },
 }
 
 /// How a query was answered.

@@ -44,10 +44,14 @@ async fn query_batch(
     body.json()?;
     let svc = st.svc.clone();
     let t0 = Instant::now();
+    // The work stops at the deadline too, not only the wait for it.
+    let deadline = t0 + st.limits.query_deadline;
     let results = blocking(move || {
         let coll = svc.collection(&c)?;
         let qs = api::query::parse_batch(&body.bytes, coll.schema())?;
-        Ok(coll.query_batch(&qs).map_err(CollectionError::from)?)
+        Ok(coll
+            .query_batch_until(&qs, Some(deadline))
+            .map_err(CollectionError::from)?)
     })
     .await?;
     Ok(Json(BatchResponse {
