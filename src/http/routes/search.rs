@@ -2,7 +2,7 @@
 
 use std::time::Instant;
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::routing::post;
 use axum::{Json, Router};
 
@@ -11,7 +11,7 @@ use safeauto_collection::CollectionError;
 use crate::api;
 use crate::api::query::{BatchResponse, QueryResponse};
 use crate::http::error::ApiError;
-use crate::http::extract::Body;
+use crate::http::extract::{Body, Path};
 use crate::http::{blocking, AppState};
 
 pub fn routes() -> Router<AppState> {
@@ -44,10 +44,14 @@ async fn query_batch(
     body.json()?;
     let svc = st.svc.clone();
     let t0 = Instant::now();
+    // The work stops at the deadline too, not only the wait for it.
+    let deadline = t0 + st.limits.query_deadline;
     let results = blocking(move || {
         let coll = svc.collection(&c)?;
         let qs = api::query::parse_batch(&body.bytes, coll.schema())?;
-        Ok(coll.query_batch(&qs).map_err(CollectionError::from)?)
+        Ok(coll
+            .query_batch_until(&qs, Some(deadline))
+            .map_err(CollectionError::from)?)
     })
     .await?;
     Ok(Json(BatchResponse {
