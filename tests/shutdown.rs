@@ -6,41 +6,22 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
-use common::BIN;
 use serde_json::{json, Value};
 
 const BOUND: Duration = Duration::from_secs(30);
 
+/// The child and its `host:port`.
 fn serve(data: &Path) -> (Child, String) {
-    let mut child = Command::new(BIN)
-        .args([
-            "serve",
-            "--addr",
-            "127.0.0.1:0",
-            "--shutdown-grace-s",
-            "20",
-            "--data",
-        ])
-        .arg(data)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn server");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut line = String::new();
-    BufReader::new(stdout)
-        .read_line(&mut line)
-        .expect("read listening line");
-    let addr = line
-        .trim()
-        .strip_prefix("listening on http://")
-        .expect("listening line")
+    let (child, base) = common::spawn_serve(data, &["--shutdown-grace-s", "20"]);
+    let addr = base
+        .strip_prefix("http://")
+        .expect("an http base URL")
         .to_string();
     (child, addr)
 }

@@ -178,3 +178,30 @@ pub fn import_bddx(data: &str, file: &Path) -> Value {
         "--json",
     ])
 }
+
+/// Spawn the binary's `serve` on a loopback port of its choosing with `extra` flags, and return
+/// the child and the base URL (`http://127.0.0.1:PORT`) from the line it prints once listening.
+pub fn spawn_serve(data: &Path, extra: &[&str]) -> (std::process::Child, String) {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(BIN)
+        .args(["serve", "--addr", "127.0.0.1:0"])
+        .args(extra)
+        .arg("--data")
+        .arg(data)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn server");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("read listening line");
+    let base = line
+        .trim()
+        .strip_prefix("listening on ")
+        .expect("listening line")
+        .to_string();
+    (child, base)
+}
