@@ -68,6 +68,30 @@ fn read_until_closed(mut c: TcpStream) -> (Vec<u8>, bool) {
     }
 }
 
+/// A connection the server is serving: a keep-alive `GET /healthz` answered 200 on it.
+fn hold_slot(a: &str) -> TcpStream {
+    let t0 = Instant::now();
+    loop {
+        let mut c = TcpStream::connect(a).unwrap();
+        c.set_read_timeout(Some(BOUND)).unwrap();
+        c.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+            .unwrap();
+        let mut head = Vec::new();
+        let mut buf = [0u8; 4096];
+        while !head.windows(4).any(|w| w == b"\r\n\r\n") {
+            match c.read(&mut buf) {
+                Ok(0) | Err(_) => break,
+                Ok(n) => head.extend_from_slice(&buf[..n]),
+            }
+        }
+        if head.starts_with(b"HTTP/1.1 200") {
+            return c;
+        }
+        assert!(t0.elapsed() < BOUND, "no connection slot came free");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 fn json_body(resp: &[u8]) -> Value {
     let text = String::from_utf8_lossy(resp);
     let body = text.split("\r\n\r\n").nth(1).unwrap_or("");
@@ -143,9 +167,10 @@ async fn connections_past_the_cap_get_a_503_envelope() {
     let (_d, s) = server(limits).await;
     let a = addr(&s);
     let resp = tokio::task::spawn_blocking(move || {
-        // Two idle connections hold both slots.
-        let hold: Vec<TcpStream> = (0..2).map(|_| TcpStream::connect(&a).unwrap()).collect();
-        std::thread::sleep(Duration::from_millis(200));
+        // Two keep-alive connections hold both slots. Each is proven to hold one by a served
+        // request; a 503 means an earlier connection (the set-up request's) had not yet
+        // released its slot, so that one is retried.
+        let hold: Vec<TcpStream> = (0..2).map(|_| hold_slot(&a)).collect();
         let mut c = TcpStream::connect(&a).unwrap();
         c.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
             .unwrap();
