@@ -603,14 +603,14 @@ fn ingest_cases(t: &mut Table) {
         Some("content-type"),
     );
     t.raw(
-        "Arrow not served here",
+        "Arrow body that is not a stream",
         "POST",
         ING,
         Some("application/vnd.apache.arrow.stream"),
         "ARROW1",
-        415,
-        "unsupported_media_type",
-        Some("content-type"),
+        400,
+        "malformed_arrow",
+        Some("$"),
     );
     let many: Vec<Value> = (0..200_001).map(|_| json!({})).collect();
     t.json(

@@ -1,5 +1,6 @@
-//! Ingest bodies: `{"experiences": [...]}` (JSON) or one experience per line (NDJSON). A batch
-//! is validated whole before anything is written: every item or nothing.
+//! Ingest bodies: `{"experiences": [...]}` (JSON), one experience per line (NDJSON) or an Arrow
+//! IPC stream (columns as in `data::columnar`). A batch is validated whole before anything is
+//! written: every item or nothing.
 
 use std::fmt;
 
@@ -12,6 +13,7 @@ use safeauto_storage::experience::{
 use safeauto_storage::{Experience, FieldError, Schema};
 
 use super::decode;
+use crate::data::columnar;
 
 /// Most experiences accepted in one batch.
 pub const MAX_BATCH: usize = 200_000;
@@ -85,30 +87,34 @@ pub fn validate_batch(
     drafts: Vec<ExperienceDraft>,
     schema: &Schema,
 ) -> Result<Vec<Experience>, FieldError> {
+    validate_batch_at(drafts, schema, 0)
+}
+
+/// Validate drafts that are rows `first..` of a longer input (a file read batch by batch), so
+/// errors name the row of the input.
+pub fn validate_batch_at(
+    drafts: Vec<ExperienceDraft>,
+    schema: &Schema,
+    first: usize,
+) -> Result<Vec<Experience>, FieldError> {
     if drafts.len() > MAX_BATCH {
-        return Err(FieldError::new(
-            "batch_too_large",
-            "experiences",
-            format!(
-                "{} experiences in one batch; the limit is {MAX_BATCH}",
-                drafts.len()
-            ),
-        ));
+        return Err(too_large(drafts.len()));
     }
     let batch: Vec<Experience> = drafts
         .into_iter()
         .enumerate()
-        .map(|(i, d)| validate(d, &format!("experiences[{i}]"), schema))
+        .map(|(i, d)| validate(d, &format!("experiences[{}]", first + i), schema))
         .collect::<Result<_, _>>()?;
-    reject_duplicate_ids(&batch)?;
+    reject_duplicate_ids(&batch, first)?;
     Ok(batch)
 }
 
 /// One id twice in a batch is refused: with last-wins, a batch of 2 would store 1 and the
 /// client would never learn which of its two experiences it lost.
-fn reject_duplicate_ids(batch: &[Experience]) -> Result<(), FieldError> {
+fn reject_duplicate_ids(batch: &[Experience], first: usize) -> Result<(), FieldError> {
     let mut seen = std::collections::HashMap::with_capacity(batch.len());
     for (i, e) in batch.iter().enumerate() {
+        let i = first + i;
         if let Some(first) = seen.insert(e.id.as_str(), i) {
             return Err(FieldError::new(
                 "duplicate_id",
@@ -156,6 +162,38 @@ pub fn from_ndjson(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, Fie
             }
             Err(DecodeError::Shape(f)) => return Err(f),
         }
+    }
+    validate_batch(drafts, schema)
+}
+
+fn too_large(n: usize) -> FieldError {
+    FieldError::new(
+        "batch_too_large",
+        "experiences",
+        format!("{n} experiences in one batch; the limit is {MAX_BATCH}"),
+    )
+}
+
+/// An Arrow IPC stream ingest body: every record batch of the stream, decoded into drafts
+/// (rows numbered across batches), then validated as one batch.
+pub fn from_arrow(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, FieldError> {
+    let malformed = |e: arrow_schema::ArrowError| {
+        FieldError::new(
+            "malformed_arrow",
+            "$",
+            format!("body is not a complete Arrow IPC stream: {e}"),
+        )
+    };
+    let reader = arrow_ipc::reader::StreamReader::try_new(std::io::Cursor::new(bytes), None)
+        .map_err(malformed)?;
+    let mut drafts = Vec::new();
+    for batch in reader {
+        let batch = batch.map_err(malformed)?;
+        if drafts.len() + batch.num_rows() > MAX_BATCH {
+            return Err(too_large(drafts.len() + batch.num_rows()));
+        }
+        let first = drafts.len();
+        drafts.extend(columnar::drafts(&batch, schema, first)?);
     }
     validate_batch(drafts, schema)
 }

@@ -9,6 +9,7 @@
 pub mod collections;
 pub mod decode;
 pub mod drive;
+pub mod export;
 pub mod index;
 pub mod ingest;
 pub mod query;

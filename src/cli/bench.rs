@@ -23,10 +23,19 @@ pub enum BenchCmd {
     /// ANN recall@k vs exact, QPS, p50/p99, build time, index size, open time, cold/warm first
     /// query, exact scan vs memory bandwidth; peers (hnswlib, FAISS) in the same run with --python.
     Recall(Box<super::index::RecallArgs>),
-    /// Ingest throughput (NDJSON over HTTP, BDD-X-shaped with video) and exact-query latency.
+    /// Ingest throughput over HTTP (BDD-X-shaped with video) for each body format, each into a
+    /// fresh server in the same run, and exact-query latency.
     Ingest {
         #[arg(long, default_value_t = 100_000)]
         n: usize,
+        /// Body formats to time, one after the other.
+        #[arg(
+            long,
+            value_enum,
+            value_delimiter = ',',
+            default_value = "json,ndjson,arrow"
+        )]
+        format: Vec<IngestFormat>,
         /// Experiences per request.
         #[arg(long, default_value_t = 1000)]
         batch: usize,
@@ -85,13 +94,26 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
         match cmd {
             BenchCmd::Ingest {
                 n,
+                format,
                 batch,
                 concurrency,
                 queries,
                 no_video,
                 seed,
                 json,
-            } => bench_ingest(n, batch, concurrency, queries, !no_video, seed, json).await,
+            } => {
+                bench_ingest(
+                    &format,
+                    n,
+                    batch,
+                    concurrency,
+                    queries,
+                    !no_video,
+                    seed,
+                    json,
+                )
+                .await
+            }
             BenchCmd::Http {
                 n,
                 concurrency,
@@ -194,47 +216,101 @@ impl Server {
     }
 }
 
-fn ndjson_batches(n: usize, batch: usize, video: bool, seed: u64) -> Vec<String> {
+/// How an ingest body is encoded.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IngestFormat {
+    Json,
+    Ndjson,
+    Arrow,
+}
+
+impl IngestFormat {
+    fn name(self) -> &'static str {
+        match self {
+            IngestFormat::Json => "json",
+            IngestFormat::Ndjson => "ndjson",
+            IngestFormat::Arrow => "arrow",
+        }
+    }
+
+    fn content_type(self) -> &'static str {
+        match self {
+            IngestFormat::Json => "application/json",
+            IngestFormat::Ndjson => "application/x-ndjson",
+            IngestFormat::Arrow => "application/vnd.apache.arrow.stream",
+        }
+    }
+}
+
+/// The request bodies of an ingest run, encoded as a client would.
+fn ingest_bodies(
+    format: IngestFormat,
+    n: usize,
+    batch: usize,
+    video: bool,
+    seed: u64,
+    schema: &Schema,
+) -> Result<Vec<Vec<u8>>, CliError> {
     let bar = Progress::new(n as u64, "generate");
-    let mut out = Vec::new();
-    let mut cur = String::new();
-    let mut in_batch = 0;
-    for row in Synth::new(SynthConfig {
+    let rows: Vec<_> = Synth::new(SynthConfig {
         n,
         seed,
         video,
         id_prefix: "b".into(),
-    }) {
-        cur.push_str(&row.to_json().to_string());
-        cur.push('\n');
-        in_batch += 1;
-        if in_batch == batch {
-            out.push(std::mem::take(&mut cur));
-            in_batch = 0;
-        }
-        bar.inc(1);
-    }
-    if !cur.is_empty() {
-        out.push(cur);
+    })
+    .collect();
+    let mut out = Vec::new();
+    for chunk in rows.chunks(batch.max(1)) {
+        let body = match format {
+            IngestFormat::Json => {
+                let items: Vec<Value> = chunk.iter().map(|r| r.to_json()).collect();
+                json!({ "experiences": items }).to_string().into_bytes()
+            }
+            IngestFormat::Ndjson => {
+                let mut s = String::new();
+                for r in chunk {
+                    s.push_str(&r.to_json().to_string());
+                    s.push('\n');
+                }
+                s.into_bytes()
+            }
+            IngestFormat::Arrow => {
+                let exps = chunk
+                    .iter()
+                    .map(|r| r.to_experience(schema))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let refs: Vec<_> = exps
+                    .iter()
+                    .map(|e| safeauto_storage::RowRef::Mem(e, 0))
+                    .collect();
+                let b = crate::data::columnar::batch(&refs, schema, None)
+                    .map_err(|e| CliError::Other(format!("arrow batch: {e}")))?;
+                let mut w = arrow_ipc::writer::StreamWriter::try_new(Vec::new(), &b.schema())
+                    .and_then(|mut w| {
+                        w.write(&b)?;
+                        w.finish()?;
+                        Ok(w)
+                    })
+                    .map_err(|e| CliError::Other(format!("arrow stream: {e}")))?;
+                std::mem::take(w.get_mut())
+            }
+        };
+        bar.inc(chunk.len() as u64);
+        out.push(body);
     }
     bar.finish();
-    out
+    Ok(out)
 }
 
 async fn post(
     client: &reqwest::Client,
     url: &str,
-    body: String,
-    ndjson: bool,
+    body: Vec<u8>,
+    content_type: &str,
 ) -> Result<Value, CliError> {
-    let ct = if ndjson {
-        "application/x-ndjson"
-    } else {
-        "application/json"
-    };
     let r = client
         .post(url)
-        .header("content-type", ct)
+        .header("content-type", content_type)
         .body(body)
         .send()
         .await
@@ -250,21 +326,23 @@ async fn post(
     Ok(v)
 }
 
-async fn bench_ingest(
+/// One timed ingest of `n` experiences into a fresh server; returns the server (for the query
+/// part) and the figures.
+async fn ingest_run(
+    format: IngestFormat,
     n: usize,
     batch: usize,
     concurrency: usize,
-    queries: usize,
     video: bool,
     seed: u64,
-    json: bool,
-) -> Result<(), CliError> {
+) -> Result<(Server, Value), CliError> {
     let server = start_server().await?;
-    let batches = ndjson_batches(n, batch, video, seed);
-    let bytes: usize = batches.iter().map(String::len).sum();
+    let schema = server.svc.collection("bench")?.schema().as_ref().clone();
+    let batches = ingest_bodies(format, n, batch, video, seed, &schema)?;
+    let bytes: usize = batches.iter().map(Vec::len).sum();
     let client = reqwest::Client::new();
     let url = format!("{}/experiences", server.base);
-    let bar = Progress::new(n as u64, "ingest");
+    let bar = Progress::new(n as u64, format.name());
     let t0 = Instant::now();
     let queue = Arc::new(parking_lot::Mutex::new(batches.into_iter()));
     let mut tasks = Vec::new();
@@ -277,7 +355,7 @@ async fn bench_ingest(
                 let Some(body) = queue.lock().next() else {
                     break;
                 };
-                let v = post(&client, &url, body, true).await?;
+                let v = post(&client, &url, body, format.content_type()).await?;
                 let a = v["accepted"].as_u64().unwrap_or(0);
                 accepted += a;
                 bar_inc.inc(a);
@@ -291,7 +369,42 @@ async fn bench_ingest(
     }
     let secs = t0.elapsed().as_secs_f64();
     bar.finish();
-    // Exact-query latency over the same data, through HTTP and in-process.
+    let figures = json!({
+        "format": format.name(),
+        "experiences": accepted,
+        "seconds": secs,
+        "per_second": accepted as f64 / secs,
+        "body_mb": bytes as f64 / 1e6,
+        "mb_per_second": bytes as f64 / secs / 1e6,
+    });
+    Ok((server, figures))
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn bench_ingest(
+    formats: &[IngestFormat],
+    n: usize,
+    batch: usize,
+    concurrency: usize,
+    queries: usize,
+    video: bool,
+    seed: u64,
+    json: bool,
+) -> Result<(), CliError> {
+    let mut runs = Vec::new();
+    let mut last = None;
+    for &f in formats {
+        let (server, figures) = ingest_run(f, n, batch, concurrency, video, seed).await?;
+        if let Some(prev) = last.replace(server) {
+            Server::stop(prev).await;
+        }
+        runs.push(figures);
+    }
+    let Some(server) = last else {
+        return Err(CliError::Input("--format: give at least one format".into()));
+    };
+    let client = reqwest::Client::new();
+    // Exact-query latency over the data of the last run, through HTTP and in-process.
     let qrows: Vec<Value> = Synth::new(SynthConfig {
         n: queries,
         seed: seed + 1,
@@ -310,29 +423,40 @@ async fn bench_ingest(
     .collect();
     // The first query fits the embedder and fills the embedding cache: time it on its own.
     let qurl = format!("{}/query", server.base);
+    let ct = IngestFormat::Json.content_type();
     let tw = Instant::now();
     if let Some(q) = qrows.first() {
-        post(&client, &qurl, q.to_string(), false).await?;
+        post(&client, &qurl, q.to_string().into_bytes(), ct).await?;
     }
     let warmup_ms = tw.elapsed().as_secs_f64() * 1e3;
     let mut http_ms = Vec::new();
     let mut engine_ms = Vec::new();
     for q in &qrows {
         let t = Instant::now();
-        let v = post(&client, &qurl, q.to_string(), false).await?;
+        let v = post(&client, &qurl, q.to_string().into_bytes(), ct).await?;
         http_ms.push(t.elapsed().as_secs_f64() * 1e3);
         engine_ms.push(v["took_ms"].as_f64().unwrap_or(f64::NAN));
     }
     http_ms.sort_by(f64::total_cmp);
     engine_ms.sort_by(f64::total_cmp);
+    let rate = |name: &str| {
+        runs.iter()
+            .find(|r| r["format"] == name)
+            .and_then(|r| r["per_second"].as_f64())
+    };
+    let mut ratios = serde_json::Map::new();
+    for (a, b) in [("arrow", "json"), ("arrow", "ndjson"), ("ndjson", "json")] {
+        if let (Some(x), Some(y)) = (rate(a), rate(b)) {
+            ratios.insert(format!("{a}_over_{b}"), json!(x / y));
+        }
+    }
     let report = json!({
-        "experiences": accepted,
+        "experiences": n,
         "video": video,
         "batch": batch,
         "concurrency": concurrency,
-        "ingest_seconds": secs,
-        "ingest_per_second": accepted as f64 / secs,
-        "ingest_mb_per_second": bytes as f64 / secs / 1e6,
+        "ingest": runs,
+        "ratios": ratios,
         "exact_query": {
             "queries": qrows.len(),
             "first_query_ms_fit_and_cache": warmup_ms,
@@ -345,16 +469,28 @@ async fn bench_ingest(
     });
     server.stop().await;
     emit(json, &report, || {
-        format!(
-            "ingest: {accepted} experiences ({}) in {secs:.1} s = {:.0} experiences/s ({:.1} MB/s NDJSON over HTTP, batch {batch}, {concurrency} connection(s))\n\
-             exact top-10 query at {accepted}: p50 {:.2} ms / p99 {:.2} ms over HTTP; engine p50 {:.2} ms (first query, which fits the embedder: {warmup_ms:.0} ms)",
-            if video { "with 1024-d video" } else { "no video" },
-            accepted as f64 / secs,
-            bytes as f64 / secs / 1e6,
+        let mut s = String::new();
+        for r in &runs {
+            s.push_str(&format!(
+                "ingest {:>6}: {} experiences ({}) in {:.1} s = {:.0} experiences/s ({:.1} MB/s over HTTP, batch {batch}, {concurrency} connection(s))\n",
+                r["format"].as_str().unwrap_or(""),
+                r["experiences"],
+                if video { "with 1024-d video" } else { "no video" },
+                r["seconds"].as_f64().unwrap_or(0.0),
+                r["per_second"].as_f64().unwrap_or(0.0),
+                r["mb_per_second"].as_f64().unwrap_or(0.0),
+            ));
+        }
+        for (k, v) in &ratios {
+            s.push_str(&format!("{k}: {:.2}x\n", v.as_f64().unwrap_or(0.0)));
+        }
+        s.push_str(&format!(
+            "exact top-10 query at {n}: p50 {:.2} ms / p99 {:.2} ms over HTTP; engine p50 {:.2} ms (first query, which fits the embedder: {warmup_ms:.0} ms)",
             percentile(&http_ms, 50.0),
             percentile(&http_ms, 99.0),
             percentile(&engine_ms, 50.0),
-        )
+        ));
+        s
     });
     Ok(())
 }
@@ -407,7 +543,13 @@ async fn bench_http(
         .build()
         .map_err(|e| CliError::Other(e.to_string()))?;
     let url = format!("{}/query", server.base);
-    post(&client, &url, bodies[0].clone(), false).await?; // warm-up: fit + cache
+    post(
+        &client,
+        &url,
+        bodies[0].clone().into_bytes(),
+        "application/json",
+    )
+    .await?; // warm-up: fit + cache
     let mut results = Vec::new();
     for &c in levels {
         let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
@@ -424,7 +566,13 @@ async fn bench_http(
                         break;
                     }
                     let t = Instant::now();
-                    post(&client, &url, bodies[i % bodies.len()].clone(), false).await?;
+                    post(
+                        &client,
+                        &url,
+                        bodies[i % bodies.len()].clone().into_bytes(),
+                        "application/json",
+                    )
+                    .await?;
                     lat.push(t.elapsed().as_secs_f64() * 1e3);
                 }
                 Ok::<Vec<f64>, CliError>(lat)

@@ -29,7 +29,7 @@ pub fn load_schema(spec: &str) -> Result<Schema, CliError> {
 }
 
 /// The named collection, created with `schema` if it does not exist yet.
-fn ensure(svc: &Service, name: &str, schema: &str) -> Result<(), CliError> {
+pub(super) fn ensure(svc: &Service, name: &str, schema: &str) -> Result<(), CliError> {
     match svc.collection(name) {
         Err(CollectionError::Store(StoreError::NotFound(_))) => {
             svc.create(name, load_schema(schema)?)?;

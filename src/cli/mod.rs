@@ -6,6 +6,7 @@ mod crash;
 mod data;
 mod demo;
 mod demo_ml;
+mod files;
 mod index;
 mod pipeline;
 mod progress;
@@ -226,6 +227,9 @@ pub enum Cmd {
         #[command(subcommand)]
         format: ImportFormat,
     },
+    /// Write a collection to a Parquet file or an Arrow IPC stream file (the columns Arrow
+    /// ingest reads), batch by batch.
+    Export(files::ExportArgs),
     /// Query a collection.
     Query(data::QueryArgs),
     /// Generate seeded synthetic BDD-X-shaped experiences (JSONL to a file, or straight into a collection).
@@ -318,6 +322,12 @@ pub enum Cmd {
 
 #[derive(Subcommand, Debug)]
 pub enum ImportFormat {
+    /// A Parquet file, read by record batches (columns as Arrow ingest reads them; `--video
+    /// COL` etc. map other names). Every row is validated before the first is written.
+    Parquet(files::ParquetArgs),
+    /// `.npy` arrays (memory-mapped) with one id per line of a text file, and optionally a
+    /// Parquet file of the other columns. Every row is validated before the first is written.
+    Npy(files::NpyArgs),
     /// The bddx-real JSONL format (see DEVELOPERS.md).
     BddxReal {
         #[command(flatten)]
@@ -427,6 +437,13 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     json,
                 },
         } => data::import_bddx_real(&data.data, &collection, &file, create, json.json),
+        Cmd::Import {
+            format: ImportFormat::Parquet(a),
+        } => files::import_parquet(a),
+        Cmd::Import {
+            format: ImportFormat::Npy(a),
+        } => files::import_npy(a),
+        Cmd::Export(a) => files::export(a),
         Cmd::Query(a) => data::query(a),
         Cmd::Synth(a) => data::synth(a),
         Cmd::Compact { data, collection } => {

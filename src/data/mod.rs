@@ -1,6 +1,8 @@
-//! Data formats: the BDD-X dataset's conventions and row format, and the synthetic generator.
+//! Data formats: the BDD-X dataset's conventions and row format, experiences as Arrow record
+//! batches, and the synthetic generator.
 
 pub mod bddx;
+pub mod columnar;
 pub mod synth;
 
 use std::path::Path;

@@ -18,7 +18,7 @@ use crate::api;
 pub enum Encoding {
     Json,
     Ndjson,
-    /// Reserved for Arrow ingest; no route reads it yet.
+    /// An Arrow IPC stream (ingest only).
     Arrow,
 }
 
@@ -32,7 +32,7 @@ fn unsupported(ct: &str) -> ApiError {
     ApiError::new(
         StatusCode::UNSUPPORTED_MEDIA_TYPE,
         "unsupported_media_type",
-        format!("content type {ct:?}: send application/json or application/x-ndjson"),
+        format!("content type {ct:?}: send application/json, application/x-ndjson or application/vnd.apache.arrow.stream"),
         Some("content-type"),
     )
 }
@@ -95,7 +95,7 @@ impl FromRequest<AppState> for Body {
 }
 
 impl Body {
-    /// The bytes of a JSON body (NDJSON is only for ingest).
+    /// The bytes of a JSON body (NDJSON and Arrow are only for ingest).
     pub fn json(&self) -> Result<&[u8], ApiError> {
         if self.encoding != Encoding::Json {
             return Err(ApiError::new(
@@ -113,7 +113,7 @@ impl Body {
         Ok(match self.encoding {
             Encoding::Json => api::ingest::from_json(&self.bytes, schema),
             Encoding::Ndjson => api::ingest::from_ndjson(&self.bytes, schema),
-            Encoding::Arrow => return Err(unsupported("application/vnd.apache.arrow.stream")),
+            Encoding::Arrow => api::ingest::from_arrow(&self.bytes, schema),
         }?)
     }
 }

@@ -48,8 +48,15 @@ pub const OPERATIONS: &[Operation] = &[
     (
         "post",
         "/v1/collections/{c}/experiences",
-        "Ingest a batch (JSON or NDJSON); all-or-nothing; answered once durable",
+        "Ingest a batch (JSON, NDJSON or an Arrow IPC stream); all-or-nothing; answered once durable",
         Some("IngestExperiences"),
+        None,
+    ),
+    (
+        "get",
+        "/v1/collections/{c}/export",
+        "Every experience as an Arrow IPC stream (?with_embedding=true, ?predicates=A,B, ?batch_size=N)",
+        None,
         None,
     ),
     (
@@ -204,6 +211,7 @@ pub fn document() -> Value {
             let mut content = json!({"application/json": {"schema": {"$ref": format!("#/components/schemas/{r}")}}});
             if *r == "IngestExperiences" {
                 content["application/x-ndjson"] = json!({"schema": {"type": "string", "description": "one experience object per line"}});
+                content["application/vnd.apache.arrow.stream"] = json!({"schema": {"type": "string", "format": "binary", "description": "an Arrow IPC stream: id, one FixedSizeList<float32> column per modality, predicates, text, payload"}});
             }
             op["requestBody"] = json!({"required": true, "content": content});
         }

@@ -2,6 +2,7 @@
 //! function of the collection or drive layer, and renders the answer.
 
 pub mod collections;
+pub mod export;
 pub mod jobs;
 pub mod pipeline;
 pub mod points;
