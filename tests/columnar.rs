@@ -309,7 +309,7 @@ async fn export_then_import_gives_identical_experiences() {
     ]);
     let r = post_raw(
         &s.url("/v1/collections/a/experiences"),
-        ipc(&[first.clone()]),
+        ipc(std::slice::from_ref(&first)),
         ARROW,
     )
     .await;

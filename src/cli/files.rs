@@ -465,7 +465,7 @@ pub fn export(a: ExportArgs) -> Result<(), CliError> {
     let bar = Progress::new(ex.len() as u64, "export");
     let n = match a.format {
         ExportFormat::Arrow => ex
-            .write_ipc(BufWriter::new(f))
+            .write_ipc(BufWriter::new(f), |n| bar.inc(n as u64))
             .map_err(|e| CliError::Other(chain(&e)))?,
         ExportFormat::Parquet => {
             let mut w = ArrowWriter::try_new(f, ex.schema(), None)

@@ -614,9 +614,13 @@ impl Export {
         })
     }
 
-    /// Write the export as an Arrow IPC stream, flushing `w` after every batch; returns the rows
-    /// written.
-    pub fn write_ipc<W: std::io::Write>(&self, w: W) -> Result<usize, ExportError> {
+    /// Write the export as an Arrow IPC stream, flushing `w` after every batch (and telling
+    /// `progress` its rows); returns the rows written.
+    pub fn write_ipc<W: std::io::Write>(
+        &self,
+        w: W,
+        mut progress: impl FnMut(usize),
+    ) -> Result<usize, ExportError> {
         let mut out = arrow_ipc::writer::StreamWriter::try_new(w, &self.schema())
             .map_err(ExportError::Write)?;
         let mut n = 0;
@@ -625,6 +629,7 @@ impl Export {
             n += b.num_rows();
             out.write(&b).map_err(ExportError::Write)?;
             out.flush().map_err(ExportError::Write)?;
+            progress(b.num_rows());
         }
         out.finish().map_err(ExportError::Write)?;
         out.flush().map_err(ExportError::Write)?;

@@ -277,13 +277,7 @@ class Client:
                     _slice(text, a, b),
                     _slice(payload, a, b),
                 )
-                r = self._send(
-                    "POST",
-                    f"/v1/collections/{collection}/experiences",
-                    content=_ipc(batch),
-                    headers={"content-type": ARROW_STREAM},
-                ).json()
-                accepted += int(r["accepted"])
+                accepted += self._post_batch(collection, batch)
                 if bar is not None:
                     bar.update(b - a)
         finally:
@@ -300,14 +294,17 @@ class Client:
         table = pa.Table.from_batches([data]) if isinstance(data, pa.RecordBatch) else data
         accepted = 0
         for batch in table.to_batches(max_chunksize=max(1, batch_size)):
-            r = self._send(
-                "POST",
-                f"/v1/collections/{collection}/experiences",
-                content=_ipc(batch),
-                headers={"content-type": ARROW_STREAM},
-            ).json()
-            accepted += int(r["accepted"])
+            accepted += self._post_batch(collection, batch)
         return accepted
+
+    def _post_batch(self, collection: str, batch: pa.RecordBatch) -> int:
+        r = self._send(
+            "POST",
+            f"/v1/collections/{collection}/experiences",
+            content=_ipc(batch),
+            headers={"content-type": ARROW_STREAM},
+        ).json()
+        return int(r["accepted"])
 
     # -- queries -----------------------------------------------------------------------------
 

@@ -82,7 +82,7 @@ async fn export(
             tx: tx.clone(),
             buf: Vec::new(),
         };
-        if let Err(e) = export.write_ipc(w) {
+        if let Err(e) = export.write_ipc(w, |_| {}) {
             tracing::warn!(error = %failed(&e).message, "export stopped");
             // The status is sent already: an error chunk cuts the body short, so the client
             // sees an incomplete stream rather than a complete-looking one.
