@@ -136,6 +136,16 @@ async fn collection(s: &TestServer, name: &str) {
     assert_eq!(r.0, 201, "{}", r.1);
 }
 
+/// A server over a temporary directory with these bddx collections.
+async fn server(collections: &[&str]) -> (tempfile::TempDir, TestServer) {
+    let dir = tempfile::tempdir().unwrap();
+    let s = TestServer::start(dir.path()).await;
+    for c in collections {
+        collection(&s, c).await;
+    }
+    (dir, s)
+}
+
 async fn count(s: &TestServer, name: &str) -> u64 {
     get(&s.url(&format!("/v1/collections/{name}"))).await.1["experiences"]
         .as_u64()
@@ -152,9 +162,7 @@ async fn export(s: &TestServer, name: &str, query: &str) -> (u16, Vec<u8>) {
 
 #[tokio::test]
 async fn arrow_ingest_matches_the_json_path() {
-    let dir = tempfile::tempdir().unwrap();
-    let s = TestServer::start(dir.path()).await;
-    collection(&s, "bx").await;
+    let (_dir, s) = server(&["bx"]).await;
     // Two record batches in one stream: rows are numbered across them.
     let body = ipc(&[good(3, 0), good(2, 3)]);
     let r = post_raw(&s.url("/v1/collections/bx/experiences"), body, ARROW).await;
@@ -185,9 +193,7 @@ async fn arrow_ingest_matches_the_json_path() {
 
 #[tokio::test]
 async fn bad_arrow_bodies_name_row_and_column_and_write_nothing() {
-    let dir = tempfile::tempdir().unwrap();
-    let s = TestServer::start(dir.path()).await;
-    collection(&s, "bx").await;
+    let (_dir, s) = server(&["bx"]).await;
     let url = s.url("/v1/collections/bx/experiences");
     let n = 4;
     let with = |name: &str, col: ArrayRef| {
@@ -296,10 +302,7 @@ async fn bad_arrow_bodies_name_row_and_column_and_write_nothing() {
 
 #[tokio::test]
 async fn export_then_import_gives_identical_experiences() {
-    let dir = tempfile::tempdir().unwrap();
-    let s = TestServer::start(dir.path()).await;
-    collection(&s, "a").await;
-    collection(&s, "b").await;
+    let (_dir, s) = server(&["a", "b"]).await;
     let first = good(10, 0);
     // Rows without video (a null row of the optional modality) and without text.
     let no_video = batch(vec![
