@@ -228,6 +228,26 @@ async fn bad_arrow_bodies_name_row_and_column_and_write_nothing() {
     let nan_control: ArrayRef = Arc::new(
         FixedSizeListArray::try_new(item(), 28, Arc::new(Float32Array::from(nan)), None).unwrap(),
     );
+    // A `payload` column and no plain columns: the text is checked as sent, not merged.
+    let payload_col = |cells: [&str; 4]| {
+        let g = without("video_id");
+        let keep: Vec<usize> = (0..g.num_columns())
+            .filter(|&i| g.schema().field(i).name() != "frame")
+            .collect();
+        let g = g.project(&keep).unwrap();
+        let mut cols: Vec<(String, ArrayRef)> = g
+            .schema()
+            .fields()
+            .iter()
+            .zip(g.columns())
+            .map(|(f, c)| (f.name().clone(), c.clone()))
+            .collect();
+        cols.push((
+            "payload".into(),
+            Arc::new(StringArray::from(cells.to_vec())),
+        ));
+        batch(cols.iter().map(|(f, c)| (f.as_str(), c.clone())).collect())
+    };
     let full = ipc(&[good(n, 0)]);
     let cases: Vec<(&str, Vec<u8>, u16, &str, &str)> = vec![
         (
@@ -276,6 +296,20 @@ async fn bad_arrow_bodies_name_row_and_column_and_write_nothing() {
             "experiences[6].predicates[0]",
         ),
         (
+            "a payload cell that is a JSON list",
+            ipc(&[payload_col(["{}", "{\"a\": 1}", "[1, 2]", "{}"])]),
+            400,
+            "invalid_type",
+            "experiences[2].payload",
+        ),
+        (
+            "a payload cell that is not JSON",
+            ipc(&[payload_col(["{}", "{}", "{}", "{\"a\": "])]),
+            400,
+            "malformed_json",
+            "experiences[3].payload",
+        ),
+        (
             "truncated stream",
             full[..full.len() / 2].to_vec(),
             400,
@@ -297,6 +331,16 @@ async fn bad_arrow_bodies_name_row_and_column_and_write_nothing() {
         assert_eq!(r.1["error"]["field"], field, "{what}: {}", r.1);
         assert_eq!(count(&s, "bx").await, 0, "{what} wrote something");
     }
+    let ok = ipc(&[payload_col([
+        "{}",
+        "{\"a\": [1, {\"b\": null}]}",
+        "{}",
+        "{}",
+    ])]);
+    let r = post_raw(&url, ok, ARROW).await;
+    assert_eq!(r.0, 200, "{}", r.1);
+    let e = get(&s.url("/v1/collections/bx/experiences/e1")).await;
+    assert_eq!(e.1["payload"], json!({"a": [1, {"b": null}]}), "{}", e.1);
     s.stop().await;
 }
 

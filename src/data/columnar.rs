@@ -340,7 +340,14 @@ pub fn drafts(
             }
         }
         d.predicates = preds;
-        let mut payload = match payloads.as_ref().and_then(|s| s.get(i)) {
+        let text = payloads.as_ref().and_then(|s| s.get(i));
+        if extra.is_empty() {
+            // Nothing to merge into it: validation checks the text and keeps it as sent.
+            d.payload_text = text.map(str::to_string);
+            out.push(d);
+            continue;
+        }
+        let mut payload = match text {
             None => None,
             Some(text) => match serde_json::from_str::<Value>(text) {
                 Ok(Value::Object(m)) => Some(m),

@@ -395,6 +395,7 @@ impl SynthRow {
             text: Some(self.text.clone()),
             text_embedding: None,
             payload: self.payload.as_object().cloned(),
+            payload_text: None,
             unknown: vec![],
         };
         validate(draft, "", schema)

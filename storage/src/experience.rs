@@ -215,6 +215,10 @@ pub struct ExperienceDraft {
     pub text: Option<String>,
     pub text_embedding: Option<Vec<f32>>,
     pub payload: Option<Map<String, Value>>,
+    /// A payload that is JSON text already (a column of a columnar body): checked to be one
+    /// object and stored as sent, so ingest does not build and re-serialise a tree per row.
+    /// `payload` wins when both are set.
+    pub payload_text: Option<String>,
     /// Keys that are neither a field of an experience nor a modality of the schema.
     pub unknown: Vec<String>,
 }
@@ -335,9 +339,13 @@ pub fn validate(
     if let Some(t) = &d.text_embedding {
         check_vector(t, &join(prefix, "text_embedding"), None)?;
     }
-    let payload = match d.payload {
-        None => "{}".to_string(),
-        Some(p) => Value::Object(p).to_string(),
+    let payload = match (d.payload, d.payload_text) {
+        (Some(p), _) => Value::Object(p).to_string(),
+        (None, Some(t)) => {
+            check_payload_text(&t, &join(prefix, "payload"))?;
+            t
+        }
+        (None, None) => "{}".to_string(),
     };
     Ok(Experience {
         id,
@@ -346,6 +354,35 @@ pub fn validate(
         text: d.text,
         text_embedding: d.text_embedding,
         payload,
+    })
+}
+
+/// Accepts exactly one JSON object, walking it without building a tree.
+struct ObjectOnly;
+
+impl<'de> Visitor<'de> for ObjectOnly {
+    type Value = ();
+
+    fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+        f.write_str("a JSON object")
+    }
+
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<(), A::Error> {
+        while map.next_entry::<IgnoredAny, IgnoredAny>()?.is_some() {}
+        Ok(())
+    }
+}
+
+fn check_payload_text(text: &str, field: &str) -> Result<(), FieldError> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    let checked = serde::Deserializer::deserialize_map(&mut de, ObjectOnly).and_then(|()| de.end());
+    checked.map_err(|e| {
+        let (code, what) = if e.is_syntax() || e.is_eof() {
+            ("malformed_json", "not valid JSON")
+        } else {
+            ("invalid_type", "the payload must be a JSON object")
+        };
+        FieldError::new(code, field, format!("{what}: {e}"))
     })
 }
 
