@@ -514,3 +514,80 @@ async fn unparsable_answers_are_reported_in_the_trace_not_dropped() {
     assert_eq!(t["unparsable"], json!(["action", "control"]));
     assert!(o["speed"].is_null() && o["course"].is_null());
 }
+
+/// `/verify` with the answer's probabilities reports their product of experts with the MLN: a
+/// posterior that puts most mass on accelerating at a red light is overruled by the hard rule
+/// towards its stopping alternative, and bad probabilities name their field.
+#[tokio::test]
+async fn verify_combines_answer_probabilities_with_the_mln() {
+    let (_d, s, _stop) = server(PipelineConfig::default()).await;
+    let url = format!("{s}/v1/collections/bx/verify");
+    let probs = json!([
+        {"actions": ["Accelerate"], "probability": 0.7},
+        {"actions": ["Stop"], "probability": 0.2},
+        {"actions": ["Keep"], "probability": 0.1}
+    ]);
+    let body = |extra: Value| {
+        let mut b =
+            json!({"mllm_actions": ["Accelerate"], "predicates": ["SolidRedLight", "HCSStop"]});
+        for (k, v) in extra.as_object().unwrap() {
+            b[k] = v.clone();
+        }
+        b
+    };
+    let (st, v) = post(&url, &body(json!({"answer_probabilities": probs}))).await;
+    assert_eq!(st, 200, "{v}");
+    assert_eq!(v["hard_violation"], true);
+    let c = &v["combined"];
+    let world: Vec<String> = serde_json::from_value(c["world"].clone()).unwrap();
+    assert!(!world.contains(&"Accelerate".to_string()), "{c}");
+    let p = c["probability"].as_f64().unwrap();
+    assert!(p > 0.0 && p <= 1.0, "{c}");
+    assert!(c["top"].as_array().is_some_and(|t| !t.is_empty()), "{c}");
+    // Without probabilities there is no combined view.
+    let (_, plain) = post(&url, &body(json!({}))).await;
+    assert!(plain.get("combined").is_none(), "{plain}");
+    // The weight moves the combination: with the MLN's vote at 0 the answer's own order rules
+    // among the allowed worlds (Stop over Keep).
+    let (_, w0) = post(
+        &url,
+        &body(json!({"answer_probabilities": probs, "mln_weight": 0.0})),
+    )
+    .await;
+    assert_eq!(w0["combined"]["world"], json!(["Stop"]), "{w0}");
+
+    for (extra, code, field) in [
+        (
+            json!({"answer_probabilities": [{"actions": ["Stop"], "probability": 1.5}]}),
+            "invalid_value",
+            "answer_probabilities[0].probability",
+        ),
+        (
+            json!({"answer_probabilities": [{"actions": ["Stop"], "probability": 0.5}, {"actions": ["Stop", "Fly"], "probability": 0.5}]}),
+            "unknown_action",
+            "answer_probabilities[1].actions[1]",
+        ),
+        (
+            json!({"answer_probabilities": [{"actions": ["Stop"], "probability": -0.1}]}),
+            "invalid_value",
+            "answer_probabilities[0].probability",
+        ),
+        (
+            json!({"answer_probabilities": []}),
+            "invalid_value",
+            "answer_probabilities",
+        ),
+        (
+            json!({"answer_probabilities": [{"actions": ["Stop"], "probability": 0.0}]}),
+            "invalid_value",
+            "answer_probabilities",
+        ),
+        (
+            json!({"answer_probabilities": probs, "mln_weight": -1}),
+            "invalid_value",
+            "mln_weight",
+        ),
+    ] {
+        assert_error(&post(&url, &body(extra)).await, 400, code, Some(field));
+    }
+}

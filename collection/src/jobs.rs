@@ -23,6 +23,8 @@ pub enum JobKind {
     Index,
     /// Projector training.
     Train,
+    /// Training the learned driving policy (defined by the drive layer).
+    TrainPolicy,
 }
 
 /// What a finished job produced.
@@ -31,6 +33,9 @@ pub enum JobKind {
 pub enum JobOutput {
     Index(BuildSummary),
     Train(TrainOutcome),
+    /// The report of work a layer above defines (the learned policy's training), rendered as
+    /// it would be answered: this crate does not know its type.
+    Report(serde_json::Value),
 }
 
 #[derive(Debug, thiserror::Error)]

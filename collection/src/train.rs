@@ -53,7 +53,7 @@ pub enum TextSource {
 }
 
 /// A training request (REST body and CLI flags).
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainRequest {
     pub epochs: usize,
@@ -101,6 +101,33 @@ impl Default for TrainRequest {
             fused_tau: 1.0,
             activate: true,
         }
+    }
+}
+
+/// Presets `train` accepts: the paper's setup and the best measured variant (the default).
+pub const PRESETS: [&str; 2] = ["paper", "contrastive"];
+
+impl TrainRequest {
+    /// The request a ranking preset of the embed crate trains with (`paper`: the paper's setup,
+    /// [`TrainRequest::default`]; `contrastive`: the best measured variant on bddx-real dev).
+    /// `None` for a name not in [`PRESETS`].
+    pub fn preset(name: &str) -> Option<TrainRequest> {
+        if !PRESETS.contains(&name) {
+            return None;
+        }
+        let (p, t) = safeauto_embed::retrieval::preset(name)?.configs(&ProjectorConfig::bddx());
+        Some(TrainRequest {
+            epochs: t.epochs,
+            batch: t.batch_size,
+            lr: t.lr,
+            tau: t.tau,
+            seed: t.seed,
+            raw_control: p.control_norm == ControlNorm::Raw,
+            kinematic: p.control_features == ControlFeatures::Kinematic,
+            label_weight: t.label_weight,
+            fused_tau: t.fused_tau,
+            ..TrainRequest::default()
+        })
     }
 }
 
@@ -602,4 +629,28 @@ pub fn train(
         summary,
     };
     Ok((ProjectorEmbedder::new(id, model, &schema), outcome))
+}
+
+#[cfg(test)]
+mod preset_tests {
+    use super::TrainRequest;
+
+    #[test]
+    fn paper_preset_is_the_default_request_and_contrastive_differs_where_measured() {
+        assert_eq!(TrainRequest::preset("paper"), Some(TrainRequest::default()));
+        let c = TrainRequest::preset("contrastive").unwrap();
+        assert_eq!(
+            (
+                c.epochs,
+                c.batch,
+                c.kinematic,
+                c.label_weight,
+                c.tau,
+                c.fused_tau
+            ),
+            (300, 512, true, 0.8, 0.1, 0.1)
+        );
+        assert!(TrainRequest::preset("small-batch").is_none());
+        assert!(TrainRequest::preset("nonesuch").is_none());
+    }
 }

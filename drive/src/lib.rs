@@ -1,18 +1,20 @@
 //! safeauto-drive: where the database, the driving pipeline and the MLN meet.
 //!
-//! - [`rules`]: the shipped MLN rule sets (compiled once per process) and `/verify`;
-//! - [`verifier`]: the MLN as the pipeline's `ActionVerifier`;
+//! - [`rules`]: the shipped MLN rule sets (compiled once per process) and `/verify`'s types;
+//! - [`verifier`]: the MLN as the pipeline's `ActionVerifier`, and `/verify` (with the combined view);
 //! - [`retrieve`]: the [`Retriever`] seam between the pipeline and a collection;
 //! - [`drive`]: prepare (retrieve), prompt and drive one situation;
 //! - [`eval`]: drive labelled situations and score them;
 //! - [`mllm`]: which MLLM answers;
-//! - [`policy`]: training the learned policy on a collection, and loading it.
+//! - [`policy`]: training the learned policy on a collection, and loading it;
+//! - [`policy_job`]: that training as a service job, and the policies a server keeps loaded.
 
 pub mod drive;
 pub mod error;
 pub mod eval;
 pub mod mllm;
 pub mod policy;
+pub mod policy_job;
 pub mod retrieve;
 pub mod rules;
 pub mod verifier;
@@ -24,6 +26,7 @@ pub use mllm::{build_mllm, openai_config, MllmChoice};
 pub use policy::{
     load_policy, train_policy, PolicyTrainError, PolicyTrainProgress, PolicyTrainReport,
 };
+pub use policy_job::{start_policy_job, PolicyCache, PolicyTrainRequest};
 pub use retrieve::{CollectionRetriever, ExperienceReader, Retriever, Situation};
 pub use rules::{Family, RuleSet, VerifyRequest, VerifyResponse, VerifyServiceError};
 pub use verifier::MlnVerifier;

@@ -6,6 +6,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use serde::Serialize;
 
@@ -48,6 +49,8 @@ pub enum PolicyTrainError {
     },
     #[error("collection {0:?} has no trained policy (run `train-policy` first)")]
     NoPolicy(String),
+    #[error("policy training cancelled")]
+    Cancelled,
 }
 
 /// Where training is.
@@ -85,7 +88,8 @@ pub fn policy_examples(
     retriever: &CollectionRetriever,
     k: usize,
     progress: &mut dyn FnMut(PolicyTrainProgress),
-) -> Result<(Vec<PolicyExample>, usize), DriveServiceError> {
+    cancel: &AtomicBool,
+) -> Result<(Vec<PolicyExample>, usize), PolicyTrainError> {
     let collection = &retriever.collection;
     let stored: Vec<_> = {
         let state = collection.store().read();
@@ -95,6 +99,9 @@ pub fn policy_examples(
     let mut examples = Vec::with_capacity(total);
     let mut skipped = 0;
     for (done, experience) in stored.into_iter().enumerate() {
+        if cancel.load(Ordering::Relaxed) {
+            return Err(PolicyTrainError::Cancelled);
+        }
         let payload = parse_payload(&experience.payload);
         let group = collection
             .conventions()
@@ -145,21 +152,32 @@ pub fn policy_examples(
 }
 
 /// Trains a policy on the collection, chooses its MLN weight for both shipped rule sets and
-/// saves it in the collection's models directory.
+/// saves it in the collection's models directory. `cancel` is looked at between experiences
+/// while retrieving and between the networks' training stages.
 pub fn train_policy(
     retriever: &CollectionRetriever,
     config: &PolicyConfig,
     progress: &mut dyn FnMut(PolicyTrainProgress),
+    cancel: &AtomicBool,
 ) -> Result<PolicyTrainReport, PolicyTrainError> {
-    let (examples, skipped) = policy_examples(retriever, config.k, progress)?;
+    let stop = || {
+        if cancel.load(Ordering::Relaxed) {
+            Err(PolicyTrainError::Cancelled)
+        } else {
+            Ok(())
+        }
+    };
+    let (examples, skipped) = policy_examples(retriever, config.k, progress, cancel)?;
     let mut policy = train(&examples, config, &mut |p| {
         progress(PolicyTrainProgress::Train(p))
     })
     .map_err(PolicyTrainError::Train)?;
+    stop()?;
     let out_of_fold = cross_fit(&examples, config, FOLDS, &mut |fold, p| {
         progress(PolicyTrainProgress::CrossFit { fold, progress: p })
     })
     .map_err(PolicyTrainError::Train)?;
+    stop()?;
     let mut mln_weights = BTreeMap::new();
     for rules in [RuleSet::Paper, RuleSet::Improved] {
         let verifier = MlnVerifier::new(Family::Bddx, rules).map_err(DriveServiceError::from)?;
@@ -206,7 +224,7 @@ pub fn train_policy(
     })
 }
 
-fn models_dir(retriever: &CollectionRetriever) -> PathBuf {
+pub(crate) fn models_dir(retriever: &CollectionRetriever) -> PathBuf {
     retriever.collection.store().dir().join("models")
 }
 
@@ -226,7 +244,7 @@ pub fn load_policy(
     }
 }
 
-fn newest_policy(dir: &Path) -> Option<PathBuf> {
+pub(crate) fn newest_policy(dir: &Path) -> Option<PathBuf> {
     let suffix = format!(".{FILE_EXTENSION}");
     std::fs::read_dir(dir)
         .ok()?

@@ -9,6 +9,8 @@ use std::sync::{Arc, OnceLock};
 use serde::{Deserialize, Serialize};
 
 use safeauto_mln::{Engine, MllmWorldStatus, MlnError, Verdict};
+use safeauto_pipeline::verify::{ActionProbabilities, Combined};
+use safeauto_pipeline::VerifyError;
 use safeauto_storage::{FieldError, Schema};
 
 /// Which shipped rule set judges a BDD-X answer.
@@ -138,6 +140,8 @@ pub enum VerifyServiceError {
     Engine(#[source] MlnError),
     #[error("collection schema {0:?} has no MLN rule set (only bddx and drivelm do)")]
     NoRules(String),
+    #[error("combining the answer's probabilities with the MLN")]
+    Combine(#[source] VerifyError),
 }
 
 /// MLN errors caused by the request become field errors (4xx); the rest are server faults.
@@ -169,7 +173,17 @@ pub struct VerifyRequest {
     pub predicates: Vec<String>,
     #[serde(default)]
     pub rules: RuleSet,
+    /// The answer's probabilities over action sets (the learned policy's posterior): when
+    /// given, the answer also carries their product of experts with the MLN (`combined`).
+    #[serde(default)]
+    pub answer_probabilities: Option<ActionProbabilities>,
+    /// Exponent on the MLN's world probabilities in that product (default 1).
+    #[serde(default)]
+    pub mln_weight: Option<f64>,
 }
+
+/// Range of `mln_weight` (inclusive).
+pub const MLN_WEIGHT_RANGE: (f64, f64) = (0.0, 100.0);
 
 /// The `/verify` answer: the MLN verdict plus which rules judged and whether a hard rule broke.
 #[derive(Debug, Clone, Serialize)]
@@ -178,35 +192,12 @@ pub struct VerifyResponse {
     pub hard_violation: bool,
     #[serde(flatten)]
     pub verdict: Verdict,
+    /// The answer's probabilities times the MLN's, when the request sent probabilities.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub combined: Option<Combined>,
 }
 
 pub(crate) fn hard_violation(v: &Verdict) -> bool {
     v.mllm_world_status == MllmWorldStatus::ViolatesHardRule
         || v.violated_rules.iter().any(|r| r.hard)
-}
-
-/// Verifies a request with the collection schema's MLN.
-pub fn verify(schema: &Schema, req: &VerifyRequest) -> Result<VerifyResponse, VerifyServiceError> {
-    if req.mllm_actions.is_empty() {
-        return Err(FieldError::new(
-            "invalid_value",
-            "mllm_actions",
-            "must name at least one action predicate",
-        )
-        .into());
-    }
-    let family =
-        Family::of(schema).ok_or_else(|| VerifyServiceError::NoRules(schema.name.clone()))?;
-    let engine = engine(family, req.rules)?;
-    let verdict = engine
-        .verify(&req.mllm_actions, &req.predicates)
-        .map_err(mln_error)?;
-    Ok(VerifyResponse {
-        rules: match family {
-            Family::Bddx => req.rules.name(),
-            Family::DriveLm => "drivelm",
-        },
-        hard_violation: hard_violation(&verdict),
-        verdict,
-    })
 }

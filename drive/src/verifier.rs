@@ -5,7 +5,13 @@
 use safeauto_mln::{Engine, Evidence, MlnError};
 use safeauto_pipeline::{ActionVerifier, Verification, VerifyError, WorldProbability};
 
-use crate::rules::{engine, hard_violation, Family, RuleSet, RulesError};
+use safeauto_pipeline::verify::{combined_view, ActionProbabilities, CombineConfig, CombineError};
+use safeauto_storage::{FieldError, Schema};
+
+use crate::rules::{
+    engine, hard_violation, mln_error, Family, RuleSet, RulesError, VerifyRequest, VerifyResponse,
+    VerifyServiceError, MLN_WEIGHT_RANGE,
+};
 
 /// [`ActionVerifier`] over an MLN engine: how the drive loop asks the MLN.
 #[derive(Clone, Copy)]
@@ -131,4 +137,100 @@ mod tests {
                 .any(|w| w.admissible && w.world.contains(&"Stop".to_string())));
         }
     }
+}
+
+/// Probabilities finite and in [0, 1], over action names the schema knows; errors name the
+/// field (`answer_probabilities[i].probability`, `answer_probabilities[i].actions[j]`).
+fn check_probabilities(schema: &Schema, p: &ActionProbabilities) -> Result<(), FieldError> {
+    if p.0.is_empty() {
+        return Err(FieldError::new(
+            "invalid_value",
+            "answer_probabilities",
+            "give at least one action set with its probability",
+        ));
+    }
+    for (i, set) in p.0.iter().enumerate() {
+        if !(set.probability.is_finite() && (0.0..=1.0).contains(&set.probability)) {
+            return Err(FieldError::new(
+                "invalid_value",
+                format!("answer_probabilities[{i}].probability"),
+                format!("{} is not a probability in [0, 1]", set.probability),
+            ));
+        }
+        for (j, a) in set.actions.iter().enumerate() {
+            if !schema.actions.iter().any(|k| k == a) {
+                return Err(FieldError::new(
+                    "unknown_action",
+                    format!("answer_probabilities[{i}].actions[{j}]"),
+                    format!("{a:?} is not an action of schema {:?}", schema.name),
+                ));
+            }
+        }
+    }
+    if p.0.iter().all(|s| s.probability == 0.0) {
+        return Err(FieldError::new(
+            "invalid_value",
+            "answer_probabilities",
+            "the probabilities sum to 0 (give at least one positive)",
+        ));
+    }
+    Ok(())
+}
+
+/// Verifies a request with the collection schema's MLN.
+pub fn verify(schema: &Schema, req: &VerifyRequest) -> Result<VerifyResponse, VerifyServiceError> {
+    if req.mllm_actions.is_empty() {
+        return Err(FieldError::new(
+            "invalid_value",
+            "mllm_actions",
+            "must name at least one action predicate",
+        )
+        .into());
+    }
+    let family =
+        Family::of(schema).ok_or_else(|| VerifyServiceError::NoRules(schema.name.clone()))?;
+    if let Some(p) = &req.answer_probabilities {
+        check_probabilities(schema, p)?;
+    }
+    let mln_weight = req.mln_weight.unwrap_or(1.0);
+    let (lo, hi) = MLN_WEIGHT_RANGE;
+    if !(mln_weight.is_finite() && (lo..=hi).contains(&mln_weight)) {
+        return Err(FieldError::new(
+            "invalid_value",
+            "mln_weight",
+            format!("{mln_weight} is out of range [{lo}, {hi}]"),
+        )
+        .into());
+    }
+    let engine = engine(family, req.rules)?;
+    let verdict = engine
+        .verify(&req.mllm_actions, &req.predicates)
+        .map_err(mln_error)?;
+    let combined = match &req.answer_probabilities {
+        None => None,
+        Some(p) => {
+            let verifier = MlnVerifier::new(family, req.rules)?;
+            let cfg = CombineConfig {
+                mln_weight,
+                ..CombineConfig::default()
+            };
+            combined_view(&verifier, &req.predicates, p, &cfg).map_err(|e| match e {
+                CombineError::Probabilities(p) => VerifyServiceError::Field(FieldError::new(
+                    "invalid_value",
+                    "answer_probabilities",
+                    p.to_string(),
+                )),
+                CombineError::Verify(v) => VerifyServiceError::Combine(v),
+            })?
+        }
+    };
+    Ok(VerifyResponse {
+        combined,
+        rules: match family {
+            Family::Bddx => req.rules.name(),
+            Family::DriveLm => "drivelm",
+        },
+        hard_violation: hard_violation(&verdict),
+        verdict,
+    })
 }

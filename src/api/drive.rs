@@ -22,9 +22,52 @@ pub struct DriveBody {
     pub rules: Option<RuleSet>,
     pub reprompts: Option<IntParam>,
     pub exclude_same_video: Option<bool>,
+    /// Which of the server's back-ends answers this drive (absent: the one `serve --mllm` chose).
+    pub mllm: Option<MllmName>,
+    /// With the learned back-end: the policy id (absent: the collection's newest).
+    pub policy: Option<String>,
+}
+
+/// A back-end a request may choose. An OpenAI endpoint is the server's to choose, never the
+/// caller's (a request naming a URL would make the server an open proxy).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MllmName {
+    /// The built-in retrieval policy.
+    Retrieval,
+    /// A policy trained on the collection (`train-policy`).
+    Learned,
+}
+
+/// Which back-end a drive asked for.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct BackendChoice {
+    pub mllm: Option<MllmName>,
+    pub policy: Option<String>,
 }
 
 impl DriveBody {
+    /// The request and the back-end it asks for.
+    pub fn into_call(self, schema: &Schema) -> Result<(DriveRequest, BackendChoice), FieldError> {
+        let mllm = match (self.mllm, &self.policy) {
+            (Some(MllmName::Retrieval), Some(_)) => {
+                return Err(FieldError::new(
+                    "invalid_value",
+                    "policy",
+                    "a policy is the learned back-end's: give \"mllm\": \"learned\" or no mllm",
+                ))
+            }
+            // Naming a policy asks for the learned back-end.
+            (None, Some(_)) => Some(MllmName::Learned),
+            (m, _) => m,
+        };
+        let backend = BackendChoice {
+            mllm,
+            policy: self.policy.clone(),
+        };
+        Ok((self.into_request(schema)?, backend))
+    }
+
     pub fn into_request(self, schema: &Schema) -> Result<DriveRequest, FieldError> {
         let situation = match (self.experience, self.bddx_real) {
             (Some(mut e), None) => {
@@ -74,6 +117,14 @@ impl DriveBody {
 
 pub fn parse_drive(bytes: &[u8], schema: &Schema) -> Result<DriveRequest, FieldError> {
     decode::object::<DriveBody>(bytes)?.into_request(schema)
+}
+
+/// A `/drive` body: the request and the back-end it asks for.
+pub fn parse_drive_call(
+    bytes: &[u8],
+    schema: &Schema,
+) -> Result<(DriveRequest, BackendChoice), FieldError> {
+    decode::object::<DriveBody>(bytes)?.into_call(schema)
 }
 
 pub fn parse_verify(bytes: &[u8]) -> Result<VerifyRequest, FieldError> {

@@ -3,6 +3,8 @@
 use serde::Deserialize;
 
 use safeauto_collection::TrainRequest;
+use safeauto_drive::PolicyTrainRequest;
+use safeauto_pipeline::PolicyConfig;
 use safeauto_storage::FieldError;
 
 use super::decode;
@@ -23,6 +25,22 @@ pub fn parse(bytes: &[u8]) -> Result<TrainRequest, FieldError> {
     })?;
     req.validate()?;
     Ok(req)
+}
+
+/// `POST .../train-policy`: a [`PolicyTrainRequest`]; an empty body means the defaults. Shape
+/// and range errors are `invalid_value` naming the field, checked before the collection is read.
+pub fn parse_policy(bytes: &[u8]) -> Result<PolicyConfig, FieldError> {
+    if bytes.iter().all(u8::is_ascii_whitespace) {
+        return PolicyTrainRequest::default().config();
+    }
+    let req = decode::object::<PolicyTrainRequest>(bytes).map_err(|mut e| {
+        if e.code != "malformed_json" {
+            e.code = "invalid_value";
+            e.message = format!("train-policy request: {}", e.message);
+        }
+        e
+    })?;
+    req.config()
 }
 
 /// `PUT .../embedder`.

@@ -367,8 +367,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             if cli.log == "warn" {
                 init_tracing("info");
             }
-            let pipeline = crate::http::PipelineConfig::new(&mllm.choice()?)
-                .map_err(|e| CliError::Input(format!("--mllm: {e}")))?;
+            let pipeline = mllm.pipeline()?;
             let server_limits = limits.limits(&addr)?;
             let grace = server_limits.shutdown_grace;
             let svc = crate::data::open(&data.data)?;

@@ -11,7 +11,7 @@ use safeauto_pipeline::eval::{ControlOptions, Duplicates, ParserRow, SignalMetri
 use safeauto_pipeline::mllm::VoteMode;
 use safeauto_pipeline::parser::{ActionClassifier, ActionParser};
 use safeauto_pipeline::policy::TrainProgress;
-use safeauto_pipeline::{Mllm, PolicyConfig};
+use safeauto_pipeline::Mllm;
 
 use std::sync::Arc;
 
@@ -67,8 +67,8 @@ pub enum MllmKind {
     Retrieval,
     /// An OpenAI-compatible chat-completions endpoint.
     Openai,
-    /// The policy trained on the collection with `train-policy` (its newest, or `--policy ID`);
-    /// `drive` and `eval drive` only.
+    /// The policy trained on the collection with `train-policy` (its newest, or `--policy ID`;
+    /// under `serve`, each collection's newest, or the request's `"policy"`).
     Learned,
 }
 
@@ -107,13 +107,28 @@ pub struct MllmArgs {
 }
 
 impl MllmArgs {
-    /// The back-end for a server (one for every collection): the learned policy belongs to a
-    /// collection, so it is refused here.
-    pub fn choice(&self) -> Result<MllmChoice, CliError> {
+    /// What a server drives with: one back-end for every collection, or (`--mllm learned`)
+    /// each collection's newest trained policy; a request may name another (`"policy"`).
+    pub fn pipeline(&self) -> Result<crate::http::PipelineConfig, CliError> {
+        if self.mllm == MllmKind::Learned {
+            if self.policy.is_some() {
+                return Err(CliError::Input(
+                    "serve --policy: a policy id belongs to one collection; a /drive request names it (\"policy\")".into(),
+                ));
+            }
+            return Ok(crate::http::PipelineConfig::learned());
+        }
+        crate::http::PipelineConfig::new(&self.choice()?)
+            .map_err(|e| CliError::Input(format!("--mllm: {e}")))
+    }
+
+    /// A back-end that serves every collection alike (not the learned policy, which belongs to
+    /// one collection: see [`MllmArgs::backend`]).
+    fn choice(&self) -> Result<MllmChoice, CliError> {
         Ok(match self.mllm {
             MllmKind::Learned => {
                 return Err(CliError::Input(
-                    "--mllm learned: a policy belongs to one collection; use it with `drive` or `eval drive`".into(),
+                    "--mllm learned: a policy belongs to one collection".into(),
                 ))
             }
             MllmKind::Retrieval => MllmChoice::Retrieval(match self.vote {
@@ -813,41 +828,47 @@ pub struct TrainPolicyArgs {
 pub fn train_policy(a: TrainPolicyArgs) -> Result<(), CliError> {
     let svc = crate::data::open(&a.data.data)?;
     let retriever = retriever(&svc, &a.collection)?;
-    let defaults = PolicyConfig::default();
-    let config = PolicyConfig {
-        k: a.k.unwrap_or(defaults.k),
-        epochs: a.epochs.unwrap_or(defaults.epochs),
-        ensemble: a.ensemble.unwrap_or(defaults.ensemble),
-        seed: a.seed,
-        ..defaults
-    };
-    if config.k == 0 || config.k > MAX_K {
-        return Err(CliError::Input(format!("--k must be in 1..={MAX_K}")));
+    // The REST request's ranges, so both front ends accept the same settings.
+    let config = safeauto_drive::PolicyTrainRequest {
+        k: a.k,
+        epochs: a.epochs,
+        ensemble: a.ensemble,
+        hidden: None,
+        seed: Some(a.seed),
     }
+    .config()
+    .map_err(|e| CliError::Input(format!("--{}: {}", e.field, e.message)))?;
     let t0 = std::time::Instant::now();
     let bar = Progress::new(0, "neighbours");
     let networks = (2 + safeauto_pipeline::policy::FOLDS) * config.ensemble * config.epochs;
     let mut stage = 0;
-    let r = safeauto_drive::train_policy(&retriever, &config, &mut |p| match p {
-        safeauto_drive::PolicyTrainProgress::Retrieve { done, total } => {
-            bar.length(total as u64);
-            bar.set(done as u64);
-        }
-        safeauto_drive::PolicyTrainProgress::Train(TrainProgress::Epoch { .. })
-        | safeauto_drive::PolicyTrainProgress::CrossFit {
-            progress: TrainProgress::Epoch { .. },
-            ..
-        } => {
-            if stage == 0 {
-                stage = 1;
-                bar.message("train".into());
-                bar.length(networks as u64);
-                bar.set(0);
+    // Nothing cancels a command-line run but the process ending.
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let r = safeauto_drive::train_policy(
+        &retriever,
+        &config,
+        &mut |p| match p {
+            safeauto_drive::PolicyTrainProgress::Retrieve { done, total } => {
+                bar.length(total as u64);
+                bar.set(done as u64);
             }
-            bar.inc(1);
-        }
-        _ => {}
-    })
+            safeauto_drive::PolicyTrainProgress::Train(TrainProgress::Epoch { .. })
+            | safeauto_drive::PolicyTrainProgress::CrossFit {
+                progress: TrainProgress::Epoch { .. },
+                ..
+            } => {
+                if stage == 0 {
+                    stage = 1;
+                    bar.message("train".into());
+                    bar.length(networks as u64);
+                    bar.set(0);
+                }
+                bar.inc(1);
+            }
+            _ => {}
+        },
+        &never,
+    )
     .map_err(|e| CliError::Input(chain(&e)))?;
     bar.finish();
     let seconds = t0.elapsed().as_secs_f64();

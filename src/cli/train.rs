@@ -14,19 +14,25 @@ use crate::data::bddx::bddx_real_experience;
 
 #[derive(Args, Debug, Clone)]
 pub struct TrainArgs {
-    #[arg(long, default_value_t = 100)]
-    pub epochs: usize,
-    #[arg(long, default_value_t = 2048)]
-    pub batch: usize,
-    #[arg(long, default_value_t = 1e-3)]
-    pub lr: f64,
+    /// Starting settings: `contrastive` (default), the best measured variant on bddx-real dev
+    /// (kinematic control features, batch 512, target 0.2 text + 0.8 same action set at tau
+    /// 0.1, fused tau 0.1, 300 epochs); `paper`, SafeAuto's setup (batch 2048, tau 0.5, fused tau
+    /// 1, 100 epochs, text target only). Every flag below overrides its preset's value.
+    #[arg(long, default_value = "contrastive", value_parser = safeauto_collection::train::PRESETS)]
+    pub preset: String,
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    #[arg(long)]
+    pub batch: Option<usize>,
+    #[arg(long)]
+    pub lr: Option<f64>,
     /// Text-side temperature of the ranking loss.
-    #[arg(long, default_value_t = 0.5)]
-    pub tau: f32,
-    #[arg(long, default_value_t = 128)]
-    pub hidden: usize,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    #[arg(long)]
+    pub tau: Option<f32>,
+    #[arg(long)]
+    pub hidden: Option<usize>,
+    #[arg(long)]
+    pub seed: Option<u64>,
     #[arg(long, default_value = "tfidf", value_parser = ["tfidf", "minilm", "provided"])]
     pub text_encoder: String,
     /// sentence-transformers folder of all-MiniLM-L6-v2 (else $SAFEAUTO_MINILM_DIR).
@@ -41,45 +47,48 @@ pub struct TrainArgs {
     /// Feed raw control values as the released SafeAuto code does (default: standardised).
     #[arg(long)]
     pub raw_control: bool,
-    /// Add kinematic features derived from the control history.
+    /// Add kinematic features derived from the control history (on in `contrastive`).
     #[arg(long)]
     pub kinematic: bool,
-    /// Weight of same-action-label similarity in the training target (0 = the paper; labels
-    /// never reach queries).
-    #[arg(long, default_value_t = 0.0)]
-    pub label_weight: f32,
-    /// Fused-side temperature (1 = the paper).
-    #[arg(long, default_value_t = 1.0)]
-    pub fused_tau: f32,
+    /// Weight of same-action-label similarity in the training target (paper 0, contrastive
+    /// 0.8; labels never reach queries).
+    #[arg(long)]
+    pub label_weight: Option<f32>,
+    /// Fused-side temperature (paper 1, contrastive 0.1).
+    #[arg(long)]
+    pub fused_tau: Option<f32>,
     /// Train and save without making the model current.
     #[arg(long)]
     pub no_activate: bool,
 }
 
 impl TrainArgs {
-    pub fn request(&self) -> TrainRequest {
-        TrainRequest {
-            epochs: self.epochs,
-            batch: self.batch,
-            lr: self.lr,
-            tau: self.tau,
-            hidden: self.hidden,
-            seed: self.seed,
+    /// The preset's request with the given flags over it.
+    pub fn request(&self) -> Result<TrainRequest, CliError> {
+        let p = TrainRequest::preset(&self.preset)
+            .ok_or_else(|| CliError::Input(format!("--preset {:?}: unknown", self.preset)))?;
+        Ok(TrainRequest {
+            epochs: self.epochs.unwrap_or(p.epochs),
+            batch: self.batch.unwrap_or(p.batch),
+            lr: self.lr.unwrap_or(p.lr),
+            tau: self.tau.unwrap_or(p.tau),
+            hidden: self.hidden.unwrap_or(p.hidden),
+            seed: self.seed.unwrap_or(p.seed),
             text_encoder: match self.text_encoder.as_str() {
                 "minilm" => TextSource::Minilm,
                 "provided" => TextSource::Provided,
                 _ => TextSource::Tfidf,
             },
             minilm_dir: self.minilm_dir.clone(),
-            no_video: self.no_video,
-            no_control: self.no_control,
-            no_predicates: self.no_predicates,
-            raw_control: self.raw_control,
-            kinematic: self.kinematic,
-            label_weight: self.label_weight,
-            fused_tau: self.fused_tau,
+            no_video: self.no_video || p.no_video,
+            no_control: self.no_control || p.no_control,
+            no_predicates: self.no_predicates || p.no_predicates,
+            raw_control: self.raw_control || p.raw_control,
+            kinematic: self.kinematic || p.kinematic,
+            label_weight: self.label_weight.unwrap_or(p.label_weight),
+            fused_tau: self.fused_tau.unwrap_or(p.fused_tau),
             activate: !self.no_activate,
-        }
+        })
     }
 }
 
@@ -90,7 +99,7 @@ pub fn train(
     json: &JsonFlag,
 ) -> Result<(), CliError> {
     let svc = crate::data::open(&data.data)?;
-    let req = args.request();
+    let req = args.request()?;
     let bar = Progress::new(req.epochs as u64, "train");
     let cancel = AtomicBool::new(false);
     let out = svc.collection(collection)?.train(

@@ -11,7 +11,8 @@ use safeauto_collection::jobs::JobError;
 use safeauto_collection::models::ModelError;
 use safeauto_collection::train::TrainError;
 use safeauto_collection::{CollectionError, SearchError};
-use safeauto_drive::{DriveServiceError, VerifyServiceError};
+use safeauto_drive::{DriveServiceError, PolicyTrainError, VerifyServiceError};
+use safeauto_pipeline::policy::PolicyFileError;
 use safeauto_storage::{FieldError, SchemaError, StoreError};
 
 use safeauto_pipeline::DriveErrorKind;
@@ -263,9 +264,9 @@ impl From<VerifyServiceError> for ApiError {
             e @ VerifyServiceError::NoRules(_) => {
                 ApiError::new(StatusCode::BAD_REQUEST, "no_rules", e.to_string(), None)
             }
-            e @ (VerifyServiceError::Rules(_) | VerifyServiceError::Engine(_)) => {
-                ApiError::internal("mln_rules", &e)
-            }
+            e @ (VerifyServiceError::Rules(_)
+            | VerifyServiceError::Engine(_)
+            | VerifyServiceError::Combine(_)) => ApiError::internal("mln_rules", &e),
         }
     }
 }
@@ -287,6 +288,40 @@ impl From<DriveServiceError> for ApiError {
                 None,
             ),
             e @ DriveServiceError::Rules(_) => ApiError::internal("mln_rules", &e),
+        }
+    }
+}
+
+impl From<PolicyTrainError> for ApiError {
+    /// Loading a policy for a drive: none trained is a state of the collection (409); an id
+    /// that is not one, or names no file, is the caller's (400 naming `policy`).
+    fn from(e: PolicyTrainError) -> Self {
+        match e {
+            e @ PolicyTrainError::NoPolicy(_) => ApiError::new(
+                StatusCode::CONFLICT,
+                "no_policy",
+                e.to_string(),
+                Some("mllm"),
+            ),
+            PolicyTrainError::File(f @ PolicyFileError::BadId(_)) => ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_value",
+                f.to_string(),
+                Some("policy"),
+            ),
+            PolicyTrainError::File(PolicyFileError::Io { source, .. })
+                if source.kind() == std::io::ErrorKind::NotFound =>
+            {
+                // The message names no server path.
+                ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    "unknown_policy",
+                    "the collection has no policy with this id",
+                    Some("policy"),
+                )
+            }
+            PolicyTrainError::Drive(d) => d.into(),
+            e => ApiError::internal("policy_error", &e),
         }
     }
 }

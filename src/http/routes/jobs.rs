@@ -1,4 +1,5 @@
-//! Background work: index builds, projector training, the embedder choice, and the job registry.
+//! Background work: index builds, projector and policy training, the embedder choice, and the
+//! job registry.
 
 use axum::extract::State;
 use axum::http::StatusCode;
@@ -6,10 +7,14 @@ use axum::routing::{get, post, put};
 use axum::{Json, Router};
 use serde::Serialize;
 
+use std::sync::Arc;
+
 use safeauto_collection::{JobKind, JobStatus};
+use safeauto_drive::CollectionRetriever;
 use safeauto_storage::FieldError;
 
 use crate::api;
+use crate::data::bddx::Bddx;
 use crate::http::error::ApiError;
 use crate::http::extract::{Body, Path};
 use crate::http::{blocking, AppState};
@@ -19,6 +24,11 @@ pub fn routes() -> Router<AppState> {
         .route("/v1/collections/{c}/index", post(start_index))
         .route("/v1/collections/{c}/train", post(start_train))
         .route("/v1/collections/{c}/train/{job}", get(train_status))
+        .route("/v1/collections/{c}/train-policy", post(start_train_policy))
+        .route(
+            "/v1/collections/{c}/train-policy/{job}",
+            get(train_policy_status),
+        )
         .route("/v1/collections/{c}/embedder", put(use_embedder))
         .route("/v1/jobs", get(list_jobs))
         .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
@@ -72,6 +82,25 @@ async fn start_train(
     Ok((StatusCode::ACCEPTED, Json(job)))
 }
 
+async fn start_train_policy(
+    State(st): State<AppState>,
+    Path(c): Path<String>,
+    body: Body,
+) -> Result<(StatusCode, Json<JobStatus>), ApiError> {
+    let config = api::train::parse_policy(body.json()?)?;
+    let svc = st.svc.clone();
+    // The precheck counts the collection's rows: blocking work.
+    let job = blocking(move || {
+        let retriever = CollectionRetriever {
+            collection: svc.collection(&c)?,
+            reader: Arc::new(Bddx),
+        };
+        Ok(safeauto_drive::start_policy_job(&svc, retriever, config)?)
+    })
+    .await?;
+    Ok((StatusCode::ACCEPTED, Json(job)))
+}
+
 async fn use_embedder(
     State(st): State<AppState>,
     Path(c): Path<String>,
@@ -96,15 +125,23 @@ async fn get_job(
     Ok(Json(st.svc.jobs.get(job_id(&id, "id")?)?))
 }
 
+/// A job of `kind` on collection `c`, `job` from the path.
+fn job_of(st: &AppState, kind: JobKind, c: &str, job: &str) -> Result<Json<JobStatus>, ApiError> {
+    Ok(Json(st.svc.jobs.get_for(job_id(job, "job")?, kind, c)?))
+}
+
 async fn train_status(
     State(st): State<AppState>,
     Path((c, job)): Path<(String, String)>,
 ) -> Result<Json<JobStatus>, ApiError> {
-    Ok(Json(st.svc.jobs.get_for(
-        job_id(&job, "job")?,
-        JobKind::Train,
-        &c,
-    )?))
+    job_of(&st, JobKind::Train, &c, &job)
+}
+
+async fn train_policy_status(
+    State(st): State<AppState>,
+    Path((c, job)): Path<(String, String)>,
+) -> Result<Json<JobStatus>, ApiError> {
+    job_of(&st, JobKind::TrainPolicy, &c, &job)
 }
 
 async fn cancel_job(

@@ -1,7 +1,8 @@
 //! The downstream stages: `/verify`, `/prompt`, `/drive`.
 //!
-//! The MLLM is chosen when the server starts ([`PipelineConfig`]), never per request: a request
-//! naming an arbitrary URL would turn the server into an open proxy.
+//! The MLLM is chosen when the server starts ([`PipelineConfig`]); a request may pick the
+//! built-in retrieval policy or a policy trained on its collection (`"mllm"`, `"policy"`), never
+//! a URL: a request naming an arbitrary endpoint would turn the server into an open proxy.
 
 use std::sync::Arc;
 
@@ -12,12 +13,13 @@ use axum::{Json, Router};
 use serde_json::json;
 
 use safeauto_drive::{
-    build_mllm, prepare, prompt, CollectionRetriever, DriveRequest, MllmChoice, Prepared,
-    PromptResponse, VerifyResponse,
+    build_mllm, prepare, prompt, CollectionRetriever, DriveRequest, MllmChoice, PolicyCache,
+    Prepared, PromptResponse, VerifyResponse,
 };
 use safeauto_pipeline::Mllm;
 
 use crate::api;
+use crate::api::drive::{BackendChoice, MllmName};
 use crate::data::bddx::Bddx;
 use crate::http::error::{drive_failure, ApiError};
 use crate::http::extract::{Body, Path};
@@ -26,22 +28,49 @@ use crate::http::{blocking, AppState};
 /// What the pipeline routes drive with.
 #[derive(Clone)]
 pub struct PipelineConfig {
+    /// The server's back-end, unless `learned` is set.
     pub mllm: Arc<dyn Mllm>,
+    /// The retrieval policy a request asks for with `"mllm": "retrieval"` (the server's own when
+    /// it runs one, with its vote mode).
+    pub retrieval: Arc<dyn Mllm>,
+    /// `serve --mllm learned`: each collection drives with its newest trained policy.
+    pub learned: bool,
+    pub policies: Arc<PolicyCache>,
 }
 
 impl PipelineConfig {
     pub fn new(choice: &MllmChoice) -> Result<PipelineConfig, safeauto_pipeline::MllmError> {
+        let mllm = build_mllm(choice)?;
+        let retrieval = match choice {
+            MllmChoice::Retrieval(_) => Arc::clone(&mllm),
+            _ => Arc::new(safeauto_pipeline::RetrievalPolicy::default()) as Arc<dyn Mllm>,
+        };
         Ok(PipelineConfig {
-            mllm: build_mllm(choice)?,
+            mllm,
+            retrieval,
+            learned: false,
+            policies: Arc::default(),
         })
+    }
+
+    /// Every collection drives with its newest trained policy unless a request asks otherwise.
+    pub fn learned() -> PipelineConfig {
+        PipelineConfig {
+            learned: true,
+            ..PipelineConfig::default()
+        }
     }
 }
 
 impl Default for PipelineConfig {
     /// The built-in retrieval policy: needs no model.
     fn default() -> Self {
+        let mllm: Arc<dyn Mllm> = Arc::new(safeauto_pipeline::RetrievalPolicy::default());
         PipelineConfig {
-            mllm: Arc::new(safeauto_pipeline::RetrievalPolicy::default()),
+            retrieval: Arc::clone(&mllm),
+            mllm,
+            learned: false,
+            policies: Arc::default(),
         }
     }
 }
@@ -60,30 +89,59 @@ async fn verify_route(
 ) -> Result<Json<VerifyResponse>, ApiError> {
     let req = api::drive::parse_verify(body.json()?)?;
     let coll = st.svc.collection(&c)?;
-    Ok(Json(safeauto_drive::rules::verify(coll.schema(), &req)?))
+    Ok(Json(safeauto_drive::verifier::verify(coll.schema(), &req)?))
 }
 
-/// Parse a drive body against the collection and retrieve (blocking: it scans).
+/// Parse a drive body against the collection, choose its back-end (`drives`: `/prompt` asks no
+/// back-end) and retrieve (blocking: it scans, and a policy not yet loaded is read from disk).
 async fn prepared(
     st: &AppState,
     c: String,
     body: Body,
-) -> Result<(DriveRequest, Prepared), ApiError> {
+    drives: bool,
+) -> Result<(DriveRequest, Prepared, Arc<dyn Mllm>), ApiError> {
     body.json()?;
     let svc = st.svc.clone();
+    let pipeline = st.pipeline.clone();
     blocking(move || {
         let coll = svc.collection(&c)?;
         // A schema that cannot drive says so before its body is judged against it.
         safeauto_drive::drive::supported(coll.schema())?;
-        let req = api::drive::parse_drive(&body.bytes, coll.schema())?;
+        let (mut req, choice) = api::drive::parse_drive_call(&body.bytes, coll.schema())?;
         let retriever = CollectionRetriever {
             collection: coll,
             reader: Arc::new(Bddx),
         };
+        let mllm = if drives {
+            backend(&pipeline, &retriever, &choice, &mut req)?
+        } else {
+            Arc::clone(&pipeline.mllm)
+        };
         let p = prepare(&retriever, &req)?;
-        Ok((req, p))
+        Ok((req, p, mllm))
     })
     .await
+}
+
+/// The back-end a drive asked for. The learned policy reads the `k` it was trained with, so
+/// the drive retrieves at least that many.
+fn backend(
+    pipeline: &PipelineConfig,
+    retriever: &CollectionRetriever,
+    choice: &BackendChoice,
+    req: &mut DriveRequest,
+) -> Result<Arc<dyn Mllm>, ApiError> {
+    let learned = match choice.mllm {
+        Some(MllmName::Learned) => true,
+        Some(MllmName::Retrieval) => return Ok(Arc::clone(&pipeline.retrieval)),
+        None => pipeline.learned,
+    };
+    if !learned {
+        return Ok(Arc::clone(&pipeline.mllm));
+    }
+    let policy = pipeline.policies.get(retriever, choice.policy.as_deref())?;
+    req.options.k = req.options.k.max(policy.config().k);
+    Ok(policy as Arc<dyn Mllm>)
 }
 
 async fn prompt_route(
@@ -91,7 +149,7 @@ async fn prompt_route(
     Path(c): Path<String>,
     body: Body,
 ) -> Result<Json<PromptResponse>, ApiError> {
-    let (_, p) = prepared(&st, c, body).await?;
+    let (_, p, _) = prepared(&st, c, body, false).await?;
     Ok(Json(prompt(&p)?))
 }
 
@@ -100,8 +158,7 @@ async fn drive_route(
     Path(c): Path<String>,
     body: Body,
 ) -> Result<Response, ApiError> {
-    let (req, p) = prepared(&st, c, body).await?;
-    let mllm = st.pipeline.mllm.clone();
+    let (req, p, mllm) = prepared(&st, c, body, true).await?;
     match safeauto_drive::drive::drive(&p, mllm.as_ref(), &req.options).await? {
         Ok(outcome) => Ok(Json(outcome).into_response()),
         Err(e) => {
