@@ -180,8 +180,11 @@ pub fn start_policy_job(
 /// place is reloaded when its modification time changes).
 #[derive(Default)]
 pub struct PolicyCache {
-    loaded: Mutex<HashMap<PathBuf, (Option<SystemTime>, Arc<LearnedPolicy>)>>,
+    loaded: Mutex<HashMap<PathBuf, Loaded>>,
 }
+
+/// A loaded policy and its file's modification time when it was read.
+type Loaded = (Option<SystemTime>, Arc<LearnedPolicy>);
 
 /// Most policies a server keeps loaded; beyond it the cache starts over.
 const CACHED: usize = 64;

@@ -95,50 +95,6 @@ impl ActionVerifier for MlnVerifier {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn shipped_rule_sets_compile_and_judge_a_red_light() {
-        for rules in [RuleSet::Paper, RuleSet::Improved] {
-            let v = MlnVerifier::new(Family::Bddx, rules).unwrap();
-            let out = v
-                .verify(&["Accelerate".into()], &["SolidRedLight".into()])
-                .unwrap();
-            assert!(out.hard_violation, "{rules:?}: {out:?}");
-            assert!(!out.consistent);
-            assert!(!out.map_world.contains(&"Accelerate".to_string()));
-            let none = v.verify(&[], &["SolidRedLight".into()]).unwrap();
-            assert!(!none.consistent && !none.suggestion.is_empty());
-        }
-        assert!(engine(Family::DriveLm, RuleSet::Paper).is_ok());
-        let e = MlnVerifier::new(Family::Bddx, RuleSet::Paper)
-            .unwrap()
-            .verify(&["Keep".into()], &["NoSuchLight".into()])
-            .unwrap_err();
-        assert_eq!(e, VerifyError::UnknownPredicate("NoSuchLight".into()));
-    }
-
-    #[test]
-    fn world_probabilities_remove_what_a_hard_rule_forbids() {
-        for rules in [RuleSet::Paper, RuleSet::Improved] {
-            let v = MlnVerifier::new(Family::Bddx, rules).unwrap();
-            let worlds = v
-                .world_probabilities(&["SolidRedLight".into()])
-                .unwrap()
-                .unwrap();
-            let total: f64 = worlds.iter().map(|w| w.probability).sum();
-            assert!((total - 1.0).abs() < 1e-9, "{rules:?}: {total}");
-            let accelerate = worlds.iter().find(|w| w.world == ["Accelerate"]).unwrap();
-            assert!(!accelerate.admissible && accelerate.probability == 0.0);
-            assert!(worlds
-                .iter()
-                .any(|w| w.admissible && w.world.contains(&"Stop".to_string())));
-        }
-    }
-}
-
 /// Probabilities finite and in [0, 1], over action names the schema knows; errors name the
 /// field (`answer_probabilities[i].probability`, `answer_probabilities[i].actions[j]`).
 fn check_probabilities(schema: &Schema, p: &ActionProbabilities) -> Result<(), FieldError> {
@@ -233,4 +189,48 @@ pub fn verify(schema: &Schema, req: &VerifyRequest) -> Result<VerifyResponse, Ve
         hard_violation: hard_violation(&verdict),
         verdict,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_rule_sets_compile_and_judge_a_red_light() {
+        for rules in [RuleSet::Paper, RuleSet::Improved] {
+            let v = MlnVerifier::new(Family::Bddx, rules).unwrap();
+            let out = v
+                .verify(&["Accelerate".into()], &["SolidRedLight".into()])
+                .unwrap();
+            assert!(out.hard_violation, "{rules:?}: {out:?}");
+            assert!(!out.consistent);
+            assert!(!out.map_world.contains(&"Accelerate".to_string()));
+            let none = v.verify(&[], &["SolidRedLight".into()]).unwrap();
+            assert!(!none.consistent && !none.suggestion.is_empty());
+        }
+        assert!(engine(Family::DriveLm, RuleSet::Paper).is_ok());
+        let e = MlnVerifier::new(Family::Bddx, RuleSet::Paper)
+            .unwrap()
+            .verify(&["Keep".into()], &["NoSuchLight".into()])
+            .unwrap_err();
+        assert_eq!(e, VerifyError::UnknownPredicate("NoSuchLight".into()));
+    }
+
+    #[test]
+    fn world_probabilities_remove_what_a_hard_rule_forbids() {
+        for rules in [RuleSet::Paper, RuleSet::Improved] {
+            let v = MlnVerifier::new(Family::Bddx, rules).unwrap();
+            let worlds = v
+                .world_probabilities(&["SolidRedLight".into()])
+                .unwrap()
+                .unwrap();
+            let total: f64 = worlds.iter().map(|w| w.probability).sum();
+            assert!((total - 1.0).abs() < 1e-9, "{rules:?}: {total}");
+            let accelerate = worlds.iter().find(|w| w.world == ["Accelerate"]).unwrap();
+            assert!(!accelerate.admissible && accelerate.probability == 0.0);
+            assert!(worlds
+                .iter()
+                .any(|w| w.admissible && w.world.contains(&"Stop".to_string())));
+        }
+    }
 }
