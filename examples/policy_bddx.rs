@@ -203,8 +203,10 @@ async fn drive_all(
     }
 }
 
-/// Where the MLN stage changed the exact-set verdict: answers it fixed, right answers a hard
-/// rule forced out (their labels break the rule), and right answers the soft part moved away.
+/// Where the MLN stage changed the exact-set verdict, row by row: answers it fixed, right answers
+/// a hard rule forced out (their labels break the rule: no answer may match them after the MLN),
+/// and right answers the soft part moved away; and the accuracy before and after over the rows
+/// whose label is not one of those forced out (what the MLN stage can be asked not to lower).
 fn changes(rows: &[Value]) -> Value {
     let set = |v: &Value| {
         let mut s: Vec<String> = v
@@ -218,18 +220,34 @@ fn changes(rows: &[Value]) -> Value {
         s.sort();
         s
     };
-    let (mut fixed, mut lost_hard, mut lost_soft) = (0, 0, 0);
+    let (mut fixed, mut lost_hard, mut lost_soft) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut before_n, mut after_n) = (0usize, 0usize);
     for r in rows {
         let label = set(&r["label"]);
         let (before, after) = (set(&r["before"]) == label, set(&r["after"]) == label);
+        let id = r["id"].clone();
         match (before, after) {
-            (false, true) => fixed += 1,
-            (true, false) if r["hard_before"] == json!(true) => lost_hard += 1,
-            (true, false) => lost_soft += 1,
+            (false, true) => fixed.push(id),
+            (true, false) if r["hard_before"] == json!(true) => lost_hard.push(id),
+            (true, false) => lost_soft.push(id),
             _ => {}
         }
+        before_n += usize::from(before);
+        after_n += usize::from(after);
     }
-    json!({"fixed": fixed, "lost_to_hard_rules": lost_hard, "lost_to_soft_rules": lost_soft})
+    // A row right before only by breaking a hard rule cannot be right after: leave it out.
+    let allowed = (rows.len() - lost_hard.len()).max(1) as f64;
+    json!({
+        "fixed": fixed.len(),
+        "lost_to_hard_rules": lost_hard.len(),
+        "lost_to_soft_rules": lost_soft.len(),
+        "accuracy_without_rows_right_only_by_breaking_a_hard_rule": {
+            "rows": rows.len() - lost_hard.len(),
+            "before": (before_n - lost_hard.len()) as f64 / allowed,
+            "after": after_n as f64 / allowed,
+        },
+        "rows": {"fixed": fixed, "lost_to_hard_rules": lost_hard, "lost_to_soft_rules": lost_soft},
+    })
 }
 
 #[derive(Serialize)]
@@ -619,9 +637,13 @@ async fn dev_table(args: &Args) -> Result<Table, Error> {
     for (rules, v) in &by_rules {
         writeln!(
             out,
-            "MLN stage changes ({rules}, learned policy): {}",
-            v["learned_changes"]
+            "MLN stage changes ({rules}, learned policy): fixed {}, lost to hard rules {}, lost to soft rules {}; without the rows right only by breaking a hard rule: {}",
+            v["learned_changes"]["fixed"],
+            v["learned_changes"]["lost_to_hard_rules"],
+            v["learned_changes"]["lost_to_soft_rules"],
+            v["learned_changes"]["accuracy_without_rows_right_only_by_breaking_a_hard_rule"]
         )?;
+        writeln!(out, "  rows ({rules}): {}", v["learned_changes"]["rows"])?;
     }
     for (rules, w) in &weights {
         writeln!(
@@ -727,6 +749,14 @@ mod tests {
             let delta =
                 num("learned", "action_accuracy_after") - num("learned", "action_accuracy_before");
             assert!((net - delta).abs() < 1e-9, "{rules}: {net} vs {delta}");
+            // Over the rows whose label the hard rules allow, the MLN stage never lowers
+            // accuracy (a row right only by breaking a hard rule cannot stay right with 0
+            // violations after).
+            let allowed = &changes["accuracy_without_rows_right_only_by_breaking_a_hard_rule"];
+            assert!(
+                allowed["after"].as_f64().unwrap() >= allowed["before"].as_f64().unwrap(),
+                "{rules}: {allowed}"
+            );
         }
     }
 }
