@@ -96,6 +96,13 @@ pub const OPERATIONS: &[Operation] = &[
     ),
     (
         "post",
+        "/v1/collections/{c}/train-policy",
+        "Start a learned-policy training job ({k, epochs, ensemble, hidden, seed}, range-checked, its memory estimated before it starts); poll .../train-policy/{job}",
+        None,
+        None,
+    ),
+    (
+        "post",
         "/v1/collections/{c}/compact",
         "Compact the write-ahead log into a segment",
         None,
