@@ -29,6 +29,12 @@ pub trait PayloadConventions: Send + Sync {
     fn source_video<'a>(&self, _payload: &'a Payload) -> Option<(&'static str, &'a Value)> {
         None
     }
+
+    /// Payload fields that filters compare often (the source video): backends that can index a
+    /// copy of them as a column of its own do.
+    fn filter_fields(&self) -> &'static [&'static str] {
+        &[]
+    }
 }
 
 /// No conventions: payloads mean nothing to the service.

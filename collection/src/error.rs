@@ -4,6 +4,7 @@ use safeauto_storage::{FieldError, SchemaError, StoreError};
 
 use crate::generation::GenerationError;
 use crate::jobs::JobError;
+use crate::milvus::MilvusBackendError;
 use crate::models::ModelError;
 use crate::search::SearchError;
 use crate::train::TrainError;
@@ -28,6 +29,11 @@ pub enum CollectionError {
     Job(#[from] JobError),
     #[error("experience {id:?} not found in collection {collection:?}")]
     ExperienceNotFound { collection: String, id: String },
+    /// A Milvus-backed collection's backend failed; its kind decides the status.
+    #[error(transparent)]
+    Milvus(Box<MilvusBackendError>),
+    #[error("collection {collection:?} is stored in Milvus; {what} needs the embedded store")]
+    NotEmbedded { collection: String, what: &'static str },
 }
 
 // The large causes travel boxed, so every `Result` of the layer stays small.

@@ -12,7 +12,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use parking_lot::Mutex;
 use serde::Serialize;
 
-use crate::generation::BuildSummary;
+use crate::backend::IndexOutcome;
 use crate::train::TrainOutcome;
 
 /// What kind of work a job does.
@@ -29,7 +29,7 @@ pub enum JobKind {
 #[derive(Debug, Clone, Serialize)]
 #[serde(untagged)]
 pub enum JobOutput {
-    Index(BuildSummary),
+    Index(IndexOutcome),
     Train(TrainOutcome),
 }
 

@@ -7,9 +7,13 @@
 //! `safeauto-index`) for the rest. Index builds and projector training run as background
 //! [`jobs`].
 //!
-//! Dependencies point down: this crate knows the store, the index and the embed crates; HTTP,
-//! the CLI and the driving pipeline sit above it.
+//! A collection's experiences live in the embedded store or in a Milvus cluster ([`milvus`],
+//! crate `safeauto-milvus`); both serve the [`Backend`] trait the layers above use.
+//!
+//! Dependencies point down: this crate knows the store, the index, the embed and the milvus
+//! crates; HTTP, the CLI and the driving pipeline sit above it.
 
+pub mod backend;
 pub mod collection;
 pub mod conventions;
 pub mod embedder;
@@ -17,15 +21,18 @@ pub mod error;
 pub mod eval;
 pub mod generation;
 pub mod jobs;
+pub mod milvus;
 pub mod models;
 pub mod search;
 pub mod service;
 pub mod train;
 
+pub use backend::{Backend, BackendInfo, BackendSpec, IndexOutcome};
 pub use collection::{Collection, CollectionInfo, IndexInfo};
 pub use conventions::{Payload, PayloadConventions};
 pub use error::CollectionError;
 pub use jobs::{JobKind, JobOutput, JobState, JobStatus, Jobs};
+pub use milvus::{MilvusCollection, MilvusSpec};
 pub use search::{Answered, Filter, Hit, Query, QueryResult, SearchError};
 pub use service::Service;
 pub use train::{TextSource, TrainOutcome, TrainRequest};

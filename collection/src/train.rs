@@ -215,8 +215,16 @@ pub fn precheck(
     conv: &dyn PayloadConventions,
     req: &TrainRequest,
 ) -> Result<(), FieldError> {
-    let bad = |m: String| FieldError::new("invalid_training_data", "collection", m);
-    let (pcfg, tcfg) = req.configs(&store.schema);
+    check_config(&store.schema, req)?;
+    let s = store.read();
+    check_count(s.len())?;
+    let rows: Vec<RowRef> = s.live().map(|(_, r)| r).collect();
+    check_rows(conv, req, &rows)
+}
+
+/// A valid training configuration for the schema.
+pub fn check_config(schema: &Schema, req: &TrainRequest) -> Result<(), FieldError> {
+    let (pcfg, tcfg) = req.configs(schema);
     let cfg_bad = |m: String| FieldError::new("invalid_value", "config", m);
     if tcfg.epochs == 0
         || tcfg.batch_size < 2
@@ -238,16 +246,33 @@ pub fn precheck(
             "at least one modality and hidden >= 1 are required".into(),
         ));
     }
-    let s = store.read();
-    if s.len() < safeauto_embed::train::MIN_ROWS {
-        return Err(bad(format!(
-            "{} experiences; training needs at least {}",
-            s.len(),
-            safeauto_embed::train::MIN_ROWS
-        )));
+    Ok(())
+}
+
+/// Enough experiences to train on.
+pub fn check_count(n: usize) -> Result<(), FieldError> {
+    if n < safeauto_embed::train::MIN_ROWS {
+        return Err(FieldError::new(
+            "invalid_training_data",
+            "collection",
+            format!(
+                "{n} experiences; training needs at least {}",
+                safeauto_embed::train::MIN_ROWS
+            ),
+        ));
     }
+    Ok(())
+}
+
+/// A text (or a text embedding of one dimension) for every row.
+pub fn check_rows(
+    conv: &dyn PayloadConventions,
+    req: &TrainRequest,
+    rows: &[RowRef<'_>],
+) -> Result<(), FieldError> {
+    let bad = |m: String| FieldError::new("invalid_training_data", "collection", m);
     let mut dim = None;
-    for (_, r) in s.live() {
+    for r in rows {
         match req.text_encoder {
             TextSource::Provided => {
                 let d = r
@@ -263,7 +288,7 @@ pub fn precheck(
                 }
             }
             _ => {
-                if row_text(conv, &r).is_none() {
+                if row_text(conv, r).is_none() {
                     return Err(bad(format!(
                         "experience {:?} has no text (and no payload action)",
                         r.id()
@@ -285,14 +310,51 @@ pub fn train(
     progress: &mut dyn FnMut(safeauto_embed::EpochProgress),
     cancel: &AtomicBool,
 ) -> Result<(ProjectorEmbedder, TrainOutcome), TrainError> {
-    let schema = store.schema.clone();
-    let (pcfg, tcfg) = req.configs(&schema);
-    let video_at = schema.modality_names().position(|n| n == "video");
-    let control_at = schema.modality_names().position(|n| n == "control");
-    let (inputs, texts, provided, labels) = {
+    let gathered = {
         let s = store.read();
         let rows: Vec<_> = s.live().map(|(_, r)| r).collect();
-        let vecs: Vec<Vec<Option<&[f32]>>> = rows.iter().map(|r| row_vectors(&schema, r)).collect();
+        gather(&store.schema, conv, req, &rows)
+    };
+    let out = fit(store, req, gathered, progress, cancel)?;
+    if req.activate {
+        models::set_current(store, &out.1.model)?;
+    }
+    Ok(out)
+}
+
+/// Train a projector on `rows` (experiences read from elsewhere, e.g. a Milvus backend) and
+/// save it among the models of `store`'s collection; it is not made current on disk.
+pub fn train_rows(
+    store: &Store,
+    conv: &dyn PayloadConventions,
+    req: &TrainRequest,
+    rows: &[RowRef<'_>],
+    progress: &mut dyn FnMut(safeauto_embed::EpochProgress),
+    cancel: &AtomicBool,
+) -> Result<(ProjectorEmbedder, TrainOutcome), TrainError> {
+    let gathered = gather(&store.schema, conv, req, rows);
+    fit(store, req, gathered, progress, cancel)
+}
+
+/// What training reads of the rows: model inputs, texts, provided text embeddings, labels.
+struct Gathered {
+    inputs: safeauto_embed::Inputs,
+    texts: Vec<Option<String>>,
+    provided: Vec<Option<Vec<f32>>>,
+    labels: Vec<BTreeSet<String>>,
+}
+
+fn gather(
+    schema: &Schema,
+    conv: &dyn PayloadConventions,
+    req: &TrainRequest,
+    rows: &[RowRef<'_>],
+) -> Gathered {
+    let (pcfg, _) = req.configs(schema);
+    let video_at = schema.modality_names().position(|n| n == "video");
+    let control_at = schema.modality_names().position(|n| n == "control");
+    {
+        let vecs: Vec<Vec<Option<&[f32]>>> = rows.iter().map(|r| row_vectors(schema, r)).collect();
         let ins: Vec<EmbedInput> = rows
             .iter()
             .zip(&vecs)
@@ -313,8 +375,30 @@ pub fn train(
         let provided: Vec<Option<Vec<f32>>> = rows.iter().map(|r| r.text_embedding()).collect();
         let labels: Vec<BTreeSet<String>> =
             rows.iter().map(|r| row_labels(conv, r.payload())).collect();
-        (inputs, texts, provided, labels)
-    };
+        Gathered {
+            inputs,
+            texts,
+            provided,
+            labels,
+        }
+    }
+}
+
+fn fit(
+    store: &Store,
+    req: &TrainRequest,
+    g: Gathered,
+    progress: &mut dyn FnMut(safeauto_embed::EpochProgress),
+    cancel: &AtomicBool,
+) -> Result<(ProjectorEmbedder, TrainOutcome), TrainError> {
+    let Gathered {
+        inputs,
+        texts,
+        provided,
+        labels,
+    } = g;
+    let schema = store.schema.clone();
+    let (pcfg, tcfg) = req.configs(&schema);
     let bad = |m: String| FieldError::new("invalid_training_data", "collection", m);
     if inputs.n < safeauto_embed::train::MIN_ROWS {
         return Err(bad(format!(
@@ -366,9 +450,6 @@ pub fn train(
         .map_err(embed_err)?;
     let id = models::new_id();
     models::save(store, &id, &model)?;
-    if req.activate {
-        models::set_current(store, &id)?;
-    }
     let outcome = TrainOutcome {
         model: id.clone(),
         activated: req.activate,

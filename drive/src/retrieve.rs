@@ -8,7 +8,7 @@
 use std::sync::Arc;
 
 use safeauto_collection::conventions::parse_payload;
-use safeauto_collection::{Collection, Filter, Hit, Payload, Query};
+use safeauto_collection::{Backend, Filter, Hit, Payload, Query};
 use safeauto_pipeline::ExperienceView;
 use safeauto_storage::{Experience, Schema};
 
@@ -45,9 +45,9 @@ pub trait Retriever: Send + Sync {
     fn media_ref(&self, situation: &Situation) -> Option<String>;
 }
 
-/// Retrieval from a collection of the database.
+/// Retrieval from a collection of the database, whatever stores it.
 pub struct CollectionRetriever {
-    pub collection: Arc<Collection>,
+    pub collection: Arc<dyn Backend>,
     pub reader: Arc<dyn ExperienceReader>,
 }
 
@@ -81,10 +81,7 @@ impl Retriever for CollectionRetriever {
             with_vectors: true,
             ..Query::like(e, schema, k)
         };
-        let result = self
-            .collection
-            .query(&q)
-            .map_err(safeauto_collection::CollectionError::from)?;
+        let result = self.collection.query(&q)?;
         result
             .hits
             .iter()

@@ -342,6 +342,15 @@ impl MilvusClient {
         &self.inner.cfg
     }
 
+    /// Treat writes this client never saw (other processes', earlier runs') as pending: `Session`
+    /// reads are `Strong` until this client's next write reports a timestamp, which the server
+    /// orders after every write acknowledged before it. A process that opens a collection
+    /// somebody else wrote to then sees those writes, and pays the `Strong` wait only until its
+    /// own first write.
+    pub fn sync_with_earlier_writes(&self) {
+        self.inner.unknown_write_ts.store(true, Ordering::Release);
+    }
+
     pub async fn server_version(&self) -> Result<String, MilvusError> {
         let inner = &*self.inner;
         let resp = rpc!(

@@ -3,6 +3,7 @@
 use serde::Deserialize;
 use serde_json::Value;
 
+use safeauto_collection::BackendSpec;
 use safeauto_storage::{FieldError, Schema, SchemaError};
 
 use super::decode;
@@ -14,6 +15,9 @@ pub struct CreateCollection {
     pub name: Option<String>,
     /// A built-in schema name (`bddx`, `drivelm`) or an inline schema document.
     pub schema: Option<Value>,
+    /// Where the experiences live: absent or `{"kind": "embedded"}`, or
+    /// `{"kind": "milvus", "url": "http://host:19530", "shards": 2, ...}`.
+    pub backend: Option<BackendSpec>,
 }
 
 /// Why a create request is refused before the store sees it.
@@ -25,8 +29,8 @@ pub enum CreateError {
     Schema(#[from] SchemaError),
 }
 
-/// The collection name and schema of a create body.
-pub fn parse_create(bytes: &[u8]) -> Result<(String, Schema), CreateError> {
+/// The collection name, schema and backend of a create body.
+pub fn parse_create(bytes: &[u8]) -> Result<(String, Schema, BackendSpec), CreateError> {
     let body: CreateCollection = decode::object(bytes)?;
     let name = body
         .name
@@ -43,5 +47,9 @@ pub fn parse_create(bytes: &[u8]) -> Result<(String, Schema), CreateError> {
             .into())
         }
     };
-    Ok((name, schema))
+    let backend = body.backend.unwrap_or_default();
+    if let BackendSpec::Milvus(m) = &backend {
+        m.check()?;
+    }
+    Ok((name, schema, backend))
 }

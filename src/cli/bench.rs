@@ -60,6 +60,8 @@ pub enum BenchCmd {
         no_index: bool,
         #[arg(long, default_value_t = 42)]
         seed: u64,
+        #[command(flatten)]
+        milvus: super::bench_milvus::MilvusArgs,
         #[arg(long)]
         json: bool,
     },
@@ -93,7 +95,33 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
                 exact,
                 no_index,
                 seed,
+                milvus,
                 json,
+            } if milvus.wanted() => {
+                super::bench_milvus::http(
+                    &milvus,
+                    n,
+                    &concurrency,
+                    requests,
+                    k,
+                    !no_video,
+                    exact,
+                    seed,
+                    json,
+                )
+                .await
+            }
+            BenchCmd::Http {
+                n,
+                concurrency,
+                requests,
+                k,
+                no_video,
+                exact,
+                no_index,
+                seed,
+                json,
+                ..
             } => {
                 bench_http(
                     n,
@@ -213,7 +241,7 @@ fn ndjson_batches(n: usize, batch: usize, video: bool, seed: u64) -> Vec<String>
     out
 }
 
-async fn post(
+pub(super) async fn post(
     client: &reqwest::Client,
     url: &str,
     body: String,
@@ -402,39 +430,7 @@ async fn bench_http(
     post(&client, &url, bodies[0].clone(), false).await?; // warm-up: fit + cache
     let mut results = Vec::new();
     for &c in levels {
-        let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let t0 = Instant::now();
-        let mut tasks = Vec::new();
-        for _ in 0..c.max(1) {
-            let (client, url, bodies, next) =
-                (client.clone(), url.clone(), bodies.clone(), next.clone());
-            tasks.push(tokio::spawn(async move {
-                let mut lat = Vec::new();
-                loop {
-                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    if i >= requests {
-                        break;
-                    }
-                    let t = Instant::now();
-                    post(&client, &url, bodies[i % bodies.len()].clone(), false).await?;
-                    lat.push(t.elapsed().as_secs_f64() * 1e3);
-                }
-                Ok::<Vec<f64>, CliError>(lat)
-            }));
-        }
-        let mut lat = Vec::new();
-        for t in tasks {
-            lat.extend(t.await.map_err(|e| CliError::Other(e.to_string()))??);
-        }
-        let secs = t0.elapsed().as_secs_f64();
-        lat.sort_by(f64::total_cmp);
-        results.push(json!({
-            "concurrency": c,
-            "requests": lat.len(),
-            "requests_per_second": lat.len() as f64 / secs,
-            "p50_ms": percentile(&lat, 50.0),
-            "p99_ms": percentile(&lat, 99.0),
-        }));
+        results.push(level(&client, &url, &bodies, requests, c).await?);
     }
     server.stop().await;
     let report = json!({"experiences": n, "video": video, "k": k, "exact": exact, "index": build, "levels": results});
@@ -457,4 +453,51 @@ async fn bench_http(
         s.trim_end().to_string()
     });
     Ok(())
+}
+
+/// `requests` query bodies (cycled) sent by `c` concurrent clients: throughput and latency.
+pub(super) async fn level(
+    client: &reqwest::Client,
+    url: &str,
+    bodies: &Arc<Vec<String>>,
+    requests: usize,
+    c: usize,
+) -> Result<Value, CliError> {
+    let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for _ in 0..c.max(1) {
+        let (client, url, bodies, next) = (
+            client.clone(),
+            url.to_string(),
+            bodies.clone(),
+            next.clone(),
+        );
+        tasks.push(tokio::spawn(async move {
+            let mut lat = Vec::new();
+            loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if i >= requests {
+                    break;
+                }
+                let t = Instant::now();
+                post(&client, &url, bodies[i % bodies.len()].clone(), false).await?;
+                lat.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            Ok::<Vec<f64>, CliError>(lat)
+        }));
+    }
+    let mut lat = Vec::new();
+    for t in tasks {
+        lat.extend(t.await.map_err(|e| CliError::Other(e.to_string()))??);
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    lat.sort_by(f64::total_cmp);
+    Ok(json!({
+        "concurrency": c,
+        "requests": lat.len(),
+        "requests_per_second": lat.len() as f64 / secs,
+        "p50_ms": percentile(&lat, 50.0),
+        "p99_ms": percentile(&lat, 99.0),
+    }))
 }

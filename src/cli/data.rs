@@ -8,7 +8,10 @@ use clap::Args;
 use serde_json::{json, Value};
 
 use safeauto_collection::conventions::parse_payload;
-use safeauto_collection::{CollectionError, Filter, PayloadConventions, Query, Service};
+use safeauto_collection::milvus::ReadConsistency;
+use safeauto_collection::{
+    BackendSpec, CollectionError, Filter, MilvusSpec, PayloadConventions, Query, Service,
+};
 use safeauto_storage::{Experience, Schema, StoreError};
 
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
@@ -28,9 +31,57 @@ pub fn load_schema(spec: &str) -> Result<Schema, CliError> {
     Ok(Schema::from_value(v)?)
 }
 
+/// Where `create` puts a collection's experiences.
+#[derive(Args, Debug, Clone)]
+pub struct BackendArgs {
+    /// `embedded` (this process's store) or `milvus` (a Milvus cluster at --milvus-url).
+    #[arg(long, default_value = "embedded", value_parser = ["embedded", "milvus"])]
+    pub backend: String,
+    /// The Milvus proxy, e.g. http://127.0.0.1:19530.
+    #[arg(long, env = "SAFEAUTO_MILVUS_URL")]
+    pub milvus_url: Option<String>,
+    /// Shards of each Milvus collection.
+    #[arg(long, default_value_t = 1)]
+    pub milvus_shards: u32,
+    /// The Milvus alias to serve the collection under (default safeauto_<name>).
+    #[arg(long)]
+    pub milvus_collection: Option<String>,
+    /// `session` (this process's writes visible to its next read) or `strong` (every
+    /// process's; for several service replicas).
+    #[arg(long, default_value = "session", value_parser = ["session", "strong"])]
+    pub milvus_consistency: String,
+    /// Deadline of one Milvus call, in milliseconds.
+    #[arg(long, default_value_t = 10_000)]
+    pub milvus_timeout_ms: u64,
+}
+
+impl BackendArgs {
+    pub fn spec(&self) -> Result<BackendSpec, CliError> {
+        if self.backend == "embedded" {
+            return Ok(BackendSpec::Embedded);
+        }
+        let url = self.milvus_url.clone().ok_or_else(|| {
+            CliError::Input("--backend milvus needs --milvus-url (or $SAFEAUTO_MILVUS_URL)".into())
+        })?;
+        let spec = MilvusSpec {
+            shards: self.milvus_shards,
+            collection: self.milvus_collection.clone(),
+            consistency: if self.milvus_consistency == "strong" {
+                ReadConsistency::Strong
+            } else {
+                ReadConsistency::Session
+            },
+            timeout_ms: self.milvus_timeout_ms,
+            ..MilvusSpec::new(url)
+        };
+        spec.check()?;
+        Ok(BackendSpec::Milvus(spec))
+    }
+}
+
 /// The named collection, created with `schema` if it does not exist yet.
 fn ensure(svc: &Service, name: &str, schema: &str) -> Result<(), CliError> {
-    match svc.collection(name) {
+    match svc.backend(name) {
         Err(CollectionError::Store(StoreError::NotFound(_))) => {
             svc.create(name, load_schema(schema)?)?;
             Ok(())
@@ -39,11 +90,21 @@ fn ensure(svc: &Service, name: &str, schema: &str) -> Result<(), CliError> {
     }
 }
 
-pub fn create(data: &Path, name: &str, schema: &str, json: bool) -> Result<(), CliError> {
+pub fn create(
+    data: &Path,
+    name: &str,
+    schema: &str,
+    backend: &BackendArgs,
+    json: bool,
+) -> Result<(), CliError> {
+    let spec = backend.spec()?;
     let svc = crate::data::open(data)?;
-    let info = svc.create(name, load_schema(schema)?)?.info()?;
+    let info = svc.create_with(name, load_schema(schema)?, &spec)?.info()?;
     emit(json, &json!(info), || {
-        format!("created collection {name:?} (schema {})", info.schema.name)
+        format!(
+            "created collection {name:?} (schema {}, backend {})",
+            info.schema.name, backend.backend
+        )
     });
     Ok(())
 }
@@ -76,7 +137,7 @@ fn ingest_values(
     batch: usize,
     label: &str,
 ) -> Result<usize, CliError> {
-    let coll = svc.collection(collection)?;
+    let coll = svc.backend(collection)?;
     let schema = coll.schema();
     let exps: Vec<Experience> = items
         .iter()
@@ -131,7 +192,7 @@ pub fn import_bddx_real(
     }
     let items = read_jsonl(file, |v, line| Ok(bddx_real_row(&v, line)?))?;
     let n = ingest_values(&svc, collection, &items, 2000, "import")?;
-    let info = svc.collection(collection)?.info()?;
+    let info = svc.backend(collection)?.info()?;
     let report =
         json!({"imported": n, "collection": collection, "experiences": info.stats.experiences});
     emit(json, &report, || {
@@ -178,7 +239,7 @@ fn payload_str<'a>(v: &'a Value, key: &str) -> &'a str {
 
 pub fn query(a: QueryArgs) -> Result<(), CliError> {
     let svc = crate::data::open(&a.data.data)?;
-    let coll = svc.collection(&a.collection)?;
+    let coll = svc.backend(&a.collection)?;
     let schema = coll.schema().clone();
     let mut queries: Vec<(Query, Option<Value>)> = Vec::new();
     if let Some(p) = &a.body {
@@ -216,7 +277,7 @@ pub fn query(a: QueryArgs) -> Result<(), CliError> {
     let mut reports = Vec::new();
     let mut human = String::new();
     for (q, row) in &queries {
-        let r = api::query::QueryResponse::from(coll.query(q).map_err(CollectionError::from)?);
+        let r = api::query::QueryResponse::from(coll.query(q)?);
         if let Some(row) = row {
             let truth = bddx_real_experience(row, "query", &schema)
                 .map(|e| {
@@ -302,7 +363,7 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
     };
     let svc = crate::data::open(&a.data.data)?;
     ensure(&svc, coll, "bddx")?;
-    let c = svc.collection(coll)?;
+    let c = svc.backend(coll)?;
     let mut batch = Vec::with_capacity(2000);
     let mut n = 0;
     for row in Synth::new(cfg) {

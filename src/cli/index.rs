@@ -7,6 +7,7 @@ use safeauto_index::{bench, IndexParams, Quantization};
 use serde_json::json;
 
 use safeauto_collection::embedder::{Baseline, EmbedInput, Embedder};
+use safeauto_collection::IndexOutcome;
 use safeauto_storage::experience::predicate_bits;
 use safeauto_storage::Schema;
 
@@ -48,13 +49,32 @@ pub fn build_index(
     json: &JsonFlag,
 ) -> Result<(), CliError> {
     let svc = crate::data::open(&data.data)?;
-    let coll = svc.collection(collection)?;
-    let bar = Progress::new(coll.store().stats().experiences as u64, "build-index");
-    let summary = coll.build_index(&args.params(), &mut |p| {
+    let coll = svc.backend(collection)?;
+    let bar = Progress::new(coll.count()? as u64, "build-index");
+    let outcome = coll.build_index(&args.params(), &mut |p| {
         bar.message(format!("{:?}", p.phase).to_lowercase());
         bar.set(p.done as u64);
     })?;
     bar.finish();
+    let summary = match outcome {
+        IndexOutcome::Embedded(s) => s,
+        IndexOutcome::Milvus(m) => {
+            emit(json.json, &json!(m), || {
+                format!(
+                    "milvus index of {collection:?} ({}): {} rows x {} dims ({}), HNSW m={} ef_construction={} in {:.1} s{}",
+                    m.generation,
+                    m.rows,
+                    m.dim,
+                    m.embedder,
+                    m.m,
+                    m.ef_construction,
+                    m.seconds,
+                    if m.reembedded { "; statistics had drifted: re-embedded into a new generation" } else { "" }
+                )
+            });
+            return Ok(());
+        }
+    };
     emit(json.json, &json!(summary), || {
         format!(
             "built index generation {} of {collection:?}: {} rows x {} dims ({}), HNSW m={} ef_construction={} in {:.1} s; {} unreachable points repaired",
@@ -112,6 +132,11 @@ pub struct RecallArgs {
     report: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// With --backend milvus: BDD-X-shaped experiences without the 1024-d video.
+    #[arg(long)]
+    no_video: bool,
+    #[command(flatten)]
+    milvus: super::bench_milvus::MilvusArgs,
     #[command(flatten)]
     json: JsonFlag,
 }
@@ -223,6 +248,22 @@ fn read_f32(path: &Path) -> Result<Vec<f32>, CliError> {
 }
 
 pub fn bench_recall(a: RecallArgs) -> Result<(), CliError> {
+    if a.milvus.wanted() {
+        return super::bench_milvus::recall(
+            &a.milvus,
+            super::bench_milvus::RecallPlan {
+                n: a.n,
+                queries: a.queries,
+                k: a.k,
+                ef: &a.ef,
+                index: a.index.params(),
+                seed: a.seed,
+                video: !a.no_video,
+                json: a.json.json,
+                report: a.report.as_deref(),
+            },
+        );
+    }
     let total = a.n + a.queries;
     let mut all = match a.source.as_str() {
         "synth" => synth_vectors(total, a.dim, a.seed)?,

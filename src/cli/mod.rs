@@ -2,6 +2,7 @@
 //! crates: parse flags, call, print a human report or (`--json`) the machine-readable one.
 
 mod bench;
+mod bench_milvus;
 mod data;
 mod demo;
 mod demo_ml;
@@ -116,6 +117,8 @@ pub enum Cmd {
         /// A built-in schema (`bddx`, `drivelm`) or the path of a schema JSON file.
         #[arg(long, default_value = "bddx")]
         schema: String,
+        #[command(flatten)]
+        backend: data::BackendArgs,
         #[command(flatten)]
         json: JsonFlag,
     },
@@ -273,8 +276,9 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             data,
             collection,
             schema,
+            backend,
             json,
-        } => data::create(&data.data, &collection, &schema, json.json),
+        } => data::create(&data.data, &collection, &schema, &backend, json.json),
         Cmd::Ingest {
             data,
             collection,
@@ -296,7 +300,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Cmd::Synth(a) => data::synth(a),
         Cmd::Compact { data, collection } => {
             let svc = crate::data::open(&data.data)?;
-            let did = svc.collection(&collection)?.compact()?;
+            let did = svc.backend(&collection)?.compact()?;
             println!(
                 "{}",
                 if did {

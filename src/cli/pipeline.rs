@@ -51,7 +51,7 @@ fn retriever(
     svc: &safeauto_collection::Service,
     name: &str,
 ) -> Result<CollectionRetriever, CliError> {
-    let collection = svc.collection(name)?;
+    let collection = svc.backend(name)?;
     safeauto_drive::drive::supported(collection.schema())?;
     Ok(CollectionRetriever {
         collection,

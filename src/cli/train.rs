@@ -93,7 +93,7 @@ pub fn train(
     let req = args.request();
     let bar = Progress::new(req.epochs as u64, "train");
     let cancel = AtomicBool::new(false);
-    let out = svc.collection(collection)?.train(
+    let out = svc.backend(collection)?.train(
         &req,
         &mut |p| {
             bar.set(p.epoch as u64);
@@ -122,7 +122,7 @@ pub fn train(
 
 pub fn use_embedder(data: &DataDir, collection: &str, model: &str) -> Result<(), CliError> {
     let svc = crate::data::open(&data.data)?;
-    let name = svc.collection(collection)?.use_embedder(model)?;
+    let name = svc.backend(collection)?.use_embedder(model)?;
     println!("queries of {collection:?} now use {name}");
     Ok(())
 }

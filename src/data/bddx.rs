@@ -50,6 +50,10 @@ impl PayloadConventions for Bddx {
     fn source_video<'a>(&self, payload: &'a Payload) -> Option<(&'static str, &'a Value)> {
         payload.get("video_id").map(|v| ("video_id", v))
     }
+
+    fn filter_fields(&self) -> &'static [&'static str] {
+        &["video_id"]
+    }
 }
 
 impl ExperienceReader for Bddx {

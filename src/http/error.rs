@@ -8,6 +8,7 @@ use serde_json::json;
 
 use safeauto_collection::generation::GenerationError;
 use safeauto_collection::jobs::JobError;
+use safeauto_collection::milvus::MilvusBackendError;
 use safeauto_collection::models::ModelError;
 use safeauto_collection::train::TrainError;
 use safeauto_collection::{CollectionError, SearchError};
@@ -73,6 +74,7 @@ impl From<FieldError> for ApiError {
     fn from(e: FieldError) -> Self {
         let status = match e.code {
             "batch_too_large" => StatusCode::PAYLOAD_TOO_LARGE,
+            "unsupported_by_backend" | "unsupported_filter" => StatusCode::UNPROCESSABLE_ENTITY,
             _ => StatusCode::BAD_REQUEST,
         };
         ApiError {
@@ -219,8 +221,43 @@ impl From<CollectionError> for ApiError {
                 e.to_string(),
                 Some("id"),
             ),
+            CollectionError::Milvus(e) => milvus_error(&e),
+            e @ CollectionError::NotEmbedded { .. } => ApiError::new(
+                StatusCode::CONFLICT,
+                "unsupported_by_backend",
+                e.to_string(),
+                None,
+            ),
         }
     }
+}
+
+/// A Milvus backend's failure. The status tells the client what it may do (503: retry later,
+/// 504: the backend is slow, 502: it answered with an error); the code names the backend and
+/// the message the address and operation (`milvus at http://...: search: unavailable: ...`).
+/// A batch that failed part-way is never a success: rolled back, it carries its cause's status;
+/// in doubt, it is a 503 whose retry (the same batch again) converges.
+fn milvus_error(e: &MilvusBackendError) -> ApiError {
+    use safeauto_milvus::ErrorKind as K;
+    let (status, code) = match e {
+        MilvusBackendError::Taken { .. } => (StatusCode::CONFLICT, "milvus_collection_exists"),
+        MilvusBackendError::Busy { .. }
+        | MilvusBackendError::Cancelled { .. }
+        | MilvusBackendError::Empty { .. } => (StatusCode::CONFLICT, "conflict"),
+        MilvusBackendError::Runtime(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
+        MilvusBackendError::Client(_) | MilvusBackendError::Abandoned { .. } => {
+            match e.client().map(|c| c.kind()) {
+                Some(K::Unavailable) => (StatusCode::SERVICE_UNAVAILABLE, "milvus_unavailable"),
+                Some(K::Timeout) => (StatusCode::GATEWAY_TIMEOUT, "milvus_timeout"),
+                Some(K::InDoubt) => (StatusCode::SERVICE_UNAVAILABLE, "milvus_batch_in_doubt"),
+                // The service's collection exists; its Milvus collection does not.
+                Some(K::NotFound) => (StatusCode::BAD_GATEWAY, "milvus_collection_missing"),
+                Some(K::Invalid) => (StatusCode::UNPROCESSABLE_ENTITY, "milvus_invalid"),
+                Some(K::Server) | None => (StatusCode::BAD_GATEWAY, "milvus_error"),
+            }
+        }
+    };
+    ApiError::new(status, code, chain(e), None)
 }
 
 impl From<VerifyServiceError> for ApiError {
@@ -265,5 +302,63 @@ pub fn drive_failure(kind: DriveErrorKind) -> (StatusCode, &'static str) {
         DriveErrorKind::MllmFailed => (StatusCode::BAD_GATEWAY, "mllm_failed"),
         DriveErrorKind::InvalidInput => (StatusCode::BAD_REQUEST, "invalid_value"),
         DriveErrorKind::Verification => (StatusCode::INTERNAL_SERVER_ERROR, "verify_failed"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safeauto_milvus::MilvusError;
+
+    fn status_of(e: MilvusError) -> (u16, &'static str, String) {
+        let a = ApiError::from(CollectionError::from(e));
+        (a.status.as_u16(), a.code, a.message)
+    }
+
+    fn unavailable() -> MilvusError {
+        MilvusError::Unavailable {
+            url: "http://127.0.0.1:1".into(),
+            op: "upsert",
+            message: "connection refused".into(),
+            source: None,
+        }
+    }
+
+    #[test]
+    fn milvus_failures_are_specific_gateway_errors_naming_the_backend() {
+        let (s, c, m) = status_of(unavailable());
+        assert_eq!((s, c), (503, "milvus_unavailable"));
+        assert!(m.contains("milvus at http://127.0.0.1:1: upsert"), "{m}");
+        let timeout = MilvusError::Timeout {
+            url: "http://m:19530".into(),
+            op: "search",
+            after: std::time::Duration::from_secs(10),
+        };
+        assert_eq!(status_of(timeout).0, 504);
+        let server = MilvusError::Server {
+            url: "http://m:19530".into(),
+            op: "search",
+            code: 65535,
+            message: "boom".into(),
+            retryable: false,
+        };
+        assert_eq!(status_of(server).1, "milvus_error");
+        // A rolled-back batch reports its cause and says nothing was kept.
+        let rolled = MilvusError::BatchRolledBack {
+            rows: 5,
+            source: Box::new(unavailable()),
+        };
+        let (s, c, m) = status_of(rolled);
+        assert_eq!((s, c), (503, "milvus_unavailable"));
+        assert!(m.contains("rolled back"), "{m}");
+        let doubt = MilvusError::BatchInDoubt {
+            rows: 5,
+            reason: "a request timed out".into(),
+            ids: vec!["a".into()],
+            source: Box::new(unavailable()),
+        };
+        let (s, c, m) = status_of(doubt);
+        assert_eq!((s, c), (503, "milvus_batch_in_doubt"));
+        assert!(m.contains("may hold new or old rows"), "{m}");
     }
 }

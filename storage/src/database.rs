@@ -76,6 +76,11 @@ impl Database {
         Ok(c)
     }
 
+    /// Close a collection this database holds open (its directory stays); returns it.
+    pub fn forget(&self, name: &str) -> Option<Arc<Collection>> {
+        self.open.write().remove(name)
+    }
+
     /// Names of every collection on disk.
     pub fn list(&self) -> Result<Vec<String>, StoreError> {
         let cdir = self.root.join("collections");

@@ -24,6 +24,8 @@ pub struct CollectionInfo {
     pub unindexed: usize,
     /// Trained projector models of the collection.
     pub models: Vec<String>,
+    /// Where the experiences live.
+    pub backend: crate::backend::BackendInfo,
 }
 
 /// The current index generation.
@@ -64,6 +66,7 @@ impl Collection {
             index_set_aside: self.index_set_aside(),
             unindexed: self.unindexed_rows(),
             models: self.models(),
+            backend: crate::backend::BackendInfo::Embedded,
         })
     }
 }

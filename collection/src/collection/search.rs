@@ -13,7 +13,7 @@ use crate::search::scan::{scan_cache, select_top};
 use crate::search::{Answered, Filter, Query, QueryResult, SearchError, DEFAULT_EF};
 
 impl Collection {
-    fn embed_query(emb: &dyn Embedder, q: &Query) -> Result<Vec<f32>, EmbedError> {
+    pub(crate) fn embed_query(emb: &dyn Embedder, q: &Query) -> Result<Vec<f32>, EmbedError> {
         let qv: Vec<Option<&[f32]>> = q.vectors.iter().map(|v| v.as_deref()).collect();
         let mut qe = Vec::new();
         emb.embed_into(

@@ -132,4 +132,6 @@ pub enum Answered {
     Index,
     /// Exact scan of the index generation's vectors plus the tail.
     IndexExact,
+    /// A Milvus search (HNSW; `exact` queries search it with a wide beam).
+    Milvus,
 }

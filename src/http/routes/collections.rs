@@ -37,9 +37,9 @@ async fn create_collection(
     State(st): State<AppState>,
     body: Body,
 ) -> Result<(StatusCode, Json<CollectionInfo>), ApiError> {
-    let (name, schema) = api::collections::parse_create(body.json()?)?;
+    let (name, schema, backend) = api::collections::parse_create(body.json()?)?;
     let svc = st.svc.clone();
-    let info = blocking(move || Ok(svc.create(&name, schema)?.info()?)).await?;
+    let info = blocking(move || Ok(svc.create_with(&name, schema, &backend)?.info()?)).await?;
     Ok((StatusCode::CREATED, Json(info)))
 }
 
@@ -55,7 +55,7 @@ async fn get_collection(
 ) -> Result<Json<CollectionInfo>, ApiError> {
     let svc = st.svc.clone();
     Ok(Json(
-        blocking(move || Ok(svc.collection(&c)?.info()?)).await?,
+        blocking(move || Ok(svc.backend(&c)?.info()?)).await?,
     ))
 }
 
@@ -64,6 +64,6 @@ async fn compact(
     Path(c): Path<String>,
 ) -> Result<Json<Compacted>, ApiError> {
     let svc = st.svc.clone();
-    let compacted = blocking(move || Ok(svc.collection(&c)?.compact()?)).await?;
+    let compacted = blocking(move || Ok(svc.backend(&c)?.compact()?)).await?;
     Ok(Json(Compacted { compacted }))
 }

@@ -79,7 +79,7 @@ async fn use_embedder(
 ) -> Result<Json<EmbedderChoice>, ApiError> {
     let req = api::train::parse_use_embedder(body.json()?)?;
     let svc = st.svc.clone();
-    let embedder = blocking(move || Ok(svc.collection(&c)?.use_embedder(&req.model)?)).await?;
+    let embedder = blocking(move || Ok(svc.backend(&c)?.use_embedder(&req.model)?)).await?;
     Ok(Json(EmbedderChoice { embedder }))
 }
 

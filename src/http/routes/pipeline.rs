@@ -59,7 +59,7 @@ async fn verify_route(
     body: Body,
 ) -> Result<Json<VerifyResponse>, ApiError> {
     let req = api::drive::parse_verify(body.json()?)?;
-    let coll = st.svc.collection(&c)?;
+    let coll = st.svc.backend(&c)?;
     Ok(Json(safeauto_drive::rules::verify(coll.schema(), &req)?))
 }
 
@@ -72,7 +72,7 @@ async fn prepared(
     body.json()?;
     let svc = st.svc.clone();
     blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
         // A schema that cannot drive says so before its body is judged against it.
         safeauto_drive::drive::supported(coll.schema())?;
         let req = api::drive::parse_drive(&body.bytes, coll.schema())?;

@@ -39,7 +39,7 @@ async fn ingest(
     let name = c.clone();
     // Parsing a large body is CPU work too: off the async workers with the write.
     let accepted = blocking(move || {
-        let coll = svc.collection(&name)?;
+        let coll = svc.backend(&name)?;
         let batch = body.experiences(coll.schema())?;
         Ok(coll.upsert(batch)?)
     })
@@ -58,7 +58,7 @@ async fn get_experience(
     let svc = st.svc.clone();
     Ok(Json(
         blocking(move || {
-            let coll = svc.collection(&c)?;
+            let coll = svc.backend(&c)?;
             Ok(coll.get(&id)?.to_json(coll.schema()))
         })
         .await?,
@@ -71,6 +71,6 @@ async fn delete_experience(
 ) -> Result<Json<Deleted>, ApiError> {
     let svc = st.svc.clone();
     let idc = id.clone();
-    blocking(move || Ok(svc.collection(&c)?.delete(&idc)?)).await?;
+    blocking(move || Ok(svc.backend(&c)?.delete(&idc)?)).await?;
     Ok(Json(Deleted { deleted: id }))
 }

@@ -6,8 +6,6 @@ use axum::extract::{Path, State};
 use axum::routing::post;
 use axum::{Json, Router};
 
-use safeauto_collection::CollectionError;
-
 use crate::api;
 use crate::api::query::{BatchResponse, QueryResponse};
 use crate::http::error::ApiError;
@@ -28,9 +26,9 @@ async fn query(
     body.json()?;
     let svc = st.svc.clone();
     let r = blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
         let q = api::query::parse(&body.bytes, coll.schema())?;
-        Ok(coll.query(&q).map_err(CollectionError::from)?)
+        Ok(coll.query(&q)?)
     })
     .await?;
     Ok(Json(r.into()))
@@ -45,9 +43,9 @@ async fn query_batch(
     let svc = st.svc.clone();
     let t0 = Instant::now();
     let results = blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
         let qs = api::query::parse_batch(&body.bytes, coll.schema())?;
-        Ok(coll.query_batch(&qs).map_err(CollectionError::from)?)
+        Ok(coll.query_batch(&qs)?)
     })
     .await?;
     Ok(Json(BatchResponse {

@@ -1,0 +1,143 @@
+//! Where a collection's experiences live: the embedded store of this process, or a Milvus
+//! cluster. A collection chooses when it is created; the service hands out a [`Backend`], so the
+//! REST handlers, the CLI and the drive pipeline work on either.
+
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use safeauto_index::{BuildProgress, IndexParams};
+use safeauto_storage::{Experience, Schema};
+
+use crate::collection::{Collection, CollectionInfo};
+use crate::conventions::PayloadConventions;
+use crate::error::CollectionError;
+use crate::generation::BuildSummary;
+use crate::milvus::{MilvusIndexSummary, MilvusSpec};
+use crate::search::{Query, QueryResult};
+use crate::train::{TrainOutcome, TrainRequest};
+
+/// The backend a collection is created with (`"backend"` of `POST /v1/collections`). Absent:
+/// the embedded store.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum BackendSpec {
+    #[default]
+    Embedded,
+    Milvus(MilvusSpec),
+}
+
+/// What `GET /v1/collections/{c}` says about the backend.
+#[derive(Debug, Clone, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum BackendInfo {
+    Embedded,
+    Milvus(crate::milvus::MilvusInfo),
+}
+
+/// What a finished index build reports.
+#[derive(Debug, Clone, Serialize)]
+#[serde(untagged)]
+pub enum IndexOutcome {
+    Embedded(BuildSummary),
+    Milvus(MilvusIndexSummary),
+}
+
+/// The operations the service needs of a collection, whatever stores it. Writes are all or
+/// nothing and acknowledged only once the next query sees them.
+pub trait Backend: Send + Sync {
+    fn name(&self) -> &str;
+    fn schema(&self) -> &Arc<Schema>;
+    fn conventions(&self) -> &dyn PayloadConventions;
+    /// Store a validated batch, all or nothing; returns how many were written.
+    fn upsert(&self, batch: Vec<Experience>) -> Result<usize, CollectionError>;
+    fn get(&self, id: &str) -> Result<Experience, CollectionError>;
+    /// Delete one experience; an id that is not there is an error.
+    fn delete(&self, id: &str) -> Result<(), CollectionError>;
+    fn query(&self, q: &Query) -> Result<QueryResult, CollectionError>;
+    fn query_batch(&self, qs: &[Query]) -> Result<Vec<QueryResult>, CollectionError>;
+    /// Live experiences.
+    fn count(&self) -> Result<usize, CollectionError>;
+    fn info(&self) -> Result<CollectionInfo, CollectionError>;
+    /// Fold what the backend buffers into its long-term form; false when there was nothing to do.
+    fn compact(&self) -> Result<bool, CollectionError>;
+    /// Build (or refresh) the collection's ANN index.
+    fn build_index(
+        &self,
+        params: &IndexParams,
+        progress: &mut dyn FnMut(BuildProgress),
+    ) -> Result<IndexOutcome, CollectionError>;
+    /// The checks that fail before a training job starts.
+    fn precheck_train(&self, req: &TrainRequest) -> Result<(), CollectionError>;
+    /// Train a projector; with `req.activate` queries use it once this returns.
+    fn train(
+        &self,
+        req: &TrainRequest,
+        progress: &mut dyn FnMut(safeauto_embed::EpochProgress),
+        cancel: &AtomicBool,
+    ) -> Result<TrainOutcome, CollectionError>;
+    /// Choose the embedder queries use: `baseline` or a model id; returns its name.
+    fn use_embedder(&self, model: &str) -> Result<String, CollectionError>;
+    fn models(&self) -> Vec<String>;
+}
+
+impl Backend for Collection {
+    fn name(&self) -> &str {
+        Collection::name(self)
+    }
+    fn schema(&self) -> &Arc<Schema> {
+        Collection::schema(self)
+    }
+    fn conventions(&self) -> &dyn PayloadConventions {
+        Collection::conventions(self)
+    }
+    fn upsert(&self, batch: Vec<Experience>) -> Result<usize, CollectionError> {
+        Collection::upsert(self, batch)
+    }
+    fn get(&self, id: &str) -> Result<Experience, CollectionError> {
+        Collection::get(self, id)
+    }
+    fn delete(&self, id: &str) -> Result<(), CollectionError> {
+        Collection::delete(self, id)
+    }
+    fn query(&self, q: &Query) -> Result<QueryResult, CollectionError> {
+        Ok(Collection::query(self, q)?)
+    }
+    fn query_batch(&self, qs: &[Query]) -> Result<Vec<QueryResult>, CollectionError> {
+        Ok(Collection::query_batch(self, qs)?)
+    }
+    fn count(&self) -> Result<usize, CollectionError> {
+        Ok(self.store().read().len())
+    }
+    fn info(&self) -> Result<CollectionInfo, CollectionError> {
+        Collection::info(self)
+    }
+    fn compact(&self) -> Result<bool, CollectionError> {
+        Collection::compact(self)
+    }
+    fn build_index(
+        &self,
+        params: &IndexParams,
+        progress: &mut dyn FnMut(BuildProgress),
+    ) -> Result<IndexOutcome, CollectionError> {
+        Collection::build_index(self, params, progress).map(IndexOutcome::Embedded)
+    }
+    fn precheck_train(&self, req: &TrainRequest) -> Result<(), CollectionError> {
+        Collection::precheck_train(self, req)
+    }
+    fn train(
+        &self,
+        req: &TrainRequest,
+        progress: &mut dyn FnMut(safeauto_embed::EpochProgress),
+        cancel: &AtomicBool,
+    ) -> Result<TrainOutcome, CollectionError> {
+        Collection::train(self, req, progress, cancel)
+    }
+    fn use_embedder(&self, model: &str) -> Result<String, CollectionError> {
+        Collection::use_embedder(self, model)
+    }
+    fn models(&self) -> Vec<String> {
+        Collection::models(self)
+    }
+}

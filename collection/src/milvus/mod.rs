@@ -1,0 +1,484 @@
+//! A collection stored in a Milvus cluster (crate `safeauto-milvus`), behind the same
+//! [`Backend`](crate::backend::Backend) as the embedded store.
+//!
+//! - The collection still has its directory in the data directory: the schema, the lock, the
+//!   trained models and `backend.json` (the Milvus address, the alias it is served under and the
+//!   current generation with the embedder that made its vectors). No experience is stored there.
+//! - A **generation** is one Milvus collection `<alias>_g<n>` holding every experience: its
+//!   unified embedding (HNSW, inner product), predicate bits, the payload, the text, a scalar copy
+//!   of the payload fields filters use (`video_id` for BDD-X) and the raw modalities, so it can
+//!   be re-embedded. The alias points at the current generation.
+//! - Embeddings come from the generation's embedder. The baseline's statistics are fitted on
+//!   the first batch, refitted (a re-embedding) while the collection is small and drifts by more
+//!   than the embedded backend's refit fraction, and otherwise frozen until `build-index` finds
+//!   them drifted; `train` (activated) and `use-embedder` re-embed with the chosen embedder.
+//! - Re-embedding is blue/green: a new generation is filled from the current one while writes go
+//!   to both, indexed, then the alias and the service switch to it at once; queries never see a
+//!   half re-embedded collection.
+//!
+//! See README.md's scale-out section for consistency, batches and errors.
+
+mod bridge;
+mod generations;
+mod ops;
+mod rows;
+
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64};
+use std::sync::Arc;
+use std::time::Duration;
+
+use parking_lot::{Mutex, ReentrantMutex, RwLock};
+use serde::{Deserialize, Serialize};
+
+use safeauto_milvus::{ClientConfig, CollectionSpec, Consistency, MilvusClient, MilvusError};
+use safeauto_storage::{write_atomic, Collection as Store, Database, FieldError, Schema, StoreError};
+
+use crate::backend::BackendSpec;
+use crate::conventions::PayloadConventions;
+use crate::embedder::{Embedder, EmbedderSpec};
+use crate::error::CollectionError;
+use crate::models;
+
+/// The file in a collection's directory that says it lives in Milvus.
+pub const BACKEND_FILE: &str = "backend.json";
+
+/// How to reach the Milvus cluster that stores a collection (`"backend": {"kind": "milvus", ...}`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MilvusSpec {
+    /// The proxy's gRPC address, `http://host:19530`.
+    pub url: String,
+    /// Shards (write channels) of each generation, 1..=16.
+    #[serde(default = "default_shards")]
+    pub shards: u32,
+    /// The Milvus alias the collection is served under (default `safeauto_<name>`, `-` as `_`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub collection: Option<String>,
+    /// `session` (default): this process's acknowledged writes are visible to its next read;
+    /// `strong`: every process's are (needed with several service replicas; one time tick per
+    /// read).
+    #[serde(default)]
+    pub consistency: ReadConsistency,
+    /// Deadline of one data call in milliseconds, retries included.
+    #[serde(default = "default_timeout_ms")]
+    pub timeout_ms: u64,
+}
+
+fn default_shards() -> u32 {
+    1
+}
+fn default_timeout_ms() -> u64 {
+    10_000
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ReadConsistency {
+    #[default]
+    Session,
+    Strong,
+}
+
+impl MilvusSpec {
+    pub fn new(url: impl Into<String>) -> MilvusSpec {
+        MilvusSpec {
+            url: url.into(),
+            shards: 1,
+            collection: None,
+            consistency: ReadConsistency::Session,
+            timeout_ms: default_timeout_ms(),
+        }
+    }
+
+    /// Check the spec; errors name the field under `backend`.
+    pub fn check(&self) -> Result<(), FieldError> {
+        let bad = |f: &str, m: String| FieldError::new("invalid_value", format!("backend.{f}"), m);
+        let rest = self
+            .url
+            .strip_prefix("http://")
+            .or_else(|| self.url.strip_prefix("https://"));
+        if !rest.is_some_and(|r| !r.is_empty() && !r.contains(char::is_whitespace)) {
+            return Err(bad("url", format!("{:?}: expected http://host:port", self.url)));
+        }
+        if !(1..=safeauto_milvus::MAX_SHARDS).contains(&self.shards) {
+            return Err(bad(
+                "shards",
+                format!("expected 1..={}, got {}", safeauto_milvus::MAX_SHARDS, self.shards),
+            ));
+        }
+        if !(100..=600_000).contains(&self.timeout_ms) {
+            return Err(bad(
+                "timeout_ms",
+                format!("expected 100..=600000, got {}", self.timeout_ms),
+            ));
+        }
+        if let Some(c) = &self.collection {
+            if !valid_milvus_name(c) {
+                return Err(bad(
+                    "collection",
+                    format!("{c:?}: a Milvus name is 1-200 characters of [A-Za-z0-9_], not starting with a digit"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The alias the collection `name` is served under.
+    pub fn alias_for(&self, name: &str) -> String {
+        self.collection
+            .clone()
+            .unwrap_or_else(|| format!("safeauto_{}", name.replace('-', "_")))
+    }
+
+    fn client_config(&self) -> ClientConfig {
+        ClientConfig {
+            timeout: Duration::from_millis(self.timeout_ms),
+            consistency: match self.consistency {
+                ReadConsistency::Session => Consistency::Session,
+                ReadConsistency::Strong => Consistency::Strong,
+            },
+            ..ClientConfig::default()
+        }
+    }
+}
+
+/// Milvus names: `[A-Za-z_][A-Za-z0-9_]*`, short enough for the `_g<n>` generation suffix.
+fn valid_milvus_name(s: &str) -> bool {
+    let mut chars = s.chars();
+    chars
+        .next()
+        .is_some_and(|c| c.is_ascii_alphabetic() || c == '_')
+        && s.len() <= 200
+        && chars.all(|c| c.is_ascii_alphanumeric() || c == '_')
+}
+
+/// Why a Milvus-backed operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum MilvusBackendError {
+    #[error(transparent)]
+    Client(#[from] MilvusError),
+    #[error("milvus at {url}: {name:?} already exists in Milvus (choose another backend.collection)")]
+    Taken { url: String, name: String },
+    #[error("collection {collection:?}: a re-embedding is already running")]
+    Busy { collection: String },
+    #[error("collection {collection:?}: re-embedding into {generation:?} was cancelled")]
+    Cancelled {
+        collection: String,
+        generation: String,
+    },
+    /// A write during a re-embedding reached the current generation but not the new one, so the
+    /// new one is incomplete and was thrown away.
+    #[error("collection {collection:?}: re-embedding into {generation:?} abandoned: a write could not be copied to it")]
+    Abandoned {
+        collection: String,
+        generation: String,
+        #[source]
+        source: Box<MilvusError>,
+    },
+    #[error("collection {collection:?} has no experiences yet")]
+    Empty { collection: String },
+    #[error("the Milvus client runtime failed: {0}")]
+    Runtime(String),
+}
+
+impl MilvusBackendError {
+    /// The client error underneath, if any (it decides the status a caller sees).
+    pub fn client(&self) -> Option<&MilvusError> {
+        match self {
+            MilvusBackendError::Client(e) => Some(e),
+            MilvusBackendError::Abandoned { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+}
+
+impl From<MilvusError> for CollectionError {
+    fn from(e: MilvusError) -> Self {
+        CollectionError::Milvus(Box::new(e.into()))
+    }
+}
+
+impl From<MilvusBackendError> for CollectionError {
+    fn from(e: MilvusBackendError) -> Self {
+        CollectionError::Milvus(Box::new(e))
+    }
+}
+
+/// What `GET /v1/collections/{c}` says about a Milvus backend.
+#[derive(Debug, Clone, Serialize)]
+pub struct MilvusInfo {
+    pub url: String,
+    /// The alias the collection is served under.
+    pub collection: String,
+    /// The Milvus collection behind the alias, if the first batch created one.
+    pub generation: Option<String>,
+    pub dim: Option<usize>,
+    pub shards: u32,
+    pub consistency: ReadConsistency,
+    pub index: Option<MilvusIndexInfo>,
+    /// Rows the baseline's statistics were fitted on.
+    pub fitted_rows: Option<usize>,
+    /// The baseline's statistics have drifted: the next `build-index` re-embeds.
+    pub refit_due: bool,
+    /// A re-embedding into this generation is under way.
+    pub reembedding: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct MilvusIndexInfo {
+    pub m: u32,
+    pub ef_construction: u32,
+    pub indexed_rows: i64,
+    pub total_rows: i64,
+    pub pending_rows: i64,
+}
+
+/// What `build-index` did on a Milvus-backed collection.
+#[derive(Debug, Clone, Serialize)]
+pub struct MilvusIndexSummary {
+    pub backend: &'static str,
+    pub generation: String,
+    pub rows: i64,
+    pub dim: usize,
+    pub embedder: String,
+    pub m: u32,
+    pub ef_construction: u32,
+    /// The statistics had drifted, so everything was re-embedded into a new generation.
+    pub reembedded: bool,
+    pub seconds: f64,
+}
+
+/// The current generation as `backend.json` records it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct GenerationFile {
+    number: u64,
+    collection: String,
+    spec: CollectionSpec,
+    embedder: EmbedderSpec,
+    fitted_rows: usize,
+    /// The baseline is refitted automatically while the collection is small (until an index
+    /// build, training or an explicit embedder choice freezes it).
+    auto_refit: bool,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct BackendFile {
+    backend: BackendSpec,
+    alias: String,
+    generation: Option<GenerationFile>,
+}
+
+/// One Milvus collection holding every experience, and the embedder that made its vectors.
+pub(crate) struct Generation {
+    number: u64,
+    coll: safeauto_milvus::Collection,
+    embedder: Arc<dyn Embedder>,
+    fitted_rows: usize,
+    auto_refit: bool,
+}
+
+/// A re-embedding under way: writes go to its generation too.
+struct Pending {
+    generation: Arc<Generation>,
+    /// Why a write could not be copied to it, if one could not.
+    failed: Option<MilvusError>,
+}
+
+pub struct MilvusCollection {
+    /// The local directory: schema, lock, models, `backend.json`; it holds no experiences.
+    store: Arc<Store>,
+    conventions: Arc<dyn PayloadConventions>,
+    spec: MilvusSpec,
+    alias: String,
+    client: MilvusClient,
+    current: RwLock<Option<Arc<Generation>>>,
+    pending: Mutex<Option<Pending>>,
+    /// Serialises writes and generation switches (Milvus batches are not isolated from each
+    /// other); re-entrant because a write may trigger a refit that copies under the same lock.
+    writes: ReentrantMutex<()>,
+    /// Held by the one re-embedding that may run at a time.
+    reembedding: AtomicBool,
+    /// Log sequence numbers of this process's writes (stored per row).
+    lsn: AtomicU64,
+}
+
+/// Whether a collection directory holds a Milvus-backed collection.
+pub fn is_milvus_dir(dir: &Path) -> bool {
+    dir.join(BACKEND_FILE).exists()
+}
+
+fn read_file(dir: &Path) -> Result<BackendFile, StoreError> {
+    let p = dir.join(BACKEND_FILE);
+    let bytes = std::fs::read(&p).map_err(|e| StoreError::io(&p, e))?;
+    serde_json::from_slice(&bytes).map_err(|e| StoreError::Corrupt {
+        path: p,
+        reason: e.to_string(),
+    })
+}
+
+/// A client that connects on first use (a service may start before Milvus does).
+fn client(spec: &MilvusSpec) -> Result<MilvusClient, CollectionError> {
+    let (url, cfg) = (spec.url.clone(), spec.client_config());
+    let c = bridge::run(async move { MilvusClient::connect_lazy(&url, cfg) }).map_err(|e| {
+        match e {
+            MilvusBackendError::Client(MilvusError::InvalidUrl { .. }) => CollectionError::Field(
+                FieldError::new("invalid_value", "backend.url", e.to_string()),
+            ),
+            e => e.into(),
+        }
+    })?;
+    // Reads see what other processes wrote before this one's first write.
+    c.sync_with_earlier_writes();
+    Ok(c)
+}
+
+impl MilvusCollection {
+    /// Create a Milvus-backed collection: check the cluster answers and the alias is free, then
+    /// write the local directory. The first batch creates the first generation. Nothing is left
+    /// behind when a step fails.
+    pub fn create(
+        db: &Database,
+        name: &str,
+        schema: Schema,
+        spec: &MilvusSpec,
+        conventions: Arc<dyn PayloadConventions>,
+    ) -> Result<MilvusCollection, CollectionError> {
+        spec.check()?;
+        rows::check_schema(&schema, conventions.filter_fields())?;
+        if !safeauto_storage::collection::valid_name(name) {
+            return Err(StoreError::InvalidName(name.to_string()).into());
+        }
+        if db.list()?.iter().any(|n| n == name) {
+            return Err(StoreError::Exists(name.to_string()).into());
+        }
+        let client = client(spec)?;
+        let alias = spec.alias_for(name);
+        let (c, a) = (client.clone(), alias.clone());
+        if bridge::run(async move { c.exists(&a).await })? {
+            return Err(MilvusBackendError::Taken {
+                url: spec.url.clone(),
+                name: alias,
+            }
+            .into());
+        }
+        let store = db.create(name, schema)?;
+        let file = BackendFile {
+            backend: BackendSpec::Milvus(spec.clone()),
+            alias: alias.clone(),
+            generation: None,
+        };
+        if let Err(e) = write_file(&store, &file) {
+            // Without its backend file the directory would reopen as an embedded collection.
+            let dir = store.dir().to_path_buf();
+            db.forget(name);
+            // The last handle goes, and the directory's lock with it.
+            drop(store);
+            let _ = std::fs::remove_dir_all(&dir);
+            return Err(e.into());
+        }
+        tracing::info!(collection = name, url = %spec.url, %alias, "created a Milvus-backed collection");
+        Ok(MilvusCollection::new(store, conventions, spec.clone(), alias, client, None))
+    }
+
+    /// Open a Milvus-backed collection from its directory. Makes no call to Milvus: a service
+    /// starts while Milvus is down, and its requests get 503s until Milvus is back.
+    pub fn open(
+        store: Arc<Store>,
+        conventions: Arc<dyn PayloadConventions>,
+    ) -> Result<MilvusCollection, CollectionError> {
+        let file = read_file(store.dir())?;
+        let BackendSpec::Milvus(spec) = file.backend else {
+            return Err(StoreError::Corrupt {
+                path: store.dir().join(BACKEND_FILE),
+                reason: "not a Milvus backend".into(),
+            }
+            .into());
+        };
+        let client = client(&spec)?;
+        let current = match file.generation {
+            None => None,
+            Some(g) => {
+                let embedder: Arc<dyn Embedder> = match g.embedder {
+                    EmbedderSpec::Baseline { baseline } => Arc::new(baseline),
+                    EmbedderSpec::Projector { model } => Arc::new(models::load(&store, &model)?),
+                };
+                Some(Arc::new(Generation {
+                    number: g.number,
+                    coll: client.collection(&g.collection, g.spec),
+                    embedder,
+                    fitted_rows: g.fitted_rows,
+                    auto_refit: g.auto_refit,
+                }))
+            }
+        };
+        Ok(MilvusCollection::new(
+            store,
+            conventions,
+            spec,
+            file.alias,
+            client,
+            current,
+        ))
+    }
+
+    fn new(
+        store: Arc<Store>,
+        conventions: Arc<dyn PayloadConventions>,
+        spec: MilvusSpec,
+        alias: String,
+        client: MilvusClient,
+        current: Option<Arc<Generation>>,
+    ) -> MilvusCollection {
+        MilvusCollection {
+            store,
+            conventions,
+            spec,
+            alias,
+            client,
+            current: RwLock::new(current),
+            pending: Mutex::new(None),
+            writes: ReentrantMutex::new(()),
+            reembedding: AtomicBool::new(false),
+            lsn: AtomicU64::new(0),
+        }
+    }
+
+    pub fn spec(&self) -> &MilvusSpec {
+        &self.spec
+    }
+
+    /// The alias the collection is served under.
+    pub fn alias(&self) -> &str {
+        &self.alias
+    }
+
+    pub(crate) fn current(&self) -> Option<Arc<Generation>> {
+        self.current.read().clone()
+    }
+
+    /// Record `g` as the current generation in `backend.json`.
+    fn persist(&self, g: &Generation) -> Result<(), StoreError> {
+        write_file(
+            &self.store,
+            &BackendFile {
+                backend: BackendSpec::Milvus(self.spec.clone()),
+                alias: self.alias.clone(),
+                generation: Some(GenerationFile {
+                    number: g.number,
+                    collection: g.coll.name().to_string(),
+                    spec: g.coll.spec().clone(),
+                    embedder: g.embedder.spec(),
+                    fitted_rows: g.fitted_rows,
+                    auto_refit: g.auto_refit,
+                }),
+            },
+        )
+    }
+}
+
+fn write_file(store: &Store, file: &BackendFile) -> Result<(), StoreError> {
+    let bytes =
+        serde_json::to_vec_pretty(file).map_err(|e| StoreError::encode(BACKEND_FILE, e))?;
+    write_atomic(&store.dir().join(BACKEND_FILE), &bytes)
+}
