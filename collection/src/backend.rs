@@ -2,8 +2,10 @@
 //! cluster. A collection chooses when it is created; the service hands out a [`Backend`], so the
 //! REST handlers, the CLI and the drive pipeline work on either.
 
+use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
+use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
@@ -56,7 +58,13 @@ pub trait Backend: Send + Sync {
     /// Delete one experience; an id that is not there is an error.
     fn delete(&self, id: &str) -> Result<(), CollectionError>;
     fn query(&self, q: &Query) -> Result<QueryResult, CollectionError>;
-    fn query_batch(&self, qs: &[Query]) -> Result<Vec<QueryResult>, CollectionError>;
+    /// Answer `qs` under one snapshot; past `deadline` the work stops with
+    /// [`SearchError::DeadlineExceeded`](crate::SearchError::DeadlineExceeded).
+    fn query_batch(
+        &self,
+        qs: &[Query],
+        deadline: Option<Instant>,
+    ) -> Result<Vec<QueryResult>, CollectionError>;
     /// Live experiences.
     fn count(&self) -> Result<usize, CollectionError>;
     fn info(&self) -> Result<CollectionInfo, CollectionError>;
@@ -68,8 +76,9 @@ pub trait Backend: Send + Sync {
         params: &IndexParams,
         progress: &mut dyn FnMut(BuildProgress),
     ) -> Result<IndexOutcome, CollectionError>;
-    /// The checks that fail before a training job starts.
-    fn precheck_train(&self, req: &TrainRequest) -> Result<(), CollectionError>;
+    /// The checks that fail before a training job starts, the run's memory estimate against
+    /// `budget` bytes among them.
+    fn precheck_train(&self, req: &TrainRequest, budget: u64) -> Result<(), CollectionError>;
     /// Train a projector; with `req.activate` queries use it once this returns.
     fn train(
         &self,
@@ -80,6 +89,13 @@ pub trait Backend: Send + Sync {
     /// Choose the embedder queries use: `baseline` or a model id; returns its name.
     fn use_embedder(&self, model: &str) -> Result<String, CollectionError>;
     fn models(&self) -> Vec<String>;
+    /// The collection's local directory (schema, models); a Milvus-backed one keeps no
+    /// experiences there.
+    fn dir(&self) -> &Path;
+    /// The embedded collection, for the operations only the embedded store offers.
+    fn as_embedded(&self) -> Option<&Collection> {
+        None
+    }
 }
 
 impl Backend for Collection {
@@ -104,8 +120,12 @@ impl Backend for Collection {
     fn query(&self, q: &Query) -> Result<QueryResult, CollectionError> {
         Ok(Collection::query(self, q)?)
     }
-    fn query_batch(&self, qs: &[Query]) -> Result<Vec<QueryResult>, CollectionError> {
-        Ok(Collection::query_batch(self, qs)?)
+    fn query_batch(
+        &self,
+        qs: &[Query],
+        deadline: Option<Instant>,
+    ) -> Result<Vec<QueryResult>, CollectionError> {
+        Ok(Collection::query_batch_until(self, qs, deadline)?)
     }
     fn count(&self) -> Result<usize, CollectionError> {
         Ok(self.store().read().len())
@@ -123,8 +143,8 @@ impl Backend for Collection {
     ) -> Result<IndexOutcome, CollectionError> {
         Collection::build_index(self, params, progress).map(IndexOutcome::Embedded)
     }
-    fn precheck_train(&self, req: &TrainRequest) -> Result<(), CollectionError> {
-        Collection::precheck_train(self, req)
+    fn precheck_train(&self, req: &TrainRequest, budget: u64) -> Result<(), CollectionError> {
+        Collection::precheck_train_within(self, req, budget).map(|_| ())
     }
     fn train(
         &self,
@@ -139,5 +159,11 @@ impl Backend for Collection {
     }
     fn models(&self) -> Vec<String> {
         Collection::models(self)
+    }
+    fn dir(&self) -> &Path {
+        self.store().dir()
+    }
+    fn as_embedded(&self) -> Option<&Collection> {
+        Some(self)
     }
 }

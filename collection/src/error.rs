@@ -1,5 +1,7 @@
 //! The collection layer's error: each cause keeps its own typed error as its source.
 
+use std::sync::Arc;
+
 use safeauto_storage::{FieldError, SchemaError, StoreError};
 
 use crate::generation::GenerationError;
@@ -7,6 +9,7 @@ use crate::jobs::JobError;
 use crate::milvus::MilvusBackendError;
 use crate::models::ModelError;
 use crate::search::SearchError;
+use crate::status::CollectionStatus;
 use crate::train::TrainError;
 
 #[derive(Debug, thiserror::Error)]
@@ -33,7 +36,19 @@ pub enum CollectionError {
     #[error(transparent)]
     Milvus(Box<MilvusBackendError>),
     #[error("collection {collection:?} is stored in Milvus; {what} needs the embedded store")]
-    NotEmbedded { collection: String, what: &'static str },
+    NotEmbedded {
+        collection: String,
+        what: &'static str,
+    },
+    /// The collection is on disk but did not open (its files are damaged, or opening failed);
+    /// the others serve. The message is safe to show a client (paths relative to the data
+    /// directory); `source` keeps the original error with full paths for logs.
+    #[error("collection {:?} is {}: {}", status.name, status.state.as_str(), status.error.as_deref().unwrap_or("not open"))]
+    Unavailable {
+        status: Box<CollectionStatus>,
+        #[source]
+        source: Arc<CollectionError>,
+    },
 }
 
 // The large causes travel boxed, so every `Result` of the layer stays small.

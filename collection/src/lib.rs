@@ -14,6 +14,7 @@
 //! crates; HTTP, the CLI and the driving pipeline sit above it.
 
 pub mod backend;
+pub mod check;
 pub mod collection;
 pub mod conventions;
 pub mod embedder;
@@ -25,6 +26,7 @@ pub mod milvus;
 pub mod models;
 pub mod search;
 pub mod service;
+pub mod status;
 pub mod train;
 
 pub use backend::{Backend, BackendInfo, BackendSpec, IndexOutcome};
@@ -35,4 +37,5 @@ pub use jobs::{JobKind, JobOutput, JobState, JobStatus, Jobs};
 pub use milvus::{MilvusCollection, MilvusSpec};
 pub use search::{Answered, Filter, Hit, Query, QueryResult, SearchError};
 pub use service::Service;
+pub use status::{CollectionState, CollectionStatus};
 pub use train::{TextSource, TrainOutcome, TrainRequest};

@@ -257,8 +257,11 @@ pub fn recall(args: &MilvusArgs, p: RecallPlan<'_>) -> Result<(), CliError> {
         for r in &sweep {
             s.push_str(&format!(
                 "{:>4}   {:>8.4} / {:>7.0}      {:>8.4} / {:>7.0}\n",
-                r["ef"], f(&r["embedded"]["recall"]), f(&r["embedded"]["qps"]),
-                f(&r["milvus"]["recall"]), f(&r["milvus"]["qps"])
+                r["ef"],
+                f(&r["embedded"]["recall"]),
+                f(&r["embedded"]["qps"]),
+                f(&r["milvus"]["recall"]),
+                f(&r["milvus"]["qps"])
             ));
         }
         s.trim_end().to_string()
@@ -277,7 +280,8 @@ fn finish(
     human: impl FnOnce() -> String,
 ) -> Result<(), CliError> {
     if let Some(p) = path {
-        let bytes = serde_json::to_vec_pretty(report).map_err(|e| CliError::Other(e.to_string()))?;
+        let bytes =
+            serde_json::to_vec_pretty(report).map_err(|e| CliError::Other(e.to_string()))?;
         std::fs::write(p, bytes).map_err(|e| CliError::io(p, e))?;
     }
     emit(json, report, human);
@@ -375,18 +379,20 @@ pub async fn http(
         "exact": exact, "requests_per_level": requests, "build": pair.load, "levels": out,
         "load_average_before": load_before, "load_average_after": load_average(),
     });
-    let human = || {
-        let mut s = format!("REST top-{k} queries over {n} experiences, both backends in one run:\n");
-        for name in ["embedded", "milvus"] {
-            for r in report["levels"][name].as_array().into_iter().flatten() {
-                s.push_str(&format!(
+    let human =
+        || {
+            let mut s =
+                format!("REST top-{k} queries over {n} experiences, both backends in one run:\n");
+            for name in ["embedded", "milvus"] {
+                for r in report["levels"][name].as_array().into_iter().flatten() {
+                    s.push_str(&format!(
                     "  {name:<8} concurrency {:>3}: {:>7.0} req/s, p50 {:.2} ms, p99 {:.2} ms\n",
                     r["concurrency"], f(&r["requests_per_second"]), f(&r["p50_ms"]), f(&r["p99_ms"])
                 ));
+                }
             }
-        }
-        s.trim_end().to_string()
-    };
+            s.trim_end().to_string()
+        };
     emit(json, &report, human);
     tokio::task::spawn_blocking(move || drop_milvus(&pair))
         .await

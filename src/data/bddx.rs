@@ -87,6 +87,7 @@ impl ExperienceReader for Bddx {
                 .to_string(),
             next_speed: num("speed").ok_or_else(|| bad("next.speed", "a number"))? as f32,
             next_course: num("course").ok_or_else(|| bad("next.course", "a number"))? as f32,
+            action_predicates: self.action_labels(p).into_iter().collect(),
         })
     }
 

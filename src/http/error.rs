@@ -108,9 +108,16 @@ impl From<StoreError> for ApiError {
             StoreError::TooLarge(_) => {
                 ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "body_too_large", msg, None)
             }
-            StoreError::Io { .. } | StoreError::Corrupt { .. } | StoreError::Encode { .. } => {
-                ApiError::internal("storage_error", &e)
-            }
+            StoreError::StorageFull { .. } => ApiError::new(
+                StatusCode::INSUFFICIENT_STORAGE,
+                "insufficient_storage",
+                e.client_message(),
+                None,
+            ),
+            StoreError::Io { .. }
+            | StoreError::Corrupt { .. }
+            | StoreError::WalCorrupt { .. }
+            | StoreError::Encode { .. } => ApiError::internal("storage_error", &e),
         }
     }
 }
@@ -196,6 +203,12 @@ impl From<CollectionError> for ApiError {
             CollectionError::Schema(s) => s.into(),
             CollectionError::Search(e) => match *e {
                 SearchError::Field(f) => f.into(),
+                e @ SearchError::DeadlineExceeded { .. } => ApiError::new(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "deadline_exceeded",
+                    format!("{e} (--query-timeout-s)"),
+                    None,
+                ),
                 e => ApiError::internal("embedding_failed", &e),
             },
             CollectionError::Generation(e) => match *e {
@@ -213,6 +226,18 @@ impl From<CollectionError> for ApiError {
                     ApiError::new(StatusCode::CONFLICT, "conflict", chain(&e), None)
                 }
                 e @ TrainError::Failed(_) => ApiError::internal("train_failed", &e),
+                e @ TrainError::Collapsed(_) => ApiError::new(
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    "train_diverged",
+                    e.to_string(),
+                    None,
+                ),
+                ref e2 @ TrainError::TooLarge { field, .. } => ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    "job_too_large",
+                    e2.to_string(),
+                    Some(field),
+                ),
             },
             CollectionError::Job(j) => j.into(),
             e @ CollectionError::ExperienceNotFound { .. } => ApiError::new(
@@ -227,6 +252,14 @@ impl From<CollectionError> for ApiError {
                 "unsupported_by_backend",
                 e.to_string(),
                 None,
+            ),
+            // Its message is client-safe (paths relative to the data directory); its source
+            // chain is not, so it is not rendered with `chain`.
+            e @ CollectionError::Unavailable { .. } => ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "collection_unavailable",
+                e.to_string(),
+                Some("collection"),
             ),
         }
     }

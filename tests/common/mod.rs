@@ -21,11 +21,15 @@ impl TestServer {
     }
 
     pub async fn start_with_limit(dir: &Path, max_body: usize) -> TestServer {
-        let svc = Arc::new(safeauto_db::data::open(dir).expect("open service"));
         let cfg = ServerConfig {
             max_body,
             ..ServerConfig::default()
         };
+        Self::start_with(dir, cfg).await
+    }
+
+    pub async fn start_with(dir: &Path, cfg: ServerConfig) -> TestServer {
+        let svc = Arc::new(safeauto_db::data::open(dir).expect("open service"));
         let running = safeauto_db::http::start(svc.clone(), "127.0.0.1:0".parse().unwrap(), cfg)
             .await
             .expect("bind");
@@ -173,4 +177,31 @@ pub fn import_bddx(data: &str, file: &Path) -> Value {
         file.to_str().unwrap(),
         "--json",
     ])
+}
+
+/// Spawn the binary's `serve` on a loopback port of its choosing with `extra` flags, and return
+/// the child and the base URL (`http://127.0.0.1:PORT`) from the line it prints once listening.
+pub fn spawn_serve(data: &Path, extra: &[&str]) -> (std::process::Child, String) {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(BIN)
+        .args(["serve", "--addr", "127.0.0.1:0"])
+        .args(extra)
+        .arg("--data")
+        .arg(data)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn server");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("read listening line");
+    let base = line
+        .trim()
+        .strip_prefix("listening on ")
+        .expect("listening line")
+        .to_string();
+    (child, base)
 }

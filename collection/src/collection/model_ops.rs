@@ -7,13 +7,23 @@ use super::Collection;
 use crate::embedder::Embedder;
 use crate::error::CollectionError;
 use crate::models;
-use crate::train::{self, TrainOutcome, TrainRequest};
+use crate::train::{self, MemoryEstimate, TrainOutcome, TrainRequest, TrainShape};
 
 impl Collection {
     /// Validate a training request against the collection without training: bad input is a
     /// 4xx before a job starts.
-    pub fn precheck_train(&self, req: &TrainRequest) -> Result<(), CollectionError> {
+    pub fn precheck_train(&self, req: &TrainRequest) -> Result<TrainShape, CollectionError> {
         Ok(train::precheck(&self.store, self.conventions(), req)?)
+    }
+
+    /// [`Collection::precheck_train`], then the run's memory estimate against `budget` bytes.
+    pub fn precheck_train_within(
+        &self,
+        req: &TrainRequest,
+        budget: u64,
+    ) -> Result<MemoryEstimate, CollectionError> {
+        let shape = self.precheck_train(req)?;
+        Ok(train::check_memory(self.schema(), req, shape, budget)?)
     }
 
     /// Train a projector on the collection; with `req.activate` it becomes the embedder

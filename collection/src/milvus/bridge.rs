@@ -26,7 +26,9 @@ fn runtime() -> Result<&'static tokio::runtime::Runtime, MilvusBackendError> {
 
 /// Run `fut` on the client runtime and wait for its result. Every Milvus call carries its own
 /// deadline, so this never waits longer than the call's timeout.
-pub(crate) fn run<T, E>(fut: impl Future<Output = Result<T, E>> + Send + 'static) -> Result<T, MilvusBackendError>
+pub(crate) fn run<T, E>(
+    fut: impl Future<Output = Result<T, E>> + Send + 'static,
+) -> Result<T, MilvusBackendError>
 where
     T: Send + 'static,
     E: Into<MilvusBackendError> + Send + 'static,

@@ -125,7 +125,11 @@ impl MilvusCollection {
         while out.len() < limit {
             let (c, a, page) = (g.coll.clone(), after.clone(), PAGE.min(limit - out.len()));
             let p = run(async move { c.scroll(&Expr::All, STORED, page, a.as_deref()).await })?;
-            out.extend(p.rows.into_iter().map(|r| rows::to_experience(r, self.schema())));
+            out.extend(
+                p.rows
+                    .into_iter()
+                    .map(|r| rows::to_experience(r, self.schema())),
+            );
             match p.next {
                 Some(n) => after = Some(n),
                 None => break,
@@ -157,7 +161,12 @@ impl MilvusCollection {
             }
             let _w = self.writes.lock();
             // A write that could not be copied dooms this generation: stop copying.
-            if self.pending.lock().as_ref().is_some_and(|p| p.failed.is_some()) {
+            if self
+                .pending
+                .lock()
+                .as_ref()
+                .is_some_and(|p| p.failed.is_some())
+            {
                 return Ok(());
             }
             let (c, a) = (from.coll.clone(), after.clone());
@@ -168,9 +177,13 @@ impl MilvusCollection {
                 .into_iter()
                 .map(|r| rows::to_experience(r, self.schema()))
                 .collect();
-            let rows = rows::to_rows(&exps, to.embedder.as_ref(), self.schema(), to.coll.spec(), |i| {
-                lsns[i]
-            })?;
+            let rows = rows::to_rows(
+                &exps,
+                to.embedder.as_ref(),
+                self.schema(),
+                to.coll.spec(),
+                |i| lsns[i],
+            )?;
             let c = to.coll.clone();
             run(async move { c.upsert(&rows, |_, _| {}).await })?;
             drop(_w);
@@ -208,7 +221,8 @@ impl MilvusCollection {
         }
         let _claim = Claim(&self.reembedding);
         let t0 = Instant::now();
-        let new = self.create_generation(old.number + 1, embedder, fitted_rows, auto_refit, index)?;
+        let new =
+            self.create_generation(old.number + 1, embedder, fitted_rows, auto_refit, index)?;
         {
             let _w = self.writes.lock();
             *self.pending.lock() = Some(Pending {
@@ -281,7 +295,14 @@ impl MilvusCollection {
         let (sample, total) = self.sample(g, SAMPLE_ROWS)?;
         let baseline = rows::fit_baseline(self.schema(), &sample);
         drop(sample);
-        self.reembed(Arc::new(baseline), total, auto_refit, index, progress, cancel)
+        self.reembed(
+            Arc::new(baseline),
+            total,
+            auto_refit,
+            index,
+            progress,
+            cancel,
+        )
     }
 
     /// After a write (under the write lock): refit a small collection's drifted baseline, as
@@ -398,13 +419,16 @@ impl MilvusCollection {
     ) -> Result<TrainOutcome, CollectionError> {
         let g = self.generation_or_empty()?;
         let (sample, _) = self.sample(&g, SAMPLE_ROWS)?;
-        let refs: Vec<RowRef> = sample
-            .iter()
-            .map(|e| RowRef::Mem(e, 0))
-            .collect();
+        let refs: Vec<RowRef> = sample.iter().map(|e| RowRef::Mem(e, 0)).collect();
         train::check_rows(self.conventions(), req, &refs)?;
-        let (model, outcome) =
-            train::train_rows(&self.store, self.conventions(), req, &refs, progress, cancel)?;
+        let (model, outcome) = train::train_rows(
+            &self.store,
+            self.conventions(),
+            req,
+            &refs,
+            progress,
+            cancel,
+        )?;
         drop(refs);
         drop(sample);
         if req.activate {

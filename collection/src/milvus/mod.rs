@@ -23,6 +23,8 @@ mod generations;
 mod ops;
 mod rows;
 
+pub use ops::EXACT_EF;
+
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64};
 use std::sync::Arc;
@@ -32,7 +34,9 @@ use parking_lot::{Mutex, ReentrantMutex, RwLock};
 use serde::{Deserialize, Serialize};
 
 use safeauto_milvus::{ClientConfig, CollectionSpec, Consistency, MilvusClient, MilvusError};
-use safeauto_storage::{write_atomic, Collection as Store, Database, FieldError, Schema, StoreError};
+use safeauto_storage::{
+    write_atomic, Collection as Store, Database, FieldError, Schema, StoreError,
+};
 
 use crate::backend::BackendSpec;
 use crate::conventions::PayloadConventions;
@@ -99,12 +103,19 @@ impl MilvusSpec {
             .strip_prefix("http://")
             .or_else(|| self.url.strip_prefix("https://"));
         if !rest.is_some_and(|r| !r.is_empty() && !r.contains(char::is_whitespace)) {
-            return Err(bad("url", format!("{:?}: expected http://host:port", self.url)));
+            return Err(bad(
+                "url",
+                format!("{:?}: expected http://host:port", self.url),
+            ));
         }
         if !(1..=safeauto_milvus::MAX_SHARDS).contains(&self.shards) {
             return Err(bad(
                 "shards",
-                format!("expected 1..={}, got {}", safeauto_milvus::MAX_SHARDS, self.shards),
+                format!(
+                    "expected 1..={}, got {}",
+                    safeauto_milvus::MAX_SHARDS,
+                    self.shards
+                ),
             ));
         }
         if !(100..=600_000).contains(&self.timeout_ms) {
@@ -158,7 +169,9 @@ fn valid_milvus_name(s: &str) -> bool {
 pub enum MilvusBackendError {
     #[error(transparent)]
     Client(#[from] MilvusError),
-    #[error("milvus at {url}: {name:?} already exists in Milvus (choose another backend.collection)")]
+    #[error(
+        "milvus at {url}: {name:?} already exists in Milvus (choose another backend.collection)"
+    )]
     Taken { url: String, name: String },
     #[error("collection {collection:?}: a re-embedding is already running")]
     Busy { collection: String },
@@ -320,14 +333,13 @@ fn read_file(dir: &Path) -> Result<BackendFile, StoreError> {
 /// A client that connects on first use (a service may start before Milvus does).
 fn client(spec: &MilvusSpec) -> Result<MilvusClient, CollectionError> {
     let (url, cfg) = (spec.url.clone(), spec.client_config());
-    let c = bridge::run(async move { MilvusClient::connect_lazy(&url, cfg) }).map_err(|e| {
-        match e {
+    let c =
+        bridge::run(async move { MilvusClient::connect_lazy(&url, cfg) }).map_err(|e| match e {
             MilvusBackendError::Client(MilvusError::InvalidUrl { .. }) => CollectionError::Field(
                 FieldError::new("invalid_value", "backend.url", e.to_string()),
             ),
             e => e.into(),
-        }
-    })?;
+        })?;
     // Reads see what other processes wrote before this one's first write.
     c.sync_with_earlier_writes();
     Ok(c)
@@ -378,7 +390,14 @@ impl MilvusCollection {
             return Err(e.into());
         }
         tracing::info!(collection = name, url = %spec.url, %alias, "created a Milvus-backed collection");
-        Ok(MilvusCollection::new(store, conventions, spec.clone(), alias, client, None))
+        Ok(MilvusCollection::new(
+            store,
+            conventions,
+            spec.clone(),
+            alias,
+            client,
+            None,
+        ))
     }
 
     /// Open a Milvus-backed collection from its directory. Makes no call to Milvus: a service
@@ -478,7 +497,6 @@ impl MilvusCollection {
 }
 
 fn write_file(store: &Store, file: &BackendFile) -> Result<(), StoreError> {
-    let bytes =
-        serde_json::to_vec_pretty(file).map_err(|e| StoreError::encode(BACKEND_FILE, e))?;
+    let bytes = serde_json::to_vec_pretty(file).map_err(|e| StoreError::encode(BACKEND_FILE, e))?;
     write_atomic(&store.dir().join(BACKEND_FILE), &bytes)
 }

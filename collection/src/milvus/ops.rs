@@ -10,6 +10,7 @@ use safeauto_milvus::{Expr, Fields, SearchParams};
 use safeauto_storage::{CollectionStats, Experience, FieldError, Schema};
 
 use super::bridge::run;
+use super::generations::SAMPLE_ROWS;
 use super::rows::{self, STORED};
 use super::{Generation, MilvusBackendError, MilvusCollection, MilvusIndexInfo, MilvusInfo};
 use crate::backend::{Backend, BackendInfo, IndexOutcome};
@@ -18,7 +19,7 @@ use crate::conventions::PayloadConventions;
 use crate::error::CollectionError;
 use crate::models;
 use crate::search::{Answered, Query, QueryResult, SearchError, DEFAULT_EF};
-use crate::train::{TrainOutcome, TrainRequest};
+use crate::train::{self, TrainOutcome, TrainRequest, TrainShape};
 
 /// The beam of an `exact` query. Milvus searches its HNSW index only, so an exact query searches
 /// it wide and its answer says `exact: false`.
@@ -45,6 +46,7 @@ impl MilvusCollection {
         &self,
         qs: &[Query],
         at: impl Fn(usize) -> String,
+        deadline: Option<Instant>,
     ) -> Result<Vec<QueryResult>, CollectionError> {
         let t0 = Instant::now();
         let Some(g) = self.current() else {
@@ -62,7 +64,12 @@ impl MilvusCollection {
             }
             .max(q.k);
             // Rendering cannot fail here: `filter_expr` rendered it already.
-            let key = (q.k, ef, q.with_vectors, filter.render(spec).unwrap_or_default());
+            let key = (
+                q.k,
+                ef,
+                q.with_vectors,
+                filter.render(spec).unwrap_or_default(),
+            );
             let group = groups.entry(key).or_insert_with(|| Group {
                 params: SearchParams {
                     k: q.k,
@@ -81,7 +88,7 @@ impl MilvusCollection {
         }
         let coll = g.coll.clone();
         let groups: Vec<Group> = groups.into_values().collect();
-        let answered = run(async move {
+        let work = async move {
             let tasks: Vec<_> = groups
                 .into_iter()
                 .map(|grp| {
@@ -100,6 +107,20 @@ impl MilvusCollection {
                 }
             }
             Ok(out)
+        };
+        // Past the deadline the searches are dropped, not left running for a caller that left.
+        let answered = run(async move {
+            match deadline {
+                Some(d) => tokio::time::timeout_at(d.into(), work)
+                    .await
+                    .ok()
+                    .transpose(),
+                None => work.await.map(Some),
+            }
+        })?
+        .ok_or(SearchError::DeadlineExceeded {
+            done: 0,
+            total: qs.len(),
         })?;
         let schema = self.schema().clone();
         let took_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -134,9 +155,13 @@ impl MilvusCollection {
             return;
         };
         let g = p.generation.clone();
-        let r = rows::to_rows(batch, g.embedder.as_ref(), self.schema(), g.coll.spec(), |i| {
-            lsns[i]
-        })
+        let r = rows::to_rows(
+            batch,
+            g.embedder.as_ref(),
+            self.schema(),
+            g.coll.spec(),
+            |i| lsns[i],
+        )
         .map_err(|e| safeauto_milvus::MilvusError::Spec(e.to_string()))
         .and_then(|rows| {
             let c = g.coll.clone();
@@ -200,9 +225,13 @@ impl Backend for MilvusCollection {
             None => self.first_generation(&batch)?,
         };
         let lsns: Vec<u64> = batch.iter().map(|_| rows::next_lsn(&self.lsn)).collect();
-        let rows = rows::to_rows(&batch, g.embedder.as_ref(), self.schema(), g.coll.spec(), |i| {
-            lsns[i]
-        })?;
+        let rows = rows::to_rows(
+            &batch,
+            g.embedder.as_ref(),
+            self.schema(),
+            g.coll.spec(),
+            |i| lsns[i],
+        )?;
         let c = g.coll.clone();
         run(async move { c.upsert(&rows, |_, _| {}).await })?;
         self.also_pending(&batch, &lsns);
@@ -215,7 +244,9 @@ impl Backend for MilvusCollection {
             return Err(self.not_found(id));
         };
         let (c, ids) = (g.coll.clone(), vec![id.to_string()]);
-        let row = run(async move { c.get(&ids, STORED).await })?.into_iter().next();
+        let row = run(async move { c.get(&ids, STORED).await })?
+            .into_iter()
+            .next();
         row.map(|r| rows::to_experience(r, self.schema()))
             .ok_or_else(|| self.not_found(id))
     }
@@ -235,12 +266,16 @@ impl Backend for MilvusCollection {
     }
 
     fn query(&self, q: &Query) -> Result<QueryResult, CollectionError> {
-        let mut r = self.search(std::slice::from_ref(q), |_| String::new())?;
+        let mut r = self.search(std::slice::from_ref(q), |_| String::new(), None)?;
         Ok(r.pop().unwrap_or_else(QueryResult::empty))
     }
 
-    fn query_batch(&self, qs: &[Query]) -> Result<Vec<QueryResult>, CollectionError> {
-        self.search(qs, |i| format!("queries[{i}]"))
+    fn query_batch(
+        &self,
+        qs: &[Query],
+        deadline: Option<Instant>,
+    ) -> Result<Vec<QueryResult>, CollectionError> {
+        self.search(qs, |i| format!("queries[{i}]"), deadline)
     }
 
     fn count(&self) -> Result<usize, CollectionError> {
@@ -274,7 +309,8 @@ impl Backend for MilvusCollection {
             }
         };
         let refit_due = g.as_ref().is_some_and(|g| {
-            g.embedder.name() == "baseline" && super::generations::drifted(experiences, g.fitted_rows)
+            g.embedder.name() == "baseline"
+                && super::generations::drifted(experiences, g.fitted_rows)
         });
         let pending = self
             .pending
@@ -335,9 +371,16 @@ impl Backend for MilvusCollection {
         self.index(params, progress).map(IndexOutcome::Milvus)
     }
 
-    fn precheck_train(&self, req: &TrainRequest) -> Result<(), CollectionError> {
-        crate::train::check_config(self.schema(), req)?;
-        crate::train::check_count(self.count()?)?;
+    fn precheck_train(&self, req: &TrainRequest, budget: u64) -> Result<(), CollectionError> {
+        train::check_config(self.schema(), req)?;
+        let rows = self.count()?;
+        train::check_count(rows)?;
+        // Training reads at most a sample back; the text dimension is known only once it has.
+        let shape = TrainShape {
+            rows: rows.min(SAMPLE_ROWS),
+            text_dim: train::known_text_dim(req),
+        };
+        train::check_memory(self.schema(), req, shape, budget)?;
         Ok(())
     }
 
@@ -347,7 +390,8 @@ impl Backend for MilvusCollection {
         progress: &mut dyn FnMut(safeauto_embed::EpochProgress),
         cancel: &AtomicBool,
     ) -> Result<TrainOutcome, CollectionError> {
-        self.precheck_train(req)?;
+        train::check_config(self.schema(), req)?;
+        train::check_count(self.count()?)?;
         self.train_projector(req, progress, cancel)
     }
 
@@ -357,5 +401,9 @@ impl Backend for MilvusCollection {
 
     fn models(&self) -> Vec<String> {
         models::list(&self.store)
+    }
+
+    fn dir(&self) -> &std::path::Path {
+        self.store.dir()
     }
 }

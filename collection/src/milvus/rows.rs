@@ -56,7 +56,10 @@ pub(crate) fn check_schema(schema: &Schema, scalars: &[&str]) -> Result<(), Fiel
     if FIXED_FIELDS + scalars.len() + schema.modalities.len() > MAX_FIELDS {
         return Err(unsupported(
             "schema.modalities".into(),
-            format!("at most {} modalities", MAX_FIELDS - FIXED_FIELDS - scalars.len()),
+            format!(
+                "at most {} modalities",
+                MAX_FIELDS - FIXED_FIELDS - scalars.len()
+            ),
         ));
     }
     Ok(())
@@ -71,9 +74,12 @@ pub(crate) fn collection_spec(
 ) -> CollectionSpec {
     let mut spec = CollectionSpec::new(dim, schema.predicates.len()).shards(shards);
     for s in scalars {
-        spec = spec.scalar(*s, ScalarKind::VarChar {
-            max_len: MAX_VARCHAR,
-        });
+        spec = spec.scalar(
+            *s,
+            ScalarKind::VarChar {
+                max_len: MAX_VARCHAR,
+            },
+        );
     }
     for (name, m) in &schema.modalities {
         spec = spec.raw(name.clone(), m.dim);
@@ -83,7 +89,10 @@ pub(crate) fn collection_spec(
 
 fn bit_indices(bits: &[u64], n: usize) -> Vec<u16> {
     (0..n.min(usize::from(u16::MAX)))
-        .filter(|i| bits.get(i / 64).is_some_and(|w| w & (1u64 << (i % 64)) != 0))
+        .filter(|i| {
+            bits.get(i / 64)
+                .is_some_and(|w| w & (1u64 << (i % 64)) != 0)
+        })
         .map(|i| i as u16)
         .collect()
 }
@@ -299,8 +308,9 @@ pub(crate) fn filter_expr(f: &Filter, spec: &CollectionSpec, at: &str) -> Result
         e = e.and(same.not());
         e.render(spec).map_err(|err| unsupported(err.to_string()))?;
     }
-    e.render(spec)
-        .map_err(|err| FieldError::new("unsupported_filter", join(at, "filter"), err.to_string()))?;
+    e.render(spec).map_err(|err| {
+        FieldError::new("unsupported_filter", join(at, "filter"), err.to_string())
+    })?;
     Ok(e)
 }
 
@@ -362,7 +372,10 @@ mod tests {
         let err = filter_expr(&f("video_id", json!(null)), &spec, "queries[2]").unwrap_err();
         assert_eq!(
             (err.code, err.field.as_str()),
-            ("unsupported_filter", "queries[2].filter.exclude_payload.video_id")
+            (
+                "unsupported_filter",
+                "queries[2].filter.exclude_payload.video_id"
+            )
         );
         let err = filter_expr(&f("a\"b", json!(1)), &spec, "").unwrap_err();
         assert_eq!(err.field, "filter.exclude_payload.a\"b");
@@ -370,8 +383,10 @@ mod tests {
 
     #[test]
     fn schemas_milvus_cannot_hold_are_refused() {
-        let s = Schema::from_value(json!({"name": "big", "modalities": {"x": {"dim": 5000, "required": true}}}))
-            .unwrap();
+        let s = Schema::from_value(
+            json!({"name": "big", "modalities": {"x": {"dim": 5000, "required": true}}}),
+        )
+        .unwrap();
         let err = check_schema(&s, &[]).unwrap_err();
         assert_eq!(err.field, "schema.modalities.x.dim");
         check_schema(&bddx(), &["video_id"]).unwrap();

@@ -1,13 +1,13 @@
 //! `/v1/collections/{c}/experiences`: ingest (JSON or NDJSON), get and delete by id.
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::Serialize;
-use serde_json::Value;
 
+use crate::api::collections::ExperienceOut;
 use crate::http::error::ApiError;
-use crate::http::extract::Body;
+use crate::http::extract::{Body, Path};
 use crate::http::metrics::CollectionLabels;
 use crate::http::{blocking, AppState};
 
@@ -54,12 +54,12 @@ async fn ingest(
 async fn get_experience(
     State(st): State<AppState>,
     Path((c, id)): Path<(String, String)>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<ExperienceOut>, ApiError> {
     let svc = st.svc.clone();
     Ok(Json(
         blocking(move || {
             let coll = svc.backend(&c)?;
-            Ok(coll.get(&id)?.to_json(coll.schema()))
+            Ok(ExperienceOut::new(coll.get(&id)?, coll.schema()))
         })
         .await?,
     ))

@@ -2,14 +2,14 @@
 
 use std::time::Instant;
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::routing::post;
 use axum::{Json, Router};
 
 use crate::api;
 use crate::api::query::{BatchResponse, QueryResponse};
 use crate::http::error::ApiError;
-use crate::http::extract::Body;
+use crate::http::extract::{Body, Path};
 use crate::http::{blocking, AppState};
 
 pub fn routes() -> Router<AppState> {
@@ -42,10 +42,12 @@ async fn query_batch(
     body.json()?;
     let svc = st.svc.clone();
     let t0 = Instant::now();
+    // The work stops at the deadline too, not only the wait for it.
+    let deadline = t0 + st.limits.query_deadline;
     let results = blocking(move || {
         let coll = svc.backend(&c)?;
         let qs = api::query::parse_batch(&body.bytes, coll.schema())?;
-        Ok(coll.query_batch(&qs)?)
+        Ok(coll.query_batch(&qs, Some(deadline))?)
     })
     .await?;
     Ok(Json(BatchResponse {
