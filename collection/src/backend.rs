@@ -70,6 +70,10 @@ pub trait Backend: Send + Sync {
     fn info(&self) -> Result<CollectionInfo, CollectionError>;
     /// Fold what the backend buffers into its long-term form; false when there was nothing to do.
     fn compact(&self) -> Result<bool, CollectionError>;
+    /// The index parameters the backend refuses, before a build job starts.
+    fn precheck_index(&self, _params: &IndexParams) -> Result<(), CollectionError> {
+        Ok(())
+    }
     /// Build (or refresh) the collection's ANN index.
     fn build_index(
         &self,

@@ -344,6 +344,7 @@ impl Service {
         params: IndexParams,
     ) -> Result<JobStatus, CollectionError> {
         let c = self.backend(name)?;
+        c.precheck_index(&params)?;
         Ok(self.jobs.spawn(JobKind::Index, name, move |h| {
             let mut progress = |p: safeauto_index::BuildProgress| {
                 h.progress(

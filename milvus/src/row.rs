@@ -402,6 +402,10 @@ pub(crate) fn decode(
     n: usize,
     spec: &CollectionSpec,
 ) -> Result<Vec<Row>, String> {
+    // An empty result's columns may come back untyped: there is nothing in them to read.
+    if n == 0 {
+        return Ok(vec![]);
+    }
     let mut rows: Vec<Row> = (0..n).map(|_| Row::new(String::new(), vec![])).collect();
     let mut have_text = vec![true; n];
     for col in cols {

@@ -355,11 +355,7 @@ impl Backend for MilvusCollection {
         Ok(false)
     }
 
-    fn build_index(
-        &self,
-        params: &IndexParams,
-        progress: &mut dyn FnMut(BuildProgress),
-    ) -> Result<IndexOutcome, CollectionError> {
+    fn precheck_index(&self, params: &IndexParams) -> Result<(), CollectionError> {
         if params.quantization != safeauto_index::Quantization::None {
             return Err(FieldError::new(
                 "unsupported_by_backend",
@@ -368,6 +364,15 @@ impl Backend for MilvusCollection {
             )
             .into());
         }
+        Ok(())
+    }
+
+    fn build_index(
+        &self,
+        params: &IndexParams,
+        progress: &mut dyn FnMut(BuildProgress),
+    ) -> Result<IndexOutcome, CollectionError> {
+        self.precheck_index(params)?;
         self.index(params, progress).map(IndexOutcome::Milvus)
     }
 
