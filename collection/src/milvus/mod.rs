@@ -16,7 +16,26 @@
 //!   to both, indexed, then the alias and the service switch to it at once; queries never see a
 //!   half re-embedded collection.
 //!
-//! See README.md's scale-out section for consistency, batches and errors.
+//! The Milvus schema of a generation (one Milvus collection; `safeauto-milvus` owns it):
+//!
+//! | field | Milvus type | holds |
+//! |---|---|---|
+//! | `id` | VarChar(512), primary key, no auto-id | the experience id (upserts replace by it) |
+//! | `embedding` | FloatVector(dim), HNSW, metric IP | the unified embedding of the generation's embedder |
+//! | `predicates` | Array<Int16> | indices of the set predicate bits (`must_have` is `array_contains_all`) |
+//! | `payload` | JSON | the payload |
+//! | `text`, `has_text` | VarChar, Bool | the text, and whether there is one (2.3 has no nullable fields) |
+//! | `lsn` | Int64 | this service's sequence number of the write |
+//! | `s_<field>` | VarChar / Int64 / Double / Bool | copies of payload fields the filters use (`s_video_id`) |
+//! | `raw_<modality>` | Array<Float> | the raw modalities (`raw_video`, `raw_control`), for re-embedding |
+//!
+//! Reads use the spec's consistency level: `session` (default) makes this process's
+//! acknowledged writes visible to its next query; `strong` makes every process's visible (several
+//! service replicas). A batch is validated whole before anything is sent; a batch that fails
+//! half-way in Milvus is rolled back from its before image, or reported in doubt (503) with the
+//! ids it touched when the rollback cannot be trusted; re-sending it is idempotent (upsert by id).
+//!
+//! See README.md's scale-out section for running against a cluster and sizing it.
 
 mod bridge;
 mod generations;
