@@ -418,18 +418,7 @@ async fn bench_http(
     } else {
         None
     };
-    let bodies: Arc<Vec<String>> = Arc::new(
-        Synth::new(SynthConfig { n: 256, seed: seed + 1, video, id_prefix: "q".into() })
-            .map(|r| {
-                let j = r.to_json();
-                let mut b = json!({"control": j["control"], "predicates": j["predicates"], "k": k, "exact": exact});
-                if video {
-                    b["video"] = j["video"].clone();
-                }
-                b.to_string()
-            })
-            .collect(),
-    );
+    let bodies = query_bodies(seed, video, k, exact);
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(64)
         .timeout(Duration::from_secs(30))
@@ -509,4 +498,20 @@ pub(super) async fn level(
         "p50_ms": percentile(&lat, 50.0),
         "p99_ms": percentile(&lat, 99.0),
     }))
+}
+
+/// 256 seeded query bodies (`/query` JSON) for the HTTP benches.
+pub(super) fn query_bodies(seed: u64, video: bool, k: usize, exact: bool) -> Arc<Vec<String>> {
+    Arc::new(
+        Synth::new(SynthConfig { n: 256, seed: seed + 1, video, id_prefix: "q".into() })
+            .map(|r| {
+                let j = r.to_json();
+                let mut b = json!({"control": j["control"], "predicates": j["predicates"], "k": k, "exact": exact});
+                if video {
+                    b["video"] = j["video"].clone();
+                }
+                b.to_string()
+            })
+            .collect(),
+    )
 }

@@ -345,18 +345,7 @@ pub async fn http(
     )
     .await
     .map_err(|e| CliError::Other(format!("bind: {e}")))?;
-    let bodies: Arc<Vec<String>> = Arc::new(
-        Synth::new(SynthConfig { n: 256, seed: seed + 1, video, id_prefix: "q".into() })
-            .map(|r| {
-                let j = r.to_json();
-                let mut b = json!({"control": j["control"], "predicates": j["predicates"], "k": k, "exact": exact});
-                if video {
-                    b["video"] = j["video"].clone();
-                }
-                b.to_string()
-            })
-            .collect(),
-    );
+    let bodies = super::bench::query_bodies(seed, video, k, exact);
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(64)
         .timeout(Duration::from_secs(60))
