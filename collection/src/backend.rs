@@ -7,44 +7,15 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Instant;
 
-use serde::{Deserialize, Serialize};
-
 use safeauto_index::{BuildProgress, IndexParams};
 use safeauto_storage::{Experience, Schema};
 
+pub use crate::backend_types::{BackendInfo, BackendSpec, IndexOutcome};
 use crate::collection::{Collection, CollectionInfo};
 use crate::conventions::PayloadConventions;
 use crate::error::CollectionError;
-use crate::generation::BuildSummary;
-use crate::milvus::{MilvusIndexSummary, MilvusSpec};
 use crate::search::{Query, QueryResult};
 use crate::train::{TrainOutcome, TrainRequest};
-
-/// The backend a collection is created with (`"backend"` of `POST /v1/collections`). Absent:
-/// the embedded store.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum BackendSpec {
-    #[default]
-    Embedded,
-    Milvus(MilvusSpec),
-}
-
-/// What `GET /v1/collections/{c}` says about the backend.
-#[derive(Debug, Clone, Serialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum BackendInfo {
-    Embedded,
-    Milvus(crate::milvus::MilvusInfo),
-}
-
-/// What a finished index build reports.
-#[derive(Debug, Clone, Serialize)]
-#[serde(untagged)]
-pub enum IndexOutcome {
-    Embedded(BuildSummary),
-    Milvus(MilvusIndexSummary),
-}
 
 /// The operations the service needs of a collection, whatever stores it. Writes are all or
 /// nothing and acknowledged only once the next query sees them.

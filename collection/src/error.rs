@@ -4,9 +4,9 @@ use std::sync::Arc;
 
 use safeauto_storage::{FieldError, SchemaError, StoreError};
 
+use crate::backend_types::MilvusBackendError;
 use crate::generation::GenerationError;
 use crate::jobs::JobError;
-use crate::milvus::MilvusBackendError;
 use crate::models::ModelError;
 use crate::search::SearchError;
 use crate::status::CollectionStatus;
@@ -68,3 +68,15 @@ boxed_from!(
     Model(ModelError),
     Train(TrainError)
 );
+
+impl From<safeauto_milvus::MilvusError> for CollectionError {
+    fn from(e: safeauto_milvus::MilvusError) -> Self {
+        CollectionError::Milvus(Box::new(e.into()))
+    }
+}
+
+impl From<MilvusBackendError> for CollectionError {
+    fn from(e: MilvusBackendError) -> Self {
+        CollectionError::Milvus(Box::new(e))
+    }
+}

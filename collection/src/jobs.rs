@@ -12,7 +12,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use parking_lot::Mutex;
 use serde::Serialize;
 
-use crate::backend::IndexOutcome;
+use crate::backend_types::IndexOutcome;
 use crate::train::TrainOutcome;
 
 /// What kind of work a job does.

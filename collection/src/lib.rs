@@ -14,6 +14,7 @@
 //! crates; HTTP, the CLI and the driving pipeline sit above it.
 
 pub mod backend;
+pub mod backend_types;
 pub mod check;
 pub mod collection;
 pub mod conventions;

@@ -25,7 +25,7 @@ pub struct CollectionInfo {
     /// Trained projector models of the collection.
     pub models: Vec<String>,
     /// Where the experiences live.
-    pub backend: crate::backend::BackendInfo,
+    pub backend: crate::backend_types::BackendInfo,
 }
 
 /// The current index generation.
@@ -66,7 +66,7 @@ impl Collection {
             index_set_aside: self.index_set_aside(),
             unindexed: self.unindexed_rows(),
             models: self.models(),
-            backend: crate::backend::BackendInfo::Embedded,
+            backend: crate::backend_types::BackendInfo::Embedded,
         })
     }
 }

@@ -47,17 +47,20 @@ pub use ops::EXACT_EF;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64};
 use std::sync::Arc;
-use std::time::Duration;
 
 use parking_lot::{Mutex, ReentrantMutex, RwLock};
 use serde::{Deserialize, Serialize};
 
-use safeauto_milvus::{ClientConfig, CollectionSpec, Consistency, MilvusClient, MilvusError};
+use safeauto_milvus::{CollectionSpec, MilvusClient, MilvusError};
 use safeauto_storage::{
     write_atomic, Collection as Store, Database, FieldError, Schema, StoreError,
 };
 
-use crate::backend::BackendSpec;
+use crate::backend_types::BackendSpec;
+pub use crate::backend_types::{
+    MilvusBackendError, MilvusIndexInfo, MilvusIndexSummary, MilvusInfo, MilvusSpec,
+    ReadConsistency,
+};
 use crate::conventions::PayloadConventions;
 use crate::embedder::{Embedder, EmbedderSpec};
 use crate::error::CollectionError;
@@ -65,221 +68,6 @@ use crate::models;
 
 /// The file in a collection's directory that says it lives in Milvus.
 pub const BACKEND_FILE: &str = "backend.json";
-
-/// How to reach the Milvus cluster that stores a collection (`"backend": {"kind": "milvus", ...}`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct MilvusSpec {
-    /// The proxy's gRPC address, `http://host:19530`.
-    pub url: String,
-    /// Shards (write channels) of each generation, 1..=16.
-    #[serde(default = "default_shards")]
-    pub shards: u32,
-    /// The Milvus alias the collection is served under (default `safeauto_<name>`, `-` as `_`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub collection: Option<String>,
-    /// `session` (default): this process's acknowledged writes are visible to its next read;
-    /// `strong`: every process's are (needed with several service replicas; one time tick per
-    /// read).
-    #[serde(default)]
-    pub consistency: ReadConsistency,
-    /// Deadline of one data call in milliseconds, retries included.
-    #[serde(default = "default_timeout_ms")]
-    pub timeout_ms: u64,
-}
-
-fn default_shards() -> u32 {
-    1
-}
-fn default_timeout_ms() -> u64 {
-    10_000
-}
-
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ReadConsistency {
-    #[default]
-    Session,
-    Strong,
-}
-
-impl MilvusSpec {
-    pub fn new(url: impl Into<String>) -> MilvusSpec {
-        MilvusSpec {
-            url: url.into(),
-            shards: 1,
-            collection: None,
-            consistency: ReadConsistency::Session,
-            timeout_ms: default_timeout_ms(),
-        }
-    }
-
-    /// Check the spec; errors name the field under `backend`.
-    pub fn check(&self) -> Result<(), FieldError> {
-        let bad = |f: &str, m: String| FieldError::new("invalid_value", format!("backend.{f}"), m);
-        let rest = self
-            .url
-            .strip_prefix("http://")
-            .or_else(|| self.url.strip_prefix("https://"));
-        if !rest.is_some_and(|r| !r.is_empty() && !r.contains(char::is_whitespace)) {
-            return Err(bad(
-                "url",
-                format!("{:?}: expected http://host:port", self.url),
-            ));
-        }
-        if !(1..=safeauto_milvus::MAX_SHARDS).contains(&self.shards) {
-            return Err(bad(
-                "shards",
-                format!(
-                    "expected 1..={}, got {}",
-                    safeauto_milvus::MAX_SHARDS,
-                    self.shards
-                ),
-            ));
-        }
-        if !(100..=600_000).contains(&self.timeout_ms) {
-            return Err(bad(
-                "timeout_ms",
-                format!("expected 100..=600000, got {}", self.timeout_ms),
-            ));
-        }
-        if let Some(c) = &self.collection {
-            if !valid_milvus_name(c) {
-                return Err(bad(
-                    "collection",
-                    format!("{c:?}: a Milvus name is 1-200 characters of [A-Za-z0-9_], not starting with a digit"),
-                ));
-            }
-        }
-        Ok(())
-    }
-
-    /// The alias the collection `name` is served under.
-    pub fn alias_for(&self, name: &str) -> String {
-        self.collection
-            .clone()
-            .unwrap_or_else(|| format!("safeauto_{}", name.replace('-', "_")))
-    }
-
-    fn client_config(&self) -> ClientConfig {
-        ClientConfig {
-            timeout: Duration::from_millis(self.timeout_ms),
-            consistency: match self.consistency {
-                ReadConsistency::Session => Consistency::Session,
-                ReadConsistency::Strong => Consistency::Strong,
-            },
-            ..ClientConfig::default()
-        }
-    }
-}
-
-/// Milvus names: `[A-Za-z_][A-Za-z0-9_]*`, short enough for the `_g<n>` generation suffix.
-fn valid_milvus_name(s: &str) -> bool {
-    let mut chars = s.chars();
-    chars
-        .next()
-        .is_some_and(|c| c.is_ascii_alphabetic() || c == '_')
-        && s.len() <= 200
-        && chars.all(|c| c.is_ascii_alphanumeric() || c == '_')
-}
-
-/// Why a Milvus-backed operation failed.
-#[derive(Debug, thiserror::Error)]
-pub enum MilvusBackendError {
-    #[error(transparent)]
-    Client(#[from] MilvusError),
-    #[error(
-        "milvus at {url}: {name:?} already exists in Milvus (choose another backend.collection)"
-    )]
-    Taken { url: String, name: String },
-    #[error("collection {collection:?}: a re-embedding is already running")]
-    Busy { collection: String },
-    #[error("collection {collection:?}: re-embedding into {generation:?} was cancelled")]
-    Cancelled {
-        collection: String,
-        generation: String,
-    },
-    /// A write during a re-embedding reached the current generation but not the new one, so the
-    /// new one is incomplete and was thrown away.
-    #[error("collection {collection:?}: re-embedding into {generation:?} abandoned: a write could not be copied to it")]
-    Abandoned {
-        collection: String,
-        generation: String,
-        #[source]
-        source: Box<MilvusError>,
-    },
-    #[error("collection {collection:?} has no experiences yet")]
-    Empty { collection: String },
-    #[error("the Milvus client runtime failed: {0}")]
-    Runtime(String),
-}
-
-impl MilvusBackendError {
-    /// The client error underneath, if any (it decides the status a caller sees).
-    pub fn client(&self) -> Option<&MilvusError> {
-        match self {
-            MilvusBackendError::Client(e) => Some(e),
-            MilvusBackendError::Abandoned { source, .. } => Some(source),
-            _ => None,
-        }
-    }
-}
-
-impl From<MilvusError> for CollectionError {
-    fn from(e: MilvusError) -> Self {
-        CollectionError::Milvus(Box::new(e.into()))
-    }
-}
-
-impl From<MilvusBackendError> for CollectionError {
-    fn from(e: MilvusBackendError) -> Self {
-        CollectionError::Milvus(Box::new(e))
-    }
-}
-
-/// What `GET /v1/collections/{c}` says about a Milvus backend.
-#[derive(Debug, Clone, Serialize)]
-pub struct MilvusInfo {
-    pub url: String,
-    /// The alias the collection is served under.
-    pub collection: String,
-    /// The Milvus collection behind the alias, if the first batch created one.
-    pub generation: Option<String>,
-    pub dim: Option<usize>,
-    pub shards: u32,
-    pub consistency: ReadConsistency,
-    pub index: Option<MilvusIndexInfo>,
-    /// Rows the baseline's statistics were fitted on.
-    pub fitted_rows: Option<usize>,
-    /// The baseline's statistics have drifted: the next `build-index` re-embeds.
-    pub refit_due: bool,
-    /// A re-embedding into this generation is under way.
-    pub reembedding: Option<String>,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct MilvusIndexInfo {
-    pub m: u32,
-    pub ef_construction: u32,
-    pub indexed_rows: i64,
-    pub total_rows: i64,
-    pub pending_rows: i64,
-}
-
-/// What `build-index` did on a Milvus-backed collection.
-#[derive(Debug, Clone, Serialize)]
-pub struct MilvusIndexSummary {
-    pub backend: &'static str,
-    pub generation: String,
-    pub rows: i64,
-    pub dim: usize,
-    pub embedder: String,
-    pub m: u32,
-    pub ef_construction: u32,
-    /// The statistics had drifted, so everything was re-embedded into a new generation.
-    pub reembedded: bool,
-    pub seconds: f64,
-}
 
 /// The current generation as `backend.json` records it.
 #[derive(Debug, Clone, Serialize, Deserialize)]
