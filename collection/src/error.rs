@@ -4,6 +4,7 @@ use std::sync::Arc;
 
 use safeauto_storage::{FieldError, SchemaError, StoreError};
 
+use crate::backend_types::MilvusBackendError;
 use crate::generation::GenerationError;
 use crate::jobs::JobError;
 use crate::models::ModelError;
@@ -31,6 +32,14 @@ pub enum CollectionError {
     Job(#[from] JobError),
     #[error("experience {id:?} not found in collection {collection:?}")]
     ExperienceNotFound { collection: String, id: String },
+    /// A Milvus-backed collection's backend failed; its kind decides the status.
+    #[error(transparent)]
+    Milvus(Box<MilvusBackendError>),
+    #[error("collection {collection:?} is stored in Milvus; {what} needs the embedded store")]
+    NotEmbedded {
+        collection: String,
+        what: &'static str,
+    },
     /// The collection is on disk but did not open (its files are damaged, or opening failed);
     /// the others serve. The message is safe to show a client (paths relative to the data
     /// directory); `source` keeps the original error with full paths for logs.
@@ -59,3 +68,15 @@ boxed_from!(
     Model(ModelError),
     Train(TrainError)
 );
+
+impl From<safeauto_milvus::MilvusError> for CollectionError {
+    fn from(e: safeauto_milvus::MilvusError) -> Self {
+        CollectionError::Milvus(Box::new(e.into()))
+    }
+}
+
+impl From<MilvusBackendError> for CollectionError {
+    fn from(e: MilvusBackendError) -> Self {
+        CollectionError::Milvus(Box::new(e))
+    }
+}

@@ -12,7 +12,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use parking_lot::Mutex;
 use serde::Serialize;
 
-use crate::generation::BuildSummary;
+use crate::backend_types::IndexOutcome;
 use crate::train::TrainOutcome;
 
 /// What kind of work a job does.
@@ -31,7 +31,7 @@ pub enum JobKind {
 #[derive(Debug, Clone, Serialize)]
 #[serde(untagged)]
 pub enum JobOutput {
-    Index(BuildSummary),
+    Index(IndexOutcome),
     Train(TrainOutcome),
     /// The report of work a layer above defines (the learned policy's training), rendered as
     /// it would be answered: this crate does not know its type.

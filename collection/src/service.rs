@@ -11,19 +11,30 @@ use parking_lot::RwLock;
 use safeauto_index::{IndexError, IndexParams};
 use safeauto_storage::{Database, Schema, StoreError};
 
+use crate::backend::{Backend, BackendSpec};
 use crate::collection::Collection;
 use crate::conventions::{Opaque, PayloadConventions};
 use crate::error::CollectionError;
 use crate::generation::{chain, GenerationError};
 use crate::jobs::{JobKind, JobOutput, JobStatus, Jobs};
+use crate::milvus::{self, MilvusCollection};
 use crate::models::ModelError;
 use crate::status::{CollectionState, CollectionStatus};
 use crate::train::TrainRequest;
+
+fn not_embedded(name: &str) -> CollectionError {
+    CollectionError::NotEmbedded {
+        collection: name.to_string(),
+        what: "this operation",
+    }
+}
 
 pub struct Service {
     db: Database,
     conventions: Arc<dyn PayloadConventions>,
     collections: RwLock<BTreeMap<String, Arc<Collection>>>,
+    /// Collections whose experiences live in Milvus.
+    remote: RwLock<BTreeMap<String, Arc<MilvusCollection>>>,
     /// Collections on disk that failed to open, with why; the others serve.
     failed: RwLock<BTreeMap<String, Failure>>,
     pub jobs: Jobs,
@@ -123,15 +134,56 @@ impl Service {
             db: Database::open(dir)?,
             conventions,
             collections: RwLock::new(BTreeMap::new()),
+            remote: RwLock::new(BTreeMap::new()),
             failed: RwLock::new(BTreeMap::new()),
             jobs: Jobs::default(),
             job_memory_budget: AtomicU64::new(DEFAULT_JOB_MEMORY),
         };
         for name in svc.db.list()? {
             // A failure is recorded (and logged) by `collection`; the rest go on opening.
-            let _ = svc.collection(&name);
+            let _ = svc.backend(&name);
         }
         Ok(svc)
+    }
+
+    /// Create a collection on the backend `backend` names.
+    pub fn create_with(
+        &self,
+        name: &str,
+        schema: Schema,
+        backend: &BackendSpec,
+    ) -> Result<Arc<dyn Backend>, CollectionError> {
+        match backend {
+            BackendSpec::Embedded => Ok(self.create(name, schema)?),
+            BackendSpec::Milvus(spec) => {
+                let c = Arc::new(MilvusCollection::create(
+                    &self.db,
+                    name,
+                    schema,
+                    spec,
+                    self.conventions.clone(),
+                )?);
+                self.remote.write().insert(name.to_string(), c.clone());
+                Ok(c)
+            }
+        }
+    }
+
+    /// A collection by name, whatever stores it (opened on first use if it is on disk but not
+    /// yet open).
+    pub fn backend(&self, name: &str) -> Result<Arc<dyn Backend>, CollectionError> {
+        if let Some(c) = self.remote.read().get(name) {
+            return Ok(c.clone());
+        }
+        match self.collection(name) {
+            Err(CollectionError::NotEmbedded { .. }) => self
+                .remote
+                .read()
+                .get(name)
+                .map(|c| c.clone() as Arc<dyn Backend>)
+                .ok_or_else(|| safeauto_storage::StoreError::NotFound(name.to_string()).into()),
+            r => Ok(r?),
+        }
     }
 
     /// The data directory.
@@ -147,12 +199,15 @@ impl Service {
         Ok(c)
     }
 
-    /// A collection by name (opened on first use if it is on disk but not yet open). One that
-    /// failed to open answers [`CollectionError::Unavailable`] until [`Service::reopen`]
-    /// succeeds.
+    /// An embedded collection by name (opened on first use if it is on disk but not yet open);
+    /// a Milvus-backed one is [`CollectionError::NotEmbedded`]. One that failed to open answers
+    /// [`CollectionError::Unavailable`] until [`Service::reopen`] succeeds.
     pub fn collection(&self, name: &str) -> Result<Arc<Collection>, CollectionError> {
         if let Some(c) = self.collections.read().get(name) {
             return Ok(c.clone());
+        }
+        if self.remote.read().contains_key(name) {
+            return Err(not_embedded(name));
         }
         if let Some(f) = self.failed.read().get(name) {
             return Err(f.unavailable());
@@ -175,8 +230,19 @@ impl Service {
             .db
             .get(name)
             .map_err(CollectionError::from)
-            .and_then(|store| Collection::open(store, self.conventions.clone()));
+            .and_then(|store| {
+                if milvus::is_milvus_dir(store.dir()) {
+                    let mut remote = self.remote.write();
+                    if !remote.contains_key(name) {
+                        let c = MilvusCollection::open(store, self.conventions.clone())?;
+                        remote.insert(name.to_string(), Arc::new(c));
+                    }
+                    return Err(not_embedded(name));
+                }
+                Collection::open(store, self.conventions.clone())
+            });
         match opened {
+            Err(e @ CollectionError::NotEmbedded { .. }) => Err(e),
             Ok(c) => {
                 let c = Arc::new(c);
                 let mut open = self.collections.write();
@@ -225,6 +291,12 @@ impl Service {
                 file: None,
             })
             .collect();
+        v.extend(self.remote.read().keys().map(|n| CollectionStatus {
+            name: n.clone(),
+            state: CollectionState::Open,
+            error: None,
+            file: None,
+        }));
         v.extend(self.failed.read().values().map(|f| f.status.clone()));
         v.sort_by(|a, b| a.name.cmp(&b.name));
         v
@@ -250,7 +322,10 @@ impl Service {
 
     /// Names of the open collections, sorted.
     pub fn names(&self) -> Vec<String> {
-        self.collections.read().keys().cloned().collect()
+        let mut v: Vec<String> = self.collections.read().keys().cloned().collect();
+        v.extend(self.remote.read().keys().cloned());
+        v.sort();
+        v
     }
 
     /// Remove retired index generations that no query holds any more; returns how many.
@@ -268,7 +343,8 @@ impl Service {
         name: &str,
         params: IndexParams,
     ) -> Result<JobStatus, CollectionError> {
-        let c = self.collection(name)?;
+        let c = self.backend(name)?;
+        c.precheck_index(&params)?;
         Ok(self.jobs.spawn(JobKind::Index, name, move |h| {
             let mut progress = |p: safeauto_index::BuildProgress| {
                 h.progress(
@@ -289,8 +365,8 @@ impl Service {
         name: &str,
         req: TrainRequest,
     ) -> Result<JobStatus, CollectionError> {
-        let c = self.collection(name)?;
-        c.precheck_train_within(&req, self.job_memory_budget())?;
+        let c = self.backend(name)?;
+        c.precheck_train(&req, self.job_memory_budget())?;
         Ok(self.jobs.spawn(JobKind::Train, name, move |h| {
             let cancel = h.cancel_flag();
             let mut progress = |p: safeauto_embed::EpochProgress| {

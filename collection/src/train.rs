@@ -416,9 +416,17 @@ pub fn precheck(
     conv: &dyn PayloadConventions,
     req: &TrainRequest,
 ) -> Result<TrainShape, FieldError> {
+    check_config(&store.schema, req)?;
+    let s = store.read();
+    check_count(s.len())?;
+    let rows: Vec<RowRef> = s.live().map(|(_, r)| r).collect();
+    check_rows(conv, req, &rows)
+}
+
+/// A valid training configuration for the schema, and a usable text encoder.
+pub fn check_config(schema: &Schema, req: &TrainRequest) -> Result<(), FieldError> {
     req.validate()?;
-    let bad = |m: String| FieldError::new("invalid_training_data", "collection", m);
-    let (pcfg, _) = req.configs(&store.schema);
+    let (pcfg, _) = req.configs(schema);
     if !(pcfg.use_video || pcfg.use_control || pcfg.use_predicates) {
         return Err(FieldError::new(
             "invalid_value",
@@ -429,19 +437,34 @@ pub fn precheck(
     if req.text_encoder == TextSource::Minilm {
         check_minilm_dir(req)?;
     }
-    let s = store.read();
-    if s.len() < safeauto_embed::train::MIN_ROWS {
-        return Err(bad(format!(
-            "{} experiences; training needs at least {}",
-            s.len(),
-            safeauto_embed::train::MIN_ROWS
-        )));
+    Ok(())
+}
+
+/// Enough experiences to train on.
+pub fn check_count(n: usize) -> Result<(), FieldError> {
+    if n < safeauto_embed::train::MIN_ROWS {
+        return Err(FieldError::new(
+            "invalid_training_data",
+            "collection",
+            format!(
+                "{n} experiences; training needs at least {}",
+                safeauto_embed::train::MIN_ROWS
+            ),
+        ));
     }
+    Ok(())
+}
+
+/// A text (or a text embedding of one dimension) for every row; the shape the run will see.
+pub fn check_rows(
+    conv: &dyn PayloadConventions,
+    req: &TrainRequest,
+    rows: &[RowRef<'_>],
+) -> Result<TrainShape, FieldError> {
+    let bad = |m: String| FieldError::new("invalid_training_data", "collection", m);
     let mut dim = None;
     let mut words = std::collections::HashSet::new();
-    let mut rows = 0;
-    for (_, r) in s.live() {
-        rows += 1;
+    for r in rows {
         match req.text_encoder {
             TextSource::Provided => {
                 let d = r
@@ -457,7 +480,7 @@ pub fn precheck(
                 }
             }
             src => {
-                let Some(t) = row_text(conv, &r) else {
+                let Some(t) = row_text(conv, r) else {
                     return Err(bad(format!(
                         "experience {:?} has no text (and no payload action)",
                         r.id()
@@ -478,7 +501,37 @@ pub fn precheck(
         TextSource::Minilm => MINILM_DIM,
         TextSource::Tfidf => words.len(),
     };
-    Ok(TrainShape { rows, text_dim })
+    Ok(TrainShape {
+        rows: rows.len(),
+        text_dim,
+    })
+}
+
+/// The memory estimate of a run on data of `shape`, refused when it is over `budget` bytes.
+pub fn check_memory(
+    schema: &Schema,
+    req: &TrainRequest,
+    shape: TrainShape,
+    budget: u64,
+) -> Result<MemoryEstimate, TrainError> {
+    let est = req.memory_estimate(schema, shape);
+    if est.total() > budget {
+        return Err(TrainError::TooLarge {
+            field: est.largest(),
+            needed_mb: est.total().div_ceil(1 << 20),
+            budget_mb: budget >> 20,
+        });
+    }
+    Ok(est)
+}
+
+/// The text dimension known before the rows are read: exact for MiniLM, a lower bound (0)
+/// for the others.
+pub fn known_text_dim(req: &TrainRequest) -> usize {
+    match req.text_encoder {
+        TextSource::Minilm => MINILM_DIM,
+        TextSource::Provided | TextSource::Tfidf => 0,
+    }
 }
 
 /// A model whose embeddings are not finite, or all (nearly) the same, ranks nothing: such a run
@@ -536,14 +589,51 @@ pub fn train(
     progress: &mut dyn FnMut(safeauto_embed::EpochProgress),
     cancel: &AtomicBool,
 ) -> Result<(ProjectorEmbedder, TrainOutcome), TrainError> {
-    let schema = store.schema.clone();
-    let (pcfg, tcfg) = req.configs(&schema);
-    let video_at = schema.modality_names().position(|n| n == "video");
-    let control_at = schema.modality_names().position(|n| n == "control");
-    let (inputs, texts, provided, labels) = {
+    let gathered = {
         let s = store.read();
         let rows: Vec<_> = s.live().map(|(_, r)| r).collect();
-        let vecs: Vec<Vec<Option<&[f32]>>> = rows.iter().map(|r| row_vectors(&schema, r)).collect();
+        gather(&store.schema, conv, req, &rows)
+    };
+    let out = fit(store, req, gathered, progress, cancel)?;
+    if req.activate {
+        models::set_current(store, &out.1.model)?;
+    }
+    Ok(out)
+}
+
+/// Train a projector on `rows` (experiences read from elsewhere, e.g. a Milvus backend) and
+/// save it among the models of `store`'s collection; it is not made current on disk.
+pub fn train_rows(
+    store: &Store,
+    conv: &dyn PayloadConventions,
+    req: &TrainRequest,
+    rows: &[RowRef<'_>],
+    progress: &mut dyn FnMut(safeauto_embed::EpochProgress),
+    cancel: &AtomicBool,
+) -> Result<(ProjectorEmbedder, TrainOutcome), TrainError> {
+    let gathered = gather(&store.schema, conv, req, rows);
+    fit(store, req, gathered, progress, cancel)
+}
+
+/// What training reads of the rows: model inputs, texts, provided text embeddings, labels.
+struct Gathered {
+    inputs: safeauto_embed::Inputs,
+    texts: Vec<Option<String>>,
+    provided: Vec<Option<Vec<f32>>>,
+    labels: Vec<BTreeSet<String>>,
+}
+
+fn gather(
+    schema: &Schema,
+    conv: &dyn PayloadConventions,
+    req: &TrainRequest,
+    rows: &[RowRef<'_>],
+) -> Gathered {
+    let (pcfg, _) = req.configs(schema);
+    let video_at = schema.modality_names().position(|n| n == "video");
+    let control_at = schema.modality_names().position(|n| n == "control");
+    {
+        let vecs: Vec<Vec<Option<&[f32]>>> = rows.iter().map(|r| row_vectors(schema, r)).collect();
         let ins: Vec<EmbedInput> = rows
             .iter()
             .zip(&vecs)
@@ -564,8 +654,30 @@ pub fn train(
         let provided: Vec<Option<Vec<f32>>> = rows.iter().map(|r| r.text_embedding()).collect();
         let labels: Vec<BTreeSet<String>> =
             rows.iter().map(|r| row_labels(conv, r.payload())).collect();
-        (inputs, texts, provided, labels)
-    };
+        Gathered {
+            inputs,
+            texts,
+            provided,
+            labels,
+        }
+    }
+}
+
+fn fit(
+    store: &Store,
+    req: &TrainRequest,
+    g: Gathered,
+    progress: &mut dyn FnMut(safeauto_embed::EpochProgress),
+    cancel: &AtomicBool,
+) -> Result<(ProjectorEmbedder, TrainOutcome), TrainError> {
+    let Gathered {
+        inputs,
+        texts,
+        provided,
+        labels,
+    } = g;
+    let schema = store.schema.clone();
+    let (pcfg, tcfg) = req.configs(&schema);
     let bad = |m: String| FieldError::new("invalid_training_data", "collection", m);
     if inputs.n < safeauto_embed::train::MIN_ROWS {
         return Err(bad(format!(
@@ -618,9 +730,6 @@ pub fn train(
     check_not_collapsed(&model, &inputs, &summary)?;
     let id = models::new_id();
     models::save(store, &id, &model)?;
-    if req.activate {
-        models::set_current(store, &id)?;
-    }
     let outcome = TrainOutcome {
         model: id.clone(),
         activated: req.activate,

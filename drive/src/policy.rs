@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use serde::Serialize;
 
 use safeauto_collection::conventions::parse_payload;
-use safeauto_collection::Hit;
+use safeauto_collection::{CollectionError, Hit};
 use safeauto_pipeline::policy::{
     cross_fit, train, PolicyError, PolicyFileError, TrainProgress, TrainReport, FILE_EXTENSION,
     FOLDS,
@@ -91,8 +91,15 @@ pub fn policy_examples(
     cancel: &AtomicBool,
 ) -> Result<(Vec<PolicyExample>, usize), PolicyTrainError> {
     let collection = &retriever.collection;
+    let embedded = collection
+        .as_embedded()
+        .ok_or_else(|| CollectionError::NotEmbedded {
+            collection: collection.name().to_string(),
+            what: "policy training",
+        })
+        .map_err(DriveServiceError::from)?;
     let stored: Vec<_> = {
-        let state = collection.store().read();
+        let state = embedded.store().read();
         state.live().map(|(_, row)| row.to_experience()).collect()
     };
     let total = stored.len();
@@ -225,7 +232,7 @@ pub fn train_policy(
 }
 
 pub(crate) fn models_dir(retriever: &CollectionRetriever) -> PathBuf {
-    retriever.collection.store().dir().join("models")
+    retriever.collection.dir().join("models")
 }
 
 /// The collection's policy `id`, or its most recently trained one when `id` is `None`.

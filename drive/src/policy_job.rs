@@ -114,7 +114,14 @@ pub fn start_policy_job(
 ) -> Result<JobStatus, DriveServiceError> {
     let collection = &retriever.collection;
     supported(collection.schema())?;
-    let rows = collection.store().read().live().count();
+    // Policies train on the embedded store's rows; a Milvus collection says so before any job.
+    let embedded = collection.as_embedded().ok_or_else(|| {
+        safeauto_collection::CollectionError::NotEmbedded {
+            collection: collection.name().to_string(),
+            what: "policy training",
+        }
+    })?;
+    let rows = embedded.store().read().live().count();
     if rows < MIN_EXAMPLES {
         return Err(FieldError::new(
             "invalid_training_data",

@@ -1,6 +1,6 @@
 //! The connection, its deadlines and retries, and the collection-level (admin) operations.
 
-use std::sync::atomic::{AtomicBool, AtomicU64};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -61,6 +61,15 @@ impl MilvusClient {
 
     pub fn config(&self) -> &ClientConfig {
         &self.inner.cfg
+    }
+
+    /// Treat writes this client never saw (other processes', earlier runs') as pending: `Session`
+    /// reads are `Strong` until this client's next write reports a timestamp, which the server
+    /// orders after every write acknowledged before it. A process that opens a collection
+    /// somebody else wrote to then sees those writes, and pays the `Strong` wait only until its
+    /// own first write.
+    pub fn sync_with_earlier_writes(&self) {
+        self.inner.unknown_write_ts.store(true, Ordering::Release);
     }
 
     pub async fn server_version(&self) -> Result<String, MilvusError> {

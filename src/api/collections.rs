@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use safeauto_collection::BackendSpec;
 use safeauto_storage::experience::predicate_names;
 use safeauto_storage::{Experience, FieldError, Schema, SchemaError};
 
@@ -17,6 +18,9 @@ pub struct CreateCollection {
     pub name: Option<String>,
     /// A built-in schema name (`bddx`, `drivelm`) or an inline schema document.
     pub schema: Option<Value>,
+    /// Where the experiences live: absent or `{"kind": "embedded"}`, or
+    /// `{"kind": "milvus", "url": "http://host:19530", "shards": 2, ...}`.
+    pub backend: Option<BackendSpec>,
 }
 
 /// Why a create request is refused before the store sees it.
@@ -28,8 +32,8 @@ pub enum CreateError {
     Schema(#[from] SchemaError),
 }
 
-/// The collection name and schema of a create body.
-pub fn parse_create(bytes: &[u8]) -> Result<(String, Schema), CreateError> {
+/// The collection name, schema and backend of a create body.
+pub fn parse_create(bytes: &[u8]) -> Result<(String, Schema, BackendSpec), CreateError> {
     let body: CreateCollection = decode::object(bytes)?;
     let name = body
         .name
@@ -46,7 +50,11 @@ pub fn parse_create(bytes: &[u8]) -> Result<(String, Schema), CreateError> {
             .into())
         }
     };
-    Ok((name, schema))
+    let backend = body.backend.unwrap_or_default();
+    if let BackendSpec::Milvus(m) = &backend {
+        m.check()?;
+    }
+    Ok((name, schema, backend))
 }
 
 /// An experience as `GET .../experiences/{id}` returns it: the ingest format.

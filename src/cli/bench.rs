@@ -73,6 +73,8 @@ pub enum BenchCmd {
         no_index: bool,
         #[arg(long, default_value_t = 42)]
         seed: u64,
+        #[command(flatten)]
+        milvus: super::bench_milvus::MilvusArgs,
         #[arg(long)]
         json: bool,
     },
@@ -121,9 +123,36 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
                 k,
                 no_video,
                 exact,
+                // The Milvus run always indexes: Milvus serves searches from its index.
+                no_index: _,
+                seed,
+                milvus,
+                json,
+            } if milvus.wanted() => {
+                super::bench_milvus::http(
+                    &milvus,
+                    n,
+                    &concurrency,
+                    requests,
+                    k,
+                    !no_video,
+                    exact,
+                    seed,
+                    json,
+                )
+                .await
+            }
+            BenchCmd::Http {
+                n,
+                concurrency,
+                requests,
+                k,
+                no_video,
+                exact,
                 no_index,
                 seed,
                 json,
+                ..
             } => {
                 bench_http(
                     n,
@@ -302,7 +331,7 @@ fn ingest_bodies(
     Ok(out)
 }
 
-async fn post(
+pub(super) async fn post(
     client: &reqwest::Client,
     url: &str,
     body: Vec<u8>,
@@ -525,18 +554,7 @@ async fn bench_http(
     } else {
         None
     };
-    let bodies: Arc<Vec<String>> = Arc::new(
-        Synth::new(SynthConfig { n: 256, seed: seed + 1, video, id_prefix: "q".into() })
-            .map(|r| {
-                let j = r.to_json();
-                let mut b = json!({"control": j["control"], "predicates": j["predicates"], "k": k, "exact": exact});
-                if video {
-                    b["video"] = j["video"].clone();
-                }
-                b.to_string()
-            })
-            .collect(),
-    );
+    let bodies = query_bodies(seed, video, k, exact);
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(64)
         .timeout(Duration::from_secs(30))
@@ -552,45 +570,7 @@ async fn bench_http(
     .await?; // warm-up: fit + cache
     let mut results = Vec::new();
     for &c in levels {
-        let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let t0 = Instant::now();
-        let mut tasks = Vec::new();
-        for _ in 0..c.max(1) {
-            let (client, url, bodies, next) =
-                (client.clone(), url.clone(), bodies.clone(), next.clone());
-            tasks.push(tokio::spawn(async move {
-                let mut lat = Vec::new();
-                loop {
-                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    if i >= requests {
-                        break;
-                    }
-                    let t = Instant::now();
-                    post(
-                        &client,
-                        &url,
-                        bodies[i % bodies.len()].clone().into_bytes(),
-                        "application/json",
-                    )
-                    .await?;
-                    lat.push(t.elapsed().as_secs_f64() * 1e3);
-                }
-                Ok::<Vec<f64>, CliError>(lat)
-            }));
-        }
-        let mut lat = Vec::new();
-        for t in tasks {
-            lat.extend(t.await.map_err(|e| CliError::Other(e.to_string()))??);
-        }
-        let secs = t0.elapsed().as_secs_f64();
-        lat.sort_by(f64::total_cmp);
-        results.push(json!({
-            "concurrency": c,
-            "requests": lat.len(),
-            "requests_per_second": lat.len() as f64 / secs,
-            "p50_ms": percentile(&lat, 50.0),
-            "p99_ms": percentile(&lat, 99.0),
-        }));
+        results.push(level(&client, &url, &bodies, requests, c).await?);
     }
     server.stop().await;
     let report = json!({"experiences": n, "video": video, "k": k, "exact": exact, "index": build, "levels": results});
@@ -613,4 +593,73 @@ async fn bench_http(
         s.trim_end().to_string()
     });
     Ok(())
+}
+
+/// `requests` query bodies (cycled) sent by `c` concurrent clients: throughput and latency.
+pub(super) async fn level(
+    client: &reqwest::Client,
+    url: &str,
+    bodies: &Arc<Vec<String>>,
+    requests: usize,
+    c: usize,
+) -> Result<Value, CliError> {
+    let next = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for _ in 0..c.max(1) {
+        let (client, url, bodies, next) = (
+            client.clone(),
+            url.to_string(),
+            bodies.clone(),
+            next.clone(),
+        );
+        tasks.push(tokio::spawn(async move {
+            let mut lat = Vec::new();
+            loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if i >= requests {
+                    break;
+                }
+                let t = Instant::now();
+                post(
+                    &client,
+                    &url,
+                    bodies[i % bodies.len()].clone().into_bytes(),
+                    "application/json",
+                )
+                .await?;
+                lat.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            Ok::<Vec<f64>, CliError>(lat)
+        }));
+    }
+    let mut lat = Vec::new();
+    for t in tasks {
+        lat.extend(t.await.map_err(|e| CliError::Other(e.to_string()))??);
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    lat.sort_by(f64::total_cmp);
+    Ok(json!({
+        "concurrency": c,
+        "requests": lat.len(),
+        "requests_per_second": lat.len() as f64 / secs,
+        "p50_ms": percentile(&lat, 50.0),
+        "p99_ms": percentile(&lat, 99.0),
+    }))
+}
+
+/// 256 seeded query bodies (`/query` JSON) for the HTTP benches.
+pub(super) fn query_bodies(seed: u64, video: bool, k: usize, exact: bool) -> Arc<Vec<String>> {
+    Arc::new(
+        Synth::new(SynthConfig { n: 256, seed: seed + 1, video, id_prefix: "q".into() })
+            .map(|r| {
+                let j = r.to_json();
+                let mut b = json!({"control": j["control"], "predicates": j["predicates"], "k": k, "exact": exact});
+                if video {
+                    b["video"] = j["video"].clone();
+                }
+                b.to_string()
+            })
+            .collect(),
+    )
 }

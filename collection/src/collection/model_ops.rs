@@ -7,7 +7,7 @@ use super::Collection;
 use crate::embedder::Embedder;
 use crate::error::CollectionError;
 use crate::models;
-use crate::train::{self, MemoryEstimate, TrainError, TrainOutcome, TrainRequest, TrainShape};
+use crate::train::{self, MemoryEstimate, TrainOutcome, TrainRequest, TrainShape};
 
 impl Collection {
     /// Validate a training request against the collection without training: bad input is a
@@ -23,16 +23,7 @@ impl Collection {
         budget: u64,
     ) -> Result<MemoryEstimate, CollectionError> {
         let shape = self.precheck_train(req)?;
-        let est = req.memory_estimate(self.schema(), shape);
-        if est.total() > budget {
-            return Err(TrainError::TooLarge {
-                field: est.largest(),
-                needed_mb: est.total().div_ceil(1 << 20),
-                budget_mb: budget >> 20,
-            }
-            .into());
-        }
-        Ok(est)
+        Ok(train::check_memory(self.schema(), req, shape, budget)?)
     }
 
     /// Train a projector on the collection; with `req.activate` it becomes the embedder

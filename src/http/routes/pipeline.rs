@@ -88,7 +88,7 @@ async fn verify_route(
     body: Body,
 ) -> Result<Json<VerifyResponse>, ApiError> {
     let req = api::drive::parse_verify(body.json()?)?;
-    let coll = st.svc.collection(&c)?;
+    let coll = st.svc.backend(&c)?;
     Ok(Json(safeauto_drive::verifier::verify(coll.schema(), &req)?))
 }
 
@@ -104,7 +104,7 @@ async fn prepared(
     let svc = st.svc.clone();
     let pipeline = st.pipeline.clone();
     blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
         // A schema that cannot drive says so before its body is judged against it.
         safeauto_drive::drive::supported(coll.schema())?;
         let (mut req, choice) = api::drive::parse_drive_call(&body.bytes, coll.schema())?;

@@ -6,8 +6,6 @@ use axum::extract::State;
 use axum::routing::post;
 use axum::{Json, Router};
 
-use safeauto_collection::CollectionError;
-
 use crate::api;
 use crate::api::query::{BatchResponse, QueryResponse};
 use crate::http::error::ApiError;
@@ -28,9 +26,9 @@ async fn query(
     body.json()?;
     let svc = st.svc.clone();
     let r = blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
         let q = api::query::parse(&body.bytes, coll.schema())?;
-        Ok(coll.query(&q).map_err(CollectionError::from)?)
+        Ok(coll.query(&q)?)
     })
     .await?;
     Ok(Json(r.into()))
@@ -47,11 +45,9 @@ async fn query_batch(
     // The work stops at the deadline too, not only the wait for it.
     let deadline = t0 + st.limits.query_deadline;
     let results = blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
         let qs = api::query::parse_batch(&body.bytes, coll.schema())?;
-        Ok(coll
-            .query_batch_until(&qs, Some(deadline))
-            .map_err(CollectionError::from)?)
+        Ok(coll.query_batch(&qs, Some(deadline))?)
     })
     .await?;
     Ok(Json(BatchResponse {
