@@ -59,8 +59,8 @@ rc=0
 milvus/scripts/milvus-server.sh run -- bash -c '
     set -e
     echo "ci.sh: server up $(($(date +%s) - CI_T0))s after the start (install included) at $SAFEAUTO_MILVUS_URL" >&2
-    cargo test --release -p safeauto-milvus
-    cargo test --release -p safeauto-db --test backends
+    # --workspace keeps the feature set of the ordinary workspace build, so nothing recompiles.
+    cargo test --release --workspace --test integration --test filter_expr --test backends
 ' || rc=$?
 log "done after $((SECONDS - t0))s, status $rc"
 exit "$rc"
