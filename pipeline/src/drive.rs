@@ -161,6 +161,7 @@ struct Session<'a> {
     trace: Trace,
     mllm: &'a dyn Mllm,
     retrieved: &'a [(ExperienceView, f32)],
+    drivelm_retrieved: &'a [(DriveLmExperienceView, f32)],
     query: Option<&'a QueryView>,
 }
 
@@ -187,6 +188,7 @@ impl Session<'_> {
             turns: &self.turns[..=at],
             media: &self.media,
             retrieved: self.retrieved,
+            drivelm_retrieved: self.drivelm_retrieved,
             suggested_actions: suggested,
             query: self.query,
         };
@@ -228,6 +230,7 @@ impl Session<'_> {
             turns: &self.turns[..1],
             media: &self.media,
             retrieved: self.retrieved,
+            drivelm_retrieved: self.drivelm_retrieved,
             suggested_actions: None,
             query: self.query,
         };
@@ -287,6 +290,7 @@ pub async fn run(
         trace,
         mllm,
         retrieved,
+        drivelm_retrieved: &[],
         query: Some(query),
     };
 
@@ -355,20 +359,23 @@ pub struct DriveLmOutcome {
     pub trace: Trace,
 }
 
-/// Drives one DriveLM query; the behaviour question is verified option by option.
+/// Drives one DriveLM query; the behaviour question is verified option by option. `retrieved`
+/// are the top-K experiences with similarity, best first.
 pub async fn run_drivelm(
     query: &DriveLmQueryView,
-    retrieved: &[DriveLmExperienceView],
+    retrieved: &[(DriveLmExperienceView, f32)],
     mllm: &dyn Mllm,
     verifier: &dyn ActionVerifier,
     config: &DriveConfig,
 ) -> Result<DriveLmOutcome, DriveError> {
     let trace = Trace {
         mllm: mllm.name(),
-        retrieved_ids: retrieved.iter().map(|e| e.id.clone()).collect(),
+        retrieved_ids: retrieved.iter().map(|(e, _)| e.id.clone()).collect(),
         ..Trace::default()
     };
-    let conversation = match prompt::drivelm_conversation(query, retrieved) {
+    let experiences: Vec<DriveLmExperienceView> =
+        retrieved.iter().map(|(e, _)| e.clone()).collect();
+    let conversation = match prompt::drivelm_conversation(query, &experiences) {
         Ok(c) => c,
         Err(e) => {
             return Err(DriveError {
@@ -384,6 +391,7 @@ pub async fn run_drivelm(
         trace,
         mllm,
         retrieved: &[],
+        drivelm_retrieved: retrieved,
         query: None,
     };
     let safe_actions = s

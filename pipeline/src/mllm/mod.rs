@@ -3,6 +3,7 @@
 //! retrieval policy that is the embedded default, and the learned policy
 //! ([`crate::policy::LearnedPolicy`]), which also reports its probabilities over action sets.
 
+mod drivelm;
 mod learned;
 mod openai;
 mod retrieval;
@@ -17,7 +18,7 @@ pub use retrieval::{RetrievalPolicy, VoteMode};
 
 use crate::prompt::Turn;
 use crate::verify::ActionProbabilities;
-use crate::view::{ExperienceView, QueryView};
+use crate::view::{DriveLmExperienceView, ExperienceView, QueryView};
 
 /// A boxed future, so `&dyn Mllm` works without an async-trait macro.
 pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
@@ -45,6 +46,8 @@ pub struct MllmRequest<'a> {
     pub media: &'a [String],
     /// The retrieved experiences with their similarity, best first.
     pub retrieved: &'a [(ExperienceView, f32)],
+    /// DriveLM drives: the retrieved DriveLM experiences with their similarity, best first.
+    pub drivelm_retrieved: &'a [(DriveLmExperienceView, f32)],
     /// The world the re-prompt suggests (the MLN's MAP world, or the product of experts).
     pub suggested_actions: Option<&'a [String]>,
     /// The query situation itself, for back-ends that read inputs rather than prompt text.

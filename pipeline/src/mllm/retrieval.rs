@@ -1,4 +1,5 @@
-//! The built-in, offline policy: answers from the retrieved experiences alone. It is a real
+//! The built-in, offline policy: answers from the retrieved experiences alone (DriveLM's
+//! questions from the DriveLM neighbours, see `drivelm`). It is a real
 //! baseline (evaluated as one), the embedded default, and what `demo` runs without a model.
 
 use std::collections::BTreeSet;
@@ -129,6 +130,16 @@ impl Mllm for RetrievalPolicy {
 
     fn answer<'a>(&'a self, request: MllmRequest<'a>) -> BoxFuture<'a, Result<String, MllmError>> {
         Box::pin(async move {
+            if matches!(
+                request.question,
+                Question::SafeActions | Question::Behavior | Question::Motion
+            ) {
+                return super::drivelm::answer(
+                    request.question,
+                    request.turns,
+                    request.drivelm_retrieved,
+                );
+            }
             let retrieved = request.retrieved;
             if retrieved.is_empty() {
                 return Err(MllmError::Unsupported(
@@ -151,9 +162,10 @@ impl Mllm for RetrievalPolicy {
                     let (speed, course) = weighted_control(&Self::agreeing(retrieved, last_action));
                     bddx_control_answer(speed, course)
                 }
+                // DriveLM's questions returned above.
                 q => {
                     return Err(MllmError::Unsupported(format!(
-                        "the retrieval policy answers BDD-X questions only, not {q:?}"
+                        "the retrieval policy cannot answer {q:?} here"
                     )))
                 }
             })
