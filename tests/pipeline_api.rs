@@ -473,7 +473,7 @@ async fn request_schemas_match_the_server_and_are_documented() {
 }
 
 #[tokio::test]
-async fn drivelm_collections_verify_with_their_own_rules_and_refuse_bddx_drives() {
+async fn drivelm_collections_verify_with_their_own_rules_and_refuse_bddx_rows() {
     let (_d, s, _stop) = server(PipelineConfig::default()).await;
     let r = post(
         &format!("{s}/v1/collections"),
@@ -495,7 +495,7 @@ async fn drivelm_collections_verify_with_their_own_rules_and_refuse_bddx_drives(
         &json!({"bddx_real": query_row()}),
     )
     .await;
-    assert_error(&r, 400, "unsupported_schema", None);
+    assert_error(&r, 400, "invalid_value", Some("bddx_real"));
 }
 
 #[tokio::test]

@@ -1,8 +1,13 @@
 //! The driving pipeline over retrieved experiences (paper Figure 1): build the
 //! retrieval-augmented conversation, drive it with an MLLM and verify the action with the MLN.
 
-use safeauto_pipeline::prompt::{bddx_conversation, Conversation};
-use safeauto_pipeline::{DriveConfig, DriveError, DriveOutcome, ExperienceView, Mllm, QueryView};
+use safeauto_collection::conventions::parse_payload;
+use safeauto_pipeline::drive::DriveLmOutcome;
+use safeauto_pipeline::prompt::{bddx_conversation, drivelm_conversation, Conversation};
+use safeauto_pipeline::{
+    DriveConfig, DriveError, DriveLmExperienceView, DriveLmQueryView, DriveOutcome, ExperienceView,
+    Mllm, QueryView,
+};
 use safeauto_storage::experience::predicate_names;
 use safeauto_storage::{FieldError, Schema};
 use serde::Serialize;
@@ -58,7 +63,7 @@ pub struct Prepared {
 /// The MLN family a collection drives with, or why its schema cannot drive.
 pub fn supported(schema: &Schema) -> Result<Family, DriveServiceError> {
     match Family::of(schema) {
-        Some(Family::Bddx) if schema.modalities.contains_key("control") => Ok(Family::Bddx),
+        Some(f) if schema.modalities.contains_key("control") => Ok(f),
         _ => Err(DriveServiceError::Unsupported(schema.name.clone())),
     }
 }
@@ -70,6 +75,9 @@ pub fn prepare(
 ) -> Result<Prepared, DriveServiceError> {
     let schema = retriever.schema();
     let family = supported(schema)?;
+    if family != Family::Bddx {
+        return Err(DriveServiceError::Unsupported(schema.name.clone()));
+    }
     let s = &req.situation;
     let retrieved = retriever.retrieve(s, req.options.k, req.options.exclude_same_video)?;
     Ok(Prepared {
@@ -140,6 +148,153 @@ pub async fn drive(
     Ok(
         safeauto_pipeline::drive::run(&p.query, &p.retrieved, mllm, &verifier, &cfg)
             .await
+            .map_err(Box::new),
+    )
+}
+
+/// A DriveLM situation with its retrieved experiences, ready to prompt.
+#[derive(Debug, Clone, Serialize)]
+pub struct PreparedDriveLm {
+    pub query: DriveLmQueryView,
+    /// Best first, with similarity.
+    pub retrieved: Vec<(DriveLmExperienceView, f32)>,
+}
+
+/// A prepared situation of either dataset, by the collection's family.
+#[derive(Debug, Clone, Serialize)]
+#[serde(untagged)]
+pub enum Preparation {
+    Bddx(Prepared),
+    DriveLm(PreparedDriveLm),
+}
+
+/// The answer of a drive of either dataset.
+#[derive(Debug, Clone, Serialize)]
+#[serde(untagged)]
+pub enum Outcome {
+    Bddx(DriveOutcome),
+    DriveLm(DriveLmOutcome),
+}
+
+/// The DriveLM query view of a situation: its payload must carry `behavior_question` (a
+/// string) and may carry `images` (strings, the 6 camera images).
+pub fn drivelm_query(
+    schema: &Schema,
+    situation: &Situation,
+) -> Result<DriveLmQueryView, DriveServiceError> {
+    let e = &situation.experience;
+    let payload = parse_payload(&e.payload);
+    let behavior_question = match payload.get("behavior_question") {
+        Some(serde_json::Value::String(q)) if !q.trim().is_empty() => q.clone(),
+        Some(_) => {
+            return Err(FieldError::new(
+                "invalid_type",
+                "experience.payload.behavior_question",
+                "expected the multiple-choice behaviour question as a non-empty string",
+            )
+            .into())
+        }
+        None => {
+            return Err(FieldError::new(
+                "missing_field",
+                "experience.payload.behavior_question",
+                "a DriveLM drive asks the query's behaviour question: give it in the payload",
+            )
+            .into())
+        }
+    };
+    let images = match payload.get("images") {
+        None | Some(serde_json::Value::Null) => Vec::new(),
+        Some(serde_json::Value::Array(a)) => a
+            .iter()
+            .map(|x| x.as_str().map(str::to_string))
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| {
+                FieldError::new(
+                    "invalid_type",
+                    "experience.payload.images",
+                    "expected a list of image paths (strings)",
+                )
+            })?,
+        Some(_) => {
+            return Err(FieldError::new(
+                "invalid_type",
+                "experience.payload.images",
+                "expected a list of image paths (strings)",
+            )
+            .into())
+        }
+    };
+    Ok(DriveLmQueryView {
+        id: situation.id.clone(),
+        images,
+        behavior_question,
+        control: e.vectors.get("control").cloned().unwrap_or_default(),
+        predicates: predicate_names(&e.predicates, schema),
+    })
+}
+
+/// Retrieves for the request's situation by the collection's family (blocking: it scans).
+pub fn prepare_any(
+    retriever: &dyn Retriever,
+    req: &DriveRequest,
+) -> Result<Preparation, DriveServiceError> {
+    match supported(retriever.schema())? {
+        Family::Bddx => Ok(Preparation::Bddx(prepare(retriever, req)?)),
+        Family::DriveLm => {
+            let query = drivelm_query(retriever.schema(), &req.situation)?;
+            let retrieved = retriever.retrieve_drivelm(
+                &req.situation,
+                req.options.k,
+                req.options.exclude_same_video,
+            )?;
+            Ok(Preparation::DriveLm(PreparedDriveLm { query, retrieved }))
+        }
+    }
+}
+
+/// The conversation the MLLM would be asked, of either dataset.
+pub fn prompt_any(p: &Preparation) -> Result<PromptResponse, DriveServiceError> {
+    let p = match p {
+        Preparation::Bddx(p) => return prompt(p),
+        Preparation::DriveLm(p) => p,
+    };
+    let views: Vec<DriveLmExperienceView> = p.retrieved.iter().map(|(e, _)| e.clone()).collect();
+    let conversation = drivelm_conversation(&p.query, &views)
+        .map_err(|e| FieldError::new("invalid_value", "experience.control", e.to_string()))?;
+    Ok(PromptResponse {
+        conversation,
+        retrieved: p
+            .retrieved
+            .iter()
+            .map(|(e, s)| Retrieved {
+                id: e.id.clone(),
+                score: *s,
+            })
+            .collect(),
+    })
+}
+
+/// Drives a prepared situation of either dataset; DriveLM verifies the chosen option with its
+/// own MLN and re-asks without the options it rules out.
+pub async fn drive_any(
+    p: &Preparation,
+    mllm: &dyn Mllm,
+    options: &DriveOptions,
+) -> Result<Result<Outcome, Box<DriveError>>, DriveServiceError> {
+    let p = match p {
+        Preparation::Bddx(p) => return Ok(drive(p, mllm, options).await?.map(Outcome::Bddx)),
+        Preparation::DriveLm(p) => p,
+    };
+    let verifier = MlnVerifier::new(Family::DriveLm, options.rules)?;
+    let cfg = DriveConfig {
+        reprompts: options.reprompts,
+        ..DriveConfig::default()
+    };
+    Ok(
+        safeauto_pipeline::drive::run_drivelm(&p.query, &p.retrieved, mllm, &verifier, &cfg)
+            .await
+            .map(Outcome::DriveLm)
             .map_err(Box::new),
     )
 }

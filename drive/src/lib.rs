@@ -19,7 +19,10 @@ pub mod retrieve;
 pub mod rules;
 pub mod verifier;
 
-pub use drive::{prepare, prompt, DriveOptions, DriveRequest, Prepared, PromptResponse};
+pub use drive::{
+    drive_any, prepare, prepare_any, prompt, prompt_any, DriveOptions, DriveRequest, Outcome,
+    Preparation, Prepared, PreparedDriveLm, PromptResponse,
+};
 pub use error::DriveServiceError;
 pub use eval::{eval_drive, EvalDriveReport, LabelledSituation, Labels};
 pub use mllm::{build_mllm, openai_config, MllmChoice};

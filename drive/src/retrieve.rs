@@ -9,7 +9,7 @@ use std::sync::Arc;
 
 use safeauto_collection::conventions::parse_payload;
 use safeauto_collection::{Backend, Filter, Hit, Payload, Query};
-use safeauto_pipeline::ExperienceView;
+use safeauto_pipeline::{DriveLmExperienceView, ExperienceView};
 use safeauto_storage::{Experience, Schema};
 
 use crate::error::DriveServiceError;
@@ -29,6 +29,14 @@ pub trait ExperienceReader: Send + Sync {
     fn view(&self, hit: &Hit) -> Result<ExperienceView, DriveServiceError>;
     /// The media reference (video file name) of an experience, if its payload names one.
     fn media_ref(&self, payload: &Payload) -> Option<String>;
+    /// The DriveLM prompt's view of a retrieved hit; a reader of another dataset has none.
+    fn drivelm_view(&self, hit: &Hit) -> Result<DriveLmExperienceView, DriveServiceError> {
+        Err(DriveServiceError::Unusable {
+            id: hit.id.clone(),
+            field: "payload",
+            want: "a DriveLM experience",
+        })
+    }
 }
 
 /// Where the drive pipeline gets its experiences.
@@ -43,6 +51,16 @@ pub trait Retriever: Send + Sync {
     ) -> Result<Vec<(ExperienceView, f32)>, DriveServiceError>;
     /// The situation's media reference (its payload's, read like a stored experience's).
     fn media_ref(&self, situation: &Situation) -> Option<String>;
+    /// The top `k` DriveLM experiences for the situation, best first, with their similarity.
+    fn retrieve_drivelm(
+        &self,
+        situation: &Situation,
+        k: usize,
+        exclude_same_video: bool,
+    ) -> Result<Vec<(DriveLmExperienceView, f32)>, DriveServiceError> {
+        let _ = (situation, k, exclude_same_video);
+        Err(DriveServiceError::Unsupported(self.schema().name.clone()))
+    }
 }
 
 /// Retrieval from a collection of the database, whatever stores it.
@@ -51,17 +69,14 @@ pub struct CollectionRetriever {
     pub reader: Arc<dyn ExperienceReader>,
 }
 
-impl Retriever for CollectionRetriever {
-    fn schema(&self) -> &Schema {
-        self.collection.schema()
-    }
-
-    fn retrieve(
+impl CollectionRetriever {
+    /// The top `k` hits (with vectors) for the situation, best first.
+    fn hits(
         &self,
         situation: &Situation,
         k: usize,
         exclude_same_video: bool,
-    ) -> Result<Vec<(ExperienceView, f32)>, DriveServiceError> {
+    ) -> Result<Vec<Hit>, DriveServiceError> {
         let schema = self.collection.schema();
         let e = &situation.experience;
         let payload = parse_payload(&e.payload);
@@ -81,11 +96,36 @@ impl Retriever for CollectionRetriever {
             with_vectors: true,
             ..Query::like(e, schema, k)
         };
-        let result = self.collection.query(&q)?;
-        result
-            .hits
+        Ok(self.collection.query(&q)?.hits)
+    }
+}
+
+impl Retriever for CollectionRetriever {
+    fn schema(&self) -> &Schema {
+        self.collection.schema()
+    }
+
+    fn retrieve(
+        &self,
+        situation: &Situation,
+        k: usize,
+        exclude_same_video: bool,
+    ) -> Result<Vec<(ExperienceView, f32)>, DriveServiceError> {
+        self.hits(situation, k, exclude_same_video)?
             .iter()
             .map(|h| Ok((self.reader.view(h)?, h.score)))
+            .collect()
+    }
+
+    fn retrieve_drivelm(
+        &self,
+        situation: &Situation,
+        k: usize,
+        exclude_same_video: bool,
+    ) -> Result<Vec<(DriveLmExperienceView, f32)>, DriveServiceError> {
+        self.hits(situation, k, exclude_same_video)?
+            .iter()
+            .map(|h| Ok((self.reader.drivelm_view(h)?, h.score)))
             .collect()
     }
 

@@ -4,7 +4,7 @@ use serde::Deserialize;
 use serde_json::Value;
 
 use safeauto_drive::drive::{MAX_K, MAX_REPROMPTS};
-use safeauto_drive::{DriveOptions, DriveRequest, RuleSet, Situation, VerifyRequest};
+use safeauto_drive::{DriveOptions, DriveRequest, Family, RuleSet, Situation, VerifyRequest};
 use safeauto_storage::experience::parse_experience;
 use safeauto_storage::{FieldError, Schema};
 
@@ -80,6 +80,13 @@ impl DriveBody {
                     id,
                     experience: parse_experience(&e, "experience", schema)?,
                 }
+            }
+            (None, Some(_)) if Family::of(schema) == Some(Family::DriveLm) => {
+                return Err(FieldError::new(
+                    "invalid_value",
+                    "bddx_real",
+                    "a bddx-real row drives bddx collections: give the situation as experience",
+                ))
             }
             (None, Some(r)) => Situation {
                 id: r.get("id").and_then(Value::as_str).map(str::to_string),

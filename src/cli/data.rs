@@ -17,7 +17,7 @@ use safeauto_storage::{Experience, Schema, StoreError};
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
 use crate::api;
 use crate::data::bddx::{bddx_real_experience, bddx_real_row, Bddx};
-use crate::data::synth::{Synth, SynthConfig};
+use crate::data::synth::{DriveLmSynth, Synth, SynthConfig, SynthRow};
 
 /// A built-in schema name or a schema file.
 pub fn load_schema(spec: &str) -> Result<Schema, CliError> {
@@ -325,9 +325,13 @@ pub struct SynthArgs {
     /// Write JSONL here...
     #[arg(long, conflicts_with = "collection")]
     out: Option<PathBuf>,
-    /// ... or ingest straight into this collection (created with schema bddx if missing).
+    /// ... or ingest straight into this collection (created with the `--schema` if missing).
     #[arg(long)]
     collection: Option<String>,
+    /// Which dataset's experiences: `bddx` or `drivelm` (6-view images, 42-float trajectory,
+    /// multiple-choice behaviour question).
+    #[arg(long, default_value = "bddx", value_parser = ["bddx", "drivelm"])]
+    schema: String,
     #[command(flatten)]
     data: DataDir,
     #[arg(long, default_value = "synth")]
@@ -341,11 +345,18 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
         video: !a.no_video,
         id_prefix: a.id_prefix.clone(),
     };
+    let rows = || -> Box<dyn Iterator<Item = SynthRow>> {
+        if a.schema == "drivelm" {
+            Box::new(DriveLmSynth::new(cfg.clone()))
+        } else {
+            Box::new(Synth::new(cfg.clone()))
+        }
+    };
     let bar = Progress::new(a.n as u64, "synth");
     if let Some(out) = &a.out {
         let f = File::create(out).map_err(|e| CliError::io(out, e))?;
         let mut w = BufWriter::new(f);
-        for row in Synth::new(cfg) {
+        for row in rows() {
             serde_json::to_writer(&mut w, &row.to_json())
                 .map_err(|e| CliError::Other(e.to_string()))?;
             w.write_all(b"\n").map_err(|e| CliError::io(out, e))?;
@@ -362,11 +373,11 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
         ));
     };
     let svc = crate::data::open(&a.data.data)?;
-    ensure(&svc, coll, "bddx")?;
+    ensure(&svc, coll, &a.schema)?;
     let c = svc.backend(coll)?;
     let mut batch = Vec::with_capacity(2000);
     let mut n = 0;
-    for row in Synth::new(cfg) {
+    for row in rows() {
         batch.push(row.to_experience(c.schema())?);
         if batch.len() == 2000 {
             bar.inc(batch.len() as u64);

@@ -22,7 +22,7 @@ use safeauto_drive::{
 
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
 use crate::api;
-use crate::data::bddx::{self, Bddx};
+use crate::data::bddx;
 
 impl From<safeauto_mln::MlnError> for CliError {
     fn from(e: safeauto_mln::MlnError) -> Self {
@@ -48,7 +48,7 @@ impl From<RuleSet> for safeauto_drive::RuleSet {
     }
 }
 
-/// Retrieval from a collection of `svc`, read with the BDD-X conventions.
+/// Retrieval from a collection of `svc`, read with its dataset's conventions.
 fn retriever(
     svc: &safeauto_collection::Service,
     name: &str,
@@ -56,8 +56,8 @@ fn retriever(
     let collection = svc.backend(name)?;
     safeauto_drive::drive::supported(collection.schema())?;
     Ok(CollectionRetriever {
+        reader: crate::data::reader_for(collection.schema()),
         collection,
-        reader: Arc::new(Bddx),
     })
 }
 
@@ -758,8 +758,8 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
         req.options.k = req.options.k.max(reads);
     }
     for req in &bodies {
-        let p = safeauto_drive::prepare(&retriever, req)?;
-        match rt.block_on(safeauto_drive::drive::drive(
+        let p = safeauto_drive::prepare_any(&retriever, req)?;
+        match rt.block_on(safeauto_drive::drive_any(
             &p,
             backend.as_ref(),
             &req.options,
@@ -782,6 +782,16 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
                 continue;
             }
             let t = &r["trace"];
+            if r.get("behavior").is_some() {
+                s += &format!(
+                    "safe actions: {}\nbehaviour: {} {}  removed options {}\nmotion: {}\nretrieved {}  re-prompted {}\n\n",
+                    r["safe_actions"].as_str().unwrap_or(""),
+                    r["behavior"], r["behavior_predicates"], r["removed_options"],
+                    r["motion"].as_str().unwrap_or(""),
+                    t["retrieved_ids"], t["reprompted"]
+                );
+                continue;
+            }
             s += &format!(
                 "action: {}\njustification: {}\ncontrol: speed {} course {}\nretrieved {}  predicates {} -> {}  re-prompted {}\n\n",
                 r["action"].as_str().unwrap_or(""),

@@ -4,7 +4,8 @@
 //! recorded answer (the scenario text is action + " " + lower-cased justification), `next` holds
 //! the next step's `speed` and halved `course`, `action_predicates` are the ground-truth action
 //! labels (training targets and evaluation only, never an input at query time), `video_id` names
-//! the source video (excluded at query time) and `clip` the video file.
+//! the source video (excluded at query time) and `clip` the video file. (DriveLM's payload
+//! fields are read in [`super::drivelm`].)
 //!
 //! `bddx-real` (the JSONL joined from SafeAuto's release, described in DEVELOPERS.md): `control`
 //! becomes the 28-float vector (speed, curvature, acceleration, course x 7), `predicates` the

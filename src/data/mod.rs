@@ -1,8 +1,9 @@
-//! Data formats: the BDD-X dataset's conventions and row format, experiences as Arrow record
+//! Data formats: the BDD-X dataset's conventions and row format, DriveLM's payload fields, experiences as Arrow record
 //! batches, and the synthetic generator.
 
 pub mod bddx;
 pub mod columnar;
+pub mod drivelm;
 pub mod synth;
 
 use std::path::Path;
@@ -13,4 +14,12 @@ use safeauto_collection::{CollectionError, Service};
 /// Open a database directory as this binary serves it: with the BDD-X payload conventions.
 pub fn open(dir: &Path) -> Result<Service, CollectionError> {
     Service::open_with(dir, Arc::new(bddx::Bddx))
+}
+
+/// How the drive pipeline reads a collection's stored experiences, by its schema's family.
+pub fn reader_for(schema: &safeauto_storage::Schema) -> Arc<dyn safeauto_drive::ExperienceReader> {
+    match safeauto_drive::Family::of(schema) {
+        Some(safeauto_drive::Family::DriveLm) => Arc::new(drivelm::DriveLm),
+        _ => Arc::new(bddx::Bddx),
+    }
 }

@@ -358,7 +358,8 @@ pub struct SynthConfig {
 #[derive(Debug, Clone)]
 pub struct SynthRow {
     pub id: String,
-    pub scenario: &'static Scenario,
+    /// The BDD-X scenario it was drawn from (`None` for DriveLM rows).
+    pub scenario: Option<&'static Scenario>,
     pub video: Option<Vec<f32>>,
     pub control: Vec<f32>,
     pub predicates: Vec<&'static str>,
@@ -620,11 +621,262 @@ impl Iterator for Synth {
         self.i += 1;
         Some(SynthRow {
             id,
-            scenario: sc,
+            scenario: Some(sc),
             video,
             control,
             predicates,
             text: scenario_text(action, justification),
+            payload,
+        })
+    }
+}
+
+// --- DriveLM ---
+
+/// DriveLM behaviours: a speed class and a steering class (the MLN's 4 x 3 action predicates).
+const DLM_SPEEDS: [(&str, &str, f64); 4] = [
+    ("Normal", "driving with normal speed", 5.0),
+    ("Fast", "driving fast", 10.0),
+    ("Slow", "driving slowly", 2.0),
+    ("Stop", "not moving", 0.0),
+];
+const DLM_STEERS: [(&str, &str, f64); 3] = [
+    ("Straight", "going straight", 0.0),
+    ("Left", "steering to the left", 0.15),
+    ("Right", "steering to the right", -0.15),
+];
+/// Signs, lights and lane markings with the action predicates each forbids in
+/// schemas/drivelm.mln; a generated scene only shows one its behaviour obeys.
+const DLM_ENV: [(&str, &str); 13] = [
+    ("SolidRedLight", "Fast"),
+    ("SolidYellowLight", "Fast"),
+    ("MergingTrafficSign", "Fast"),
+    ("RedYieldSign", "Fast"),
+    ("SlowSign", "Fast"),
+    ("NoLeftTurnSign", "Left"),
+    ("NoRightTurnSign", "Right"),
+    ("SingleSolidWhiteLineLeft", "Left"),
+    ("SingleSolidWhiteLineRight", "Right"),
+    ("DoubleSolidWhiteLineLeft", "Left"),
+    ("DoubleSolidWhiteLineRight", "Right"),
+    ("SolidGreenLight", ""),
+    ("PedCrossingSign", ""),
+];
+const DLM_CAMERAS: [&str; 6] = [
+    "CAM_FRONT",
+    "CAM_FRONT_LEFT",
+    "CAM_FRONT_RIGHT",
+    "CAM_BACK",
+    "CAM_BACK_LEFT",
+    "CAM_BACK_RIGHT",
+];
+/// Options per generated behaviour question.
+const DLM_OPTIONS: usize = 4;
+
+/// The option sentence of a behaviour as DriveLM words it ("The ego vehicle is ...").
+fn dlm_option(speed: usize, steer: usize) -> String {
+    format!(
+        "The ego vehicle is {}. The ego vehicle is {}.",
+        DLM_STEERS[steer].1, DLM_SPEEDS[speed].1
+    )
+}
+
+/// A seeded generator of DriveLM-shaped experiences (schemas/drivelm.json): per experience a
+/// behaviour (speed x steering class), a 42-float control history that follows it (7 (x, y)
+/// positions, speeds and orientations, channel-major, positions relative to the current frame),
+/// HCS predicates read off it (swapped for a random one of their group with probability 0.1), at
+/// most one sign/light/lane predicate the behaviour obeys, an optional 1024-d video embedding (a
+/// random projection of the behaviour plus noise) and the payload fields the drive reads
+/// (`images`, `safe_actions`, `behavior_question` with 4 options, `behavior_answer`,
+/// `future_positions`) plus the ground truth `action_predicates`.
+pub struct DriveLmSynth {
+    cfg: SynthConfig,
+    rng: Rng,
+    projection: Vec<f32>,
+    i: usize,
+}
+
+const DLM_LATENT: usize = DLM_SPEEDS.len() + DLM_STEERS.len();
+
+impl DriveLmSynth {
+    pub fn new(cfg: SynthConfig) -> DriveLmSynth {
+        let mut prng = Rng::new(0xD121E);
+        let projection = if cfg.video {
+            (0..VIDEO_DIM * DLM_LATENT)
+                .map(|_| prng.normal() as f32)
+                .collect()
+        } else {
+            Vec::new()
+        };
+        DriveLmSynth {
+            rng: Rng::new(cfg.seed),
+            cfg,
+            projection,
+            i: 0,
+        }
+    }
+
+    /// Past positions (oldest first, ending at the origin), speeds, orientations and the 6
+    /// future positions of a constant-speed, constant-yaw-rate trajectory.
+    #[allow(clippy::type_complexity)]
+    fn trajectory(&mut self, speed: usize, steer: usize) -> [Vec<(f64, f64)>; 4] {
+        let v = (DLM_SPEEDS[speed].2 * self.rng.range(0.8, 1.2)).max(0.0);
+        let yaw_rate = DLM_STEERS[steer].2 * self.rng.range(0.7, 1.3);
+        let dt = 0.5;
+        // Integrate from 6 steps back to 6 steps ahead, heading 0 (along +y) at the current frame.
+        let mut states = Vec::with_capacity(13);
+        for k in -6i32..=6 {
+            let t = f64::from(k) * dt;
+            let h = yaw_rate * t;
+            let (x, y) = if yaw_rate.abs() < 1e-9 {
+                (0.0, v * t)
+            } else {
+                let r = v / yaw_rate;
+                (r * (1.0 - h.cos()), r * h.sin())
+            };
+            let noise = 0.02 * v.max(0.1);
+            states.push((
+                r3(x + noise * self.rng.normal()),
+                r3(y + noise * self.rng.normal()),
+                h,
+            ));
+        }
+        let past = &states[..7];
+        let positions = past.iter().map(|s| (s.0, s.1)).collect();
+        let speeds = past
+            .iter()
+            .map(|s| (r3(-v * s.2.sin()), r3(v * s.2.cos())))
+            .collect();
+        let orientations = past
+            .iter()
+            .map(|s| (r3(-s.2.sin()), r3(s.2.cos())))
+            .collect();
+        let future = states[7..].iter().map(|s| (s.0, s.1)).collect();
+        [positions, speeds, orientations, future]
+    }
+
+    fn hcs(&mut self, speed: usize, steer: usize) -> (&'static str, &'static str) {
+        let sp = if self.rng.bernoulli(0.1) {
+            self.rng.below(DLM_SPEEDS.len())
+        } else {
+            speed
+        };
+        let st = if self.rng.bernoulli(0.1) {
+            self.rng.below(DLM_STEERS.len())
+        } else {
+            steer
+        };
+        (DLM_HCS_SPEED[sp], DLM_HCS_STEER[st])
+    }
+
+    fn video(&mut self, speed: usize, steer: usize) -> Vec<f32> {
+        let mut latent = [0.0f32; DLM_LATENT];
+        latent[speed] = 3.0;
+        latent[DLM_SPEEDS.len() + steer] = 3.0;
+        let mut v: Vec<f32> = (0..VIDEO_DIM)
+            .map(|d| {
+                let row = &self.projection[d * DLM_LATENT..(d + 1) * DLM_LATENT];
+                let signal: f32 = row.iter().zip(&latent).map(|(a, b)| a * b).sum();
+                signal + 2.0 * self.rng.normal() as f32
+            })
+            .collect();
+        let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-6);
+        v.iter_mut().for_each(|x| *x /= norm);
+        v
+    }
+}
+
+const DLM_HCS_SPEED: [&str; 4] = ["HCSNormal", "HCSFast", "HCSSlow", "HCSStop"];
+const DLM_HCS_STEER: [&str; 3] = ["HCSStraight", "HCSLeft", "HCSRight"];
+
+impl Iterator for DriveLmSynth {
+    type Item = SynthRow;
+
+    fn next(&mut self) -> Option<SynthRow> {
+        if self.i >= self.cfg.n {
+            return None;
+        }
+        let id = format!("{}-{}", self.cfg.id_prefix, self.i);
+        let speed = self.rng.below(DLM_SPEEDS.len());
+        // Standing still has no steering.
+        let steer = if DLM_SPEEDS[speed].0 == "Stop" {
+            0
+        } else {
+            self.rng.below(DLM_STEERS.len())
+        };
+        let [positions, speeds, orientations, future] = self.trajectory(speed, steer);
+        let control: Vec<f32> = positions
+            .iter()
+            .chain(&speeds)
+            .chain(&orientations)
+            .flat_map(|&(x, y)| [x as f32, y as f32])
+            .collect();
+        let mut predicates: Vec<&'static str> = Vec::new();
+        if self.rng.bernoulli(0.5) {
+            let (env, forbids) = DLM_ENV[self.rng.below(DLM_ENV.len())];
+            if forbids != DLM_SPEEDS[speed].0 && forbids != DLM_STEERS[steer].0 {
+                predicates.push(env);
+            }
+        }
+        let (hs, hd) = self.hcs(speed, steer);
+        predicates.push(hs);
+        predicates.push(hd);
+        // The true behaviour plus 3 distinct others, in random order.
+        let mut options = vec![(speed, steer)];
+        while options.len() < DLM_OPTIONS {
+            let o = (
+                self.rng.below(DLM_SPEEDS.len()),
+                self.rng.below(DLM_STEERS.len()),
+            );
+            if !options.contains(&o) {
+                options.push(o);
+            }
+        }
+        for k in (1..options.len()).rev() {
+            options.swap(k, self.rng.below(k + 1));
+        }
+        let letter = |k: usize| (b'A' + k as u8) as char;
+        let answer = options
+            .iter()
+            .position(|&o| o == (speed, steer))
+            .map_or('A', letter);
+        let listed: Vec<String> = options
+            .iter()
+            .enumerate()
+            .map(|(k, &(sp, st))| format!("{}. {}", letter(k), dlm_option(sp, st)))
+            .collect();
+        let question = format!(
+            "Predict the behavior of the ego vehicle. Please select the correct answer from the following options: {}",
+            listed.join(" ")
+        );
+        let safe_actions = match DLM_SPEEDS[speed].0 {
+            "Stop" => "Keep stopped, wait for the way to clear.",
+            "Slow" => "Slow down, keep a safe distance.",
+            "Fast" => "Accelerate and keep the lane.",
+            _ => "Keep going at the same speed.",
+        };
+        let video = self.cfg.video.then(|| self.video(speed, steer));
+        let images: Vec<String> = DLM_CAMERAS
+            .iter()
+            .map(|c| format!("samples/{c}/{id}.jpg"))
+            .collect();
+        let payload = json!({
+            "split": "synth",
+            "images": images,
+            "safe_actions": safe_actions,
+            "behavior_question": question,
+            "behavior_answer": answer.to_string(),
+            "future_positions": future.iter().map(|&(x, y)| [x, y]).collect::<Vec<_>>(),
+            "action_predicates": [DLM_SPEEDS[speed].0, DLM_STEERS[steer].0],
+        });
+        self.i += 1;
+        Some(SynthRow {
+            id,
+            scenario: None,
+            video,
+            control,
+            predicates,
+            text: format!("{} {}", dlm_option(speed, steer), safe_actions),
             payload,
         })
     }
@@ -654,7 +906,7 @@ mod tests {
         }
         // Stopped scenarios end near zero speed; accelerating ones end faster than they start.
         for r in &a {
-            match r.scenario.profile {
+            match r.scenario.unwrap().profile {
                 Profile::Stopped => assert!(r.control[6] < 0.5, "{}", r.id),
                 Profile::Accelerate => assert!(r.control[6] > r.control[0], "{}", r.id),
                 _ => {}
@@ -666,7 +918,7 @@ mod tests {
         for i in 0..100 {
             for j in (i + 1)..100 {
                 let d = dot(a[i].video.as_ref().unwrap(), a[j].video.as_ref().unwrap());
-                if a[i].scenario.name == a[j].scenario.name {
+                if a[i].scenario.unwrap().name == a[j].scenario.unwrap().name {
                     same += d;
                     ns += 1;
                 } else {
@@ -676,5 +928,56 @@ mod tests {
             }
         }
         assert!(same / ns as f32 > diff / nd as f32 + 0.05);
+    }
+
+    #[test]
+    fn drivelm_rows_validate_and_their_answer_is_the_behaviour_the_mln_allows() {
+        let schema = Schema::builtin("drivelm").unwrap();
+        let cfg = SynthConfig {
+            n: 200,
+            seed: 9,
+            video: true,
+            id_prefix: "dl".into(),
+        };
+        let a: Vec<SynthRow> = DriveLmSynth::new(cfg.clone()).collect();
+        let b: Vec<SynthRow> = DriveLmSynth::new(cfg).collect();
+        assert_eq!(a.len(), 200);
+        let mut answers = std::collections::BTreeSet::new();
+        for (r, r2) in a.iter().zip(&b) {
+            assert_eq!(r.control, r2.control, "seeded");
+            let e = r.to_experience(&schema).unwrap();
+            assert_eq!(e.vectors["control"].len(), 42);
+            assert_eq!(e.vectors["video"].len(), VIDEO_DIM);
+            let p = &r.payload;
+            let q = p["behavior_question"].as_str().unwrap();
+            let options = safeauto_pipeline::parser::drivelm_options(q);
+            assert_eq!(options.len(), DLM_OPTIONS, "{q}");
+            let letter = p["behavior_answer"]
+                .as_str()
+                .unwrap()
+                .chars()
+                .next()
+                .unwrap();
+            answers.insert(letter);
+            let chosen = options.iter().find(|o| o.letter == letter).unwrap();
+            let mut want: Vec<String> =
+                serde_json::from_value(p["action_predicates"].clone()).unwrap();
+            let mut got = chosen.predicates.clone();
+            want.sort();
+            got.sort();
+            assert_eq!(got, want, "{q} -> {letter}");
+            // No shown sign or marking forbids the recorded behaviour.
+            for (env, forbids) in DLM_ENV {
+                if r.predicates.contains(&env) {
+                    assert!(!want.iter().any(|w| w == forbids), "{env} vs {want:?}");
+                }
+            }
+            assert_eq!(p["images"].as_array().unwrap().len(), 6);
+            assert_eq!(p["future_positions"].as_array().unwrap().len(), 6);
+        }
+        assert!(
+            answers.len() >= 3,
+            "answers spread over the letters: {answers:?}"
+        );
     }
 }

@@ -13,14 +13,13 @@ use axum::{Json, Router};
 use serde_json::json;
 
 use safeauto_drive::{
-    build_mllm, prepare, prompt, CollectionRetriever, DriveRequest, MllmChoice, PolicyCache,
-    Prepared, PromptResponse, VerifyResponse,
+    build_mllm, prepare_any, prompt_any, CollectionRetriever, DriveRequest, MllmChoice,
+    PolicyCache, Preparation, PromptResponse, VerifyResponse,
 };
 use safeauto_pipeline::Mllm;
 
 use crate::api;
 use crate::api::drive::{BackendChoice, MllmName};
-use crate::data::bddx::Bddx;
 use crate::http::error::{drive_failure, ApiError};
 use crate::http::extract::{Body, Path};
 use crate::http::{blocking, AppState};
@@ -99,7 +98,7 @@ async fn prepared(
     c: String,
     body: Body,
     drives: bool,
-) -> Result<(DriveRequest, Prepared, Arc<dyn Mllm>), ApiError> {
+) -> Result<(DriveRequest, Preparation, Arc<dyn Mllm>), ApiError> {
     body.json()?;
     let svc = st.svc.clone();
     let pipeline = st.pipeline.clone();
@@ -109,15 +108,15 @@ async fn prepared(
         safeauto_drive::drive::supported(coll.schema())?;
         let (mut req, choice) = api::drive::parse_drive_call(&body.bytes, coll.schema())?;
         let retriever = CollectionRetriever {
+            reader: crate::data::reader_for(coll.schema()),
             collection: coll,
-            reader: Arc::new(Bddx),
         };
         let mllm = if drives {
             backend(&pipeline, &retriever, &choice, &mut req)?
         } else {
             Arc::clone(&pipeline.mllm)
         };
-        let p = prepare(&retriever, &req)?;
+        let p = prepare_any(&retriever, &req)?;
         Ok((req, p, mllm))
     })
     .await
@@ -150,7 +149,7 @@ async fn prompt_route(
     body: Body,
 ) -> Result<Json<PromptResponse>, ApiError> {
     let (_, p, _) = prepared(&st, c, body, false).await?;
-    Ok(Json(prompt(&p)?))
+    Ok(Json(prompt_any(&p)?))
 }
 
 async fn drive_route(
@@ -159,7 +158,7 @@ async fn drive_route(
     body: Body,
 ) -> Result<Response, ApiError> {
     let (req, p, mllm) = prepared(&st, c, body, true).await?;
-    match safeauto_drive::drive::drive(&p, mllm.as_ref(), &req.options).await? {
+    match safeauto_drive::drive_any(&p, mllm.as_ref(), &req.options).await? {
         Ok(outcome) => Ok(Json(outcome).into_response()),
         Err(e) => {
             let (status, code) = drive_failure(e.kind());

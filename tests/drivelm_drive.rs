@@ -1,0 +1,220 @@
+//! DriveLM end to end: `synth --schema drivelm` experiences ingested into a drivelm collection,
+//! then `/drive` through REST and the CLI `drive`: the answer is one of the question's option
+//! letters, the MLN removes an option that breaks a hard rule, and a query without its
+//! behaviour question is refused naming the field.
+
+mod common;
+
+use std::process::Command;
+
+use common::*;
+use serde_json::{json, Value};
+
+/// `n` DriveLM experiences from the binary's seeded generator.
+fn synth_rows(dir: &std::path::Path, n: usize) -> Vec<Value> {
+    let out = dir.join("dl.jsonl");
+    let st = Command::new(BIN)
+        .args([
+            "synth",
+            "--schema",
+            "drivelm",
+            "--n",
+            &n.to_string(),
+            "--seed",
+            "5",
+        ])
+        .args(["--id-prefix", "dl", "--out", out.to_str().unwrap()])
+        .output()
+        .expect("run binary");
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// A query made from a stored experience that drove fast: the same scene (so it retrieves that
+/// experience first, whose answer is the fast option) but with a red light in view, which the
+/// MLN's hard rule `SolidRedLight => !Fast` forbids.
+fn red_light_query(rows: &[Value]) -> (Value, Vec<char>) {
+    let fast = rows
+        .iter()
+        .find(|r| {
+            r["payload"]["action_predicates"]
+                .as_array()
+                .unwrap()
+                .contains(&json!("Fast"))
+        })
+        .expect("a fast experience among the synthetic ones");
+    let mut q = fast.clone();
+    q.as_object_mut().unwrap().remove("id");
+    let preds: Vec<Value> = std::iter::once(json!("SolidRedLight"))
+        .chain(
+            q["predicates"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|p| p.as_str().unwrap().starts_with("HCS"))
+                .cloned(),
+        )
+        .collect();
+    q["predicates"] = json!(preds);
+    let options = safeauto_pipeline::parser::drivelm_options(
+        q["payload"]["behavior_question"].as_str().unwrap(),
+    );
+    let fast_letters = options
+        .iter()
+        .filter(|o| o.predicates.iter().any(|p| p == "Fast"))
+        .map(|o| o.letter)
+        .collect();
+    (q, fast_letters)
+}
+
+/// What any DriveLM outcome must satisfy for this query.
+fn assert_red_light_outcome(o: &Value, q: &Value, fast_letters: &[char]) {
+    let question = q["payload"]["behavior_question"].as_str().unwrap();
+    let letters: Vec<char> = safeauto_pipeline::parser::drivelm_options(question)
+        .iter()
+        .map(|o| o.letter)
+        .collect();
+    let behavior = o["behavior"]
+        .as_str()
+        .expect("an option letter")
+        .chars()
+        .next()
+        .unwrap();
+    assert!(
+        letters.contains(&behavior),
+        "{behavior} among {letters:?}: {o}"
+    );
+    // The neighbour it copies drove fast: the MLN rules that out and the re-ask avoids it.
+    assert!(
+        o["trace"]["predicates_before"]
+            .as_array()
+            .unwrap()
+            .contains(&json!("Fast")),
+        "{o}"
+    );
+    assert_eq!(o["trace"]["reprompted"], true, "{o}");
+    let removed: Vec<char> = o["removed_options"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c.as_str().unwrap().chars().next().unwrap())
+        .collect();
+    for f in fast_letters {
+        assert!(removed.contains(f), "fast option {f} removed: {o}");
+    }
+    assert!(!removed.contains(&behavior), "{o}");
+    assert!(
+        !o["behavior_predicates"]
+            .as_array()
+            .unwrap()
+            .contains(&json!("Fast")),
+        "{o}"
+    );
+    assert!(
+        o["motion"].as_str().unwrap().starts_with("Position: [("),
+        "{o}"
+    );
+    assert!(!o["safe_actions"].as_str().unwrap().is_empty(), "{o}");
+}
+
+#[tokio::test]
+async fn drivelm_drive_through_rest_and_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let rows = synth_rows(dir.path(), 120);
+    let (q, fast_letters) = red_light_query(&rows);
+    assert!(!fast_letters.is_empty());
+
+    let data = dir.path().join("rest");
+    let s = TestServer::start(&data).await;
+    let r = post(
+        &s.url("/v1/collections"),
+        &json!({"name": "dl", "schema": "drivelm"}),
+    )
+    .await;
+    assert_eq!(r.0, 201, "{}", r.1);
+    let r = post(
+        &s.url("/v1/collections/dl/experiences"),
+        &json!({"experiences": rows}),
+    )
+    .await;
+    assert_eq!(r.0, 200, "{}", r.1);
+
+    let body = json!({"experience": q, "k": 1});
+    let (st, o) = post(&s.url("/v1/collections/dl/drive"), &body).await;
+    assert_eq!(st, 200, "{o}");
+    assert_red_light_outcome(&o, &q, &fast_letters);
+
+    // /prompt shows the DriveLM conversation with the query's own question.
+    let (st, p) = post(&s.url("/v1/collections/dl/prompt"), &body).await;
+    assert_eq!(st, 200, "{p}");
+    assert_eq!(
+        p["conversation"]["turns"][2]["value"],
+        q["payload"]["behavior_question"]
+    );
+    assert_eq!(p["retrieved"].as_array().unwrap().len(), 1);
+
+    let mut no_question = q.clone();
+    no_question["payload"]
+        .as_object_mut()
+        .unwrap()
+        .remove("behavior_question");
+    let r = post(
+        &s.url("/v1/collections/dl/drive"),
+        &json!({"experience": no_question}),
+    )
+    .await;
+    assert_error(
+        &r,
+        400,
+        "missing_field",
+        Some("experience.payload.behavior_question"),
+    );
+    let mut bad_images = q.clone();
+    bad_images["payload"]["images"] = json!([1, 2]);
+    let r = post(
+        &s.url("/v1/collections/dl/drive"),
+        &json!({"experience": bad_images}),
+    )
+    .await;
+    assert_error(&r, 400, "invalid_type", Some("experience.payload.images"));
+    s.stop().await;
+
+    // The CLI on the same data, ingested by `synth --collection`.
+    let cli = dir.path().join("cli");
+    let cli = cli.to_str().unwrap();
+    let st = Command::new(BIN)
+        .args(["synth", "--schema", "drivelm", "--n", "120", "--seed", "5"])
+        .args(["--id-prefix", "dl", "--collection", "dl", "--data", cli])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let body_file = dir.path().join("q.json");
+    std::fs::write(&body_file, serde_json::to_vec(&body).unwrap()).unwrap();
+    let r = run_json(&[
+        "drive",
+        "--data",
+        cli,
+        "--collection",
+        "dl",
+        "--body",
+        body_file.to_str().unwrap(),
+        "--k",
+        "1",
+        "--json",
+    ]);
+    let results = r["results"].as_array().unwrap();
+    assert_eq!(results.len(), 1, "{r}");
+    assert_red_light_outcome(&results[0], &q, &fast_letters);
+}
