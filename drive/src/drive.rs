@@ -6,7 +6,7 @@ use safeauto_pipeline::drive::DriveLmOutcome;
 use safeauto_pipeline::prompt::{bddx_conversation, drivelm_conversation, Conversation};
 use safeauto_pipeline::{
     DriveConfig, DriveError, DriveLmExperienceView, DriveLmQueryView, DriveOutcome, ExperienceView,
-    Mllm, QueryView,
+    Mllm, QueryView, ViewError,
 };
 use safeauto_storage::experience::predicate_names;
 use safeauto_storage::{FieldError, Schema};
@@ -111,22 +111,32 @@ pub struct Retrieved {
     pub score: f32,
 }
 
-/// Builds the BDD-X conversation (bad control in a view is the caller's input: a field error).
-pub fn prompt(p: &Prepared) -> Result<PromptResponse, DriveServiceError> {
-    let views: Vec<ExperienceView> = p.retrieved.iter().map(|(e, _)| e.clone()).collect();
-    let conversation = bddx_conversation(&p.query, &views)
+/// The `/prompt` answer of either dataset; bad control in a view is the caller's input: a field
+/// error.
+fn prompt_response<'a>(
+    conversation: Result<Conversation, ViewError>,
+    retrieved: impl Iterator<Item = (&'a str, f32)>,
+) -> Result<PromptResponse, DriveServiceError> {
+    let conversation = conversation
         .map_err(|e| FieldError::new("invalid_value", "experience.control", e.to_string()))?;
     Ok(PromptResponse {
         conversation,
-        retrieved: p
-            .retrieved
-            .iter()
-            .map(|(e, s)| Retrieved {
-                id: e.id.clone(),
-                score: *s,
+        retrieved: retrieved
+            .map(|(id, score)| Retrieved {
+                id: id.to_string(),
+                score,
             })
             .collect(),
     })
+}
+
+/// Builds the BDD-X conversation.
+pub fn prompt(p: &Prepared) -> Result<PromptResponse, DriveServiceError> {
+    let views: Vec<ExperienceView> = p.retrieved.iter().map(|(e, _)| e.clone()).collect();
+    prompt_response(
+        bddx_conversation(&p.query, &views),
+        p.retrieved.iter().map(|(e, s)| (e.id.as_str(), *s)),
+    )
 }
 
 /// Drives a prepared situation: action, MLN verification (and re-prompt), justification, control.
@@ -260,19 +270,10 @@ pub fn prompt_any(p: &Preparation) -> Result<PromptResponse, DriveServiceError> 
         Preparation::DriveLm(p) => p,
     };
     let views: Vec<DriveLmExperienceView> = p.retrieved.iter().map(|(e, _)| e.clone()).collect();
-    let conversation = drivelm_conversation(&p.query, &views)
-        .map_err(|e| FieldError::new("invalid_value", "experience.control", e.to_string()))?;
-    Ok(PromptResponse {
-        conversation,
-        retrieved: p
-            .retrieved
-            .iter()
-            .map(|(e, s)| Retrieved {
-                id: e.id.clone(),
-                score: *s,
-            })
-            .collect(),
-    })
+    prompt_response(
+        drivelm_conversation(&p.query, &views),
+        p.retrieved.iter().map(|(e, s)| (e.id.as_str(), *s)),
+    )
 }
 
 /// Drives a prepared situation of either dataset; DriveLM verifies the chosen option with its
