@@ -248,6 +248,22 @@ async fn bad_arrow_bodies_name_row_and_column_and_write_nothing() {
         ));
         batch(cols.iter().map(|(f, c)| (f.as_str(), c.clone())).collect())
     };
+    // A `payload` column beside plain columns: parsed and merged with them.
+    let payload_and_plain = |cells: [&str; 4]| {
+        let g = good(n, 0);
+        let mut cols: Vec<(String, ArrayRef)> = g
+            .schema()
+            .fields()
+            .iter()
+            .zip(g.columns())
+            .map(|(f, c)| (f.name().clone(), c.clone()))
+            .collect();
+        cols.push((
+            "payload".into(),
+            Arc::new(StringArray::from(cells.to_vec())),
+        ));
+        batch(cols.iter().map(|(f, c)| (f.as_str(), c.clone())).collect())
+    };
     let full = ipc(&[good(n, 0)]);
     let cases: Vec<(&str, Vec<u8>, u16, &str, &str)> = vec![
         (
@@ -308,6 +324,20 @@ async fn bad_arrow_bodies_name_row_and_column_and_write_nothing() {
             400,
             "malformed_json",
             "experiences[3].payload",
+        ),
+        (
+            "a payload cell that is a number, beside plain columns",
+            ipc(&[payload_and_plain(["{}", "7", "{}", "{}"])]),
+            400,
+            "invalid_type",
+            "experiences[1].payload",
+        ),
+        (
+            "a payload cell that is not JSON, beside plain columns",
+            ipc(&[payload_and_plain(["{}", "{}", "{", "{}"])]),
+            400,
+            "malformed_json",
+            "experiences[2].payload",
         ),
         (
             "truncated stream",

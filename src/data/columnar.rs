@@ -31,7 +31,7 @@ use serde_json::{Map, Number, Value};
 
 use safeauto_collection::embedder::{row_vectors, EmbedError, EmbedInput, Embedder};
 use safeauto_collection::Collection;
-use safeauto_storage::experience::{predicate_names, ExperienceDraft};
+use safeauto_storage::experience::{payload_text_error, predicate_names, ExperienceDraft};
 use safeauto_storage::{FieldError, RowRef, Schema};
 
 /// The column an export adds with the unified embedding (ignored on ingest).
@@ -347,26 +347,10 @@ pub fn drafts(
             out.push(d);
             continue;
         }
-        let mut payload = match text {
-            None => None,
-            Some(text) => match serde_json::from_str::<Value>(text) {
-                Ok(Value::Object(m)) => Some(m),
-                Ok(_) => {
-                    return Err(FieldError::new(
-                        "invalid_type",
-                        at(row, "payload"),
-                        "the payload column holds JSON objects",
-                    ))
-                }
-                Err(e) => {
-                    return Err(FieldError::new(
-                        "malformed_json",
-                        at(row, "payload"),
-                        format!("not valid JSON: {e}"),
-                    ))
-                }
-            },
-        };
+        let mut payload = text
+            .map(serde_json::from_str::<Map<String, Value>>)
+            .transpose()
+            .map_err(|e| payload_text_error(&e, &at(row, "payload")))?;
         for (name, c) in &extra {
             let v = json_at(*c, i, row, name)?;
             let m = payload.get_or_insert_with(Map::new);

@@ -375,15 +375,19 @@ impl<'de> Visitor<'de> for ObjectOnly {
 
 fn check_payload_text(text: &str, field: &str) -> Result<(), FieldError> {
     let mut de = serde_json::Deserializer::from_str(text);
-    let checked = serde::Deserializer::deserialize_map(&mut de, ObjectOnly).and_then(|()| de.end());
-    checked.map_err(|e| {
-        let (code, what) = if e.is_syntax() || e.is_eof() {
-            ("malformed_json", "not valid JSON")
-        } else {
-            ("invalid_type", "the payload must be a JSON object")
-        };
-        FieldError::new(code, field, format!("{what}: {e}"))
-    })
+    serde::Deserializer::deserialize_map(&mut de, ObjectOnly)
+        .and_then(|()| de.end())
+        .map_err(|e| payload_text_error(&e, field))
+}
+
+/// Why a payload given as JSON text was refused: not JSON at all, or JSON that is not an object.
+pub fn payload_text_error(e: &serde_json::Error, field: &str) -> FieldError {
+    let (code, what) = if e.is_syntax() || e.is_eof() {
+        ("malformed_json", "not valid JSON")
+    } else {
+        ("invalid_type", "the payload must be a JSON object")
+    };
+    FieldError::new(code, field, format!("{what}: {e}"))
 }
 
 /// Deserialise and validate one experience given as a JSON value.
