@@ -228,42 +228,31 @@ async fn bad_arrow_bodies_name_row_and_column_and_write_nothing() {
     let nan_control: ArrayRef = Arc::new(
         FixedSizeListArray::try_new(item(), 28, Arc::new(Float32Array::from(nan)), None).unwrap(),
     );
+    // `g` with a `payload` column added.
+    let with_payload = |g: RecordBatch, cells: [&str; 4]| {
+        let mut cols: Vec<(String, ArrayRef)> = g
+            .schema()
+            .fields()
+            .iter()
+            .zip(g.columns())
+            .map(|(f, c)| (f.name().clone(), c.clone()))
+            .collect();
+        cols.push((
+            "payload".into(),
+            Arc::new(StringArray::from(cells.to_vec())),
+        ));
+        batch(cols.iter().map(|(f, c)| (f.as_str(), c.clone())).collect())
+    };
     // A `payload` column and no plain columns: the text is checked as sent, not merged.
     let payload_col = |cells: [&str; 4]| {
         let g = without("video_id");
         let keep: Vec<usize> = (0..g.num_columns())
             .filter(|&i| g.schema().field(i).name() != "frame")
             .collect();
-        let g = g.project(&keep).unwrap();
-        let mut cols: Vec<(String, ArrayRef)> = g
-            .schema()
-            .fields()
-            .iter()
-            .zip(g.columns())
-            .map(|(f, c)| (f.name().clone(), c.clone()))
-            .collect();
-        cols.push((
-            "payload".into(),
-            Arc::new(StringArray::from(cells.to_vec())),
-        ));
-        batch(cols.iter().map(|(f, c)| (f.as_str(), c.clone())).collect())
+        with_payload(g.project(&keep).unwrap(), cells)
     };
     // A `payload` column beside plain columns: parsed and merged with them.
-    let payload_and_plain = |cells: [&str; 4]| {
-        let g = good(n, 0);
-        let mut cols: Vec<(String, ArrayRef)> = g
-            .schema()
-            .fields()
-            .iter()
-            .zip(g.columns())
-            .map(|(f, c)| (f.name().clone(), c.clone()))
-            .collect();
-        cols.push((
-            "payload".into(),
-            Arc::new(StringArray::from(cells.to_vec())),
-        ));
-        batch(cols.iter().map(|(f, c)| (f.as_str(), c.clone())).collect())
-    };
+    let payload_and_plain = |cells: [&str; 4]| with_payload(good(n, 0), cells);
     let full = ipc(&[good(n, 0)]);
     let cases: Vec<(&str, Vec<u8>, u16, &str, &str)> = vec![
         (
