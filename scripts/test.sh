@@ -11,7 +11,8 @@ echo "== Rust workspace"
 cargo test --release --workspace
 
 echo "== Python client (clients/python) against the built server"
-cargo build --release --bin safeauto-db
+# The workspace tests above built the binary with their feature set; `cargo build --bin` would
+# resolve features without dev-dependencies and compile every dependency a second time.
 clients/python/run-tests.sh "$target/release/safeauto-db"
 
 echo "== Milvus backend against a real Milvus standalone"
