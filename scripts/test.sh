@@ -17,3 +17,6 @@ clients/python/run-tests.sh "$target/release/safeauto-db"
 
 echo "== Milvus backend against a real Milvus standalone"
 milvus/scripts/ci.sh
+
+echo "== OpenAPI: the served document, a generated client and schemathesis against the built server"
+clients/openapi/check.sh "$target/release/safeauto-db"

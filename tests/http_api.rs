@@ -453,35 +453,13 @@ async fn metrics_health_and_openapi() {
     let (st, doc) = get(&s.url("/openapi.json")).await;
     assert_eq!(st, 200);
     assert_eq!(doc["openapi"], "3.1.0");
-    // Every documented operation exists on the router (no route_not_found), and the ingest body
-    // references the JSON Schema shipped in schemas/.
-    for (method, path, ..) in safeauto_db::http::openapi::OPERATIONS {
-        assert!(doc["paths"][path][method].is_object(), "{method} {path}");
-        let concrete = path
-            .replace("{c}", "bx")
-            .replace("{id}", "a")
-            .replace("{job}", "1");
-        let client = reqwest::Client::new();
-        let req = match *method {
-            "get" => client.get(s.url(&concrete)),
-            "post" => client.post(s.url(&concrete)).json(&json!({})),
-            "delete" => client.delete(s.url(&concrete)),
-            "put" => client.put(s.url(&concrete)).json(&json!({})),
-            _ => unreachable!(),
-        };
-        let r = req.send().await.unwrap();
-        let status = r.status().as_u16();
-        let body: Value = r.json().await.unwrap_or(Value::Null);
-        assert_ne!(
-            body["error"]["code"], "route_not_found",
-            "{method} {path} -> {status}"
-        );
-    }
+    // The ingest body references the JSON Schema shipped in schemas/ (tests/openapi.rs checks
+    // the router and the document agree).
     assert_eq!(
         doc["paths"]["/v1/collections/{c}/experiences"]["post"]["requestBody"]["content"]
             ["application/json"]["schema"]["$ref"],
         "#/components/schemas/IngestExperiences"
     );
-    assert!(doc["components"]["schemas"]["IngestExperiences"]["$defs"]["experience"].is_object());
+    assert!(doc["components"]["schemas"]["Experience"].is_object());
     s.stop().await;
 }

@@ -11,14 +11,16 @@ use crate::data::columnar::ExportOptions;
 /// Most rows in one exported record batch.
 pub const MAX_BATCH_ROWS: usize = 65_536;
 
-#[derive(Debug, Default, Deserialize)]
+#[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 pub struct ExportParams {
     /// Add the unified embedding column.
     pub with_embedding: Option<bool>,
     /// Comma-separated predicate names every exported row must have.
     pub predicates: Option<String>,
     /// Rows per record batch (default 4096).
+    #[param(minimum = 1, maximum = 65536)]
     pub batch_size: Option<usize>,
 }
 

@@ -7,16 +7,21 @@ use safeauto_storage::FieldError;
 
 use super::decode::{self, IntParam};
 
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct IndexBody {
     /// HNSW links per node (level 0 keeps 2m).
+    #[schema(value_type = Option<u64>, minimum = 2, maximum = 64)]
     pub m: Option<IntParam>,
+    #[schema(value_type = Option<u64>, minimum = 1, maximum = 4096)]
     pub ef_construction: Option<IntParam>,
     /// Build threads (0: all cores).
+    #[schema(value_type = Option<u64>, minimum = 0, maximum = 256)]
     pub threads: Option<IntParam>,
+    #[schema(value_type = Option<u64>, minimum = 0)]
     pub seed: Option<IntParam>,
     /// `none`, `f16` or `i8`: also store a quantised copy of the vectors for scanning.
+    #[schema(pattern = "^(none|f16|i8)$")]
     pub quantization: Option<String>,
 }
 

@@ -285,23 +285,32 @@ pub fn parse_batch(bytes: &[u8], schema: &Schema) -> Result<Vec<Query>, FieldErr
 
 /// One hit as the API returns it; with `with_vectors`, the stored vectors ride in the payload
 /// as `_<modality>`.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct HitOut {
     pub id: String,
+    /// Cosine similarity of the unified embeddings.
     pub score: f32,
     pub predicates: Vec<String>,
+    /// The experience's payload (free JSON).
+    #[schema(value_type = Object)]
     pub payload: Map<String, Value>,
 }
 
 /// A query's answer as the API returns it.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct QueryResponse {
     pub hits: Vec<HitOut>,
     pub took_ms: f64,
+    /// The embedder that scored the query (`baseline` or a trained model id).
     pub embedder: String,
+    /// Whether the answer is exact.
     pub exact: bool,
+    /// Rows scored.
     pub scanned: usize,
+    /// How it was answered: `scan`, `index`, `index_exact` or `milvus`.
+    #[schema(value_type = String)]
     pub answered: Answered,
+    /// The index generation that answered, if any.
     pub generation: Option<u64>,
 }
 
@@ -335,7 +344,7 @@ impl From<QueryResult> for QueryResponse {
 }
 
 /// The batch answer.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct BatchResponse {
     pub results: Vec<QueryResponse>,
     pub took_ms: f64,

@@ -44,7 +44,7 @@ pub fn parse_policy(bytes: &[u8]) -> Result<PolicyConfig, FieldError> {
 }
 
 /// `PUT .../embedder`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct UseEmbedder {
     /// `baseline` or a model id of the collection.

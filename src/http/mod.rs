@@ -20,10 +20,12 @@ use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{header, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
 use axum::{Json, Router};
 use serde::Serialize;
 use serde_json::Value;
+use utoipa::{OpenApi, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use safeauto_collection::Service;
 
@@ -79,16 +81,36 @@ pub(crate) async fn blocking<T: Send + 'static>(
     }
 }
 
-#[derive(Serialize)]
-struct Health {
+#[derive(Serialize, ToSchema)]
+pub struct Health {
+    /// Always `ok`.
     status: &'static str,
 }
 
+#[utoipa::path(get, path = "/healthz", operation_id = "healthz", tag = "operations",
+    summary = "Liveness probe",
+    responses((status = 200, description = "The process serves", body = Health)))]
 async fn healthz() -> Json<Health> {
     Json(Health { status: "ok" })
 }
 
+/// `/readyz`: `ready`, or `degraded` with the collections that do not serve.
+#[derive(Serialize, ToSchema)]
+pub struct Readiness {
+    /// `ready` or `degraded`.
+    #[schema(pattern = "^(ready|degraded)$")]
+    status: &'static str,
+    #[schema(value_type = Vec<openapi::CollectionStatusDoc>)]
+    failed: Vec<safeauto_collection::CollectionStatus>,
+}
+
 /// Ready when every collection on disk serves; otherwise 503 naming the ones that do not.
+#[utoipa::path(get, path = "/readyz", operation_id = "readyz", tag = "operations",
+    summary = "Readiness: 503 naming the collections that failed to open",
+    responses(
+        (status = 200, description = "Every collection serves", body = Readiness),
+        (status = 503, description = "Some collections do not serve", body = Readiness),
+    ))]
 async fn readyz(State(st): State<AppState>) -> Response {
     let failed = st.svc.failed();
     let status = if failed.is_empty() {
@@ -96,26 +118,29 @@ async fn readyz(State(st): State<AppState>) -> Response {
     } else {
         StatusCode::SERVICE_UNAVAILABLE
     };
-    let body = serde_json::json!({
-        "status": if failed.is_empty() { "ready" } else { "degraded" },
-        "failed": failed,
-    });
+    let body = Readiness {
+        status: if failed.is_empty() { "ready" } else { "degraded" },
+        failed,
+    };
     (status, Json(body)).into_response()
 }
 
+/// The content type of `/metrics` (Prometheus scrapes OpenMetrics).
+const METRICS_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
+#[utoipa::path(get, path = "/metrics", operation_id = "metrics", tag = "operations",
+    summary = "Prometheus metrics (OpenMetrics text exposition)",
+    responses((status = 200, description = "The metrics", body = String,
+        content_type = "application/openmetrics-text; version=1.0.0; charset=utf-8")))]
 async fn metrics_text(State(st): State<AppState>) -> Response {
     let body = st.metrics.render(&st.svc);
-    (
-        [(
-            header::CONTENT_TYPE,
-            "application/openmetrics-text; version=1.0.0; charset=utf-8",
-        )],
-        body,
-    )
-        .into_response()
+    ([(header::CONTENT_TYPE, METRICS_TYPE)], body).into_response()
 }
 
-async fn openapi_json() -> Json<Value> {
+#[utoipa::path(get, path = "/openapi.json", operation_id = "openapi", tag = "operations",
+    summary = "This document",
+    responses((status = 200, description = "The OpenAPI 3.1 document", body = serde_json::Value)))]
+async fn openapi_json() -> Json<&'static Value> {
     Json(openapi::document())
 }
 
@@ -158,25 +183,34 @@ async fn track(
     resp
 }
 
-/// The router with every route of the API.
-pub fn router(state: AppState, max_body: usize) -> Router {
-    Router::new()
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics_text))
-        .route("/openapi.json", get(openapi_json))
+/// Every route of the API with its documentation (see [`openapi`]). `state` is what the query
+/// routes' deadline reads; without it the same routes are built for their document alone.
+pub fn api(state: Option<&AppState>) -> OpenApiRouter<AppState> {
+    let search = routes::search::routes();
+    let search = match state {
+        Some(st) => search.route_layer(middleware::from_fn_with_state(
+            st.clone(),
+            guard::deadline,
+        )),
+        None => search,
+    };
+    OpenApiRouter::with_openapi(openapi::ApiDoc::openapi())
+        .routes(routes!(healthz))
+        .routes(routes!(readyz))
+        .routes(routes!(metrics_text))
+        .routes(routes!(openapi_json))
         .merge(routes::collections::routes())
         .merge(routes::points::routes())
         .merge(routes::export::routes())
-        .merge(
-            routes::search::routes().route_layer(middleware::from_fn_with_state(
-                state.clone(),
-                guard::deadline,
-            )),
-        )
+        .merge(search)
         .merge(routes::jobs::routes())
         .merge(routes::pipeline::routes())
-        .fallback(not_found)
+}
+
+/// The router with every route of the API.
+pub fn router(state: AppState, max_body: usize) -> Router {
+    let (app, _) = api(Some(&state)).split_for_parts();
+    app.fallback(not_found)
         .layer(middleware::from_fn(guard::content_type))
         .layer(middleware::from_fn_with_state(state.clone(), guard::hosts))
         .layer(middleware::from_fn_with_state(

@@ -1,241 +1,414 @@
-//! The OpenAPI 3.1 document, assembled from the JSON Schemas in `schemas/` so that the served
-//! document, the schema files and the tests that validate examples against them are one source.
+//! The OpenAPI 3.1 document, generated from the handlers so it cannot drift from the router.
+//!
+//! Every route is registered with `utoipa_axum`'s `routes!`, which adds the handler to the router
+//! and its `#[utoipa::path]` (method, path, `operationId`, parameters, request body, every status
+//! it answers) to the document in one step. To add a route:
+//!
+//! 1. annotate the handler, e.g.
+//!    ```text
+//!    #[utoipa::path(post, path = "/v1/collections/{c}/count", operation_id = "count",
+//!        tag = "experiences", params(CollectionPath),
+//!        request_body(content = CountBody, content_type = "application/json"),
+//!        responses((status = 200, body = Counted), (status = 400, body = Error), ...))]
+//!    ```
+//!    listing each status it can answer (the error envelope is [`Error`]);
+//! 2. derive `utoipa::ToSchema` on its request and answer structs, next to their serde derives;
+//! 3. register it in its module's `routes()` with `.routes(routes!(handler))` (the handlers of
+//!    one path in one `routes!`), never with axum's `.route(...)`.
+//!
+//! `tests/openapi.rs` fails on a `.route(` under `src/http`, and on a documented operation the
+//! router answers with 405 or `route_not_found`.
+//!
+//! Request bodies whose field names come from the collection's schema (ingest, query) and those
+//! that have a JSON Schema in `schemas/` are served from those files ([`file_schema!`]), so the
+//! files that `tests/schemas.rs` validates examples against are the documented ones.
 
-use serde_json::{json, Map, Value};
+use std::borrow::Cow;
+use std::sync::OnceLock;
 
-/// One documented operation: method, path, summary, request and response schema components.
-pub type Operation = (
-    &'static str,
-    &'static str,
-    &'static str,
-    Option<&'static str>,
-    Option<&'static str>,
+use serde_json::{Map, Value};
+use utoipa::openapi::extensions::Extensions;
+use utoipa::openapi::schema::{ObjectBuilder, Schema, SchemaType};
+use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::openapi::RefOr;
+use utoipa::{IntoParams, Modify, OpenApi, PartialSchema, ToSchema};
+
+/// The document's frame: info, security schemes, tags. The paths come from the routes.
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "safeauto-db",
+        description = "Multimodal retrieval database for driving experiences, with MLN safety verification (SafeAuto, ICML 2025). Every error is the JSON envelope `Error`. Any route may also answer 414 (URI too long), 421 (Host not allowed, see --allowed-hosts) or 503 `overloaded` (past --max-connections)."
+    ),
+    modifiers(&Security),
+    security((), ("api_key" = []), ("bearer" = [])),
+    components(schemas(Error)),
+    tags(
+        (name = "operations", description = "Probes, metrics and this document"),
+        (name = "collections", description = "Create, list, describe and compact collections"),
+        (name = "experiences", description = "Ingest, read, delete and export experiences"),
+        (name = "search", description = "Similarity queries"),
+        (name = "jobs", description = "Index builds, training and the job registry"),
+        (name = "pipeline", description = "MLN verification, prompts and drives"),
+    )
+)]
+pub struct ApiDoc;
+
+/// API keys are optional: a server started without one accepts every request.
+struct Security;
+
+impl Modify for Security {
+    fn modify(&self, doc: &mut utoipa::openapi::OpenApi) {
+        let components = doc.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "api_key",
+            SecurityScheme::ApiKey(ApiKey::Header(ApiKeyValue::with_description(
+                "api-key",
+                "The server's API key, when it is started with one",
+            ))),
+        );
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(
+                HttpBuilder::new()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .description(Some("The same key as `Authorization: Bearer <key>`"))
+                    .build(),
+            ),
+        );
+    }
+}
+
+/// The served document (built once).
+pub fn document() -> &'static Value {
+    static DOC: OnceLock<Value> = OnceLock::new();
+    DOC.get_or_init(|| {
+        serde_json::to_value(super::api(None).into_openapi())
+            .unwrap_or_else(|e| serde_json::json!({"error": e.to_string()}))
+    })
+}
+
+/// `{c}`: a collection.
+#[derive(IntoParams)]
+#[into_params(parameter_in = Path)]
+#[allow(dead_code)] // only its documentation is used; the handlers read the path themselves
+pub struct CollectionPath {
+    /// The collection's name.
+    #[param(pattern = r"^[A-Za-z0-9_-]{1,64}$")]
+    pub c: String,
+}
+
+/// `{c}/experiences/{id}`: one experience.
+#[derive(IntoParams)]
+#[into_params(parameter_in = Path)]
+#[allow(dead_code)]
+pub struct ExperiencePath {
+    /// The collection's name.
+    #[param(pattern = r"^[A-Za-z0-9_-]{1,64}$")]
+    pub c: String,
+    /// The experience id.
+    #[param(min_length = 1, max_length = 512)]
+    pub id: String,
+}
+
+/// `/v1/jobs/{id}`: a job.
+#[derive(IntoParams)]
+#[into_params(parameter_in = Path)]
+#[allow(dead_code)]
+pub struct JobPath {
+    /// The job id, as `POST .../index` or `.../train` answered it.
+    pub id: u64,
+}
+
+/// `{c}/train/{job}`: a job of a collection.
+#[derive(IntoParams)]
+#[into_params(parameter_in = Path)]
+#[allow(dead_code)]
+pub struct CollectionJobPath {
+    /// The collection's name.
+    #[param(pattern = r"^[A-Za-z0-9_-]{1,64}$")]
+    pub c: String,
+    /// The job id.
+    pub job: u64,
+}
+
+/// A JSON Schema document, served verbatim as an OpenAPI schema (OpenAPI 3.1 schemas are JSON
+/// Schema 2020-12): utoipa's typed schema would drop the keywords it does not model.
+fn verbatim(v: Map<String, Value>) -> RefOr<Schema> {
+    let mut ext = Extensions::default();
+    ext.extend(v);
+    RefOr::T(Schema::Object(
+        ObjectBuilder::new()
+            .schema_type(SchemaType::AnyValue)
+            .extensions(Some(ext))
+            .build(),
+    ))
+}
+
+/// The component name a `$defs` entry of a schema file is served under.
+fn def_name(def: &str) -> &'static str {
+    match def {
+        "schema" => "CollectionSchema",
+        "experience" => "Experience",
+        _ => "UnnamedDefinition",
+    }
+}
+
+fn rewrite_refs(v: &mut Value) {
+    match v {
+        Value::Object(o) => {
+            if let Some(Value::String(r)) = o.get_mut("$ref") {
+                if let Some(def) = r.strip_prefix("#/$defs/") {
+                    *r = format!("#/components/schemas/{}", def_name(def));
+                }
+            }
+            o.values_mut().for_each(rewrite_refs);
+        }
+        Value::Array(a) => a.iter_mut().for_each(rewrite_refs),
+        _ => {}
+    }
+}
+
+/// A schema file as a component and its `$defs` as components of their own: `$ref`s point into
+/// the document, and `$id`/`$schema` go (an `$id` would make `#` mean the file, not the document).
+pub fn from_file(text: &str) -> (Map<String, Value>, Vec<(String, Map<String, Value>)>) {
+    let mut v: Value = serde_json::from_str(text)
+        .unwrap_or_else(|e| serde_json::json!({"description": format!("unparsable: {e}")}));
+    rewrite_refs(&mut v);
+    let mut o = match v {
+        Value::Object(o) => o,
+        _ => Map::new(),
+    };
+    o.remove("$schema");
+    o.remove("$id");
+    let defs = match o.remove("$defs") {
+        Some(Value::Object(d)) => d
+            .into_iter()
+            .filter_map(|(k, v)| match v {
+                Value::Object(s) => Some((def_name(&k).to_string(), s)),
+                _ => None,
+            })
+            .collect(),
+        _ => Vec::new(),
+    };
+    (o, defs)
+}
+
+/// A component whose JSON Schema is a file of `schemas/`.
+macro_rules! file_schema {
+    ($(#[$doc:meta])* $ty:ident, $file:literal) => {
+        $(#[$doc])*
+        pub struct $ty;
+
+        impl $ty {
+            pub const FILE: &'static str = $file;
+            pub const TEXT: &'static str = include_str!(concat!("../../schemas/", $file));
+        }
+
+        impl PartialSchema for $ty {
+            fn schema() -> RefOr<Schema> {
+                verbatim(from_file(Self::TEXT).0)
+            }
+        }
+
+        impl ToSchema for $ty {
+            fn name() -> Cow<'static, str> {
+                Cow::Borrowed(stringify!($ty))
+            }
+
+            fn schemas(out: &mut Vec<(String, RefOr<Schema>)>) {
+                out.extend(
+                    from_file(Self::TEXT)
+                        .1
+                        .into_iter()
+                        .map(|(name, s)| (name, verbatim(s))),
+                );
+            }
+        }
+    };
+}
+
+file_schema!(
+    /// `POST /v1/collections`.
+    CreateCollection,
+    "create_collection.schema.json"
+);
+file_schema!(
+    /// `POST .../experiences` as JSON; its field names come from the collection's schema.
+    IngestExperiences,
+    "experiences.schema.json"
+);
+file_schema!(
+    /// `POST .../query`; its modality fields come from the collection's schema.
+    Query,
+    "query.schema.json"
+);
+file_schema!(
+    /// `POST .../train`.
+    TrainRequest,
+    "train.schema.json"
+);
+file_schema!(
+    /// `POST .../verify`.
+    Verify,
+    "verify.schema.json"
+);
+file_schema!(
+    /// `POST .../prompt` and `.../drive`.
+    Drive,
+    "drive.schema.json"
+);
+file_schema!(
+    /// Every 4xx and 5xx answer: `{"error": {"code", "message", "field", "index"}}`.
+    Error,
+    "error.schema.json"
 );
 
-/// Every documented operation.
-pub const OPERATIONS: &[Operation] = &[
-    ("get", "/healthz", "Liveness probe", None, None),
-    (
-        "get",
-        "/readyz",
-        "Readiness: 503 naming the collections that failed to open",
-        None,
-        None,
-    ),
-    (
-        "get",
-        "/metrics",
-        "Prometheus metrics (text exposition)",
-        None,
-        None,
-    ),
-    ("get", "/openapi.json", "This document", None, None),
-    (
-        "post",
-        "/v1/collections",
-        "Create a collection from a built-in or inline schema",
-        Some("CreateCollection"),
-        None,
-    ),
-    ("get", "/v1/collections", "List collections", None, None),
-    (
-        "get",
-        "/v1/collections/{c}",
-        "Schema, counts, embedder and storage state of a collection",
-        None,
-        None,
-    ),
-    (
-        "post",
-        "/v1/collections/{c}/experiences",
-        "Ingest a batch (JSON, NDJSON or an Arrow IPC stream); all-or-nothing; answered once durable",
-        Some("IngestExperiences"),
-        None,
-    ),
-    (
-        "get",
-        "/v1/collections/{c}/export",
-        "Every experience as an Arrow IPC stream (?with_embedding=true, ?predicates=A,B, ?batch_size=N)",
-        None,
-        None,
-    ),
-    (
-        "get",
-        "/v1/collections/{c}/experiences/{id}",
-        "Fetch one experience",
-        None,
-        None,
-    ),
-    (
-        "delete",
-        "/v1/collections/{c}/experiences/{id}",
-        "Delete one experience (durable before the answer)",
-        None,
-        None,
-    ),
-    (
-        "post",
-        "/v1/collections/{c}/query",
-        "Top-K similar experiences",
-        Some("Query"),
-        Some("QueryResponse"),
-    ),
-    (
-        "post",
-        "/v1/collections/{c}/query/batch",
-        "Several queries in one snapshot (exact batches scored as one GEMM)",
-        None,
-        None,
-    ),
-    (
-        "post",
-        "/v1/collections/{c}/index",
-        "Start an index build job (HNSW generation); poll /v1/jobs/{id}",
-        None,
-        None,
-    ),
-    (
-        "post",
-        "/v1/collections/{c}/train",
-        "Start a projector training job; every parameter is range-checked and the job's memory estimated before it starts",
-        Some("TrainRequest"),
-        None,
-    ),
-    (
-        "post",
-        "/v1/collections/{c}/train-policy",
-        "Start a learned-policy training job ({k, epochs, ensemble, hidden, seed}, range-checked, its memory estimated before it starts); poll .../train-policy/{job}",
-        None,
-        None,
-    ),
-    (
-        "post",
-        "/v1/collections/{c}/compact",
-        "Compact the write-ahead log into a segment",
-        None,
-        None,
-    ),
-    (
-        "get",
-        "/v1/jobs",
-        "Background jobs (index builds, training)",
-        None,
-        None,
-    ),
-    (
-        "get",
-        "/v1/jobs/{id}",
-        "One job's state, progress and result",
-        None,
-        None,
-    ),
-    ("delete", "/v1/jobs/{id}", "Cancel a job", None, None),
-    (
-        "post",
-        "/v1/collections/{c}/verify",
-        "MLN verdict on an MLLM's action predicates given the observed predicates",
-        Some("Verify"),
-        None,
-    ),
-    (
-        "post",
-        "/v1/collections/{c}/prompt",
-        "The retrieval-augmented conversation for a query situation and K",
-        Some("Drive"),
-        None,
-    ),
-    (
-        "post",
-        "/v1/collections/{c}/drive",
-        "Retrieve, ask the MLLM, verify with the MLN (re-prompt), answer with the trace; 502/504 name the failed stage",
-        Some("Drive"),
-        None,
-    ),
-];
-
-/// The JSON Schemas, by component name.
-pub fn components() -> Vec<(&'static str, &'static str)> {
+/// Every component served from a schema file, with its file name (for the test that they agree).
+pub fn file_components() -> Vec<(&'static str, &'static str, &'static str)> {
+    macro_rules! entry {
+        ($t:ident) => {
+            (stringify!($t), $t::FILE, $t::TEXT)
+        };
+    }
     vec![
-        (
-            "CreateCollection",
-            include_str!("../../schemas/create_collection.schema.json"),
-        ),
-        (
-            "IngestExperiences",
-            include_str!("../../schemas/experiences.schema.json"),
-        ),
-        ("Query", include_str!("../../schemas/query.schema.json")),
-        (
-            "QueryResponse",
-            include_str!("../../schemas/query_response.schema.json"),
-        ),
-        ("Error", include_str!("../../schemas/error.schema.json")),
-        (
-            "TrainRequest",
-            include_str!("../../schemas/train.schema.json"),
-        ),
-        ("Verify", include_str!("../../schemas/verify.schema.json")),
-        ("Drive", include_str!("../../schemas/drive.schema.json")),
+        entry!(CreateCollection),
+        entry!(IngestExperiences),
+        entry!(Query),
+        entry!(TrainRequest),
+        entry!(Verify),
+        entry!(Drive),
+        entry!(Error),
     ]
 }
 
-fn path_params(path: &str) -> Vec<Value> {
-    path.split('/')
-        .filter_map(|seg| seg.strip_prefix('{').and_then(|s| s.strip_suffix('}')))
-        .map(|name| {
-            let description = match name {
-                "c" => "collection name",
-                "id" => "experience or job id",
-                _ => name,
-            };
-            json!({"name": name, "in": "path", "required": true, "schema": {"type": "string"}, "description": description})
-        })
-        .collect()
+/// A job as `/v1/jobs/{id}` and the job-starting routes answer it (the collection layer's
+/// `JobStatus`; `tests/openapi.rs` checks real answers against this).
+#[derive(ToSchema)]
+#[schema(as = JobStatus)]
+#[allow(dead_code)]
+pub struct JobStatusDoc {
+    pub id: u64,
+    /// `index`, `train` or `train_policy`.
+    #[schema(pattern = "^(index|train|train_policy)$")]
+    pub kind: String,
+    pub collection: String,
+    /// `running`, `succeeded`, `failed` or `cancelled`.
+    #[schema(pattern = "^(running|succeeded|failed|cancelled)$")]
+    pub state: String,
+    /// 0..=1 where the job can tell.
+    pub progress: f64,
+    pub message: String,
+    /// What a finished job produced (the build summary, the training report).
+    #[schema(value_type = Option<Object>)]
+    pub result: Option<Value>,
+    pub error: Option<String>,
+    pub started_unix: u64,
+    pub finished_unix: Option<u64>,
 }
 
-pub fn document() -> Value {
-    let mut schemas = Map::new();
-    for (name, text) in components() {
-        let mut v: Value = serde_json::from_str(text)
-            .unwrap_or_else(|e| json!({"description": format!("unparsable: {e}")}));
-        if let Some(o) = v.as_object_mut() {
-            o.remove("$schema");
-        }
-        schemas.insert(name.to_string(), v);
+/// A collection's state (the collection layer's `CollectionStatus`).
+#[derive(ToSchema)]
+#[schema(as = CollectionStatus)]
+#[allow(dead_code)]
+pub struct CollectionStatusDoc {
+    pub name: String,
+    /// `open`, `corrupt` or `unavailable`.
+    #[schema(pattern = "^(open|corrupt|unavailable)$")]
+    pub state: String,
+    /// Why it is not open (the error and its causes).
+    #[schema(required = false)]
+    pub error: Option<String>,
+    /// The file at fault, relative to the data directory.
+    #[schema(required = false)]
+    pub file: Option<String>,
+}
+
+/// `GET /v1/collections/{c}` (the collection layer's `CollectionInfo`): its schema, counts,
+/// embedder, index generation, models and backend. Only the fields every backend reports are
+/// listed; the counts ride alongside.
+#[derive(ToSchema)]
+#[schema(as = CollectionInfo)]
+#[allow(dead_code)]
+pub struct CollectionInfoDoc {
+    pub name: String,
+    #[schema(value_type = Object)]
+    pub schema: Value,
+    pub embedder: String,
+    /// The current index generation, if one was built.
+    #[schema(value_type = Option<Object>)]
+    pub index: Option<Value>,
+    /// Live rows not in the index generation.
+    pub unindexed: u64,
+    /// Trained projector models.
+    pub models: Vec<String>,
+    /// `{"kind": "embedded"}` or `{"kind": "milvus", ...}`.
+    #[schema(value_type = Object)]
+    pub backend: Value,
+}
+
+/// `POST .../query/batch`: several queries answered in one snapshot.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct QueryBatch {
+    /// At most 10,000 queries, asking for at most 50,000 hits in all (the sum of their `k`).
+    #[schema(max_items = 10000)]
+    pub queries: Vec<Query>,
+}
+
+/// `POST .../train-policy` (the drive layer's `PolicyTrainRequest`; its ranges are checked
+/// against the enforced ones in the tests below).
+#[derive(ToSchema, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+#[schema(as = TrainPolicyRequest)]
+#[allow(dead_code)]
+pub struct TrainPolicyRequest {
+    /// Retrieved experiences the policy reads.
+    #[schema(minimum = 1, maximum = 16)]
+    pub k: Option<u64>,
+    #[schema(minimum = 1, maximum = 10000)]
+    pub epochs: Option<u64>,
+    /// Networks per head, averaged.
+    #[schema(minimum = 1, maximum = 16)]
+    pub ensemble: Option<u64>,
+    #[schema(minimum = 1, maximum = 4096)]
+    pub hidden: Option<u64>,
+    pub seed: Option<u64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safeauto_drive::drive::MAX_K;
+    use safeauto_drive::policy_job::limits;
+
+    /// The documented ranges of `train-policy` are the enforced ones.
+    #[test]
+    fn train_policy_ranges_are_the_enforced_ones() {
+        let s = serde_json::to_value(TrainPolicyRequest::schema()).unwrap();
+        let range = |f: &str| {
+            let p = &s["properties"][f];
+            (
+                p["minimum"].as_u64().unwrap() as usize,
+                p["maximum"].as_u64().unwrap() as usize,
+            )
+        };
+        assert_eq!(range("k"), (1, MAX_K));
+        assert_eq!(range("epochs"), limits::EPOCHS);
+        assert_eq!(range("ensemble"), limits::ENSEMBLE);
+        assert_eq!(range("hidden"), limits::HIDDEN);
+        assert_eq!(s["additionalProperties"], false);
     }
-    let mut paths: Map<String, Value> = Map::new();
-    for (method, path, summary, req, resp) in OPERATIONS {
-        let mut op = json!({
-            "summary": summary,
-            "parameters": path_params(path),
-            "responses": {
-                "200": {"description": "success", "content": {"application/json": {"schema": resp.map_or(json!({"type": "object"}), |r| json!({"$ref": format!("#/components/schemas/{r}")}))}}},
-                "4XX": {"description": "bad input; the body names the field", "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}},
-                "5XX": {"description": "server or upstream failure", "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}
-            }
-        });
-        if let Some(r) = req {
-            let mut content = json!({"application/json": {"schema": {"$ref": format!("#/components/schemas/{r}")}}});
-            if *r == "IngestExperiences" {
-                content["application/x-ndjson"] = json!({"schema": {"type": "string", "description": "one experience object per line"}});
-                content["application/vnd.apache.arrow.stream"] = json!({"schema": {"type": "string", "format": "binary", "description": "an Arrow IPC stream: id, one FixedSizeList<float32> column per modality, predicates, text, payload"}});
-            }
-            op["requestBody"] = json!({"required": true, "content": content});
-        }
-        paths
-            .entry(path.to_string())
-            .or_insert_with(|| json!({}))
-            .as_object_mut()
-            .map(|o| o.insert(method.to_string(), op));
+
+    #[test]
+    fn schema_files_lose_their_defs_and_ids() {
+        let (s, defs) = from_file(CreateCollection::TEXT);
+        assert!(s.get("$id").is_none() && s.get("$defs").is_none());
+        assert_eq!(
+            s["properties"]["schema"]["oneOf"][1]["$ref"],
+            "#/components/schemas/CollectionSchema"
+        );
+        assert_eq!(defs.len(), 1);
+        assert_eq!(defs[0].0, "CollectionSchema");
     }
-    json!({
-        "openapi": "3.1.0",
-        "info": {
-            "title": "safeauto-db",
-            "version": env!("CARGO_PKG_VERSION"),
-            "description": "Multimodal retrieval database for driving experiences, with MLN safety verification (SafeAuto, ICML 2025)."
-        },
-        "paths": paths,
-        "components": {"schemas": schemas}
-    })
 }

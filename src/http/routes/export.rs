@@ -6,18 +6,19 @@ use axum::extract::rejection::QueryRejection;
 use axum::extract::{Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::Response;
-use axum::routing::get;
-use axum::Router;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 use tokio::sync::mpsc;
 
 use crate::api::export::ExportParams;
 use crate::data::columnar::{Export, ExportError};
 use crate::http::error::ApiError;
 use crate::http::extract::Path;
+use crate::http::openapi::{CollectionPath, Error};
 use crate::http::{blocking, AppState};
 
-pub fn routes() -> Router<AppState> {
-    Router::new().route("/v1/collections/{c}/export", get(export))
+pub fn routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new().routes(routes!(export))
 }
 
 type Chunk = Result<Bytes, std::io::Error>;
@@ -56,6 +57,17 @@ fn failed(e: &ExportError) -> ApiError {
     )
 }
 
+#[utoipa::path(get, path = "/v1/collections/{c}/export", operation_id = "export",
+    tag = "experiences", summary = "Every experience as an Arrow IPC stream, sent batch by batch",
+    params(CollectionPath, ExportParams),
+    responses(
+        (status = 200, description = "An Arrow IPC stream: id, one FixedSizeList<float32> column per modality, predicates, text, payload (and embedding)",
+            body = Vec<u8>, content_type = "application/vnd.apache.arrow.stream"),
+        (status = 400, description = "A bad query parameter; the body names it", body = Error),
+        (status = 404, description = "No such collection", body = Error),
+        (status = 409, description = "The backend does not export", body = Error),
+        (status = 503, description = "The collection did not open", body = Error),
+    ))]
 async fn export(
     State(st): State<AppState>,
     Path(c): Path<String>,

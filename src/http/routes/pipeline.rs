@@ -8,8 +8,9 @@ use std::sync::Arc;
 
 use axum::extract::State;
 use axum::response::{IntoResponse, Response};
-use axum::routing::post;
-use axum::{Json, Router};
+use axum::Json;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 use serde_json::json;
 
 use safeauto_drive::{
@@ -22,6 +23,7 @@ use crate::api;
 use crate::api::drive::{BackendChoice, MllmName};
 use crate::http::error::{drive_failure, ApiError};
 use crate::http::extract::{Body, Path};
+use crate::http::openapi::{self, CollectionPath, Error};
 use crate::http::{blocking, AppState};
 
 /// What the pipeline routes drive with.
@@ -74,13 +76,25 @@ impl Default for PipelineConfig {
     }
 }
 
-pub fn routes() -> Router<AppState> {
-    Router::new()
-        .route("/v1/collections/{c}/verify", post(verify_route))
-        .route("/v1/collections/{c}/prompt", post(prompt_route))
-        .route("/v1/collections/{c}/drive", post(drive_route))
+pub fn routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(verify_route))
+        .routes(routes!(prompt_route))
+        .routes(routes!(drive_route))
 }
 
+#[utoipa::path(post, path = "/v1/collections/{c}/verify", operation_id = "verify",
+    tag = "pipeline", summary = "MLN verdict on an MLLM's action predicates given the observed predicates",
+    params(CollectionPath),
+    request_body(content = openapi::Verify, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The MLN verdict (see the Verify schema's description)", body = serde_json::Value),
+        (status = 400, description = "A bad body (unknown predicate, no rules for the schema); the body names the field", body = Error),
+        (status = 404, description = "No such collection", body = Error),
+        (status = 413, description = "The body is too large", body = Error),
+        (status = 415, description = "Not application/json", body = Error),
+        (status = 503, description = "The collection did not open", body = Error),
+    ))]
 async fn verify_route(
     State(st): State<AppState>,
     Path(c): Path<String>,
@@ -143,6 +157,19 @@ fn backend(
     Ok(policy as Arc<dyn Mllm>)
 }
 
+#[utoipa::path(post, path = "/v1/collections/{c}/prompt", operation_id = "prompt",
+    tag = "pipeline", summary = "The retrieval-augmented conversation for a query situation and K",
+    params(CollectionPath),
+    request_body(content = openapi::Drive, content_type = "application/json"),
+    responses(
+        (status = 200, description = "{conversation: {turns, videos}, retrieved: [{id, score}]}", body = serde_json::Value),
+        (status = 400, description = "A bad situation or option, or a schema that cannot drive; the body names the field", body = Error),
+        (status = 404, description = "No such collection", body = Error),
+        (status = 413, description = "The body is too large", body = Error),
+        (status = 415, description = "Not application/json", body = Error),
+        (status = 503, description = "The collection did not open", body = Error),
+        (status = 422, description = "The situation cannot be used (e.g. no usable control)", body = Error),
+    ))]
 async fn prompt_route(
     State(st): State<AppState>,
     Path(c): Path<String>,
@@ -152,6 +179,24 @@ async fn prompt_route(
     Ok(Json(prompt_any(&p)?))
 }
 
+#[utoipa::path(post, path = "/v1/collections/{c}/drive", operation_id = "drive",
+    tag = "pipeline",
+    summary = "Retrieve, ask the MLLM, verify with the MLN (re-prompt), answer with the trace",
+    params(CollectionPath),
+    request_body(content = openapi::Drive, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The action and its trace (see the Drive schema's description)", body = serde_json::Value),
+        (status = 400, description = "A bad situation, option or policy id; the body names the field", body = Error),
+        (status = 404, description = "No such collection", body = Error),
+        (status = 413, description = "The body is too large", body = Error),
+        (status = 415, description = "Not application/json", body = Error),
+        (status = 503, description = "The collection did not open", body = Error),
+        (status = 409, description = "The learned back-end was asked for and the collection has no trained policy", body = Error),
+        (status = 422, description = "The situation cannot be used", body = Error),
+        (status = 500, description = "The verification stage failed; error.stage and the trace so far", body = Error),
+        (status = 502, description = "The MLLM is down or answered garbage; error.stage and the trace so far", body = Error),
+        (status = 504, description = "The MLLM timed out; error.stage and the trace so far", body = Error),
+    ))]
 async fn drive_route(
     State(st): State<AppState>,
     Path(c): Path<String>,
