@@ -240,7 +240,10 @@ fn check_answer(doc: &Value, method: &str, path: &str, status: u16, body: &Value
     root.insert("components".into(), doc["components"].clone());
     let v = jsonschema::validator_for(&Value::Object(root)).expect("schema compiles");
     let errors: Vec<String> = v.iter_errors(body).map(|e| e.to_string()).collect();
-    assert!(errors.is_empty(), "{method} {path} {status}: {errors:?}\n{body}");
+    assert!(
+        errors.is_empty(),
+        "{method} {path} {status}: {errors:?}\n{body}"
+    );
 }
 
 #[tokio::test]
@@ -255,16 +258,29 @@ async fn real_answers_match_the_documented_schemas() {
     let (st, body) = post(&s.url("/v1/collections"), &create).await;
     assert_eq!(st, 409);
     check_answer(doc, "post", "/v1/collections", st, &body);
-    let batch = json!({"experiences": [exp("a", 1.0, &["StopSign"], "v"), exp("b", 2.0, &[], "w")]});
+    let batch =
+        json!({"experiences": [exp("a", 1.0, &["StopSign"], "v"), exp("b", 2.0, &[], "w")]});
     let (st, body) = post(&s.url("/v1/collections/bx/experiences"), &batch).await;
     assert_eq!(st, 200);
     check_answer(doc, "post", "/v1/collections/{c}/experiences", st, &body);
     for (m, p, st, body) in [
         ("get", "/healthz", get(&s.url("/healthz")).await),
         ("get", "/readyz", get(&s.url("/readyz")).await),
-        ("get", "/v1/collections", get(&s.url("/v1/collections")).await),
-        ("get", "/v1/collections/{c}", get(&s.url("/v1/collections/bx")).await),
-        ("get", "/v1/collections/{c}", get(&s.url("/v1/collections/nope")).await),
+        (
+            "get",
+            "/v1/collections",
+            get(&s.url("/v1/collections")).await,
+        ),
+        (
+            "get",
+            "/v1/collections/{c}",
+            get(&s.url("/v1/collections/bx")).await,
+        ),
+        (
+            "get",
+            "/v1/collections/{c}",
+            get(&s.url("/v1/collections/nope")).await,
+        ),
     ]
     .map(|(m, p, (st, b))| (m, p, st, b))
     {
@@ -296,6 +312,12 @@ async fn real_answers_match_the_documented_schemas() {
     assert_eq!(st, 400);
     check_answer(doc, "get", "/v1/jobs/{id}", st, &body);
     let (st, body) = delete(&s.url("/v1/collections/bx/experiences/a")).await;
-    check_answer(doc, "delete", "/v1/collections/{c}/experiences/{id}", st, &body);
+    check_answer(
+        doc,
+        "delete",
+        "/v1/collections/{c}/experiences/{id}",
+        st,
+        &body,
+    );
     s.stop().await;
 }

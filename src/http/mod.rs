@@ -119,7 +119,11 @@ async fn readyz(State(st): State<AppState>) -> Response {
         StatusCode::SERVICE_UNAVAILABLE
     };
     let body = Readiness {
-        status: if failed.is_empty() { "ready" } else { "degraded" },
+        status: if failed.is_empty() {
+            "ready"
+        } else {
+            "degraded"
+        },
         failed,
     };
     (status, Json(body)).into_response()
@@ -188,10 +192,7 @@ async fn track(
 pub fn api(state: Option<&AppState>) -> OpenApiRouter<AppState> {
     let search = routes::search::routes();
     let search = match state {
-        Some(st) => search.route_layer(middleware::from_fn_with_state(
-            st.clone(),
-            guard::deadline,
-        )),
+        Some(st) => search.route_layer(middleware::from_fn_with_state(st.clone(), guard::deadline)),
         None => search,
     };
     OpenApiRouter::with_openapi(openapi::ApiDoc::openapi())

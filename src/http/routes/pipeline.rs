@@ -9,9 +9,9 @@ use std::sync::Arc;
 use axum::extract::State;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
+use serde_json::json;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
-use serde_json::json;
 
 use safeauto_drive::{
     build_mllm, prepare_any, prompt_any, CollectionRetriever, DriveRequest, MllmChoice,
