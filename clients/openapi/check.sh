@@ -93,6 +93,7 @@ grep -iA3 "warning" "$work/generate.log" || true
 # SAFEAUTO_OPENAPI_EXCLUDE="" runs them too.
 exclude="${SAFEAUTO_OPENAPI_EXCLUDE-positive_data_acceptance,negative_data_rejection,unsupported_method}"
 echo "== (c) schemathesis --checks all${exclude:+ --exclude-checks $exclude}, $examples examples per operation"
-"$venv/bin/schemathesis" run "$work/openapi.json" --url "$url" --checks all \
+# From the scratch directory: schemathesis keeps a .schemathesis/ folder in its working directory.
+(cd "$work" && "$venv/bin/schemathesis" run "$work/openapi.json" --url "$url" --checks all \
     ${exclude:+--exclude-checks "$exclude"} \
-    --max-examples "$examples" --seed 1 --workers 2 --generation-database none --no-color
+    --max-examples "$examples" --seed 1 --workers 2 --generation-database none --no-color)
