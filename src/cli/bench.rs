@@ -186,7 +186,7 @@ struct Server {
     base: String,
     svc: Arc<Service>,
     running: Option<RunningServer>,
-    _dir: tempfile::TempDir,
+    dir: tempfile::TempDir,
 }
 
 async fn start_server() -> Result<Server, CliError> {
@@ -211,7 +211,7 @@ async fn start_server() -> Result<Server, CliError> {
         base: format!("{}/v1/collections/bench", running.base_url()),
         svc,
         running: Some(running),
-        _dir: dir,
+        dir,
     })
 }
 
@@ -371,7 +371,9 @@ async fn ingest_run(
     let bytes: usize = batches.iter().map(Vec::len).sum();
     let client = reqwest::Client::new();
     let url = format!("{}/experiences", server.base);
+    let nbatches = batches.len() as u64;
     let bar = Progress::new(n as u64, format.name());
+    let written0 = super::disk_ceiling::written_bytes();
     let t0 = Instant::now();
     let queue = Arc::new(parking_lot::Mutex::new(batches.into_iter()));
     let mut tasks = Vec::new();
@@ -398,6 +400,23 @@ async fn ingest_run(
     }
     let secs = t0.elapsed().as_secs_f64();
     bar.finish();
+    // Peer: the same bytes made durable in as many fsync'ed appends, on the same filesystem.
+    let written = super::disk_ceiling::written_bytes()
+        .zip(written0)
+        .map(|(a, b)| a.saturating_sub(b));
+    let ceiling = match written {
+        Some(w) if w > 0 => {
+            let s = super::disk_ceiling::durable_write_seconds(server.dir.path(), w, nbatches)
+                .map_err(|e| CliError::Other(format!("disk ceiling: {e}")))?;
+            json!({
+                "bytes_written": w,
+                "seconds": s,
+                "per_second": accepted as f64 / s,
+                "format_over_ceiling": s / secs,
+            })
+        }
+        _ => Value::Null,
+    };
     let figures = json!({
         "format": format.name(),
         "experiences": accepted,
@@ -405,6 +424,7 @@ async fn ingest_run(
         "per_second": accepted as f64 / secs,
         "body_mb": bytes as f64 / 1e6,
         "mb_per_second": bytes as f64 / secs / 1e6,
+        "disk_ceiling": ceiling,
     });
     Ok((server, figures))
 }
@@ -509,6 +529,15 @@ async fn bench_ingest(
                 r["per_second"].as_f64().unwrap_or(0.0),
                 r["mb_per_second"].as_f64().unwrap_or(0.0),
             ));
+            if let Some(c) = r["disk_ceiling"].as_object() {
+                s.push_str(&format!(
+                    "        the disk alone writes those {:.0} MB durably in {:.1} s = {:.0} experiences/s: this format ran at {:.2}x of it\n",
+                    c["bytes_written"].as_f64().unwrap_or(0.0) / 1e6,
+                    c["seconds"].as_f64().unwrap_or(0.0),
+                    c["per_second"].as_f64().unwrap_or(0.0),
+                    c["format_over_ceiling"].as_f64().unwrap_or(0.0),
+                ));
+            }
         }
         for (k, v) in &ratios {
             s.push_str(&format!("{k}: {:.2}x\n", v.as_f64().unwrap_or(0.0)));

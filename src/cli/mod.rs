@@ -7,6 +7,7 @@ mod crash;
 mod data;
 mod demo;
 mod demo_ml;
+mod disk_ceiling;
 mod files;
 mod index;
 mod pipeline;
