@@ -157,9 +157,11 @@ mod tests {
     fn scan_and_batch_match_naive_with_and_without_filter() {
         let dim = 24;
         let n = 3000;
-        let mut rng = crate::bench::synth::Rng::new(42);
-        let m: Vec<f32> = (0..n * dim).map(|_| rng.normal()).collect();
-        let qs: Vec<f32> = (0..3 * dim).map(|_| rng.normal()).collect();
+        use rand::Rng;
+        let mut rng = crate::synth::rng(42);
+        let mut normal = || rng.sample::<f32, _>(rand_distr::StandardNormal);
+        let m: Vec<f32> = (0..n * dim).map(|_| normal()).collect();
+        let qs: Vec<f32> = (0..3 * dim).map(|_| normal()).collect();
         let mut sparse = RowFilter::none(n);
         for r in (0..n as u32).step_by(97) {
             sparse.allow(r);

@@ -5,7 +5,7 @@
 use crate::filter::RowFilter;
 use crate::kernel;
 use crate::topk::{Hit, TopK};
-use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
+use half::slice::HalfFloatSliceExt;
 
 /// Candidates kept from the compressed scan before the exact re-score.
 pub(crate) fn overfetch(k: usize) -> usize {
@@ -46,6 +46,9 @@ pub(crate) enum QuantView<'a> {
     F16 { bits: &'a [u16] },
 }
 
+/// Rows scored per kernel call in the quantised scan.
+const BLOCK: usize = 1024;
+
 /// Top-`k` by quantised score, re-scored exactly with `exact_rows` (the f32 matrix).
 pub(crate) fn scan(
     qv: &QuantView,
@@ -57,31 +60,26 @@ pub(crate) fn scan(
 ) -> Vec<Hit> {
     let mut approx = TopK::new(overfetch(k));
     let ok = |r: u32| filter.is_none_or(|f| f.contains(r));
+    let mut scores = vec![0f32; BLOCK];
     match qv {
         QuantView::I8 { codes, scales } => {
             let (qc, qs) = encode_i8_row(query);
-            for (r, (row, &s)) in codes.chunks_exact(dim).zip(scales.iter()).enumerate() {
-                let r = r as u32;
-                if ok(r) {
-                    approx.push(r, kernel::dot_i8(row, &qc) as f32 * s * qs);
+            let mut dots = vec![0i32; BLOCK];
+            for (b, block) in codes.chunks(BLOCK * dim).enumerate() {
+                let rows = block.len() / dim;
+                kernel::scores_i8_into(block, dim, &qc, &mut dots[..rows]);
+                let base = b * BLOCK;
+                for ((s, &d), &rs) in scores.iter_mut().zip(&dots[..rows]).zip(&scales[base..]) {
+                    *s = d as f32 * rs * qs;
                 }
+                collect(&mut approx, &scores[..rows], base as u32, &ok);
             }
         }
         QuantView::F16 { bits } => {
-            const B: usize = 256;
-            let mut buf = vec![0f32; B * dim];
-            let mut scores = vec![0f32; B];
-            for (b, block) in bits.chunks(B * dim).enumerate() {
+            for (b, block) in bits.chunks(BLOCK * dim).enumerate() {
                 let rows = block.len() / dim;
-                let halves: &[half::f16] = block.reinterpret_cast();
-                halves.convert_to_f32_slice(&mut buf[..rows * dim]);
-                kernel::scores_into(&buf[..rows * dim], dim, query, &mut scores[..rows]);
-                for (i, &s) in scores[..rows].iter().enumerate() {
-                    let r = (b * B + i) as u32;
-                    if ok(r) {
-                        approx.push(r, s);
-                    }
-                }
+                kernel::scores_f16_into(block, dim, query, &mut scores[..rows]);
+                collect(&mut approx, &scores[..rows], (b * BLOCK) as u32, &ok);
             }
         }
     }
@@ -92,4 +90,16 @@ pub(crate) fn scan(
         top.push(h.row, dot(&exact_rows[r * dim..(r + 1) * dim], query));
     }
     top.into_sorted()
+}
+
+/// Pushes the allowed rows of one scored block (rows `base..`) that can still enter `top`.
+#[inline]
+fn collect(top: &mut TopK, scores: &[f32], base: u32, ok: &impl Fn(u32) -> bool) {
+    let th = top.threshold();
+    for (i, &s) in scores.iter().enumerate() {
+        let r = base + i as u32;
+        if s >= th && ok(r) {
+            top.push(r, s);
+        }
+    }
 }

@@ -8,7 +8,8 @@
 
 pub mod peers;
 pub mod plot;
-pub mod synth;
+/// The data generators, here too so bench callers find everything under one path.
+pub use crate::synth;
 
 use crate::error::IndexError;
 use crate::index::Index;

@@ -1,6 +1,6 @@
 //! HNSW construction written for this crate (instead of hnsw_rs; see the crate docs for why):
 //! parallel insertion with one mutex per node, the "heuristic" neighbour selection of the HNSW
-//! paper (Malkov & Yashunin, alg. 4), levels drawn from a per-node seeded hash so a build is
+//! paper (Malkov & Yashunin, alg. 4), levels drawn in node order from one seeded generator so a build is
 //! reproducible for a given seed when run on one thread.
 
 use super::search::{beam, greedy, Space, Visited, VISITED};
@@ -28,14 +28,18 @@ pub(crate) struct BuildCfg {
     pub seed: u64,
 }
 
-fn splitmix(x: u64) -> u64 {
-    crate::bench::synth::mix64(x.wrapping_add(0x9E37_79B9_7F4A_7C15))
-}
-
-/// Level of `node`: floor(-ln(U) / ln(m)), U uniform in (0, 1].
-fn level_of(node: usize, seed: u64, m: usize) -> usize {
-    let u = ((splitmix(seed ^ splitmix(node as u64)) >> 11) as f64 + 1.0) / (1u64 << 53) as f64;
-    ((-u.ln() / (m as f64).ln()) as usize).min(MAX_LEVEL)
+/// Levels of `n` nodes, drawn in node order from one generator seeded by `seed`:
+/// floor(-ln(U) / ln(m)), U uniform in (0, 1].
+fn levels(n: usize, seed: u64, m: usize) -> Vec<usize> {
+    use rand::Rng;
+    let mut rng = crate::synth::rng(seed);
+    let ln_m = (m as f64).ln();
+    (0..n)
+        .map(|_| {
+            let u = 1.0 - rng.random::<f64>();
+            ((-u.ln() / ln_m) as usize).min(MAX_LEVEL)
+        })
+        .collect()
 }
 
 struct Building<'a> {
@@ -310,7 +314,7 @@ pub(crate) fn build(
     done: &AtomicUsize,
 ) -> Graph {
     let n = data.len() / dim;
-    let levels: Vec<usize> = (0..n).map(|i| level_of(i, cfg.seed, cfg.m)).collect();
+    let levels = levels(n, cfg.seed, cfg.m);
     let b = Building {
         sp: Space { data, dim, n },
         cfg,
@@ -450,7 +454,7 @@ mod tests {
     use crate::graph::layout::{flatten, FlatGraph, NONE};
 
     fn unit_rows(n: usize, dim: usize) -> Vec<f32> {
-        crate::bench::synth::LowRank::new(dim, 4, 0.5, 3).sample(n, 5)
+        crate::synth::LowRank::new(dim, 4, 0.5, 3).sample(n, 5)
     }
 
     fn built(data: &[f32], dim: usize) -> Graph {

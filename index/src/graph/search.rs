@@ -368,7 +368,7 @@ mod tests {
         use crate::graph::build::{build, BuildCfg};
         use crate::graph::layout::{flatten, FlatGraph};
         let (n, dim) = (2000, 24);
-        let data = crate::bench::synth::LowRank::new(dim, 6, 0.5, 4).sample(n, 8);
+        let data = crate::synth::LowRank::new(dim, 6, 0.5, 4).sample(n, 8);
         let cfg = BuildCfg {
             m: 8,
             ef_construction: 64,
@@ -388,7 +388,7 @@ mod tests {
             dim,
             n,
         };
-        let queries = crate::bench::synth::LowRank::new(dim, 6, 0.5, 4).sample(20, 9);
+        let queries = crate::synth::LowRank::new(dim, 6, 0.5, 4).sample(20, 9);
         let mut vis = Visited::default();
         for q in queries.chunks_exact(dim) {
             let rows = |hits: Vec<Hit>| hits.iter().map(|h| h.row).collect::<Vec<_>>();

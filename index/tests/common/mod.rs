@@ -1,4 +1,4 @@
-use safeauto_index::bench::synth::LowRank;
+use safeauto_index::synth::LowRank;
 use safeauto_index::{build, BuildReport, IndexParams};
 use std::path::Path;
 
