@@ -4,9 +4,14 @@ bench harness (`bench::recall` with a Python given): hnswlib and FAISS HNSW, inn
 unit vectors, same M / ef_construction, build on all cores, search one query at a time on one
 thread (ann-benchmarks' rule), best of 3 passes per ef. Prints nothing but progress to stderr; writes JSON to --out.
 
+With --load-threads N (N > 0), hnswlib is built a second time while N threads query its first
+build one batch of queries after another (single-threaded knn_query calls, which release the GIL),
+the same concurrent load the Rust harness puts on our first build while it rebuilds; the build
+time under load and the load's throughput go to "loaded".
+
 Inputs in --dir: base.f32 (n x dim), queries.f32 (nq x dim), gt.u32 (nq x k), raw little-endian.
 """
-import argparse, json, os, sys, time
+import argparse, json, os, sys, threading, time
 
 import numpy as np
 
@@ -18,15 +23,53 @@ def recall(found, gt, k):
     return sum(len(set(f[:k]) & set(g)) for f, g in zip(found, gt)) / (k * len(gt))
 
 
-def run_hnswlib(base, queries, gt, a, out):
+# Queries per knn_query call of a load thread: long enough that Python's share is small.
+LOAD_BATCH = 50
+
+
+def with_load(search, queries, threads, work):
+    """Runs work() while `threads` threads call search(batch) on consecutive query batches;
+    returns (work's seconds, queries answered during it)."""
+    stop = threading.Event()
+    served = [0] * threads
+
+    def loop(t):
+        i = t * len(queries) // max(threads, 1)
+        while not stop.is_set():
+            lo = i % len(queries)
+            batch = queries[lo:lo + LOAD_BATCH]
+            search(batch)
+            served[t] += len(batch)
+            i += len(batch)
+
+    workers = [threading.Thread(target=loop, args=(t,)) for t in range(threads)]
+    for w in workers:
+        w.start()
+    t0 = time.perf_counter()
+    work()
+    secs = time.perf_counter() - t0
+    stop.set()
+    for w in workers:
+        w.join()
+    return secs, sum(served)
+
+
+def build_hnswlib(base, a):
     import hnswlib
 
     n, dim = base.shape
     p = hnswlib.Index(space="ip", dim=dim)
     p.init_index(max_elements=n, M=a.m, ef_construction=a.ef_construction, random_seed=1)
     p.set_num_threads(os.cpu_count() or 1)
-    t = time.perf_counter()
     p.add_items(base, np.arange(n))
+    return p
+
+
+def run_hnswlib(base, queries, gt, a, out):
+    import hnswlib  # noqa: F401 (ImportError here means: skip the library)
+
+    t = time.perf_counter()
+    p = build_hnswlib(base, a)
     out["build_seconds"]["hnswlib"] = time.perf_counter() - t
     p.set_num_threads(1)
     for ef in a.ef:
@@ -44,6 +87,13 @@ def run_hnswlib(base, queries, gt, a, out):
         out["points"].append({"library": "hnswlib", "ef": ef, "recall": recall(found, gt, a.k),
                               "qps": len(queries) / dt})
         print(f"hnswlib ef={ef} {out['points'][-1]}", file=sys.stderr)
+    if a.load_threads > 0:
+        p.set_ef(max(a.load_ef, a.k))
+        secs, served = with_load(lambda b: p.knn_query(b, k=a.k, num_threads=1), queries,
+                                 a.load_threads, lambda: build_hnswlib(base, a))
+        out["loaded"]["hnswlib"] = {"build_seconds": secs, "threads": a.load_threads,
+                                    "ef": a.load_ef, "queries": served, "qps": served / secs}
+        print(f"hnswlib loaded build {out['loaded']['hnswlib']}", file=sys.stderr)
 
 
 def run_faiss(base, queries, gt, a, out):
@@ -82,13 +132,18 @@ def main():
     ap.add_argument("--m", type=int, default=16)
     ap.add_argument("--ef-construction", type=int, default=200)
     ap.add_argument("--ef", type=lambda s: [int(x) for x in s.split(",")], default=[16, 32, 64, 128])
+    ap.add_argument("--load-threads", type=int, default=0)
+    ap.add_argument("--load-ef", type=int, default=64)
+    ap.add_argument("--skip", default="", help="comma-separated libraries not to run (faiss, hnswlib)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
     base = np.fromfile(os.path.join(a.dir, "base.f32"), dtype="<f4").reshape(-1, a.dim)
     queries = np.fromfile(os.path.join(a.dir, "queries.f32"), dtype="<f4").reshape(-1, a.dim)
     gt = np.fromfile(os.path.join(a.dir, "gt.u32"), dtype="<u4").reshape(len(queries), a.k).tolist()
-    out = {"build_seconds": {}, "points": [], "missing": []}
+    out = {"build_seconds": {}, "loaded": {}, "points": [], "missing": []}
     for name, fn in (("hnswlib", run_hnswlib), ("faiss", run_faiss)):
+        if name in a.skip.split(","):
+            continue
         try:
             fn(base, queries, gt, a, out)
         except ImportError as e:

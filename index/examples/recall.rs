@@ -1,13 +1,17 @@
-//! `cargo run --release -p safeauto-index --example recall -- --n 100000 --dim 128 --json`
+//! `cargo run --release -p safeauto-index --features bench --example recall -- --n 100000 --dim 128 --json`
 //!
-//! Seeded low-rank synthetic vectors (32-d latent + noise, unit rows), then `bench::recall`:
-//! recall@k / QPS / p50 / p99 for an ef sweep, build and open times, cold vs warm first query,
-//! exact scan vs bandwidth, and (with `--python`) hnswlib + FAISS in the same run.
-//! Flags: --n --dim --queries --k --ef 16,32,64 --m --ef-construction --threads --latent --noise
-//! --seed --work DIR --python PY --plot FILE.svg --json
+//! Seeded synthetic unit vectors (`--source lowrank`: 32-d latent + noise; `clusters`: 1,000
+//! overlapping anisotropic clusters), then `bench::recall`: recall@k / QPS / p50 / p99 for an ef
+//! sweep, build and open times, cold vs warm first query, exact scan vs bandwidth, the quantised
+//! scan (`--quantization i8|f16`), a rebuild under a concurrent query load (`--load-threads N`),
+//! and (with `--python`) hnswlib + FAISS in the same run.
+//! Flags: --source --n --dim --queries --k --ef 16,32,64 --m --ef-construction --threads
+//! --quantization --load-threads --load-ef --skip-peers faiss --latent --noise --seed --work DIR
+//! --python PY --plot FILE.svg --json
 
-use safeauto_index::bench::{self, synth::LowRank, RecallOptions};
-use safeauto_index::IndexParams;
+use safeauto_index::bench::{self, RecallOptions};
+use safeauto_index::synth::{Clusters, ClustersConfig, LowRank};
+use safeauto_index::{IndexParams, Quantization};
 use std::path::PathBuf;
 
 fn main() {
@@ -25,6 +29,8 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let mut params = IndexParams::default();
     let (mut work, mut python, mut plot, mut json) =
         (PathBuf::from("target/bench-recall"), None, None, false);
+    let (mut source, mut load_threads, mut load_ef, mut skip) =
+        (String::from("lowrank"), 0usize, 64usize, Vec::new());
     while let Some(flag) = a.next() {
         let mut val = || a.next().ok_or_else(|| format!("{flag} needs a value"));
         match flag.as_str() {
@@ -41,6 +47,18 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
             "--m" => params.m = val()?.parse()?,
             "--ef-construction" => params.ef_construction = val()?.parse()?,
             "--threads" => params.threads = val()?.parse()?,
+            "--source" => source = val()?,
+            "--quantization" => {
+                params.quantization = match val()?.as_str() {
+                    "none" => Quantization::None,
+                    "i8" => Quantization::I8,
+                    "f16" => Quantization::F16,
+                    other => return Err(format!("unknown quantization {other}").into()),
+                }
+            }
+            "--load-threads" => load_threads = val()?.parse()?,
+            "--load-ef" => load_ef = val()?.parse()?,
+            "--skip-peers" => skip = val()?.split(',').map(String::from).collect(),
             "--latent" => latent = val()?.parse()?,
             "--noise" => noise = val()?.parse()?,
             "--seed" => seed = val()?.parse()?,
@@ -51,9 +69,17 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
             other => return Err(format!("unknown flag {other}").into()),
         }
     }
-    let dist = LowRank::new(dim, latent, noise, seed);
-    let vectors = dist.sample(n, seed + 1);
-    let queries = dist.sample(nq, seed + 2);
+    let (vectors, queries) = match source.as_str() {
+        "lowrank" => {
+            let dist = LowRank::new(dim, latent, noise, seed);
+            (dist.sample(n, seed + 1), dist.sample(nq, seed + 2))
+        }
+        "clusters" => {
+            let dist = Clusters::new(ClustersConfig::overlapping(dim), seed);
+            (dist.sample(n, seed + 1), dist.sample(nq, seed + 2))
+        }
+        other => return Err(format!("unknown source {other} (lowrank, clusters)").into()),
+    };
     let opts = RecallOptions {
         k,
         ef_sweep,
@@ -61,6 +87,9 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         python,
         peer_script: PathBuf::from(env!("CARGO_MANIFEST_DIR"))
             .join("../benches/peers/ann_peers.py"),
+        load_threads,
+        load_ef,
+        skip_peers: skip,
     };
     let mut last = 0;
     let report = bench::recall(&vectors, &queries, dim, &params, &opts, &mut |p| {
@@ -118,6 +147,24 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
             println!(
                 "ours/{} at recall {}: {:?}",
                 r.peer, r.target_recall, r.ratio
+            );
+        }
+        if let Some(l) = &report.loaded_build {
+            println!(
+                "build under {} query threads: {:.1} s ({:.2}x the quiet build), load {:.0} QPS",
+                l.load.threads, l.build_seconds, l.slowdown, l.load.qps
+            );
+        }
+        for b in &report.build_ratios {
+            println!(
+                "build speed vs {}: quiet {:?}, under load {:?}",
+                b.peer, b.speedup, b.loaded_speedup
+            );
+        }
+        if let Some(q) = &report.quantized {
+            println!(
+                "{:?} scan {:.2} ms vs f32 {:.2} ms ({:.2}x), recall@{} {:.4}",
+                q.quantization, q.quant_best_ms, q.f32_best_ms, q.speedup, report.k, q.recall
             );
         }
     }

@@ -41,6 +41,12 @@ pub fn top_k(
     Ok(top_k_unchecked(matrix, dim, n, query, k, filter))
 }
 
+/// Whether the exact scan under `f` visits only the allowed rows (instead of scoring the whole
+/// matrix and dropping denied rows).
+pub(crate) fn is_sparse(f: &RowFilter, n: usize) -> bool {
+    f.count() < n / 8
+}
+
 pub(crate) fn top_k_unchecked(
     matrix: &[f32],
     dim: usize,
@@ -52,7 +58,7 @@ pub(crate) fn top_k_unchecked(
     let mut top = TopK::new(k);
     match filter {
         // Sparse filter: touch only the allowed rows.
-        Some(f) if f.count() < n / 8 => {
+        Some(f) if is_sparse(f, n) => {
             let dot = kernel::dot_fn();
             for r in f.iter().take_while(|&r| (r as usize) < n) {
                 let s = dot(&matrix[r as usize * dim..(r as usize + 1) * dim], query);
@@ -108,7 +114,7 @@ pub(crate) fn top_k_batch_unchecked(
     k: usize,
     filter: Option<&RowFilter>,
 ) -> Vec<Vec<Hit>> {
-    if nq <= 1 || filter.is_some_and(|f| f.count() < n / 8) {
+    if nq <= 1 || filter.is_some_and(|f| is_sparse(f, n)) {
         // GEMM does not pay for one query or for a sparse filter.
         return queries
             .chunks_exact(dim)

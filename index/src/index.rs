@@ -35,6 +35,14 @@ pub enum Plan {
     Empty,
 }
 
+/// Distances a graph walk computes per unit of beam width (measured: about 2m / 2 fresh neighbours
+/// per expansion at m 16, one expansion per beam slot and a bit; see [`Index::plan`]).
+const GRAPH_DISTANCES_PER_EF: f64 = 24.0;
+
+/// Cost of one row of a dense (whole-matrix) filtered scan relative to one random-access distance:
+/// the scan streams rows at memory bandwidth.
+const DENSE_SCAN_COST: f64 = 0.25;
+
 /// A read-only index generation backed by one mmap'ed file.
 pub struct Index {
     path: PathBuf,
@@ -320,20 +328,49 @@ impl Index {
         Ok(())
     }
 
-    /// The plan [`Index::search`] uses for this filter and `ef`. Rule: exact scan of the allowed rows
-    /// when at most `max(n/20, 2*ef*m)` rows are allowed (a scan of that many rows costs about what
-    /// a graph walk costs, and a graph walk through >95% denied nodes loses recall).
+    /// Beam width of a filtered graph walk asked for `ef`: the walk only keeps allowed rows, so a
+    /// filter keeping a fraction `s` of the rows sees about `s * ef` allowed rows among the `ef`
+    /// best it would otherwise hold; widening by `1 / sqrt(s)` (capped at `n`) keeps recall up
+    /// without the `1 / s` cost of a full widening (measured by `bench::filter`).
+    pub fn filtered_ef(&self, k: usize, ef: usize, filter: Option<&RowFilter>) -> usize {
+        let n = self.meta.count.max(1);
+        let ef = ef.max(k).max(1);
+        match filter {
+            None => ef,
+            Some(f) => {
+                let s = (f.count().min(n) as f64 / n as f64).max(1.0 / n as f64);
+                ((ef as f64 / s.sqrt()).ceil() as usize).clamp(ef, n.max(ef))
+            }
+        }
+    }
+
+    /// The plan [`Index::search`] uses for this filter and `ef`. A filtered walk keeps only
+    /// allowed rows, so it walks about `1 / s` times as far as an unfiltered walk of the same
+    /// (widened) beam `ef_w` (`s` the allowed fraction); an exact scan of the allowed rows costs
+    /// one sequential distance per allowed row, or the whole matrix once the filter is dense. The
+    /// plan is the cheaper of the two estimates.
     pub fn plan(&self, k: usize, ef: usize, filter: Option<&RowFilter>) -> Plan {
         let n = self.meta.count;
-        let ef = ef.max(k).max(1);
         let allowed = filter.map_or(n, |f| f.count().min(n));
         if allowed == 0 || k == 0 {
             return Plan::Empty;
         }
-        if filter.is_some() && allowed <= (n / 20).max(2 * ef * self.meta.params.m) {
-            return Plan::ExactFiltered;
+        let ef_w = self.filtered_ef(k, ef, filter);
+        let Some(f) = filter else {
+            return Plan::Graph { ef: ef_w };
+        };
+        let s = allowed as f64 / n.max(1) as f64;
+        let graph_cost = GRAPH_DISTANCES_PER_EF * ef_w as f64 / s;
+        let exact_cost = if crate::flat::is_sparse(f, n) {
+            allowed as f64
+        } else {
+            n as f64 * DENSE_SCAN_COST
+        };
+        if exact_cost <= graph_cost {
+            Plan::ExactFiltered
+        } else {
+            Plan::Graph { ef: ef_w }
         }
-        Plan::Graph { ef }
     }
 
     /// Approximate top-`k` by cosine (best first). Returns `min(k, allowed rows)` hits: if a
@@ -345,36 +382,46 @@ impl Index {
         ef: usize,
         filter: Option<&RowFilter>,
     ) -> Result<Vec<Hit>, IndexError> {
-        self.check_query(query, 1)?;
         let plan = self.plan(k, ef, filter);
-        let hits = match plan {
+        let hits = self.search_planned(query, k, plan, filter)?;
+        if let Plan::Graph { .. } = plan {
+            let allowed = filter.map_or(self.len(), |f| f.count().min(self.len()));
+            if hits.len() < k.min(allowed) {
+                tracing::debug!(
+                    got = hits.len(),
+                    k,
+                    "filtered graph walk short; exact fallback"
+                );
+                return Ok(self.exact_unchecked(query, k, filter));
+            }
+        }
+        Ok(hits)
+    }
+
+    /// Top-`k` by exactly the given plan (no fallback): for benchmarks and callers that plan
+    /// themselves. A graph walk may return fewer than `k` hits under a selective filter.
+    pub fn search_planned(
+        &self,
+        query: &[f32],
+        k: usize,
+        plan: Plan,
+        filter: Option<&RowFilter>,
+    ) -> Result<Vec<Hit>, IndexError> {
+        self.check_query(query, 1)?;
+        Ok(match plan {
             Plan::Empty => Vec::new(),
             Plan::ExactFiltered => self.exact_unchecked(query, k, filter),
-            Plan::Graph { ef } => {
-                let hits = knn(
-                    &self.graph(),
-                    &self.space(),
-                    query,
-                    self.meta.entry_point,
-                    self.meta.max_level,
-                    k,
-                    ef,
-                    filter,
-                );
-                let allowed = filter.map_or(self.len(), |f| f.count().min(self.len()));
-                if hits.len() < k.min(allowed) {
-                    tracing::debug!(
-                        got = hits.len(),
-                        k,
-                        "filtered graph walk short; exact fallback"
-                    );
-                    self.exact_unchecked(query, k, filter)
-                } else {
-                    hits
-                }
-            }
-        };
-        Ok(hits)
+            Plan::Graph { ef } => knn(
+                &self.graph(),
+                &self.space(),
+                query,
+                self.meta.entry_point,
+                self.meta.max_level,
+                k,
+                ef,
+                filter,
+            ),
+        })
     }
 
     fn exact_unchecked(&self, query: &[f32], k: usize, filter: Option<&RowFilter>) -> Vec<Hit> {

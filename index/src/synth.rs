@@ -92,16 +92,17 @@ pub struct ClustersConfig {
 }
 
 impl ClustersConfig {
-    /// The bench's overlapping-clusters set: 1,000 clusters whose spread is about the distance
-    /// between neighbouring centres, so clusters overlap and a query's true neighbours come from
-    /// several of them. At 100k x 128 every HNSW library needs ef in the hundreds for recall@10 0.95.
+    /// The bench's overlapping-clusters set: 1,000 clusters, each elongated along 8 directions of
+    /// its own, under isotropic noise larger than the centres (norm 1.7 against 1), so clusters
+    /// overlap heavily and neighbourhoods are high-dimensional. Tuned so that at 100k x 128
+    /// hnswlib (M 16, ef_construction 200) needs ef 384 for recall@10 0.95.
     pub fn overlapping(dim: usize) -> Self {
         ClustersConfig {
             dim,
             clusters: 1000,
             rank: 8,
-            spread: 0.45,
-            noise: 0.35,
+            spread: 0.6,
+            noise: 1.7,
         }
     }
 }

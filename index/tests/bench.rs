@@ -9,8 +9,9 @@ use std::path::PathBuf;
 const FAKE_PEER: &str = r#"
 import argparse, json, os
 ap = argparse.ArgumentParser()
-for f in ("--dir", "--out", "--ef"): ap.add_argument(f)
-for f in ("--dim", "--k", "--m", "--ef-construction"): ap.add_argument(f, type=int)
+for f in ("--dir", "--out", "--ef", "--skip"): ap.add_argument(f)
+for f in ("--dim", "--k", "--m", "--ef-construction", "--load-threads", "--load-ef"):
+    ap.add_argument(f, type=int)
 a = ap.parse_args()
 n_q = os.path.getsize(os.path.join(a.dir, "queries.f32")) // (4 * a.dim)
 assert os.path.getsize(os.path.join(a.dir, "gt.u32")) == 4 * a.k * n_q
@@ -43,6 +44,7 @@ fn recall_harness_reports_a_monotone_sweep_and_peer_ratios() {
         work_dir: dir.path().join("work"),
         python: Some(python),
         peer_script: script,
+        ..Default::default()
     };
     let params = IndexParams {
         threads: 1,

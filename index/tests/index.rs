@@ -101,7 +101,8 @@ fn filters_and_tombstones_are_honoured_and_k_returned_when_available() {
 #[test]
 fn filtered_graph_walk_that_comes_up_short_still_returns_k() {
     let dir = tempfile::tempdir().unwrap();
-    let v = data(3000, 3);
+    let n = 20_000;
+    let v = data(n, 3);
     let p = dir.path().join("s.sai");
     build_small(
         &p,
@@ -114,13 +115,13 @@ fn filtered_graph_walk_that_comes_up_short_still_returns_k() {
         },
     );
     let idx = Index::open(&p).unwrap();
-    // Allow the 450 rows *farthest* from the query: above the exact-plan threshold for this
-    // tiny ef, so the graph walk runs and must fall back when it finds fewer than k.
+    // Allow the half of the rows *farthest* from the query: dense enough that the planner walks
+    // the graph, and every row near the query is denied, so the walk has to get through them.
     let q = &data(1, 8)[..];
     let far: Vec<u32> = {
         let mut all = idx.exact(q, idx.len(), None).unwrap();
         all.reverse();
-        all.iter().take(450).map(|h| h.row).collect()
+        all.iter().take(n / 2).map(|h| h.row).collect()
     };
     let mut f = RowFilter::none(idx.len());
     far.iter().for_each(|&r| f.allow(r));
@@ -128,6 +129,10 @@ fn filtered_graph_walk_that_comes_up_short_still_returns_k() {
     let hits = idx.search(q, 50, 1, Some(&f)).unwrap();
     assert_eq!(hits.len(), 50);
     assert!(hits.iter().all(|h| f.contains(h.row)));
+    // Fewer allowed rows than k: exactly those come back.
+    let mut three = RowFilter::none(idx.len());
+    far.iter().take(3).for_each(|&r| three.allow(r));
+    assert_eq!(idx.search(q, 50, 1, Some(&three)).unwrap().len(), 3);
 }
 
 #[test]
@@ -315,4 +320,73 @@ fn parallel_build_self_queries_nearly_all_succeed() {
         "{} of 4000 rows missed: {miss:?}",
         miss.len()
     );
+}
+
+/// A seeded random filter keeping `keep` of `n` rows.
+fn random_allow(n: usize, keep: usize, seed: u64) -> RowFilter {
+    let mut f = RowFilter::none(n);
+    let mut rng = safeauto_index::synth::rng(seed);
+    for r in rand::seq::index::sample(&mut rng, n, keep) {
+        f.allow(r as u32);
+    }
+    f
+}
+
+/// Filtered search at 50%, 10%, 1% and 0.1% of the rows: only allowed rows come back, as many as
+/// exist up to k, and recall@10 against the exact filtered scan is at least 0.95 for the planned
+/// search and for the widened graph walk forced at every selectivity the planner walks.
+#[test]
+fn filtered_search_keeps_recall_and_only_allowed_rows_at_every_selectivity() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = 20_000;
+    let v = data(n, 21);
+    let p = dir.path().join("sel.sai");
+    build_small(
+        &p,
+        &v,
+        &IndexParams {
+            threads: 1,
+            ..Default::default()
+        },
+    );
+    let idx = Index::open_verified(&p).unwrap();
+    let qs = data(100, 22);
+    let (k, ef) = (10, 64);
+    for (i, s) in [0.5, 0.1, 0.01, 0.001].into_iter().enumerate() {
+        let keep = ((s * n as f64) as usize).max(1);
+        let f = random_allow(n, keep, 30 + i as u64);
+        let graph = Plan::Graph {
+            ef: idx.filtered_ef(k, ef, Some(&f)),
+        };
+        assert!(idx.filtered_ef(k, ef, Some(&f)) >= ef);
+        let (mut hit_p, mut hit_g, mut want) = (0, 0, 0);
+        for q in qs.chunks_exact(DIM) {
+            let truth: Vec<u32> = idx
+                .exact(q, k, Some(&f))
+                .unwrap()
+                .iter()
+                .map(|h| h.row)
+                .collect();
+            assert_eq!(truth.len(), k.min(keep));
+            want += truth.len();
+            let planned = idx.search(q, k, ef, Some(&f)).unwrap();
+            assert_eq!(planned.len(), k.min(keep), "keep {s}");
+            let walked = idx.search_planned(q, k, graph, Some(&f)).unwrap();
+            for h in planned.iter().chain(&walked) {
+                assert!(f.contains(h.row), "keep {s}: row {} is not allowed", h.row);
+            }
+            hit_p += planned.iter().filter(|h| truth.contains(&h.row)).count();
+            hit_g += walked.iter().filter(|h| truth.contains(&h.row)).count();
+        }
+        let (rp, rg) = (hit_p as f64 / want as f64, hit_g as f64 / want as f64);
+        assert!(rp >= 0.95, "keep {s}: planned recall {rp}");
+        if matches!(idx.plan(k, ef, Some(&f)), Plan::Graph { .. }) {
+            assert!(rg >= 0.95, "keep {s}: graph recall {rg}");
+        }
+    }
+    // The planner walks the graph for a mild filter and scans the rows of a very selective one.
+    let mild = random_allow(n, n / 2, 1);
+    assert!(matches!(idx.plan(k, ef, Some(&mild)), Plan::Graph { .. }));
+    let tight = random_allow(n, n / 1000, 2);
+    assert_eq!(idx.plan(k, ef, Some(&tight)), Plan::ExactFiltered);
 }

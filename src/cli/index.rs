@@ -78,9 +78,10 @@ pub fn build_index(
 #[derive(Args, Debug)]
 pub struct RecallArgs {
     /// Where the vectors come from: `synth` (BDD-X-shaped experiences with video, baseline
-    /// unified embedding, random projection to --dim), `lowrank` (a seeded low-rank Gaussian) or
-    /// `file` (--vectors).
-    #[arg(long, default_value = "synth", value_parser = ["synth", "lowrank", "file"])]
+    /// unified embedding, random projection to --dim), `lowrank` (a seeded low-rank Gaussian),
+    /// `clusters` (1,000 overlapping anisotropic Gaussian clusters, a hard set) or `file`
+    /// (--vectors).
+    #[arg(long, default_value = "synth", value_parser = ["synth", "lowrank", "clusters", "file"])]
     source: String,
     #[arg(long, default_value_t = 100_000)]
     n: usize,
@@ -101,6 +102,16 @@ pub struct RecallArgs {
     ef: Vec<usize>,
     #[command(flatten)]
     index: IndexArgs,
+    /// Rebuild the index while this many threads query the first build (a server rebuilding
+    /// while it serves); the peers get the same load. 0: no rebuild.
+    #[arg(long, default_value_t = 0)]
+    load_threads: usize,
+    /// Beam width of the load's queries.
+    #[arg(long, default_value_t = 64)]
+    load_ef: usize,
+    /// Peer libraries to leave out (`faiss`, `hnswlib`), comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    skip_peers: Vec<String>,
     /// A Python with hnswlib and faiss-cpu: runs the peers on the same data in the same run
     /// (see benches/peers/README.md).
     #[arg(long)]
@@ -233,6 +244,10 @@ pub fn bench_recall(a: RecallArgs) -> Result<(), CliError> {
     let mut all = match a.source.as_str() {
         "synth" => synth_vectors(total, a.dim, a.seed)?,
         "lowrank" => bench::synth::LowRank::new(a.dim, 32, 0.5, a.seed).sample(total, a.seed + 1),
+        "clusters" => {
+            bench::synth::Clusters::new(bench::synth::ClustersConfig::overlapping(a.dim), a.seed)
+                .sample(total, a.seed + 1)
+        }
         _ => {
             let p = a
                 .vectors
@@ -260,6 +275,9 @@ pub fn bench_recall(a: RecallArgs) -> Result<(), CliError> {
         work_dir: a.work.clone(),
         python: a.python.clone(),
         peer_script: PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("benches/peers/ann_peers.py"),
+        load_threads: a.load_threads,
+        load_ef: a.load_ef,
+        skip_peers: a.skip_peers.clone(),
     };
     let n = all.len() / a.dim;
     let bar = Progress::new(n as u64, "build");
@@ -300,6 +318,26 @@ pub fn bench_recall(a: RecallArgs) -> Result<(), CliError> {
                 r.ours_qps.map(|x| x.round()),
                 r.peer_qps.map(|x| x.round()),
                 r.ratio.map(|x| (x * 100.0).round() / 100.0)
+            ));
+        }
+        if let Some(l) = &report.loaded_build {
+            s.push_str(&format!(
+                "build under {} query threads: {:.1} s ({:.2}x the quiet build), load {:.0} QPS\n",
+                l.load.threads, l.build_seconds, l.slowdown, l.load.qps
+            ));
+        }
+        for b in &report.build_ratios {
+            s.push_str(&format!(
+                "build speed vs {}: quiet {:?}, under load {:?}\n",
+                b.peer,
+                b.speedup.map(|x| (x * 100.0).round() / 100.0),
+                b.loaded_speedup.map(|x| (x * 100.0).round() / 100.0)
+            ));
+        }
+        if let Some(q) = &report.quantized {
+            s.push_str(&format!(
+                "{:?} scan {:.2} ms vs f32 {:.2} ms ({:.2}x), recall@{} after re-scoring {:.4}\n",
+                q.quantization, q.quant_best_ms, q.f32_best_ms, q.speedup, report.k, q.recall
             ));
         }
         s.push_str(&format!("plot: {}", a.plot.display()));

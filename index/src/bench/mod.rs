@@ -4,16 +4,26 @@
 //! [`recall()`] builds an index in a work directory, measures recall@k against exact ground truth
 //! for an `ef` sweep (QPS, p50/p99, one search thread), open/verify time, cold vs warm first-query
 //! latency, exact-scan time against the measured read bandwidth, and optionally runs the Python
-//! peers (hnswlib, FAISS) on the same vectors and queries in the same run.
+//! peers (hnswlib, FAISS) on the same vectors and queries in the same run. With
+//! [`RecallOptions::load_threads`] it also rebuilds the index while that many threads query the
+//! first build ([`load`]), and the peer script does the same with its own library, so the report
+//! compares build times both quiet and under the same concurrent query load. With a quantised
+//! index it times the quantised scan against the f32 scan and measures its recall.
+//! [`filter()`] measures filtered search against an exact filtered scan across selectivities.
 
+pub mod filter;
+pub mod load;
 pub mod peers;
 pub mod plot;
 /// The data generators, here too so bench callers find everything under one path.
 pub use crate::synth;
 
+pub use filter::{filter, FilterOptions, FilterPoint, FilterReport};
+
 use crate::error::IndexError;
 use crate::index::Index;
-use crate::params::IndexParams;
+use crate::kernel::Isa;
+use crate::params::{IndexParams, Quantization};
 use crate::topk::Hit;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -65,6 +75,45 @@ pub struct PeerRatio {
     pub ratio: Option<f64>,
 }
 
+/// The same build repeated while a query load runs on the first one.
+#[derive(Debug, Clone, Serialize)]
+pub struct LoadedBuild {
+    pub build_seconds: f64,
+    pub insert_seconds: f64,
+    pub load: load::LoadStats,
+    /// `build_seconds` over the quiet build's.
+    pub slowdown: f64,
+}
+
+/// Build time of a peer against ours, quiet and under load (speedup > 1: ours is faster).
+#[derive(Debug, Clone, Serialize)]
+pub struct BuildRatio {
+    pub peer: String,
+    pub ours_seconds: f64,
+    pub peer_seconds: Option<f64>,
+    /// `peer_seconds / ours_seconds`.
+    pub speedup: Option<f64>,
+    pub ours_loaded_seconds: Option<f64>,
+    pub peer_loaded_seconds: Option<f64>,
+    pub loaded_speedup: Option<f64>,
+}
+
+/// The quantised scan against the f32 scan, both exact top-k over every row, timed on the same
+/// queries alternately (best and median of up to 20 queries each).
+#[derive(Debug, Clone, Serialize)]
+pub struct QuantScan {
+    pub quantization: Quantization,
+    pub f32_best_ms: f64,
+    pub f32_median_ms: f64,
+    pub quant_best_ms: f64,
+    pub quant_median_ms: f64,
+    /// `f32_best_ms / quant_best_ms`.
+    pub speedup: f64,
+    /// recall@k of the quantised scan (after the f32 re-score) against the exact f32 top-k,
+    /// over all queries.
+    pub recall: f64,
+}
+
 /// Everything `bench recall` reports.
 #[derive(Debug, Clone, Serialize)]
 pub struct RecallReport {
@@ -72,15 +121,20 @@ pub struct RecallReport {
     pub dim: usize,
     pub queries: usize,
     pub k: usize,
+    /// Instruction set of the distance kernels on this machine.
+    pub kernel: Isa,
     pub build: crate::BuildReport,
+    pub loaded_build: Option<LoadedBuild>,
     pub index_bytes: u64,
     pub open_ms: f64,
     pub verify_ms: f64,
     pub first_query: FirstQuery,
     pub exact: ExactScan,
+    pub quantized: Option<QuantScan>,
     pub sweep: Vec<SweepPoint>,
     pub peers: Option<peers::PeerResults>,
     pub ratios: Vec<PeerRatio>,
+    pub build_ratios: Vec<BuildRatio>,
 }
 
 /// Options of [`recall()`].
@@ -93,6 +147,28 @@ pub struct RecallOptions {
     /// Run the peer script with this Python (None: skip peers).
     pub python: Option<PathBuf>,
     pub peer_script: PathBuf,
+    /// Threads querying the first build while the index is built a second time (0: no second
+    /// build). The peers get the same load on their own first build.
+    pub load_threads: usize,
+    /// Beam width of the load's queries.
+    pub load_ef: usize,
+    /// Peer libraries not to run (`faiss`, `hnswlib`).
+    pub skip_peers: Vec<String>,
+}
+
+impl Default for RecallOptions {
+    fn default() -> Self {
+        RecallOptions {
+            k: 10,
+            ef_sweep: vec![16, 24, 32, 48, 64, 96, 128, 192, 256],
+            work_dir: PathBuf::from("target/bench-recall"),
+            python: None,
+            peer_script: PathBuf::from("benches/peers/ann_peers.py"),
+            load_threads: 0,
+            load_ef: 64,
+            skip_peers: Vec::new(),
+        }
+    }
 }
 
 /// Passes per ef point; the fastest counts (peers do the same).
@@ -261,21 +337,55 @@ pub fn recall(
             p99_us: percentile(&lat, 0.99),
         });
     }
+    let quantized = match params.quantization {
+        Quantization::None => None,
+        q => Some(quant_scan(&idx, queries, dim, k, &truth, q)?),
+    };
     let index_bytes = idx.file_bytes();
     drop(idx);
+
+    let loaded_build = if opts.load_threads > 0 {
+        let again = opts.work_dir.join("bench-loaded.sai");
+        let ids: Vec<String> = (0..n).map(|i| i.to_string()).collect();
+        let (rebuilt, load) = load::with_query_load(
+            &path,
+            queries,
+            dim,
+            k,
+            opts.load_ef,
+            opts.load_threads,
+            || crate::build(&again, vectors, dim, &ids, params, &mut |_| {}),
+        )?;
+        let rebuilt = rebuilt?;
+        // Best effort: the second file only existed to be timed.
+        let _ = std::fs::remove_file(&again);
+        Some(LoadedBuild {
+            build_seconds: rebuilt.build_seconds,
+            insert_seconds: rebuilt.insert_seconds,
+            load,
+            slowdown: rebuilt.build_seconds / build.build_seconds,
+        })
+    } else {
+        None
+    };
 
     let peers = match &opts.python {
         Some(py) => Some(peers::run(
             py,
             &opts.peer_script,
             &opts.work_dir,
-            vectors,
-            queries,
-            dim,
-            &truth,
-            k,
-            params,
-            &opts.ef_sweep,
+            &peers::PeerInput {
+                vectors,
+                queries,
+                dim,
+                truth: &truth,
+                k,
+                params,
+                ef_sweep: &opts.ef_sweep,
+                load_threads: opts.load_threads,
+                load_ef: opts.load_ef,
+                skip: &opts.skip_peers,
+            },
         )?),
         None => None,
     };
@@ -283,12 +393,18 @@ pub fn recall(
         .as_ref()
         .map(|p| ratios(&sweep, p))
         .unwrap_or_default();
+    let build_ratios = peers
+        .as_ref()
+        .map(|p| build_ratios(&build, loaded_build.as_ref(), p))
+        .unwrap_or_default();
     Ok(RecallReport {
         n,
         dim,
         queries: nq,
         k,
+        kernel: crate::kernel::isa(),
         build,
+        loaded_build,
         index_bytes,
         open_ms,
         verify_ms,
@@ -304,10 +420,73 @@ pub fn recall(
             ratio_to_bound: single_ms / bound_ms,
             batch_ms_per_query,
         },
+        quantized,
         sweep,
         peers,
         ratios,
+        build_ratios,
     })
+}
+
+/// Times the quantised and the f32 exact scan alternately on up to 20 queries and measures the
+/// quantised scan's recall over all of them.
+fn quant_scan(
+    idx: &Index,
+    queries: &[f32],
+    dim: usize,
+    k: usize,
+    truth: &[Vec<Hit>],
+    quantization: Quantization,
+) -> Result<QuantScan, IndexError> {
+    let (mut f, mut q) = (Vec::new(), Vec::new());
+    for qv in queries.chunks_exact(dim).take(20) {
+        let t = Instant::now();
+        std::hint::black_box(idx.exact(qv, k, None)?);
+        f.push(ms(t));
+        let t = Instant::now();
+        std::hint::black_box(idx.scan_quantized(qv, k, None)?);
+        q.push(ms(t));
+    }
+    f.sort_by(f64::total_cmp);
+    q.sort_by(f64::total_cmp);
+    let mut got = Vec::with_capacity(truth.len());
+    for qv in queries.chunks_exact(dim) {
+        got.push(idx.scan_quantized(qv, k, None)?);
+    }
+    Ok(QuantScan {
+        quantization,
+        f32_best_ms: f[0],
+        f32_median_ms: percentile(&f, 0.5),
+        quant_best_ms: q[0],
+        quant_median_ms: percentile(&q, 0.5),
+        speedup: f[0] / q[0],
+        recall: recall_of(&got, truth, k),
+    })
+}
+
+fn build_ratios(
+    ours: &crate::BuildReport,
+    loaded: Option<&LoadedBuild>,
+    peers: &peers::PeerResults,
+) -> Vec<BuildRatio> {
+    let ratio = |a: Option<f64>, b: Option<f64>| a.zip(b).map(|(p, o)| p / o);
+    peers
+        .build_seconds
+        .iter()
+        .map(|(lib, &secs)| {
+            let ours_loaded = loaded.map(|l| l.build_seconds);
+            let peer_loaded = peers.loaded.get(lib).map(|l| l.build_seconds);
+            BuildRatio {
+                peer: lib.clone(),
+                ours_seconds: ours.build_seconds,
+                peer_seconds: Some(secs),
+                speedup: Some(secs / ours.build_seconds),
+                ours_loaded_seconds: ours_loaded,
+                peer_loaded_seconds: peer_loaded,
+                loaded_speedup: ratio(peer_loaded, ours_loaded),
+            }
+        })
+        .collect()
 }
 
 /// Best QPS among points reaching `target` recall.

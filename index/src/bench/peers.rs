@@ -17,10 +17,24 @@ pub struct PeerPoint {
     pub qps: f64,
 }
 
+/// A peer's second build, run while its own first build served the query load.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PeerLoaded {
+    pub build_seconds: f64,
+    pub threads: usize,
+    pub ef: usize,
+    /// Queries the load answered during the build.
+    pub queries: u64,
+    pub qps: f64,
+}
+
 /// Peer build times and sweep points.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PeerResults {
     pub build_seconds: std::collections::BTreeMap<String, f64>,
+    /// Builds under the concurrent query load, by library (only with a load).
+    #[serde(default)]
+    pub loaded: std::collections::BTreeMap<String, PeerLoaded>,
     pub points: Vec<PeerPoint>,
     /// Libraries the script could not import.
     pub missing: Vec<String>,
@@ -38,20 +52,43 @@ fn write(path: &Path, bytes: &[u8]) -> Result<(), IndexError> {
     std::fs::write(path, bytes).map_err(|e| IndexError::io(path, e))
 }
 
+/// What the peers run on, and how.
+pub struct PeerInput<'a> {
+    pub vectors: &'a [f32],
+    pub queries: &'a [f32],
+    pub dim: usize,
+    /// Exact top-k per query (at least `k` hits each).
+    pub truth: &'a [Vec<Hit>],
+    pub k: usize,
+    /// M and ef_construction are passed on.
+    pub params: &'a IndexParams,
+    pub ef_sweep: &'a [usize],
+    /// Threads querying a peer's first build during its second (0: no second build).
+    pub load_threads: usize,
+    pub load_ef: usize,
+    /// Libraries the script should not run.
+    pub skip: &'a [String],
+}
+
 /// Writes raw little-endian inputs to `work_dir` and runs the script with `python`.
-#[allow(clippy::too_many_arguments)]
 pub fn run(
     python: &Path,
     script: &Path,
     work_dir: &Path,
-    vectors: &[f32],
-    queries: &[f32],
-    dim: usize,
-    truth: &[Vec<Hit>],
-    k: usize,
-    params: &IndexParams,
-    ef_sweep: &[usize],
+    input: &PeerInput,
 ) -> Result<PeerResults, IndexError> {
+    let PeerInput {
+        vectors,
+        queries,
+        dim,
+        truth,
+        k,
+        params,
+        ef_sweep,
+        load_threads,
+        load_ef,
+        skip,
+    } = *input;
     write(&work_dir.join("base.f32"), bytes_of(vectors))?;
     write(&work_dir.join("queries.f32"), bytes_of(queries))?;
     let gt: Vec<u32> = truth
@@ -75,6 +112,9 @@ pub fn run(
         .args(["--m", &params.m.to_string()])
         .args(["--ef-construction", &params.ef_construction.to_string()])
         .args(["--ef", &ef.join(",")])
+        .args(["--load-threads", &load_threads.to_string()])
+        .args(["--load-ef", &load_ef.to_string()])
+        .args(["--skip", &skip.join(",")])
         .arg("--out")
         .arg(&out_path)
         .status()
