@@ -29,11 +29,14 @@ LOAD_BATCH = 50
 
 def with_load(search, queries, threads, work):
     """Runs work() while `threads` threads call search(batch) on consecutive query batches;
-    returns (work's seconds, queries answered during it)."""
+    returns (work's seconds, work's CPU seconds, queries answered during it). The work's CPU
+    time is the process's less the load threads' own."""
     stop = threading.Event()
     served = [0] * threads
+    load_cpu = [0.0] * threads
 
     def loop(t):
+        c0 = time.thread_time()
         i = t * len(queries) // max(threads, 1)
         while not stop.is_set():
             lo = i % len(queries)
@@ -41,8 +44,10 @@ def with_load(search, queries, threads, work):
             search(batch)
             served[t] += len(batch)
             i += len(batch)
+        load_cpu[t] = time.thread_time() - c0
 
     workers = [threading.Thread(target=loop, args=(t,)) for t in range(threads)]
+    p0 = time.process_time()
     for w in workers:
         w.start()
     t0 = time.perf_counter()
@@ -51,7 +56,8 @@ def with_load(search, queries, threads, work):
     stop.set()
     for w in workers:
         w.join()
-    return secs, sum(served)
+    cpu = time.process_time() - p0 - sum(load_cpu)
+    return secs, cpu, sum(served)
 
 
 def build_hnswlib(base, a):
@@ -68,30 +74,33 @@ def build_hnswlib(base, a):
 def run_hnswlib(base, queries, gt, a, out):
     import hnswlib  # noqa: F401 (ImportError here means: skip the library)
 
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     p = build_hnswlib(base, a)
     out["build_seconds"]["hnswlib"] = time.perf_counter() - t
+    out["build_cpu_seconds"]["hnswlib"] = time.process_time() - c
     p.set_num_threads(1)
     for ef in a.ef:
         p.set_ef(max(ef, a.k))
-        dt = float("inf")
+        dt, cpu = float("inf"), float("inf")
         for _ in range(RUNS):
             f = []
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             for q in queries:
                 labels, _ = p.knn_query(q, k=a.k)
                 f.append(labels[0])
             el = time.perf_counter() - t
+            cpu = min(cpu, time.thread_time() - c)
             if el < dt:
                 dt, found = el, f
         out["points"].append({"library": "hnswlib", "ef": ef, "recall": recall(found, gt, a.k),
-                              "qps": len(queries) / dt})
+                              "qps": len(queries) / dt, "cpu_qps": len(queries) / cpu})
         print(f"hnswlib ef={ef} {out['points'][-1]}", file=sys.stderr)
     if a.load_threads > 0:
         p.set_ef(max(a.load_ef, a.k))
-        secs, served = with_load(lambda b: p.knn_query(b, k=a.k, num_threads=1), queries,
-                                 a.load_threads, lambda: build_hnswlib(base, a))
-        out["loaded"]["hnswlib"] = {"build_seconds": secs, "threads": a.load_threads,
+        secs, cpu, served = with_load(lambda b: p.knn_query(b, k=a.k, num_threads=1), queries,
+                                      a.load_threads, lambda: build_hnswlib(base, a))
+        out["loaded"]["hnswlib"] = {"build_seconds": secs, "build_cpu_seconds": cpu,
+                                    "threads": a.load_threads,
                                     "ef": a.load_ef, "queries": served, "qps": served / secs}
         print(f"hnswlib loaded build {out['loaded']['hnswlib']}", file=sys.stderr)
 
@@ -103,24 +112,26 @@ def run_faiss(base, queries, gt, a, out):
     idx = faiss.IndexHNSWFlat(dim, a.m, faiss.METRIC_INNER_PRODUCT)
     idx.hnsw.efConstruction = a.ef_construction
     faiss.omp_set_num_threads(os.cpu_count() or 1)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     idx.add(base)
     out["build_seconds"]["faiss-hnsw"] = time.perf_counter() - t
+    out["build_cpu_seconds"]["faiss-hnsw"] = time.process_time() - c
     faiss.omp_set_num_threads(1)
     for ef in a.ef:
         idx.hnsw.efSearch = max(ef, a.k)
-        dt = float("inf")
+        dt, cpu = float("inf"), float("inf")
         for _ in range(RUNS):
             f = []
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             for q in queries:
                 _, labels = idx.search(q.reshape(1, -1), a.k)
                 f.append(labels[0])
             el = time.perf_counter() - t
+            cpu = min(cpu, time.thread_time() - c)
             if el < dt:
                 dt, found = el, f
         out["points"].append({"library": "faiss-hnsw", "ef": ef, "recall": recall(found, gt, a.k),
-                              "qps": len(queries) / dt})
+                              "qps": len(queries) / dt, "cpu_qps": len(queries) / cpu})
         print(f"faiss ef={ef} {out['points'][-1]}", file=sys.stderr)
 
 
@@ -140,7 +151,7 @@ def main():
     base = np.fromfile(os.path.join(a.dir, "base.f32"), dtype="<f4").reshape(-1, a.dim)
     queries = np.fromfile(os.path.join(a.dir, "queries.f32"), dtype="<f4").reshape(-1, a.dim)
     gt = np.fromfile(os.path.join(a.dir, "gt.u32"), dtype="<u4").reshape(len(queries), a.k).tolist()
-    out = {"build_seconds": {}, "loaded": {}, "points": [], "missing": []}
+    out = {"build_seconds": {}, "build_cpu_seconds": {}, "loaded": {}, "points": [], "missing": []}
     for name, fn in (("hnswlib", run_hnswlib), ("faiss", run_faiss)):
         if name in a.skip.split(","):
             continue

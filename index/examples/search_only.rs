@@ -1,8 +1,11 @@
 //! Search-only timing on an index that `examples/recall.rs` already built (no rebuild), for quick
 //! A/B runs of the search loop:
-//! `cargo run --release -p safeauto-index --example search_only -- DIR [ef,ef,..] [passes]`
-//! DIR holds `bench.sai`, `queries.f32` and `gt.u32` (k = 10) as the recall harness writes them.
+//! `cargo run --release -p safeauto-index --features bench --example search_only -- DIR [ef,ef,..] [passes] [INDEX]`
+//! DIR holds `bench.sai`, `queries.f32` and `gt.u32` (k = 10) as the recall harness writes them
+//! with peers; INDEX (default `DIR/bench.sai`) may be another build over the same vectors, e.g.
+//! one with an i8 copy. Prints wall and CPU-time QPS.
 
+use safeauto_index::bench::thread_cpu_seconds as thread_cpu;
 use safeauto_index::Index;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -24,7 +27,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .map(str::parse)
         .collect::<Result<_, _>>()?;
     let passes: usize = a.next().map_or(Ok(3), |s| s.parse())?;
-    let idx = Index::open_verified(dir.join("bench.sai"))?;
+    let index = a
+        .next()
+        .map_or_else(|| dir.join("bench.sai"), PathBuf::from);
+    let idx = Index::open_verified(index)?;
     let q = read_f32(&dir.join("queries.f32"))?;
     let gt: Vec<u32> = std::fs::read(dir.join("gt.u32"))?
         .chunks_exact(4)
@@ -33,9 +39,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (dim, k) = (idx.dim(), 10);
     let nq = q.len() / dim;
     for ef in efs {
-        let (mut best, mut hit) = (f64::INFINITY, 0usize);
+        let (mut best, mut best_cpu, mut hit) = (f64::INFINITY, f64::INFINITY, 0usize);
         for _ in 0..passes {
             hit = 0;
+            let c = thread_cpu();
             let t = Instant::now();
             for (qi, qv) in q.chunks_exact(dim).enumerate() {
                 let hits = idx.search(qv, k, ef, None)?;
@@ -43,11 +50,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 hit += hits.iter().filter(|h| truth.contains(&h.row)).count();
             }
             best = best.min(t.elapsed().as_secs_f64());
+            best_cpu = best_cpu.min(thread_cpu() - c);
         }
         println!(
-            "ef {ef:4} recall {:.4} qps {:8.0}",
+            "ef {ef:4} recall {:.4} qps {:8.0} cpu_qps {:8.0}",
             hit as f64 / (nq * k) as f64,
-            nq as f64 / best
+            nq as f64 / best,
+            nq as f64 / best_cpu
         );
     }
     Ok(())

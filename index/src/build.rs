@@ -158,12 +158,23 @@ pub fn build(
         .num_threads(params.threads)
         .build()
         .map_err(|e| IndexError::invalid("threads", e.to_string()))?;
+    // The i8 codes exist before the graph: construction scores with them.
+    let (i8_codes, i8_scales, f16_bits) = match params.quantization {
+        Quantization::None => (Vec::new(), Vec::new(), Vec::new()),
+        Quantization::I8 => {
+            let (c, s) = quant::encode_i8(vectors, dim);
+            (c, s, Vec::new())
+        }
+        Quantization::F16 => (Vec::new(), Vec::new(), quant::encode_f16(vectors)),
+    };
+    let codes =
+        (params.quantization == Quantization::I8).then_some((&i8_codes[..], &i8_scales[..]));
     let done = AtomicUsize::new(0);
     let finished = AtomicBool::new(false);
     let threads = pool.current_num_threads();
     let mut graph = std::thread::scope(|s| {
         let worker = s.spawn(|| {
-            let g = pool.install(|| gbuild::build(vectors, dim, &cfg, threads, &done));
+            let g = pool.install(|| gbuild::build(vectors, dim, codes, &cfg, threads, &done));
             finished.store(true, Ordering::Release);
             g
         });
@@ -204,14 +215,6 @@ pub fn build(
     let t2 = Instant::now();
     let flat = layout::flatten(&graph.links);
     drop(graph.links);
-    let (i8_codes, i8_scales, f16_bits) = match params.quantization {
-        Quantization::None => (Vec::new(), Vec::new(), Vec::new()),
-        Quantization::I8 => {
-            let (c, s) = quant::encode_i8(vectors, dim);
-            (c, s, Vec::new())
-        }
-        Quantization::F16 => (Vec::new(), Vec::new(), quant::encode_f16(vectors)),
-    };
     let mut meta = IndexMeta {
         format_version: format::VERSION,
         dim,

@@ -13,7 +13,7 @@ use crate::error::IndexError;
 use crate::filter::RowFilter;
 use crate::format::{self, Kind, Section, KINDS};
 use crate::graph::layout::FlatGraph;
-use crate::graph::search::{knn, Space};
+use crate::graph::search::{knn, F32Query, I8Query, Space};
 use crate::params::{IndexMeta, Quantization};
 use crate::quant::{self, QuantView};
 use crate::topk::Hit;
@@ -411,17 +411,32 @@ impl Index {
         Ok(match plan {
             Plan::Empty => Vec::new(),
             Plan::ExactFiltered => self.exact_unchecked(query, k, filter),
-            Plan::Graph { ef } => knn(
-                &self.graph(),
-                &self.space(),
-                query,
-                self.meta.entry_point,
-                self.meta.max_level,
-                k,
-                ef,
-                filter,
-            ),
+            Plan::Graph { ef } => self.walk(query, k, ef, filter),
         })
+    }
+
+    /// The graph walk: over the i8 codes (a quarter of the memory traffic) with the beam
+    /// re-scored in f32 where the index has them, else over the f32 rows.
+    fn walk(&self, query: &[f32], k: usize, ef: usize, filter: Option<&RowFilter>) -> Vec<Hit> {
+        let (g, sp) = (self.graph(), self.space());
+        let exact = F32Query { sp: &sp, q: query };
+        let (entry, top) = (self.meta.entry_point, self.meta.max_level);
+        match self.meta.params.quantization {
+            Quantization::I8 => {
+                let (q, q_scale) = quant::encode_i8_row(query);
+                let iq = I8Query {
+                    codes: self.view(Kind::QuantI8),
+                    scales: self.view(Kind::QuantI8Scale),
+                    dim: self.meta.dim,
+                    n: self.meta.count,
+                    q_bias: quant::i8_bias(&q),
+                    q: &q,
+                    q_scale,
+                };
+                knn(&g, &iq, Some(&exact), entry, top, k, ef, filter)
+            }
+            _ => knn(&g, &exact, None, entry, top, k, ef, filter),
+        }
     }
 
     fn exact_unchecked(&self, query: &[f32], k: usize, filter: Option<&RowFilter>) -> Vec<Hit> {

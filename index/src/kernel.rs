@@ -36,13 +36,16 @@ pub enum Isa {
 
 /// What [`dot`], [`scores_into`] and the other dispatched kernels run on this CPU.
 pub fn isa() -> Isa {
-    match best_kern() {
-        BestKern::Portable => Isa::Portable,
-        #[cfg(target_arch = "x86_64")]
-        BestKern::Avx2(_) => Isa::Avx2,
-        #[cfg(target_arch = "x86_64")]
-        BestKern::Avx512(_) => Isa::Avx512,
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx512() {
+            return Isa::Avx512;
+        }
+        if has_avx2() {
+            return Isa::Avx2;
+        }
     }
+    Isa::Portable
 }
 
 /// The dot loop itself, for callers compiled inside their own `#[target_feature]` function.
@@ -75,6 +78,9 @@ pub(crate) fn dot_body(a: &[f32], b: &[f32]) -> f32 {
 /// kernel. Values of the SIMD kinds are only created after the CPU check (see [`best_kern`]).
 pub(crate) trait Kern: Copy {
     fn dot(self, a: &[f32], b: &[f32]) -> f32;
+    /// `a·b` of i8 codes. `b_bias` must be `128 * sum(b)`: VNNI kernels compute `(a ^ 0x80)·b`
+    /// (unsigned x signed bytes) and subtract it.
+    fn dot_i8(self, a: &[i8], b: &[i8], b_bias: i32) -> i32;
 }
 
 /// [`dot_body`]: baseline x86-64 or any other target.
@@ -85,6 +91,10 @@ impl Kern for Portable {
     #[inline(always)]
     fn dot(self, a: &[f32], b: &[f32]) -> f32 {
         dot_body(a, b)
+    }
+    #[inline(always)]
+    fn dot_i8(self, a: &[i8], b: &[i8], _b_bias: i32) -> i32 {
+        dot_i8_body(a, b)
     }
 }
 
@@ -108,9 +118,14 @@ impl Kern for Avx2 {
         // SAFETY: an `Avx2` value exists only once AVX2+FMA support was detected.
         unsafe { simd::dot_avx2(a, b) }
     }
+    #[inline(always)]
+    fn dot_i8(self, a: &[i8], b: &[i8], _b_bias: i32) -> i32 {
+        // SAFETY: as above.
+        unsafe { simd::dot_i8_avx2(a, b) }
+    }
 }
 
-/// AVX-512F intrinsics (16 lanes); same construction rule as [`Avx2`].
+/// AVX-512F intrinsics (16 lanes) and AVX-512 VNNI for i8; same construction rule as [`Avx2`].
 #[cfg(target_arch = "x86_64")]
 #[derive(Clone, Copy)]
 pub(crate) struct Avx512(());
@@ -119,8 +134,14 @@ pub(crate) struct Avx512(());
 impl Kern for Avx512 {
     #[inline(always)]
     fn dot(self, a: &[f32], b: &[f32]) -> f32 {
-        // SAFETY: an `Avx512` value exists only once AVX-512F (+AVX2, FMA) support was detected.
+        // SAFETY: an `Avx512` value exists only once AVX-512F/BW/VNNI (+AVX2, FMA) support was
+        // detected.
         unsafe { simd::dot_avx512(a, b) }
+    }
+    #[inline(always)]
+    fn dot_i8(self, a: &[i8], b: &[i8], b_bias: i32) -> i32 {
+        // SAFETY: as above.
+        unsafe { simd::dot_i8_biased_vnni(a, b) - b_bias }
     }
 }
 
@@ -137,7 +158,7 @@ pub(crate) enum BestKern {
 pub(crate) fn best_kern() -> BestKern {
     #[cfg(target_arch = "x86_64")]
     {
-        if has_avx512() {
+        if has_vnni() {
             return BestKern::Avx512(Avx512(()));
         }
         if let Some(k) = Avx2::detected() {
@@ -160,9 +181,10 @@ pub(crate) fn has_avx512() -> bool {
     has_avx2() && std::is_x86_feature_detected!("avx512f")
 }
 
-/// Whether the AVX-512 VNNI i8 kernel may be used.
+/// Whether the AVX-512 VNNI i8 kernel may be used; the generic walks use AVX-512 only then
+/// (CPUs with AVX-512F but no VNNI, Skylake-SP, get the AVX2 walks).
 #[cfg(target_arch = "x86_64")]
-fn has_vnni() -> bool {
+pub(crate) fn has_vnni() -> bool {
     has_avx512()
         && std::is_x86_feature_detected!("avx512bw")
         && std::is_x86_feature_detected!("avx512vnni")
@@ -811,7 +833,7 @@ mod tests {
             if has_avx2() {
                 check(Avx2(()), "avx2");
             }
-            if has_avx512() {
+            if has_vnni() {
                 check(Avx512(()), "avx512");
             }
         }

@@ -2,13 +2,18 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Optional compressed copy of the vectors for scanning; results are always re-scored with f32.
+/// Compressed copy of the vectors stored next to the f32 rows. Returned scores are always f32.
+/// - `I8` (the default): per-row scaled i8 codes. Construction and every graph walk score the
+///   codes (a quarter of the bytes per distance: walks are bound by memory latency) and a walk
+///   re-scores its final beam with the f32 rows; [`crate::Index::scan_quantized`] scans them.
+/// - `F16`: a half-precision copy for [`crate::Index::scan_quantized`] only; walks use f32.
+/// - `None`: f32 rows only (a 20% smaller file at 128 dims, slower build and walks).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Quantization {
-    #[default]
     None,
     F16,
+    #[default]
     I8,
 }
 
@@ -33,7 +38,7 @@ impl Default for IndexParams {
             m: 16,
             ef_construction: 200,
             seed: 0x5AFE_A070,
-            quantization: Quantization::None,
+            quantization: Quantization::I8,
             threads: 0,
         }
     }

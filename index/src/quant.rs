@@ -34,6 +34,11 @@ pub(crate) fn encode_i8_row(row: &[f32]) -> (Vec<i8>, f32) {
     (codes, scale)
 }
 
+/// `128 * sum(code)`: the correction VNNI i8 kernels need (see `Kern::dot_i8`).
+pub(crate) fn i8_bias(code: &[i8]) -> i32 {
+    128 * code.iter().map(|&x| x as i32).sum::<i32>()
+}
+
 pub(crate) fn encode_f16(data: &[f32]) -> Vec<u16> {
     let mut out = vec![half::f16::ZERO; data.len()];
     out.convert_from_f32_slice(data);

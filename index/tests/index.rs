@@ -23,25 +23,44 @@ fn recall(idx: &Index, queries: &[f32], k: usize, ef: usize) -> f64 {
 fn recall_at_10_above_095_and_every_point_finds_itself() {
     let dir = tempfile::tempdir().unwrap();
     let v = data(4000, 1);
-    // Single-threaded: the build is deterministic, so "every point" is a property of this graph,
-    // not of a thread interleaving (see the multi-threaded test below).
-    let p = dir.path().join("a.sai");
-    let params = IndexParams {
-        threads: 1,
-        ..Default::default()
-    };
-    let rep = build_small(&p, &v, &params);
-    assert_eq!(rep.count, 4000);
-    let idx = Index::open_verified(&p).unwrap();
     let q = data(200, 99);
-    let r = recall(&idx, &q, 10, 64);
-    assert!(r >= 0.95, "recall@10 at ef 64 = {r}");
-    // Self-query: every point is reachable and comes back first.
-    assert_eq!(self_misses(&idx, 32), Vec::<u32>::new());
-    assert_eq!(idx.id(17), Some("exp-17"));
-    assert_eq!(idx.row_of("exp-3999"), Some(3999));
-    assert_eq!(idx.row_of("nope"), None);
-    assert_eq!(idx.meta().count, 4000);
+    // Both construction and walk paths: i8 codes (the default) and f32 rows only.
+    for quantization in [Quantization::I8, Quantization::None] {
+        // Single-threaded: the build is deterministic, so "every point" is a property of this
+        // graph, not of a thread interleaving (see the multi-threaded test below).
+        let p = dir.path().join(format!("a-{quantization:?}.sai"));
+        let params = IndexParams {
+            threads: 1,
+            quantization,
+            ..Default::default()
+        };
+        let rep = build_small(&p, &v, &params);
+        assert_eq!(rep.count, 4000);
+        let idx = Index::open_verified(&p).unwrap();
+        let r = recall(&idx, &q, 10, 64);
+        assert!(r >= 0.95, "{quantization:?}: recall@10 at ef 64 = {r}");
+        // Self-query: every point is reachable and comes back first.
+        assert_eq!(self_misses(&idx, 32), Vec::<u32>::new(), "{quantization:?}");
+        // Walks re-score with f32: returned scores are exact dot products.
+        for h in idx.search(&q[..DIM], 10, 64, None).unwrap() {
+            let exact: f32 = idx
+                .vector(h.row)
+                .unwrap()
+                .iter()
+                .zip(&q[..DIM])
+                .map(|(a, b)| a * b)
+                .sum();
+            assert!(
+                (h.score - exact).abs() < 1e-5,
+                "{quantization:?}: {} vs {exact}",
+                h.score
+            );
+        }
+        assert_eq!(idx.id(17), Some("exp-17"));
+        assert_eq!(idx.row_of("exp-3999"), Some(3999));
+        assert_eq!(idx.row_of("nope"), None);
+        assert_eq!(idx.meta().count, 4000);
+    }
 }
 
 #[test]

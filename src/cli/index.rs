@@ -22,8 +22,9 @@ pub struct IndexArgs {
     /// Build threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// Also store an f16 or i8 copy of the vectors for scanning (results re-scored with f32).
-    #[arg(long, default_value = "none", value_parser = ["none", "f16", "i8"])]
+    /// Compressed copy of the vectors: `i8` (construction and graph walks score it, results are
+    /// re-scored with f32), `f16` (for quantised scans only) or `none`.
+    #[arg(long, default_value = "i8", value_parser = ["none", "f16", "i8"])]
     pub quantization: String,
 }
 

@@ -20,6 +20,8 @@ pub struct LoadStats {
     pub queries: u64,
     /// `queries` per second of the work's wall time.
     pub qps: f64,
+    /// CPU seconds the load threads ran, together.
+    pub cpu_seconds: f64,
 }
 
 /// Runs `work` while `threads` threads search the index at `index_path` with `queries`
@@ -45,17 +47,21 @@ pub fn with_query_load<T>(
                 k,
                 queries: 0,
                 qps: 0.0,
+                cpu_seconds: 0.0,
             },
         ));
     }
     let idx = Index::open(index_path)?;
     let stop = AtomicBool::new(false);
     let served = AtomicU64::new(0);
+    // CPU nanoseconds of the load threads, summed.
+    let cpu_ns = AtomicU64::new(0);
     let (out, secs, failed) = std::thread::scope(|s| {
         let workers: Vec<_> = (0..threads)
             .map(|t| {
-                let (idx, stop, served) = (&idx, &stop, &served);
+                let (idx, stop, served, cpu_ns) = (&idx, &stop, &served, &cpu_ns);
                 s.spawn(move || -> Result<(), IndexError> {
+                    let c0 = super::thread_cpu_seconds();
                     let mut i = t * nq / threads;
                     let mut local = 0u64;
                     while !stop.load(Ordering::Relaxed) {
@@ -65,6 +71,8 @@ pub fn with_query_load<T>(
                         local += 1;
                     }
                     served.fetch_add(local, Ordering::Relaxed);
+                    let cpu = super::thread_cpu_seconds() - c0;
+                    cpu_ns.fetch_add((cpu * 1e9) as u64, Ordering::Relaxed);
                     Ok(())
                 })
             })
@@ -94,6 +102,7 @@ pub fn with_query_load<T>(
             k,
             queries,
             qps: queries as f64 / secs.max(1e-9),
+            cpu_seconds: cpu_ns.load(Ordering::Relaxed) as f64 * 1e-9,
         },
     ))
 }

@@ -35,6 +35,9 @@ pub struct SweepPoint {
     pub ef: usize,
     pub recall: f64,
     pub qps: f64,
+    /// Queries per second of the search thread's CPU time (best pass): on a shared machine the
+    /// time other processes hold the core does not count, unlike `qps`.
+    pub cpu_qps: f64,
     pub p50_us: f64,
     pub p99_us: f64,
 }
@@ -73,12 +76,18 @@ pub struct PeerRatio {
     pub ours_qps: Option<f64>,
     pub peer_qps: Option<f64>,
     pub ratio: Option<f64>,
+    /// The same from CPU-time QPS.
+    pub ours_cpu_qps: Option<f64>,
+    pub peer_cpu_qps: Option<f64>,
+    pub cpu_ratio: Option<f64>,
 }
 
 /// The same build repeated while a query load runs on the first one.
 #[derive(Debug, Clone, Serialize)]
 pub struct LoadedBuild {
     pub build_seconds: f64,
+    /// CPU seconds of the build's threads (the process's CPU time less the load threads').
+    pub build_cpu_seconds: f64,
     pub insert_seconds: f64,
     pub load: load::LoadStats,
     /// `build_seconds` over the quiet build's.
@@ -96,6 +105,13 @@ pub struct BuildRatio {
     pub ours_loaded_seconds: Option<f64>,
     pub peer_loaded_seconds: Option<f64>,
     pub loaded_speedup: Option<f64>,
+    /// The same from the builds' CPU seconds.
+    pub ours_cpu_seconds: f64,
+    pub peer_cpu_seconds: Option<f64>,
+    pub cpu_speedup: Option<f64>,
+    pub ours_loaded_cpu_seconds: Option<f64>,
+    pub peer_loaded_cpu_seconds: Option<f64>,
+    pub loaded_cpu_speedup: Option<f64>,
 }
 
 /// The quantised scan against the f32 scan, both exact top-k over every row, timed on the same
@@ -124,6 +140,8 @@ pub struct RecallReport {
     /// Instruction set of the distance kernels on this machine.
     pub kernel: Isa,
     pub build: crate::BuildReport,
+    /// CPU seconds of the build (all its threads).
+    pub build_cpu_seconds: f64,
     pub loaded_build: Option<LoadedBuild>,
     pub index_bytes: u64,
     pub open_ms: f64,
@@ -173,6 +191,35 @@ impl Default for RecallOptions {
 
 /// Passes per ef point; the fastest counts (peers do the same).
 const RUNS: usize = 3;
+
+#[cfg(target_os = "linux")]
+fn clock_seconds(clock: libc::clockid_t) -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: plain syscall writing into a valid, owned timespec.
+    if unsafe { libc::clock_gettime(clock, &mut ts) } != 0 {
+        return 0.0;
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// CPU seconds the calling thread has run (0 where the platform has no such clock).
+pub fn thread_cpu_seconds() -> f64 {
+    #[cfg(target_os = "linux")]
+    return clock_seconds(libc::CLOCK_THREAD_CPUTIME_ID);
+    #[cfg(not(target_os = "linux"))]
+    0.0
+}
+
+/// CPU seconds all threads of this process have run (0 where the platform has no such clock).
+pub fn process_cpu_seconds() -> f64 {
+    #[cfg(target_os = "linux")]
+    return clock_seconds(libc::CLOCK_PROCESS_CPUTIME_ID);
+    #[cfg(not(target_os = "linux"))]
+    0.0
+}
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
@@ -258,7 +305,9 @@ pub fn recall(
     std::fs::create_dir_all(&opts.work_dir).map_err(|e| IndexError::io(&opts.work_dir, e))?;
     let path = opts.work_dir.join("bench.sai");
     let ids: Vec<String> = (0..n).map(|i| i.to_string()).collect();
+    let cpu0 = process_cpu_seconds();
     let build = crate::build(&path, vectors, dim, &ids, params, progress)?;
+    let build_cpu_seconds = process_cpu_seconds() - cpu0;
     drop(ids);
 
     // Cold first query: nothing of ours maps the file now, so DONTNEED can evict it.
@@ -313,9 +362,11 @@ pub fn recall(
         // Best of RUNS passes (as ann-benchmarks does): on a shared machine a single pass mostly
         // measures the neighbours' compile jobs. Latency percentiles come from the best pass too.
         let (mut total, mut lat, mut got) = (f64::INFINITY, Vec::new(), Vec::new());
+        let mut cpu = f64::INFINITY;
         for _ in 0..RUNS {
             let mut l = Vec::with_capacity(nq);
             let mut g = Vec::with_capacity(nq);
+            let c0 = thread_cpu_seconds();
             let t_all = Instant::now();
             for q in queries.chunks_exact(dim) {
                 let t = Instant::now();
@@ -324,6 +375,7 @@ pub fn recall(
                 g.push(hits);
             }
             let el = t_all.elapsed().as_secs_f64();
+            cpu = cpu.min(thread_cpu_seconds() - c0);
             if el < total {
                 (total, lat, got) = (el, l, g);
             }
@@ -333,6 +385,7 @@ pub fn recall(
             ef,
             recall: recall_of(&got, &truth, k),
             qps: nq as f64 / total,
+            cpu_qps: nq as f64 / cpu.max(1e-9),
             p50_us: percentile(&lat, 0.5),
             p99_us: percentile(&lat, 0.99),
         });
@@ -347,6 +400,7 @@ pub fn recall(
     let loaded_build = if opts.load_threads > 0 {
         let again = opts.work_dir.join("bench-loaded.sai");
         let ids: Vec<String> = (0..n).map(|i| i.to_string()).collect();
+        let cpu0 = process_cpu_seconds();
         let (rebuilt, load) = load::with_query_load(
             &path,
             queries,
@@ -357,10 +411,12 @@ pub fn recall(
             || crate::build(&again, vectors, dim, &ids, params, &mut |_| {}),
         )?;
         let rebuilt = rebuilt?;
+        let build_cpu_seconds = process_cpu_seconds() - cpu0 - load.cpu_seconds;
         // Best effort: the second file only existed to be timed.
         let _ = std::fs::remove_file(&again);
         Some(LoadedBuild {
             build_seconds: rebuilt.build_seconds,
+            build_cpu_seconds,
             insert_seconds: rebuilt.insert_seconds,
             load,
             slowdown: rebuilt.build_seconds / build.build_seconds,
@@ -395,7 +451,7 @@ pub fn recall(
         .unwrap_or_default();
     let build_ratios = peers
         .as_ref()
-        .map(|p| build_ratios(&build, loaded_build.as_ref(), p))
+        .map(|p| build_ratios(&build, build_cpu_seconds, loaded_build.as_ref(), p))
         .unwrap_or_default();
     Ok(RecallReport {
         n,
@@ -404,6 +460,7 @@ pub fn recall(
         k,
         kernel: crate::kernel::isa(),
         build,
+        build_cpu_seconds,
         loaded_build,
         index_bytes,
         open_ms,
@@ -466,6 +523,7 @@ fn quant_scan(
 
 fn build_ratios(
     ours: &crate::BuildReport,
+    ours_cpu: f64,
     loaded: Option<&LoadedBuild>,
     peers: &peers::PeerResults,
 ) -> Vec<BuildRatio> {
@@ -476,6 +534,9 @@ fn build_ratios(
         .map(|(lib, &secs)| {
             let ours_loaded = loaded.map(|l| l.build_seconds);
             let peer_loaded = peers.loaded.get(lib).map(|l| l.build_seconds);
+            let ours_loaded_cpu = loaded.map(|l| l.build_cpu_seconds);
+            let peer_loaded_cpu = peers.loaded.get(lib).and_then(|l| l.build_cpu_seconds);
+            let peer_cpu = peers.build_cpu_seconds.get(lib).copied();
             BuildRatio {
                 peer: lib.clone(),
                 ours_seconds: ours.build_seconds,
@@ -484,6 +545,12 @@ fn build_ratios(
                 ours_loaded_seconds: ours_loaded,
                 peer_loaded_seconds: peer_loaded,
                 loaded_speedup: ratio(peer_loaded, ours_loaded),
+                ours_cpu_seconds: ours_cpu,
+                peer_cpu_seconds: peer_cpu,
+                cpu_speedup: ratio(peer_cpu, Some(ours_cpu)),
+                ours_loaded_cpu_seconds: ours_loaded_cpu,
+                peer_loaded_cpu_seconds: peer_loaded_cpu,
+                loaded_cpu_speedup: ratio(peer_loaded_cpu, ours_loaded_cpu),
             }
         })
         .collect()
@@ -499,22 +566,24 @@ fn best_qps_at<'a>(pts: impl Iterator<Item = (f64, f64)> + 'a, target: f64) -> O
 fn ratios(sweep: &[SweepPoint], peers: &peers::PeerResults) -> Vec<PeerRatio> {
     let mut out = Vec::new();
     for lib in peers.libraries() {
+        let theirs = || peers.points.iter().filter(|p| p.library == lib);
         for target in [0.95, 0.99] {
             let ours = best_qps_at(sweep.iter().map(|p| (p.recall, p.qps)), target);
-            let theirs = best_qps_at(
-                peers
-                    .points
-                    .iter()
-                    .filter(|p| p.library == lib)
-                    .map(|p| (p.recall, p.qps)),
+            let peer = best_qps_at(theirs().map(|p| (p.recall, p.qps)), target);
+            let ours_cpu = best_qps_at(sweep.iter().map(|p| (p.recall, p.cpu_qps)), target);
+            let peer_cpu = best_qps_at(
+                theirs().filter_map(|p| Some((p.recall, p.cpu_qps?))),
                 target,
             );
             out.push(PeerRatio {
                 peer: lib.clone(),
                 target_recall: target,
                 ours_qps: ours,
-                peer_qps: theirs,
-                ratio: ours.zip(theirs).map(|(a, b)| a / b),
+                peer_qps: peer,
+                ratio: ours.zip(peer).map(|(a, b)| a / b),
+                ours_cpu_qps: ours_cpu,
+                peer_cpu_qps: peer_cpu,
+                cpu_ratio: ours_cpu.zip(peer_cpu).map(|(a, b)| a / b),
             });
         }
     }

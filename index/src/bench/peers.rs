@@ -15,12 +15,18 @@ pub struct PeerPoint {
     pub ef: usize,
     pub recall: f64,
     pub qps: f64,
+    /// Queries per CPU second of the searching thread (Python's `time.thread_time`).
+    #[serde(default)]
+    pub cpu_qps: Option<f64>,
 }
 
 /// A peer's second build, run while its own first build served the query load.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PeerLoaded {
     pub build_seconds: f64,
+    /// The build's CPU seconds (the process's less the load threads').
+    #[serde(default)]
+    pub build_cpu_seconds: Option<f64>,
     pub threads: usize,
     pub ef: usize,
     /// Queries the load answered during the build.
@@ -32,6 +38,9 @@ pub struct PeerLoaded {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PeerResults {
     pub build_seconds: std::collections::BTreeMap<String, f64>,
+    /// CPU seconds of each build (all its threads).
+    #[serde(default)]
+    pub build_cpu_seconds: std::collections::BTreeMap<String, f64>,
     /// Builds under the concurrent query load, by library (only with a load).
     #[serde(default)]
     pub loaded: std::collections::BTreeMap<String, PeerLoaded>,

@@ -3,7 +3,7 @@
 //! paper (Malkov & Yashunin, alg. 4), levels drawn in node order from one seeded generator so a build is
 //! reproducible for a given seed when run on one thread.
 
-use super::search::{beam, greedy, Space, Visited, VISITED};
+use super::search::{beam, greedy, F32Query, I8Rows, Rows, Scorer, Space, Visited, VISITED};
 use super::Neighbors;
 use crate::kernel::{BestKern, Kern, Portable};
 use crate::topk::Hit;
@@ -42,8 +42,10 @@ fn levels(n: usize, seed: u64, m: usize) -> Vec<usize> {
         .collect()
 }
 
-struct Building<'a> {
-    sp: Space<'a>,
+struct Building<'a, R> {
+    /// What insertion scores: the f32 rows, or their i8 codes (a quarter of the memory traffic
+    /// of a walk that is bound by memory latency).
+    rows: R,
     cfg: &'a BuildCfg,
     /// Per node: the lock for all its lists, and its upper-level lists (`[level]`; the level-0
     /// slot stays empty while building, level 0 lives in `l0`).
@@ -57,7 +59,7 @@ struct Building<'a> {
     entry: RwLock<(u32, usize)>,
 }
 
-impl Neighbors for Building<'_> {
+impl<R: Rows> Neighbors for Building<'_, R> {
     #[inline(always)]
     fn list<'a>(&'a self, node: u32, level: usize, buf: &'a mut Vec<u32>) -> &'a [u32] {
         // Copy under the lock, score outside it.
@@ -80,7 +82,7 @@ impl Neighbors for Building<'_> {
     }
 }
 
-impl Building<'_> {
+impl<R: Rows> Building<'_, R> {
     #[inline(always)]
     fn block0(&self, node: u32) -> &[AtomicU32] {
         let at = node as usize * self.stride0;
@@ -109,12 +111,6 @@ impl Building<'_> {
         b[0].store(len as u32, Ordering::Relaxed);
     }
 
-    #[inline(always)]
-    fn vec(&self, r: u32) -> &[f32] {
-        let d = self.sp.dim;
-        &self.sp.data[r as usize * d..(r as usize + 1) * d]
-    }
-
     /// Heuristic selection: keep a candidate only if it is closer to the base than to every
     /// neighbour already kept (this spreads links across directions and keeps clusters bridged).
     #[inline(always)]
@@ -125,10 +121,9 @@ impl Building<'_> {
                 break;
             }
             // A plain loop, not `iter().all(closure)`: see `Neighbors` on closures and AVX2.
-            let cv = self.vec(c.row);
             let mut diverse = true;
             for &k in &kept {
-                if kern.dot(cv, self.vec(k)) > c.score {
+                if self.rows.dot(kern, c.row, k) > c.score {
                     diverse = false;
                     break;
                 }
@@ -142,23 +137,22 @@ impl Building<'_> {
 
     #[inline(always)]
     fn insert<K: Kern>(&self, kern: K, q: u32, level: usize, vis: &mut Visited) {
-        let qv = self.vec(q);
+        let sc = self.rows.query(q);
         let (entry, top) = *self.entry.read();
         let mut ep = Hit {
             row: entry,
-            score: self.sp.score(kern, entry, qv),
+            score: sc.score(kern, entry),
         };
         for l in (level + 1..=top).rev() {
-            ep = greedy(self, &self.sp, kern, qv, ep, l);
+            ep = greedy(self, &sc, kern, ep, l);
         }
         let mut eps = vec![ep];
         for l in (0..=level.min(top)).rev() {
-            vis.reset(self.sp.n);
+            vis.reset(self.rows.n());
             let cands: Vec<Hit> = beam(
                 self,
-                &self.sp,
+                &sc,
                 kern,
-                qv,
                 &eps,
                 self.cfg.ef_construction,
                 l,
@@ -224,12 +218,11 @@ impl Building<'_> {
     /// The heuristic's pick of at most `cap` of `ids` as neighbours of `base`.
     #[inline(always)]
     fn reselect<K: Kern>(&self, kern: K, base: u32, ids: &[u32], cap: usize) -> Vec<u32> {
-        let bv = self.vec(base);
         let mut cands: Vec<Hit> = Vec::with_capacity(ids.len());
         for &r in ids {
             cands.push(Hit {
                 row: r,
-                score: kern.dot(bv, self.vec(r)),
+                score: self.rows.dot(kern, base, r),
             });
         }
         crate::topk::sort_hits(&mut cands);
@@ -269,8 +262,8 @@ impl Building<'_> {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn insert_avx2(
-    b: &Building,
+unsafe fn insert_avx2<R: Rows>(
+    b: &Building<R>,
     kern: crate::kernel::Avx2,
     q: u32,
     level: usize,
@@ -280,9 +273,9 @@ unsafe fn insert_avx2(
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn insert_avx512(
-    b: &Building,
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2,fma")]
+unsafe fn insert_avx512<R: Rows>(
+    b: &Building<R>,
     kern: crate::kernel::Avx512,
     q: u32,
     level: usize,
@@ -292,7 +285,7 @@ unsafe fn insert_avx512(
 }
 
 /// `b.insert` compiled with the best kernel this CPU has.
-fn insert_best(b: &Building, q: u32, level: usize, vis: &mut Visited, kern: BestKern) {
+fn insert_best<R: Rows>(b: &Building<R>, q: u32, level: usize, vis: &mut Visited, kern: BestKern) {
     match kern {
         // SAFETY: a SIMD kernel value is only handed out after its CPU check.
         #[cfg(target_arch = "x86_64")]
@@ -304,19 +297,29 @@ fn insert_best(b: &Building, q: u32, level: usize, vis: &mut Visited, kern: Best
     }
 }
 
-/// Builds the graph over the `n x dim` unit vectors in `data`. `done` counts inserted points (for
-/// progress reporting from another thread). Runs on the current rayon pool.
+/// Builds the graph over the `n x dim` unit vectors in `data`, scoring with their i8 `codes`
+/// (codes, per-row scales) where given. `done` counts inserted points (for progress reporting from
+/// another thread). Runs on the current rayon pool.
 pub(crate) fn build(
     data: &[f32],
     dim: usize,
+    codes: Option<(&[i8], &[f32])>,
     cfg: &BuildCfg,
     threads: usize,
     done: &AtomicUsize,
 ) -> Graph {
     let n = data.len() / dim;
+    match codes {
+        Some((c, s)) => build_with(I8Rows::new(c, s, dim), cfg, threads, done),
+        None => build_with(Space { data, dim, n }, cfg, threads, done),
+    }
+}
+
+fn build_with<R: Rows>(rows: R, cfg: &BuildCfg, threads: usize, done: &AtomicUsize) -> Graph {
+    let n = rows.n();
     let levels = levels(n, cfg.seed, cfg.m);
     let b = Building {
-        sp: Space { data, dim, n },
+        rows,
         cfg,
         links: levels
             .iter()
@@ -387,15 +390,15 @@ pub(crate) fn repair(g: &mut Graph, data: &[f32], dim: usize, ef: usize, cap: us
         vis.reset(n);
         // The search only walks reachable nodes, so its hits are reachable hosts, best first.
         // Portable kernel: orphans are few, not worth a `#[target_feature]` copy.
+        let sc = F32Query { sp: &sp, q };
         let ep = Hit {
             row: g.entry,
-            score: sp.score(Portable, g.entry, q),
+            score: sc.score(Portable, g.entry),
         };
         let hits = beam(
             &LinksView(&g.links),
-            &sp,
+            &sc,
             Portable,
-            q,
             &[ep],
             ef,
             0,
@@ -463,7 +466,7 @@ mod tests {
             ef_construction: 32,
             seed: 9,
         };
-        build(data, dim, &cfg, 1, &AtomicUsize::new(0))
+        build(data, dim, None, &cfg, 1, &AtomicUsize::new(0))
     }
 
     fn reachable(links: &Links, entry: u32) -> usize {

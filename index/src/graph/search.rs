@@ -100,7 +100,7 @@ fn from_worst_key(k: u64) -> Hit {
     }
 }
 
-/// The vectors a search scores against.
+/// The f32 vectors of a graph.
 pub(crate) struct Space<'a> {
     pub data: &'a [f32],
     pub dim: usize,
@@ -113,25 +113,178 @@ impl Space<'_> {
         let r = row as usize;
         &self.data[r * self.dim..(r + 1) * self.dim]
     }
+}
 
+/// How a walk scores rows against its (prepared) query. Generic, like [`Kern`], so the scoring
+/// inlines into the walk.
+pub(crate) trait Scorer {
+    /// Rows `0..n` exist; larger ids end a list.
+    fn n(&self) -> usize;
+    fn score<K: Kern>(&self, kern: K, row: u32) -> f32;
+    /// Hint that `row` is scored soon.
+    fn prefetch(&self, row: u32);
+}
+
+/// Exact scores: f32 rows against an f32 query.
+pub(crate) struct F32Query<'a> {
+    pub sp: &'a Space<'a>,
+    pub q: &'a [f32],
+}
+
+impl Scorer for F32Query<'_> {
     #[inline(always)]
-    pub(crate) fn score<K: Kern>(&self, kern: K, row: u32, q: &[f32]) -> f32 {
-        kern.dot(self.vec(row), q)
+    fn n(&self) -> usize {
+        self.sp.n
+    }
+    #[inline(always)]
+    fn score<K: Kern>(&self, kern: K, row: u32) -> f32 {
+        kern.dot(self.sp.vec(row), self.q)
+    }
+    #[inline(always)]
+    fn prefetch(&self, row: u32) {
+        crate::kernel::prefetch_lines(self.sp.vec(row));
+    }
+}
+
+/// Approximate scores from the i8 codes (`v ≈ code * scale` per row) against the query's own i8
+/// code: a quarter of the bytes per distance of the f32 rows, so a walk that is bound by memory
+/// latency touches a quarter of the cache lines. Walks that use it re-score their final beam
+/// with the f32 rows.
+pub(crate) struct I8Query<'a> {
+    pub codes: &'a [i8],
+    pub scales: &'a [f32],
+    pub dim: usize,
+    pub n: usize,
+    pub q: &'a [i8],
+    pub q_scale: f32,
+    /// `128 * sum(q)`, for kernels that compute `(a ^ 0x80)·q` (see [`Kern::dot_i8`]).
+    pub q_bias: i32,
+}
+
+impl I8Query<'_> {
+    #[inline(always)]
+    fn code(&self, row: u32) -> &[i8] {
+        let r = row as usize;
+        &self.codes[r * self.dim..(r + 1) * self.dim]
+    }
+}
+
+impl Scorer for I8Query<'_> {
+    #[inline(always)]
+    fn n(&self) -> usize {
+        self.n
+    }
+    #[inline(always)]
+    fn score<K: Kern>(&self, kern: K, row: u32) -> f32 {
+        let d = kern.dot_i8(self.code(row), self.q, self.q_bias);
+        d as f32 * self.scales[row as usize] * self.q_scale
+    }
+    #[inline(always)]
+    fn prefetch(&self, row: u32) {
+        crate::kernel::prefetch_lines(self.code(row));
+    }
+}
+
+/// The rows of a graph under construction, scored against each other: the insertion walk needs a
+/// [`Scorer`] with a row as its query, the neighbour heuristic row-to-row scores.
+pub(crate) trait Rows: Sync {
+    type Query<'q>: Scorer
+    where
+        Self: 'q;
+    fn n(&self) -> usize;
+    /// A scorer with `row`'s own vector as the query.
+    fn query(&self, row: u32) -> Self::Query<'_>;
+    fn dot<K: Kern>(&self, kern: K, a: u32, b: u32) -> f32;
+}
+
+impl Rows for Space<'_> {
+    type Query<'q>
+        = F32Query<'q>
+    where
+        Self: 'q;
+    #[inline(always)]
+    fn n(&self) -> usize {
+        self.n
+    }
+    #[inline(always)]
+    fn query(&self, row: u32) -> F32Query<'_> {
+        F32Query {
+            sp: self,
+            q: self.vec(row),
+        }
+    }
+    #[inline(always)]
+    fn dot<K: Kern>(&self, kern: K, a: u32, b: u32) -> f32 {
+        kern.dot(self.vec(a), self.vec(b))
+    }
+}
+
+/// Every row's i8 code with its scale and VNNI bias (see [`I8Query`]).
+pub(crate) struct I8Rows<'a> {
+    pub codes: &'a [i8],
+    pub scales: &'a [f32],
+    /// `128 * sum(code)` per row.
+    pub bias: Vec<i32>,
+    pub dim: usize,
+    pub n: usize,
+}
+
+impl<'a> I8Rows<'a> {
+    pub(crate) fn new(codes: &'a [i8], scales: &'a [f32], dim: usize) -> Self {
+        let bias = codes
+            .chunks_exact(dim.max(1))
+            .map(crate::quant::i8_bias)
+            .collect();
+        I8Rows {
+            codes,
+            scales,
+            bias,
+            dim,
+            n: scales.len(),
+        }
     }
 
     #[inline(always)]
-    fn prefetch(&self, row: u32) {
-        crate::kernel::prefetch_lines(self.vec(row));
+    fn code(&self, row: u32) -> &[i8] {
+        let r = row as usize;
+        &self.codes[r * self.dim..(r + 1) * self.dim]
+    }
+}
+
+impl Rows for I8Rows<'_> {
+    type Query<'q>
+        = I8Query<'q>
+    where
+        Self: 'q;
+    #[inline(always)]
+    fn n(&self) -> usize {
+        self.n
+    }
+    #[inline(always)]
+    fn query(&self, row: u32) -> I8Query<'_> {
+        I8Query {
+            codes: self.codes,
+            scales: self.scales,
+            dim: self.dim,
+            n: self.n,
+            q: self.code(row),
+            q_scale: self.scales[row as usize],
+            q_bias: self.bias[row as usize],
+        }
+    }
+    #[inline(always)]
+    fn dot<K: Kern>(&self, kern: K, a: u32, b: u32) -> f32 {
+        let d = kern.dot_i8(self.code(a), self.code(b), self.bias[b as usize]);
+        d as f32 * self.scales[a as usize] * self.scales[b as usize]
     }
 }
 
 /// Greedy walk on `level` from `start` towards `q`; returns the local best.
 #[inline(always)]
-pub(crate) fn greedy<G: Neighbors, K: Kern>(
+pub(crate) fn greedy<G: Neighbors, S: Scorer, K: Kern>(
     g: &G,
-    sp: &Space,
+    sc: &S,
     kern: K,
-    q: &[f32],
     start: Hit,
     level: usize,
 ) -> Hit {
@@ -141,10 +294,10 @@ pub(crate) fn greedy<G: Neighbors, K: Kern>(
         let mut next = cur;
         for &nb in g.list(cur.row, level, &mut buf) {
             // Level-0 blocks are padded with ids >= n; a corrupt id ends the list too.
-            if nb as usize >= sp.n {
+            if nb as usize >= sc.n() {
                 break;
             }
-            let s = sp.score(kern, nb, q);
+            let s = sc.score(kern, nb);
             if s > next.score {
                 next = Hit { row: nb, score: s };
             }
@@ -160,11 +313,10 @@ pub(crate) fn greedy<G: Neighbors, K: Kern>(
 /// hits, best first. `vis` must have been reset for this graph size.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-pub(crate) fn beam<G: Neighbors, K: Kern>(
+pub(crate) fn beam<G: Neighbors, S: Scorer, K: Kern>(
     g: &G,
-    sp: &Space,
+    sc: &S,
     kern: K,
-    q: &[f32],
     eps: &[Hit],
     ef: usize,
     level: usize,
@@ -204,16 +356,16 @@ pub(crate) fn beam<G: Neighbors, K: Kern>(
         }
         fresh.clear();
         for &nb in g.list(c.row, level, &mut buf) {
-            if nb as usize >= sp.n {
+            if nb as usize >= sc.n() {
                 break;
             }
             if vis.insert(nb) {
-                sp.prefetch(nb);
+                sc.prefetch(nb);
                 fresh.push(nb);
             }
         }
         for &nb in &fresh {
-            let s = sp.score(kern, nb, q);
+            let s = sc.score(kern, nb);
             if s > worst {
                 let h = Hit { row: nb, score: s };
                 cand.push(best_key(h));
@@ -236,13 +388,15 @@ pub(crate) fn beam<G: Neighbors, K: Kern>(
 }
 
 /// Full HNSW query: descend from `entry` (at `max_level`) to level 0, then beam search there.
+/// With `exact`, the beam (scored by `sc`, e.g. from i8 codes) is re-scored with it before the
+/// best `k` are kept, so returned scores are exact.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn knn_body<G: Neighbors, K: Kern>(
+fn knn_body<G: Neighbors, S: Scorer, K: Kern>(
     g: &G,
-    sp: &Space,
+    sc: &S,
+    exact: Option<&F32Query>,
     kern: K,
-    q: &[f32],
     entry: u32,
     max_level: usize,
     k: usize,
@@ -250,34 +404,41 @@ fn knn_body<G: Neighbors, K: Kern>(
     filter: Option<&RowFilter>,
     vis: &mut Visited,
 ) -> Vec<Hit> {
-    if sp.n == 0 || entry as usize >= sp.n {
+    let n = sc.n();
+    if n == 0 || entry as usize >= n {
         return Vec::new();
     }
     let mut ep = Hit {
         row: entry,
-        score: sp.score(kern, entry, q),
+        score: sc.score(kern, entry),
     };
     for level in (1..=max_level).rev() {
-        ep = greedy(g, sp, kern, q, ep, level);
+        ep = greedy(g, sc, kern, ep, level);
     }
-    vis.reset(sp.n);
-    let mut hits = beam(g, sp, kern, q, &[ep], ef.max(k), 0, filter, vis);
+    vis.reset(n);
+    let mut hits = beam(g, sc, kern, &[ep], ef.max(k), 0, filter, vis);
+    if let Some(x) = exact {
+        for h in &mut hits {
+            h.score = x.score(kern, h.row);
+        }
+        crate::topk::sort_hits(&mut hits);
+    }
     hits.truncate(k);
     hits
 }
 
-/// Monomorphises `$body::<.., $kern>` inside a `#[target_feature]` function, so the body and its
-/// inlined kernel are compiled with those features.
+/// Monomorphises `knn_body::<.., $kern>` inside a `#[target_feature]` function, so the body and
+/// its inlined kernel are compiled with those features.
 macro_rules! with_features {
     ($name:ident, $features:literal, $kern:ty) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
         #[allow(clippy::too_many_arguments)]
-        unsafe fn $name<G: Neighbors>(
+        unsafe fn $name<G: Neighbors, S: Scorer>(
             g: &G,
-            sp: &Space,
+            sc: &S,
+            exact: Option<&F32Query>,
             kern: $kern,
-            q: &[f32],
             entry: u32,
             max_level: usize,
             k: usize,
@@ -285,20 +446,24 @@ macro_rules! with_features {
             filter: Option<&RowFilter>,
             vis: &mut Visited,
         ) -> Vec<Hit> {
-            knn_body(g, sp, kern, q, entry, max_level, k, ef, filter, vis)
+            knn_body(g, sc, exact, kern, entry, max_level, k, ef, filter, vis)
         }
     };
 }
 with_features!(knn_avx2, "avx2,fma", crate::kernel::Avx2);
-with_features!(knn_avx512, "avx512f,avx2,fma", crate::kernel::Avx512);
+with_features!(
+    knn_avx512,
+    "avx512f,avx512bw,avx512vnni,avx2,fma",
+    crate::kernel::Avx512
+);
 
 /// [`knn_body`] with the best kernel this CPU has, on this thread's visited set. The thread-local
 /// borrow happens out here: the body must not sit in a closure (see [`Neighbors`]).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn knn<G: Neighbors>(
+pub(crate) fn knn<G: Neighbors, S: Scorer>(
     g: &G,
-    sp: &Space,
-    q: &[f32],
+    sc: &S,
+    exact: Option<&F32Query>,
     entry: u32,
     max_level: usize,
     k: usize,
@@ -312,15 +477,15 @@ pub(crate) fn knn<G: Neighbors>(
             // SAFETY: a SIMD kernel value is only handed out after its CPU check.
             #[cfg(target_arch = "x86_64")]
             BestKern::Avx512(kn) => unsafe {
-                knn_avx512(g, sp, kn, q, entry, max_level, k, ef, filter, vis)
+                knn_avx512(g, sc, exact, kn, entry, max_level, k, ef, filter, vis)
             },
             // SAFETY: as above.
             #[cfg(target_arch = "x86_64")]
             BestKern::Avx2(kn) => unsafe {
-                knn_avx2(g, sp, kn, q, entry, max_level, k, ef, filter, vis)
+                knn_avx2(g, sc, exact, kn, entry, max_level, k, ef, filter, vis)
             },
             BestKern::Portable => {
-                knn_body(g, sp, Portable, q, entry, max_level, k, ef, filter, vis)
+                knn_body(g, sc, exact, Portable, entry, max_level, k, ef, filter, vis)
             }
         }
     })
@@ -361,8 +526,8 @@ mod tests {
         assert!(worst_key(h(2, 0.5)) > worst_key(h(1, 0.5)));
     }
 
-    /// The SIMD instantiations of the search (only one of which `knn` picks on a given CPU) find
-    /// what the portable one finds.
+    /// The SIMD instantiations of the search (only one of which `knn` picks on a given CPU), over
+    /// f32 rows and over i8 codes with the f32 re-score, find what the portable f32 search finds.
     #[test]
     fn every_kernel_instantiation_searches_alike() {
         use crate::graph::build::{build, BuildCfg};
@@ -374,7 +539,14 @@ mod tests {
             ef_construction: 64,
             seed: 2,
         };
-        let g = build(&data, dim, &cfg, 1, &std::sync::atomic::AtomicUsize::new(0));
+        let g = build(
+            &data,
+            dim,
+            None,
+            &cfg,
+            1,
+            &std::sync::atomic::AtomicUsize::new(0),
+        );
         let flat = flatten(&g.links);
         let fg = FlatGraph {
             l0: &flat.l0,
@@ -389,41 +561,93 @@ mod tests {
             n,
         };
         let queries = crate::synth::LowRank::new(dim, 6, 0.5, 4).sample(20, 9);
+        let (codes, scales) = crate::quant::encode_i8(&data, dim);
         let mut vis = Visited::default();
         for q in queries.chunks_exact(dim) {
             let rows = |hits: Vec<Hit>| hits.iter().map(|h| h.row).collect::<Vec<_>>();
+            let f = F32Query { sp: &sp, q };
+            let (qc, q_scale) = crate::quant::encode_i8_row(q);
+            let iq = I8Query {
+                codes: &codes,
+                scales: &scales,
+                dim,
+                n,
+                q: &qc,
+                q_scale,
+                q_bias: crate::quant::i8_bias(&qc),
+            };
+            let (e, l) = (g.entry, g.max_level);
             let base = rows(knn_body(
+                &fg, &f, None, Portable, e, l, 10, 32, None, &mut vis,
+            ));
+            assert_eq!(base.len(), 10);
+            let mut others = vec![rows(knn_body(
                 &fg,
-                &sp,
+                &iq,
+                Some(&f),
                 Portable,
-                q,
-                g.entry,
-                g.max_level,
+                e,
+                l,
                 10,
                 32,
                 None,
                 &mut vis,
-            ));
-            assert_eq!(base.len(), 10);
-            let mut others = Vec::new();
+            ))];
             #[cfg(target_arch = "x86_64")]
             {
                 use crate::kernel::{best_kern, BestKern};
-                let (e, l) = (g.entry, g.max_level);
                 match best_kern() {
                     // SAFETY: the kernel values come from `best_kern`'s CPU check.
                     BestKern::Avx512(k) => unsafe {
-                        others.push(rows(knn_avx512(
-                            &fg, &sp, k, q, e, l, 10, 32, None, &mut vis,
-                        )));
                         let k2 = crate::kernel::Avx2::detected().expect("avx512 implies avx2");
+                        others.push(rows(knn_avx512(
+                            &fg, &f, None, k, e, l, 10, 32, None, &mut vis,
+                        )));
+                        others.push(rows(knn_avx512(
+                            &fg,
+                            &iq,
+                            Some(&f),
+                            k,
+                            e,
+                            l,
+                            10,
+                            32,
+                            None,
+                            &mut vis,
+                        )));
                         others.push(rows(knn_avx2(
-                            &fg, &sp, k2, q, e, l, 10, 32, None, &mut vis,
+                            &fg, &f, None, k2, e, l, 10, 32, None, &mut vis,
+                        )));
+                        others.push(rows(knn_avx2(
+                            &fg,
+                            &iq,
+                            Some(&f),
+                            k2,
+                            e,
+                            l,
+                            10,
+                            32,
+                            None,
+                            &mut vis,
                         )));
                     },
                     // SAFETY: as above.
                     BestKern::Avx2(k) => unsafe {
-                        others.push(rows(knn_avx2(&fg, &sp, k, q, e, l, 10, 32, None, &mut vis)));
+                        others.push(rows(knn_avx2(
+                            &fg, &f, None, k, e, l, 10, 32, None, &mut vis,
+                        )));
+                        others.push(rows(knn_avx2(
+                            &fg,
+                            &iq,
+                            Some(&f),
+                            k,
+                            e,
+                            l,
+                            10,
+                            32,
+                            None,
+                            &mut vis,
+                        )));
                     },
                     BestKern::Portable => {}
                 }
