@@ -11,7 +11,7 @@ time under load and the load's throughput go to "loaded".
 
 Inputs in --dir: base.f32 (n x dim), queries.f32 (nq x dim), gt.u32 (nq x k), raw little-endian.
 """
-import argparse, json, os, sys, threading, time
+import argparse, json, os, resource, sys, threading, time
 
 import numpy as np
 
@@ -21,6 +21,17 @@ RUNS = 3
 
 def recall(found, gt, k):
     return sum(len(set(f[:k]) & set(g)) for f, g in zip(found, gt)) / (k * len(gt))
+
+
+def switches():
+    """(voluntary, involuntary) context switches of this process so far, all threads."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_nvcsw, ru.ru_nivcsw
+
+
+def since(s0):
+    s1 = switches()
+    return s1[0] - s0[0], s1[1] - s0[1]
 
 
 # Queries per knn_query call of a load thread: long enough that Python's share is small.
@@ -47,7 +58,7 @@ def with_load(search, queries, threads, work):
         load_cpu[t] = time.thread_time() - c0
 
     workers = [threading.Thread(target=loop, args=(t,)) for t in range(threads)]
-    p0 = time.process_time()
+    p0, s0 = time.process_time(), switches()
     for w in workers:
         w.start()
     t0 = time.perf_counter()
@@ -57,7 +68,7 @@ def with_load(search, queries, threads, work):
     for w in workers:
         w.join()
     cpu = time.process_time() - p0 - sum(load_cpu)
-    return secs, cpu, sum(served)
+    return secs, cpu, sum(served), since(s0)
 
 
 def build_hnswlib(base, a):
@@ -74,10 +85,11 @@ def build_hnswlib(base, a):
 def run_hnswlib(base, queries, gt, a, out):
     import hnswlib  # noqa: F401 (ImportError here means: skip the library)
 
-    t, c = time.perf_counter(), time.process_time()
+    t, c, s0 = time.perf_counter(), time.process_time(), switches()
     p = build_hnswlib(base, a)
     out["build_seconds"]["hnswlib"] = time.perf_counter() - t
     out["build_cpu_seconds"]["hnswlib"] = time.process_time() - c
+    out["build_switches"]["hnswlib"] = since(s0)
     p.set_num_threads(1)
     for ef in a.ef:
         p.set_ef(max(ef, a.k))
@@ -97,9 +109,9 @@ def run_hnswlib(base, queries, gt, a, out):
         print(f"hnswlib ef={ef} {out['points'][-1]}", file=sys.stderr)
     if a.load_threads > 0:
         p.set_ef(max(a.load_ef, a.k))
-        secs, cpu, served = with_load(lambda b: p.knn_query(b, k=a.k, num_threads=1), queries,
+        secs, cpu, served, sw = with_load(lambda b: p.knn_query(b, k=a.k, num_threads=1), queries,
                                       a.load_threads, lambda: build_hnswlib(base, a))
-        out["loaded"]["hnswlib"] = {"build_seconds": secs, "build_cpu_seconds": cpu,
+        out["loaded"]["hnswlib"] = {"build_seconds": secs, "build_cpu_seconds": cpu, "switches": sw,
                                     "threads": a.load_threads,
                                     "ef": a.load_ef, "queries": served, "qps": served / secs}
         print(f"hnswlib loaded build {out['loaded']['hnswlib']}", file=sys.stderr)
@@ -151,7 +163,8 @@ def main():
     base = np.fromfile(os.path.join(a.dir, "base.f32"), dtype="<f4").reshape(-1, a.dim)
     queries = np.fromfile(os.path.join(a.dir, "queries.f32"), dtype="<f4").reshape(-1, a.dim)
     gt = np.fromfile(os.path.join(a.dir, "gt.u32"), dtype="<u4").reshape(len(queries), a.k).tolist()
-    out = {"build_seconds": {}, "build_cpu_seconds": {}, "loaded": {}, "points": [], "missing": []}
+    out = {"build_seconds": {}, "build_cpu_seconds": {}, "build_switches": {}, "loaded": {},
+           "points": [], "missing": []}
     for name, fn in (("hnswlib", run_hnswlib), ("faiss", run_faiss)):
         if name in a.skip.split(","):
             continue

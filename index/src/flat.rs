@@ -67,14 +67,11 @@ pub(crate) fn top_k_unchecked(
         }
         _ => {
             let mut buf = vec![0f32; BLOCK];
-            let q = MatRef::from_column_major_slice(query, dim, 1);
-            for (b, block) in matrix.chunks(BLOCK * dim).enumerate() {
+            for (b, block) in matrix[..n * dim].chunks(BLOCK * dim).enumerate() {
                 let rows = block.len() / dim;
-                // faer's matrix-vector kernel measured faster than our dot loop here
-                // (benches/index_kernels.rs: scores_100k_x128/*).
-                let v = MatRef::from_row_major_slice(block, rows, dim);
-                let out = MatMut::from_column_major_slice_mut(&mut buf[..rows], rows, 1);
-                faer::linalg::matmul::matmul(out, Accum::Replace, v, q, 1.0f32, Par::Seq);
+                // The dispatched AVX-512 scan measured at least as fast as faer's matrix-vector
+                // product (benches/index_kernels.rs: scores_100k_x*/dispatched vs faer_gemv).
+                kernel::scores_into(block, dim, query, &mut buf[..rows]);
                 let base = (b * BLOCK) as u32;
                 let th = top.threshold();
                 for (i, &s) in buf[..rows].iter().enumerate() {

@@ -88,6 +88,9 @@ pub struct LoadedBuild {
     pub build_seconds: f64,
     /// CPU seconds of the build's threads (the process's CPU time less the load threads').
     pub build_cpu_seconds: f64,
+    /// Context switches during the build (the load threads' included: they never block, so
+    /// voluntary switches are the build's own, plus one per 100 ms of its progress loop).
+    pub switches: Switches,
     pub insert_seconds: f64,
     pub load: load::LoadStats,
     /// `build_seconds` over the quiet build's.
@@ -142,6 +145,9 @@ pub struct RecallReport {
     pub build: crate::BuildReport,
     /// CPU seconds of the build (all its threads).
     pub build_cpu_seconds: f64,
+    /// Context switches during the build (voluntary ones include one per 100 ms of the
+    /// progress loop).
+    pub build_switches: Switches,
     pub loaded_build: Option<LoadedBuild>,
     pub index_bytes: u64,
     pub open_ms: f64,
@@ -203,6 +209,40 @@ fn clock_seconds(clock: libc::clockid_t) -> f64 {
         return 0.0;
     }
     ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// Context switches of this process so far (all threads, finished ones included): voluntary
+/// (a thread blocked: a lock, a condition variable, a sleep) and involuntary (preempted).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Switches {
+    pub voluntary: u64,
+    pub involuntary: u64,
+}
+
+impl Switches {
+    pub fn now() -> Switches {
+        #[cfg(target_os = "linux")]
+        {
+            // SAFETY: getrusage writes into a valid, owned, zeroed struct.
+            let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+            // SAFETY: as above.
+            if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) } == 0 {
+                return Switches {
+                    voluntary: ru.ru_nvcsw as u64,
+                    involuntary: ru.ru_nivcsw as u64,
+                };
+            }
+        }
+        Switches::default()
+    }
+
+    /// `self - earlier`.
+    pub fn since(self, earlier: Switches) -> Switches {
+        Switches {
+            voluntary: self.voluntary.saturating_sub(earlier.voluntary),
+            involuntary: self.involuntary.saturating_sub(earlier.involuntary),
+        }
+    }
 }
 
 /// CPU seconds the calling thread has run (0 where the platform has no such clock).
@@ -305,9 +345,10 @@ pub fn recall(
     std::fs::create_dir_all(&opts.work_dir).map_err(|e| IndexError::io(&opts.work_dir, e))?;
     let path = opts.work_dir.join("bench.sai");
     let ids: Vec<String> = (0..n).map(|i| i.to_string()).collect();
-    let cpu0 = process_cpu_seconds();
+    let (cpu0, sw0) = (process_cpu_seconds(), Switches::now());
     let build = crate::build(&path, vectors, dim, &ids, params, progress)?;
     let build_cpu_seconds = process_cpu_seconds() - cpu0;
+    let build_switches = Switches::now().since(sw0);
     drop(ids);
 
     // Cold first query: nothing of ours maps the file now, so DONTNEED can evict it.
@@ -400,7 +441,7 @@ pub fn recall(
     let loaded_build = if opts.load_threads > 0 {
         let again = opts.work_dir.join("bench-loaded.sai");
         let ids: Vec<String> = (0..n).map(|i| i.to_string()).collect();
-        let cpu0 = process_cpu_seconds();
+        let (cpu0, sw0) = (process_cpu_seconds(), Switches::now());
         let (rebuilt, load) = load::with_query_load(
             &path,
             queries,
@@ -412,11 +453,13 @@ pub fn recall(
         )?;
         let rebuilt = rebuilt?;
         let build_cpu_seconds = process_cpu_seconds() - cpu0 - load.cpu_seconds;
+        let switches = Switches::now().since(sw0);
         // Best effort: the second file only existed to be timed.
         let _ = std::fs::remove_file(&again);
         Some(LoadedBuild {
             build_seconds: rebuilt.build_seconds,
             build_cpu_seconds,
+            switches,
             insert_seconds: rebuilt.insert_seconds,
             load,
             slowdown: rebuilt.build_seconds / build.build_seconds,
@@ -461,6 +504,7 @@ pub fn recall(
         kernel: crate::kernel::isa(),
         build,
         build_cpu_seconds,
+        build_switches,
         loaded_build,
         index_bytes,
         open_ms,

@@ -27,6 +27,9 @@ pub struct PeerLoaded {
     /// The build's CPU seconds (the process's less the load threads').
     #[serde(default)]
     pub build_cpu_seconds: Option<f64>,
+    /// Context switches during the build (voluntary, involuntary), the load threads' included.
+    #[serde(default)]
+    pub switches: Option<(u64, u64)>,
     pub threads: usize,
     pub ef: usize,
     /// Queries the load answered during the build.
@@ -41,6 +44,9 @@ pub struct PeerResults {
     /// CPU seconds of each build (all its threads).
     #[serde(default)]
     pub build_cpu_seconds: std::collections::BTreeMap<String, f64>,
+    /// Context switches of each build (voluntary, involuntary).
+    #[serde(default)]
+    pub build_switches: std::collections::BTreeMap<String, (u64, u64)>,
     /// Builds under the concurrent query load, by library (only with a load).
     #[serde(default)]
     pub loaded: std::collections::BTreeMap<String, PeerLoaded>,
