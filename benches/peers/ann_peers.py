@@ -117,6 +117,25 @@ def run_hnswlib(base, queries, gt, a, out):
         print(f"hnswlib loaded build {out['loaded']['hnswlib']}", file=sys.stderr)
 
 
+def build_rounds(base, queries, a):
+    """--build-only: hnswlib built quiet, then again while --load-threads threads query the
+    first build; wall and CPU seconds and context switches of each (for bench::contention)."""
+    builds = []
+    t, c, s0 = time.perf_counter(), time.process_time(), switches()
+    p = build_hnswlib(base, a)
+    sw = since(s0)
+    builds.append({"library": "hnswlib", "round": 0, "loaded": False,
+                   "wall_seconds": time.perf_counter() - t, "cpu_seconds": time.process_time() - c,
+                   "voluntary_switches": sw[0], "involuntary_switches": sw[1], "load_qps": 0.0})
+    p.set_ef(max(a.load_ef, a.k))
+    secs, cpu, served, sw = with_load(lambda b: p.knn_query(b, k=a.k, num_threads=1), queries,
+                                      a.load_threads, lambda: build_hnswlib(base, a))
+    builds.append({"library": "hnswlib", "round": 0, "loaded": True, "wall_seconds": secs,
+                   "cpu_seconds": cpu, "voluntary_switches": sw[0], "involuntary_switches": sw[1],
+                   "load_qps": served / secs})
+    return builds
+
+
 def run_faiss(base, queries, gt, a, out):
     import faiss
 
@@ -157,11 +176,17 @@ def main():
     ap.add_argument("--ef", type=lambda s: [int(x) for x in s.split(",")], default=[16, 32, 64, 128])
     ap.add_argument("--load-threads", type=int, default=0)
     ap.add_argument("--load-ef", type=int, default=64)
+    ap.add_argument("--build-only", action="store_true",
+                    help="only time hnswlib builds, quiet and under --load-threads (no gt needed)")
     ap.add_argument("--skip", default="", help="comma-separated libraries not to run (faiss, hnswlib)")
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
     base = np.fromfile(os.path.join(a.dir, "base.f32"), dtype="<f4").reshape(-1, a.dim)
     queries = np.fromfile(os.path.join(a.dir, "queries.f32"), dtype="<f4").reshape(-1, a.dim)
+    if a.build_only:
+        with open(a.out, "w") as f:
+            json.dump({"builds": build_rounds(base, queries, a)}, f, indent=1)
+        return
     gt = np.fromfile(os.path.join(a.dir, "gt.u32"), dtype="<u4").reshape(len(queries), a.k).tolist()
     out = {"build_seconds": {}, "build_cpu_seconds": {}, "build_switches": {}, "loaded": {},
            "points": [], "missing": []}

@@ -11,6 +11,7 @@
 //! index it times the quantised scan against the f32 scan and measures its recall.
 //! [`filter()`] measures filtered search against an exact filtered scan across selectivities.
 
+pub mod contention;
 pub mod filter;
 pub mod load;
 pub mod peers;
@@ -18,6 +19,7 @@ pub mod plot;
 /// The data generators, here too so bench callers find everything under one path.
 pub use crate::synth;
 
+pub use contention::{contention, ContentionOptions, ContentionReport};
 pub use filter::{filter, FilterOptions, FilterPoint, FilterReport};
 
 use crate::error::IndexError;
