@@ -182,6 +182,10 @@ impl Scorer for I8Query<'_> {
     #[inline(always)]
     fn prefetch(&self, row: u32) {
         crate::kernel::prefetch_lines(self.code(row));
+        // The scale lives in its own array: one more line per row, as random as the code's.
+        if let Some(scale) = self.scales.get(row as usize..row as usize + 1) {
+            crate::kernel::prefetch_lines(scale);
+        }
     }
 }
 
@@ -418,6 +422,10 @@ fn knn_body<G: Neighbors, S: Scorer, K: Kern>(
     vis.reset(n);
     let mut hits = beam(g, sc, kern, &[ep], ef.max(k), 0, filter, vis);
     if let Some(x) = exact {
+        // The beam's f32 rows are scattered: request them all before scoring the first.
+        for h in &hits {
+            x.prefetch(h.row);
+        }
         for h in &mut hits {
             h.score = x.score(kern, h.row);
         }
