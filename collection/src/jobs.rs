@@ -211,6 +211,32 @@ impl Jobs {
         n
     }
 
+    /// Ask every running job on a collection to stop; returns how many were asked.
+    pub fn cancel_for(&self, collection: &str) -> usize {
+        let jobs = self.jobs.lock();
+        let mut n = 0;
+        for e in jobs.values() {
+            let s = e.status.lock();
+            if s.state == JobState::Running && s.collection == collection {
+                e.cancel.store(true, Ordering::Relaxed);
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// The ids of the jobs still running on a collection.
+    pub fn running_for(&self, collection: &str) -> Vec<u64> {
+        self.jobs
+            .lock()
+            .values()
+            .filter_map(|e| {
+                let s = e.status.lock();
+                (s.state == JobState::Running && s.collection == collection).then_some(s.id)
+            })
+            .collect()
+    }
+
     /// How many jobs are still running.
     pub fn running(&self) -> usize {
         self.jobs

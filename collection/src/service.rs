@@ -1,12 +1,14 @@
 //! The database: a data directory's collections, opened once and shared, and the background jobs
 //! that build their indexes and train their projectors.
 
-use std::collections::BTreeMap;
+mod lifecycle;
+
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
-use parking_lot::RwLock;
+use parking_lot::{Mutex, RwLock};
 
 use safeauto_index::{IndexError, IndexParams};
 use safeauto_storage::{Database, Schema, StoreError};
@@ -21,6 +23,8 @@ use crate::milvus::{self, MilvusCollection};
 use crate::models::ModelError;
 use crate::status::{CollectionState, CollectionStatus};
 use crate::train::TrainRequest;
+
+pub use lifecycle::{LifecycleError, DROP_WAIT};
 
 fn not_embedded(name: &str) -> CollectionError {
     CollectionError::NotEmbedded {
@@ -37,6 +41,8 @@ pub struct Service {
     remote: RwLock<BTreeMap<String, Arc<MilvusCollection>>>,
     /// Collections on disk that failed to open, with why; the others serve.
     failed: RwLock<BTreeMap<String, Failure>>,
+    /// Collections being dropped: lookups answer "not found" from the start of the drop.
+    dropping: Mutex<BTreeSet<String>>,
     pub jobs: Jobs,
     /// Bytes one training job may hold (its estimate is checked before it starts).
     job_memory_budget: AtomicU64,
@@ -136,6 +142,7 @@ impl Service {
             collections: RwLock::new(BTreeMap::new()),
             remote: RwLock::new(BTreeMap::new()),
             failed: RwLock::new(BTreeMap::new()),
+            dropping: Mutex::new(BTreeSet::new()),
             jobs: Jobs::default(),
             job_memory_budget: AtomicU64::new(DEFAULT_JOB_MEMORY),
         };
@@ -169,9 +176,10 @@ impl Service {
         }
     }
 
-    /// A collection by name, whatever stores it (opened on first use if it is on disk but not
-    /// yet open).
+    /// A collection by name or alias, whatever stores it (opened on first use if it is on disk
+    /// but not yet open).
     pub fn backend(&self, name: &str) -> Result<Arc<dyn Backend>, CollectionError> {
+        let name = &self.resolve(name);
         if let Some(c) = self.remote.read().get(name) {
             return Ok(c.clone());
         }
@@ -199,10 +207,14 @@ impl Service {
         Ok(c)
     }
 
-    /// An embedded collection by name (opened on first use if it is on disk but not yet open);
+    /// An embedded collection by name or alias (opened on first use if it is on disk but not yet open);
     /// a Milvus-backed one is [`CollectionError::NotEmbedded`]. One that failed to open answers
     /// [`CollectionError::Unavailable`] until [`Service::reopen`] succeeds.
     pub fn collection(&self, name: &str) -> Result<Arc<Collection>, CollectionError> {
+        let name = &self.resolve(name);
+        if self.dropping.lock().contains(name) {
+            return Err(StoreError::NotFound(name.to_string()).into());
+        }
         if let Some(c) = self.collections.read().get(name) {
             return Ok(c.clone());
         }
@@ -343,6 +355,8 @@ impl Service {
         name: &str,
         params: IndexParams,
     ) -> Result<JobStatus, CollectionError> {
+        // Jobs are recorded under the collection's own name, whatever alias started them.
+        let name = &self.resolve(name);
         let c = self.backend(name)?;
         c.precheck_index(&params)?;
         Ok(self.jobs.spawn(JobKind::Index, name, move |h| {
@@ -365,6 +379,8 @@ impl Service {
         name: &str,
         req: TrainRequest,
     ) -> Result<JobStatus, CollectionError> {
+        // Jobs are recorded under the collection's own name, whatever alias started them.
+        let name = &self.resolve(name);
         let c = self.backend(name)?;
         c.precheck_train(&req, self.job_memory_budget())?;
         Ok(self.jobs.spawn(JobKind::Train, name, move |h| {

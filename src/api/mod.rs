@@ -12,5 +12,7 @@ pub mod drive;
 pub mod export;
 pub mod index;
 pub mod ingest;
+pub mod lifecycle;
 pub mod query;
+pub mod snapshots;
 pub mod train;

@@ -23,6 +23,9 @@ pub enum BenchCmd {
     /// ANN recall@k vs exact, QPS, p50/p99, build time, index size, open time, cold/warm first
     /// query, exact scan vs memory bandwidth; peers (hnswlib, FAISS) in the same run with --python.
     Recall(Box<super::index::RecallArgs>),
+    /// Snapshot create and restore time of a collection of synthetic experiences, against
+    /// `cp -r`, `tar` and reading the files once, in the same run.
+    Snapshot(super::bench_snapshot::BenchSnapshotArgs),
     /// Ingest throughput over HTTP (BDD-X-shaped with video) for each body format, each into a
     /// fresh server in the same run, and exact-query latency.
     Ingest {
@@ -85,6 +88,9 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
         return super::index::bench_recall(*a);
     }
     // A blocking HTTP client driving a child process: no async runtime.
+    if let BenchCmd::Snapshot(a) = cmd {
+        return super::bench_snapshot::run(a);
+    }
     if let BenchCmd::Crash(a) = cmd {
         return super::crash::run(a);
     }
@@ -167,7 +173,7 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
                 )
                 .await
             }
-            BenchCmd::Recall(_) | BenchCmd::Crash(_) => Ok(()),
+            BenchCmd::Recall(_) | BenchCmd::Crash(_) | BenchCmd::Snapshot(_) => Ok(()),
         }
     })
 }

@@ -3,12 +3,14 @@
 
 mod bench;
 mod bench_milvus;
+mod bench_snapshot;
 mod crash;
 mod data;
 mod demo;
 mod demo_ml;
 mod files;
 mod index;
+mod lifecycle;
 mod pipeline;
 mod progress;
 mod repair;
@@ -316,6 +318,13 @@ pub enum Cmd {
         #[command(flatten)]
         json: JsonFlag,
     },
+    /// Drop a collection: its files are removed once nothing uses it (refused while an alias
+    /// names it).
+    Drop(lifecycle::DropArgs),
+    /// Snapshot a collection into one `.tar` with a checksum manifest.
+    Snapshot(lifecycle::SnapshotArgs),
+    /// Restore a snapshot tar into a new collection (verified in full before it is created).
+    Restore(lifecycle::RestoreArgs),
     /// Measurements (all report JSON with --json).
     Bench {
         #[command(subcommand)]
@@ -495,6 +504,9 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             json,
         } => repair::repair(&data.data, &collection, salvage, json.json),
         Cmd::Demo(a) => demo::run(a),
+        Cmd::Drop(a) => lifecycle::drop_collection(a),
+        Cmd::Snapshot(a) => lifecycle::snapshot(a),
+        Cmd::Restore(a) => lifecycle::restore(a),
         Cmd::Bench { what } => bench::run(what),
     }
 }

@@ -10,11 +10,14 @@ use safeauto_collection::generation::GenerationError;
 use safeauto_collection::jobs::JobError;
 use safeauto_collection::milvus::MilvusBackendError;
 use safeauto_collection::models::ModelError;
+use safeauto_collection::service::LifecycleError;
 use safeauto_collection::train::TrainError;
 use safeauto_collection::{CollectionError, SearchError};
 use safeauto_drive::{DriveServiceError, PolicyTrainError, VerifyServiceError};
 use safeauto_pipeline::policy::PolicyFileError;
-use safeauto_storage::{FieldError, SchemaError, StoreError};
+use safeauto_storage::aliases::AliasError;
+use safeauto_storage::snapshot::SnapshotError;
+use safeauto_storage::{DropError, FieldError, SchemaError, StoreError};
 
 use safeauto_pipeline::DriveErrorKind;
 
@@ -262,6 +265,105 @@ impl From<CollectionError> for ApiError {
                 e.to_string(),
                 Some("collection"),
             ),
+        }
+    }
+}
+
+impl From<SnapshotError> for ApiError {
+    fn from(e: SnapshotError) -> Self {
+        let msg = e.to_string();
+        match e {
+            SnapshotError::Store(s) => s.into(),
+            SnapshotError::InvalidName(_) => ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_name",
+                msg,
+                Some("snapshot"),
+            ),
+            SnapshotError::NotFound { .. } => ApiError::new(
+                StatusCode::NOT_FOUND,
+                "snapshot_not_found",
+                msg,
+                Some("snapshot"),
+            ),
+            SnapshotError::Exists(_) => {
+                ApiError::new(StatusCode::CONFLICT, "snapshot_exists", msg, Some("name"))
+            }
+            SnapshotError::Corrupt(_) => ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_snapshot",
+                msg,
+                Some("body"),
+            ),
+            SnapshotError::TooLarge(_) => ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "snapshot_too_large",
+                msg,
+                Some("body"),
+            ),
+            // The message names a server path: the client learns only that it may retry.
+            SnapshotError::Changed(_) => ApiError::new(
+                StatusCode::CONFLICT,
+                "conflict",
+                "a file of the collection changed while the snapshot was written; try again",
+                None,
+            ),
+        }
+    }
+}
+
+impl From<AliasError> for ApiError {
+    fn from(e: AliasError) -> Self {
+        let msg = e.to_string();
+        match e {
+            AliasError::Store(s) => s.into(),
+            AliasError::InvalidName(_) => {
+                ApiError::new(StatusCode::BAD_REQUEST, "invalid_name", msg, Some("alias"))
+            }
+            AliasError::NotFound(_) => {
+                ApiError::new(StatusCode::NOT_FOUND, "alias_not_found", msg, Some("alias"))
+            }
+            AliasError::ShadowsCollection(_) => ApiError::new(
+                StatusCode::CONFLICT,
+                "alias_shadows_collection",
+                msg,
+                Some("alias"),
+            ),
+            AliasError::NoCollection { .. } => ApiError::new(
+                StatusCode::NOT_FOUND,
+                "collection_not_found",
+                msg,
+                Some("collection"),
+            ),
+        }
+    }
+}
+
+impl From<LifecycleError> for ApiError {
+    fn from(e: LifecycleError) -> Self {
+        match e {
+            LifecycleError::Collection(c) => c.into(),
+            LifecycleError::Alias(a) => a.into(),
+            LifecycleError::Snapshot(s) => s.into(),
+            LifecycleError::Drop(DropError::Store(s)) => s.into(),
+            LifecycleError::Drop(d @ DropError::Aliased { .. }) => ApiError::new(
+                StatusCode::CONFLICT,
+                "collection_aliased",
+                d.to_string(),
+                Some("collection"),
+            ),
+            LifecycleError::Drop(d @ DropError::Open(_)) => {
+                ApiError::new(StatusCode::CONFLICT, "collection_busy", d.to_string(), None)
+            }
+            e @ LifecycleError::IsAlias(_) => ApiError::new(
+                StatusCode::CONFLICT,
+                "collection_is_alias",
+                e.to_string(),
+                Some("collection"),
+            ),
+            e @ LifecycleError::Busy { .. } => {
+                ApiError::new(StatusCode::CONFLICT, "collection_busy", e.to_string(), None)
+            }
         }
     }
 }

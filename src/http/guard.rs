@@ -16,10 +16,12 @@ use super::error::ApiError;
 use super::AppState;
 
 /// The content types a POST, PUT or DELETE body may have.
-pub const WRITE_TYPES: [&str; 3] = [
+pub const WRITE_TYPES: [&str; 4] = [
     "application/json",
     "application/x-ndjson",
     "application/vnd.apache.arrow.stream",
+    // A snapshot upload.
+    "application/x-tar",
 ];
 
 /// Longest accepted request target (path and query), in bytes. Longer ones up to hyper's own

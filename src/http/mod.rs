@@ -176,6 +176,8 @@ pub fn router(state: AppState, max_body: usize) -> Router {
         )
         .merge(routes::jobs::routes())
         .merge(routes::pipeline::routes())
+        .merge(routes::lifecycle::routes())
+        .merge(routes::snapshots::routes())
         .fallback(not_found)
         .layer(middleware::from_fn(guard::content_type))
         .layer(middleware::from_fn_with_state(state.clone(), guard::hosts))

@@ -540,6 +540,14 @@ impl Collection {
         &self.dir
     }
 
+    /// Run `f` while no write can commit, with the current log, its length and the last LSN:
+    /// the log's first `len` bytes then hold exactly the writes up to that LSN (a snapshot's cut).
+    pub(crate) fn with_writes_paused<T>(&self, f: impl FnOnce(&Path, u64, u64) -> T) -> T {
+        let w = self.writer.lock();
+        let lsn = self.state.read().last_lsn;
+        f(w.wal.path(), w.wal.bytes(), lsn)
+    }
+
     /// Read access to the current state.
     pub fn read(&self) -> parking_lot::RwLockReadGuard<'_, State> {
         self.state.read()

@@ -9,6 +9,8 @@
 //!                           segments/seg-000001/...   column files (see `segment`)
 //!                           LOCK              held by the process that has it open
 //! <data>/LOCK                                 held by the process serving the directory
+//! <data>/aliases.json                         alias -> collection
+//! <data>/snapshots/<name>/<snapshot>.tar      snapshots (see `snapshot`), and `.json` listings
 //! ```
 
 use std::collections::BTreeMap;
@@ -18,14 +20,22 @@ use std::sync::Arc;
 
 use parking_lot::RwLock;
 
+use crate::aliases::{AliasError, Aliases};
 use crate::collection::{self, Collection};
+use crate::durable::fsync_dir;
 use crate::error::StoreError;
 use crate::schema::Schema;
+use crate::snapshot::{self, RestoreLimits, SnapshotError, SnapshotManifest};
+
+/// Suffixes of collection directories in passing: a create or restore not yet renamed into
+/// place, a drop renamed aside but not yet removed. None is a valid name, so none ever opens.
+const PASSING: [&str; 3] = ["creating", "restoring", "dropping"];
 
 /// A database directory: a set of collections opened on demand and kept open.
 pub struct Database {
     root: PathBuf,
     open: RwLock<BTreeMap<String, Arc<Collection>>>,
+    aliases: Aliases,
     // Held for the database's lifetime: one process serves a data directory (each collection
     // also has its own LOCK, for tools that open one collection).
     _lock: File,
@@ -33,8 +43,8 @@ pub struct Database {
 
 impl Database {
     /// Open (creating if needed) a data directory and take its `LOCK`; a second opener, in this
-    /// process or another, gets [`StoreError::Locked`]. Collections whose creation was cut short
-    /// (`collections/<name>.creating`) are removed.
+    /// process or another, gets [`StoreError::Locked`]. Collections whose creation, restore or
+    /// drop was cut short (`collections/<name>.creating`, `.restoring`, `.dropping`) are removed.
     pub fn open(root: &Path) -> Result<Database, StoreError> {
         let cdir = root.join("collections");
         fs::create_dir_all(&cdir).map_err(|e| StoreError::io(&cdir, e))?;
@@ -48,11 +58,15 @@ impl Database {
             .flatten()
         {
             let p = e.path();
-            if p.extension().is_some_and(|x| x == "creating") {
+            if p.extension()
+                .is_some_and(|x| PASSING.iter().any(|s| x == *s))
+            {
                 match fs::remove_dir_all(&p) {
-                    Ok(()) => tracing::info!(path = %p.display(), "removed an unfinished create"),
+                    Ok(()) => {
+                        tracing::info!(path = %p.display(), "removed an unfinished create, restore or drop")
+                    }
                     Err(e) => {
-                        tracing::warn!(path = %p.display(), error = %e, "could not remove an unfinished create")
+                        tracing::warn!(path = %p.display(), error = %e, "could not remove an unfinished create, restore or drop")
                     }
                 }
             }
@@ -60,6 +74,7 @@ impl Database {
         Ok(Database {
             root: root.to_path_buf(),
             open: RwLock::new(BTreeMap::new()),
+            aliases: Aliases::load(root)?,
             _lock: lock,
         })
     }
@@ -82,6 +97,9 @@ impl Database {
             return Err(StoreError::InvalidName(name.to_string()));
         }
         let mut open = self.open.write();
+        if self.aliases.resolve(name).is_some() {
+            return Err(StoreError::Exists(name.to_string()));
+        }
         let c = Arc::new(Collection::create(&self.dir_of(name), name, schema)?);
         open.insert(name.to_string(), c.clone());
         Ok(c)
@@ -113,6 +131,122 @@ impl Database {
         self.open.write().remove(name)
     }
 
+    /// The alias table.
+    pub fn aliases(&self) -> &Aliases {
+        &self.aliases
+    }
+
+    /// Point `alias` at `collection` (creating or moving it); returns the collection it named
+    /// before. An alias may not take a collection's name.
+    pub fn put_alias(&self, alias: &str, collection: &str) -> Result<Option<String>, AliasError> {
+        if !collection::valid_name(alias) {
+            return Err(AliasError::InvalidName(alias.to_string()));
+        }
+        // Under the lock creates and drops take: the collection cannot vanish meanwhile.
+        let _open = self.open.write();
+        if self.dir_of(alias).exists() {
+            return Err(AliasError::ShadowsCollection(alias.to_string()));
+        }
+        if !collection::valid_name(collection)
+            || !self.dir_of(collection).join("collection.json").exists()
+        {
+            return Err(AliasError::NoCollection {
+                alias: alias.to_string(),
+                collection: collection.to_string(),
+            });
+        }
+        self.aliases
+            .update(|m| Ok(m.insert(alias.to_string(), collection.to_string())))
+    }
+
+    /// Remove an alias; returns the collection it named.
+    pub fn delete_alias(&self, alias: &str) -> Result<String, AliasError> {
+        self.aliases.update(|m| {
+            m.remove(alias)
+                .ok_or_else(|| AliasError::NotFound(alias.to_string()))
+        })
+    }
+
+    /// Remove a collection's files. It must be closed (see [`Database::forget`]) and no alias
+    /// may name it. The directory is first renamed aside (`<name>.dropping`, removed at the
+    /// next open if a crash interrupts the removal), so a half-removed collection never opens.
+    pub fn drop_collection(&self, name: &str) -> Result<(), DropError> {
+        let open = self.open.write();
+        if open.contains_key(name) {
+            return Err(DropError::Open(name.to_string()));
+        }
+        let aliases = self.aliases.pointing_at(name);
+        if !aliases.is_empty() {
+            return Err(DropError::Aliased {
+                collection: name.to_string(),
+                aliases,
+            });
+        }
+        let dir = self.dir_of(name);
+        if !collection::valid_name(name) || !dir.join("collection.json").exists() {
+            return Err(StoreError::NotFound(name.to_string()).into());
+        }
+        let aside = dir.with_extension("dropping");
+        if aside.exists() {
+            fs::remove_dir_all(&aside).map_err(|e| StoreError::io(&aside, e))?;
+        }
+        fs::rename(&dir, &aside).map_err(|e| StoreError::io(&dir, e))?;
+        fsync_dir(&self.root.join("collections"))?;
+        drop(open);
+        // The collection is gone once renamed; a failure here leaves only a leftover.
+        if let Err(e) = fs::remove_dir_all(&aside) {
+            tracing::warn!(path = %aside.display(), error = %e, "dropped collection's files not all removed; the next open removes them");
+        }
+        tracing::info!(collection = name, "collection dropped");
+        Ok(())
+    }
+
+    /// Restore a snapshot tar into a new collection `name`: extracted and verified beside the
+    /// collections (`<name>.restoring`), renamed into place only once every member checks.
+    pub fn restore(
+        &self,
+        name: &str,
+        reader: impl std::io::Read,
+        limits: RestoreLimits,
+    ) -> Result<(Arc<Collection>, SnapshotManifest), SnapshotError> {
+        if !collection::valid_name(name) {
+            return Err(StoreError::InvalidName(name.to_string()).into());
+        }
+        let dir = self.dir_of(name);
+        if dir.exists() || self.aliases.resolve(name).is_some() {
+            return Err(StoreError::Exists(name.to_string()).into());
+        }
+        let tmp = dir.with_extension("restoring");
+        if tmp.exists() {
+            return Err(SnapshotError::Exists(format!(
+                "{name} (a restore is in progress)"
+            )));
+        }
+        let manifest = snapshot::extract_verified(reader, &tmp, limits)?;
+        let place = || -> Result<Arc<Collection>, SnapshotError> {
+            snapshot::rename_collection(&tmp, name)?;
+            let mut open = self.open.write();
+            if dir.exists() || self.aliases.resolve(name).is_some() {
+                return Err(StoreError::Exists(name.to_string()).into());
+            }
+            fs::rename(&tmp, &dir).map_err(|e| StoreError::io(&dir, e))?;
+            fsync_dir(&self.root.join("collections"))?;
+            let c = Arc::new(Collection::open(&dir)?);
+            open.insert(name.to_string(), c.clone());
+            Ok(c)
+        };
+        match place() {
+            Ok(c) => {
+                tracing::info!(collection = name, from = %manifest.collection, lsn = manifest.lsn, "snapshot restored");
+                Ok((c, manifest))
+            }
+            Err(e) => {
+                let _ = fs::remove_dir_all(&tmp);
+                Err(e)
+            }
+        }
+    }
+
     /// Names of every collection on disk.
     pub fn list(&self) -> Result<Vec<String>, StoreError> {
         let cdir = self.root.join("collections");
@@ -130,6 +264,22 @@ impl Database {
     pub fn open_all(&self) -> Result<Vec<Arc<Collection>>, StoreError> {
         self.list()?.iter().map(|n| self.get(n)).collect()
     }
+}
+
+/// Why a collection's files were not removed.
+#[derive(Debug, thiserror::Error)]
+pub enum DropError {
+    #[error("collection {0:?} is still open")]
+    Open(String),
+    #[error(
+        "collection {collection:?} is named by alias(es) {aliases:?}: move or delete them first"
+    )]
+    Aliased {
+        collection: String,
+        aliases: Vec<String>,
+    },
+    #[error(transparent)]
+    Store(#[from] StoreError),
 }
 
 #[cfg(test)]
@@ -233,6 +383,159 @@ mod tests {
         }
         drop(db);
         Database::open(dir.path()).unwrap();
+    }
+
+    #[test]
+    fn a_drop_cut_short_never_leaves_a_collection_that_opens() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = Database::open(dir.path()).unwrap();
+        let c = db.create("bx", Schema::builtin("bddx").unwrap()).unwrap();
+        c.upsert(vec![exp("a", 1.0, &[])]).unwrap();
+        drop(c);
+        // Open collections are not removed.
+        assert!(matches!(db.drop_collection("bx"), Err(DropError::Open(_))));
+        db.forget("bx");
+        db.put_alias("live", "bx").unwrap();
+        match db.drop_collection("bx") {
+            Err(DropError::Aliased { aliases, .. }) => assert_eq!(aliases, ["live"]),
+            other => panic!("expected Aliased, got {other:?}"),
+        }
+        db.delete_alias("live").unwrap();
+        db.drop_collection("bx").unwrap();
+        assert!(matches!(db.get("bx"), Err(StoreError::NotFound(_))));
+        assert!(matches!(
+            db.drop_collection("bx"),
+            Err(DropError::Store(StoreError::NotFound(_)))
+        ));
+        drop(db);
+        // A crash after the rename aside, before the removal finished: the leftover is not a
+        // collection, and the next open removes it.
+        let aside = dir.path().join("collections/old.dropping/segments");
+        fs::create_dir_all(&aside).unwrap();
+        fs::write(
+            dir.path().join("collections/old.dropping/collection.json"),
+            b"{}",
+        )
+        .unwrap();
+        let db = Database::open(dir.path()).unwrap();
+        assert!(!dir.path().join("collections/old.dropping").exists());
+        assert_eq!(db.list().unwrap(), Vec::<String>::new());
+    }
+
+    #[test]
+    fn a_snapshot_cut_under_writes_restores_exactly_the_writes_up_to_its_lsn() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = Arc::new(Database::open(dir.path()).unwrap());
+        let c = db.create("bx", Schema::builtin("bddx").unwrap()).unwrap();
+        c.upsert(
+            (0..50)
+                .map(|i| exp(&format!("s{i}"), i as f64, &[]))
+                .collect(),
+        )
+        .unwrap();
+        assert!(c.compact().unwrap());
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let writer = {
+            let (c, stop) = (c.clone(), stop.clone());
+            std::thread::spawn(move || {
+                let mut acked = Vec::new();
+                let mut i = 0;
+                while !stop.load(std::sync::atomic::Ordering::SeqCst) || i < 20 {
+                    // New rows, and overwrites and deletes of older ones.
+                    let batch = vec![
+                        exp(&format!("w{i}"), i as f64, &["HCSStop"]),
+                        exp(&format!("s{}", i % 50), 100.0 + i as f64, &[]),
+                    ];
+                    acked.push(c.upsert(batch).unwrap());
+                    if i % 7 == 3 {
+                        c.delete(&[format!("w{}", i - 1)]).unwrap();
+                    }
+                    i += 1;
+                }
+                acked
+            })
+        };
+        while c.read().last_lsn < 10 {
+            std::thread::yield_now();
+        }
+        let snaps = dir.path().join("snaps");
+        let info = snapshot::create(&c, &snaps, "one", &|_| false).unwrap();
+        stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        let acked = writer.join().unwrap();
+        assert!(
+            acked.iter().any(|&l| l > info.lsn),
+            "writes went on after the cut"
+        );
+
+        let tar = fs::File::open(snaps.join("one.tar")).unwrap();
+        let (copy, m) = db.restore("copy", tar, RestoreLimits::default()).unwrap();
+        assert_eq!(m.lsn, info.lsn);
+        assert_eq!(copy.name, "copy");
+        assert_eq!(copy.read().last_lsn, info.lsn);
+        let now: BTreeMap<String, (u64, crate::experience::Experience)> = c
+            .read()
+            .live()
+            .map(|(_, r)| (r.id().to_string(), (r.lsn(), r.to_experience())))
+            .collect();
+        let restored: BTreeMap<String, (u64, crate::experience::Experience)> = copy
+            .read()
+            .live()
+            .map(|(_, r)| (r.id().to_string(), (r.lsn(), r.to_experience())))
+            .collect();
+        // Every row written at or before the cut and not changed since is there, identical;
+        // nothing written after the cut is.
+        for (id, (lsn, e)) in &now {
+            if *lsn <= info.lsn {
+                assert_eq!(restored.get(id), Some(&(*lsn, e.clone())), "{id}");
+            }
+        }
+        assert!(restored.values().all(|(lsn, _)| *lsn <= info.lsn));
+        let batches_in = acked.iter().filter(|&&l| l <= info.lsn).count();
+        for i in 0..acked.len() {
+            let deleted_before_cut =
+                (0..acked.len()).any(|j| j % 7 == 3 && j - 1 == i && acked[j] < info.lsn);
+            let present = restored.contains_key(&format!("w{i}"));
+            assert_eq!(present, i < batches_in && !deleted_before_cut, "w{i}");
+        }
+        // Reopened from disk, the restored collection is the same.
+        drop(copy);
+        db.forget("copy");
+        let again = db.get("copy").unwrap();
+        assert_eq!(again.read().len(), restored.len());
+    }
+
+    #[test]
+    fn aliases_persist_and_never_shadow_collections() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = Database::open(dir.path()).unwrap();
+        db.create("a", Schema::builtin("bddx").unwrap()).unwrap();
+        db.create("b", Schema::builtin("bddx").unwrap()).unwrap();
+        assert_eq!(db.put_alias("live", "a").unwrap(), None);
+        assert_eq!(db.put_alias("live", "b").unwrap(), Some("a".into()));
+        assert!(matches!(
+            db.put_alias("a", "b"),
+            Err(AliasError::ShadowsCollection(_))
+        ));
+        assert!(matches!(
+            db.put_alias("x", "nope"),
+            Err(AliasError::NoCollection { .. })
+        ));
+        assert!(matches!(
+            db.put_alias("../x", "a"),
+            Err(AliasError::InvalidName(_))
+        ));
+        assert!(matches!(
+            db.create("live", Schema::builtin("bddx").unwrap()),
+            Err(StoreError::Exists(_))
+        ));
+        drop(db);
+        let db = Database::open(dir.path()).unwrap();
+        assert_eq!(db.aliases().resolve("live").as_deref(), Some("b"));
+        assert_eq!(db.delete_alias("live").unwrap(), "b");
+        assert!(matches!(
+            db.delete_alias("live"),
+            Err(AliasError::NotFound(_))
+        ));
     }
 
     #[test]

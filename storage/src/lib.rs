@@ -12,6 +12,7 @@
 //! The crate knows nothing of embeddings, indexes or HTTP: it builds and its crash and replay tests
 //! run without candle, faer or axum.
 
+pub mod aliases;
 pub mod check;
 pub mod collection;
 pub mod database;
@@ -22,10 +23,11 @@ mod faults;
 pub mod repair;
 pub mod schema;
 pub mod segment;
+pub mod snapshot;
 pub mod wal;
 
 pub use collection::{Collection, CollectionStats, Loc, RowRef, State};
-pub use database::Database;
+pub use database::{Database, DropError};
 pub use durable::{fsync_dir, write_atomic};
 pub use error::{client_path, is_storage_full, StoreError};
 pub use experience::{Experience, FieldError};

@@ -10,6 +10,7 @@ mod info;
 mod model_ops;
 mod point_ops;
 mod search;
+mod snapshot_ops;
 
 use std::sync::Arc;
 

@@ -127,7 +127,11 @@ async fn get_job(
 
 /// A job of `kind` on collection `c`, `job` from the path.
 fn job_of(st: &AppState, kind: JobKind, c: &str, job: &str) -> Result<Json<JobStatus>, ApiError> {
-    Ok(Json(st.svc.jobs.get_for(job_id(job, "job")?, kind, c)?))
+    Ok(Json(st.svc.jobs.get_for(
+        job_id(job, "job")?,
+        kind,
+        &st.svc.resolve(c),
+    )?))
 }
 
 async fn train_status(

@@ -4,6 +4,8 @@
 pub mod collections;
 pub mod export;
 pub mod jobs;
+pub mod lifecycle;
 pub mod pipeline;
 pub mod points;
 pub mod search;
+pub mod snapshots;
