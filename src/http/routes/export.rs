@@ -2,8 +2,7 @@
 //! as it is read (bounded memory whatever the collection's size).
 
 use axum::body::{Body, Bytes};
-use axum::extract::rejection::QueryRejection;
-use axum::extract::{Query, State};
+use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::Response;
 use axum::routing::get;
@@ -13,7 +12,7 @@ use tokio::sync::mpsc;
 use crate::api::export::ExportParams;
 use crate::data::columnar::{Export, ExportError};
 use crate::http::error::ApiError;
-use crate::http::extract::Path;
+use crate::http::extract::{Path, Query};
 use crate::http::{blocking, AppState};
 
 pub fn routes() -> Router<AppState> {
@@ -59,16 +58,8 @@ fn failed(e: &ExportError) -> ApiError {
 async fn export(
     State(st): State<AppState>,
     Path(c): Path<String>,
-    q: Result<Query<ExportParams>, QueryRejection>,
+    Query(q): Query<ExportParams>,
 ) -> Result<Response, ApiError> {
-    let Query(q) = q.map_err(|r| {
-        ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "invalid_query",
-            r.body_text(),
-            Some("query"),
-        )
-    })?;
     let svc = st.svc.clone();
     let export = blocking(move || {
         let coll = svc.collection(&c)?;

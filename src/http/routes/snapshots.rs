@@ -3,8 +3,7 @@
 use std::io::Read;
 
 use axum::body::{Body, Bytes};
-use axum::extract::rejection::QueryRejection;
-use axum::extract::{Query, Request, State};
+use axum::extract::{Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::Response;
 use axum::routing::{get, post};
@@ -19,7 +18,7 @@ use crate::api::snapshots::{
     restore_limits, Restored, SnapshotDeleted, SnapshotList, UploadParams, MAX_UPLOAD_BYTES, TAR,
 };
 use crate::http::error::ApiError;
-use crate::http::extract::Path;
+use crate::http::extract::{Path, Query};
 use crate::http::{blocking, AppState};
 
 pub fn routes() -> Router<AppState> {
@@ -131,17 +130,9 @@ async fn download(
 async fn upload(
     State(st): State<AppState>,
     Path(c): Path<String>,
-    q: Result<Query<UploadParams>, QueryRejection>,
+    Query(q): Query<UploadParams>,
     req: Request,
 ) -> Result<(StatusCode, Json<Restored>), ApiError> {
-    let Query(q) = q.map_err(|r| {
-        ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "invalid_query",
-            r.body_text(),
-            Some("query"),
-        )
-    })?;
     let ct = req
         .headers()
         .get(header::CONTENT_TYPE)
