@@ -1927,12 +1927,13 @@ fn route_cases(t: &mut Table) {
         "method_not_allowed",
         None,
     );
+    // DELETE drops the collection (tests/lifecycle.rs); PUT is not a method of it.
     t.raw(
-        "DELETE on /v1/collections/bx",
-        "DELETE",
+        "PUT on /v1/collections/bx",
+        "PUT",
         "/v1/collections/bx",
-        None,
-        "",
+        Some("application/json"),
+        "{}",
         405,
         "method_not_allowed",
         None,
