@@ -1896,6 +1896,291 @@ fn job_cases(t: &mut Table) {
     );
 }
 
+/// `experiences/get`, `/scroll`, `/count`, `/delete`.
+fn read_cases(t: &mut Table) {
+    let many: Vec<String> = (0..10_001).map(|i| format!("r{i}")).collect();
+    let cases: Vec<(&str, &str, Value, u16, &'static str, &str)> = vec![
+        (
+            "get without ids",
+            "get",
+            json!({}),
+            400,
+            "missing_field",
+            "ids",
+        ),
+        (
+            "get empty ids",
+            "get",
+            json!({"ids": []}),
+            400,
+            "invalid_value",
+            "ids",
+        ),
+        (
+            "get ids not a list",
+            "get",
+            json!({"ids": "r1"}),
+            400,
+            "invalid_type",
+            "ids",
+        ),
+        (
+            "get an id twice",
+            "get",
+            json!({"ids": ["r1", "r2", "r1"]}),
+            400,
+            "duplicate_id",
+            "ids[2]",
+        ),
+        (
+            "get an empty id",
+            "get",
+            json!({"ids": ["r1", ""]}),
+            400,
+            "invalid_id",
+            "ids[1]",
+        ),
+        (
+            "get 10001 ids",
+            "get",
+            json!({ "ids": many }),
+            400,
+            "too_many",
+            "ids",
+        ),
+        (
+            "get with_vectors a string",
+            "get",
+            json!({"ids": ["r1"], "with_vectors": "yes"}),
+            400,
+            "invalid_type",
+            "with_vectors",
+        ),
+        (
+            "get unknown field",
+            "get",
+            json!({"ids": ["r1"], "id": "r2"}),
+            400,
+            "unknown_field",
+            "id",
+        ),
+        (
+            "scroll limit 0",
+            "scroll",
+            json!({"limit": 0}),
+            400,
+            "invalid_value",
+            "limit",
+        ),
+        (
+            "scroll limit 10001",
+            "scroll",
+            json!({"limit": 10_001}),
+            400,
+            "invalid_value",
+            "limit",
+        ),
+        (
+            "scroll limit fractional",
+            "scroll",
+            json!({"limit": 1.5}),
+            400,
+            "invalid_value",
+            "limit",
+        ),
+        (
+            "scroll offset empty",
+            "scroll",
+            json!({"offset": ""}),
+            400,
+            "invalid_offset",
+            "offset",
+        ),
+        (
+            "scroll offset a number",
+            "scroll",
+            json!({"offset": 3}),
+            400,
+            "invalid_type",
+            "offset",
+        ),
+        (
+            "scroll offset 513 bytes",
+            "scroll",
+            json!({"offset": "o".repeat(513)}),
+            400,
+            "invalid_offset",
+            "offset",
+        ),
+        (
+            "scroll offset control char",
+            "scroll",
+            json!({"offset": "r\u{7}"}),
+            400,
+            "invalid_offset",
+            "offset",
+        ),
+        (
+            "scroll filter unknown predicate",
+            "scroll",
+            json!({"filter": {"must_have": ["Flying"]}}),
+            400,
+            "unknown_predicate",
+            "filter.must_have[0]",
+        ),
+        (
+            "scroll filter 10001 exclude_ids",
+            "scroll",
+            json!({"filter": {"exclude_ids": many}}),
+            400,
+            "too_many",
+            "filter.exclude_ids",
+        ),
+        (
+            "scroll filter not an object",
+            "scroll",
+            json!({"filter": 3}),
+            400,
+            "invalid_type",
+            "filter",
+        ),
+        (
+            "scroll unknown field",
+            "scroll",
+            json!({"cursor": "r1"}),
+            400,
+            "unknown_field",
+            "cursor",
+        ),
+        (
+            "count filter unknown key",
+            "count",
+            json!({"filter": {"nope": 1}}),
+            400,
+            "unknown_field",
+            "filter.nope",
+        ),
+        (
+            "count body an array",
+            "count",
+            json!([]),
+            400,
+            "invalid_type",
+            "$",
+        ),
+        (
+            "delete ids and filter",
+            "delete",
+            json!({"ids": ["r1"], "filter": {"exclude_ids": ["r2"]}}),
+            400,
+            "conflicting_fields",
+            "filter",
+        ),
+        (
+            "delete neither ids nor filter",
+            "delete",
+            json!({}),
+            400,
+            "missing_field",
+            "ids",
+        ),
+        (
+            "delete empty filter",
+            "delete",
+            json!({"filter": {}}),
+            400,
+            "empty_filter",
+            "filter",
+        ),
+        (
+            "delete empty ids",
+            "delete",
+            json!({"ids": []}),
+            400,
+            "invalid_value",
+            "ids",
+        ),
+        (
+            "delete an id twice",
+            "delete",
+            json!({"ids": ["r1", "r1"]}),
+            400,
+            "duplicate_id",
+            "ids[1]",
+        ),
+        (
+            "delete 10001 ids",
+            "delete",
+            json!({ "ids": many }),
+            400,
+            "too_many",
+            "ids",
+        ),
+        (
+            "delete filter unknown predicate",
+            "delete",
+            json!({"filter": {"must_have": ["Flying"]}}),
+            400,
+            "unknown_predicate",
+            "filter.must_have[0]",
+        ),
+        (
+            "delete filter too many payload fields",
+            "delete",
+            json!({"filter": {"exclude_payload": (0..65).map(|i| (format!("f{i}"), json!(1))).collect::<serde_json::Map<String, Value>>()}}),
+            400,
+            "too_many",
+            "filter.exclude_payload",
+        ),
+    ];
+    for (name, verb, body, status, code, field) in cases {
+        let path = format!("/v1/collections/bx/experiences/{verb}");
+        t.json(name, "POST", &path, body, status, code, Some(field));
+    }
+    for verb in ["get", "scroll", "count", "delete"] {
+        let path = format!("/v1/collections/bx/experiences/{verb}");
+        t.raw(
+            &format!("{verb} malformed JSON"),
+            "POST",
+            &path,
+            Some("application/json"),
+            "{",
+            400,
+            "malformed_json",
+            Some("$"),
+        );
+        t.raw(
+            &format!("{verb} as NDJSON"),
+            "POST",
+            &path,
+            Some("application/x-ndjson"),
+            "{}",
+            415,
+            "unsupported_media_type",
+            Some("content-type"),
+        );
+        t.raw(
+            &format!("{verb} without a content type"),
+            "POST",
+            &path,
+            None,
+            "{}",
+            415,
+            "unsupported_media_type",
+            Some("content-type"),
+        );
+        t.json(
+            &format!("{verb} unknown collection"),
+            "POST",
+            &format!("/v1/collections/nope/experiences/{verb}"),
+            json!({"ids": ["r1"]}),
+            404,
+            "collection_not_found",
+            Some("collection"),
+        );
+    }
+}
+
 fn route_cases(t: &mut Table) {
     t.raw(
         "unknown route",
@@ -2022,6 +2307,7 @@ async fn every_bad_input_is_refused_and_writes_nothing() {
     query_cases(&mut t);
     pipeline_cases(&mut t);
     job_cases(&mut t);
+    read_cases(&mut t);
     route_cases(&mut t);
     assert!(t.0.len() >= 150, "{} cases", t.0.len());
 

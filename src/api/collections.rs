@@ -68,12 +68,19 @@ pub struct ExperienceOut {
     pub text: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub text_embedding: Option<Vec<f32>>,
-    pub payload: Value,
+    /// Absent only where a read asked `with_payload: false`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub payload: Option<Value>,
 }
 
 impl ExperienceOut {
     pub fn new(e: Experience, schema: &Schema) -> ExperienceOut {
-        let payload = serde_json::from_str(&e.payload).unwrap_or(Value::Null);
+        Self::projected(e, schema, true)
+    }
+
+    /// `e` as a read returns it, its payload only `with_payload`.
+    pub fn projected(e: Experience, schema: &Schema, with_payload: bool) -> ExperienceOut {
+        let payload = with_payload.then(|| serde_json::from_str(&e.payload).unwrap_or(Value::Null));
         ExperienceOut {
             predicates: predicate_names(&e.predicates, schema),
             id: e.id,

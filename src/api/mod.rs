@@ -13,4 +13,5 @@ pub mod export;
 pub mod index;
 pub mod ingest;
 pub mod query;
+pub mod reads;
 pub mod train;

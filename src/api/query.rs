@@ -49,6 +49,43 @@ pub struct FilterBody {
     pub must_have: Option<Vec<String>>,
 }
 
+impl FilterBody {
+    /// Check the filter's limits and predicate names; `at` is the filter's own JSON path
+    /// (`filter`, `queries[3].filter`).
+    pub fn into_filter(self, schema: &Schema, at: &str) -> Result<Filter, FieldError> {
+        let at = |f: &str| join(at, f);
+        at_most(
+            at("exclude_ids"),
+            self.exclude_ids.as_ref().map_or(0, Vec::len),
+            MAX_EXCLUDE_IDS,
+        )?;
+        at_most(
+            at("exclude_payload"),
+            self.exclude_payload.as_ref().map_or(0, Map::len),
+            MAX_EXCLUDE_PAYLOAD,
+        )?;
+        at_most(
+            at("must_have"),
+            self.must_have.as_ref().map_or(0, Vec::len),
+            MAX_PREDICATE_NAMES,
+        )?;
+        let must_have = self
+            .must_have
+            .as_deref()
+            .map(|m| predicate_bits(m, &at("must_have"), schema))
+            .transpose()?;
+        Ok(Filter {
+            exclude_ids: self.exclude_ids.unwrap_or_default(),
+            exclude_payload: self
+                .exclude_payload
+                .unwrap_or_default()
+                .into_iter()
+                .collect(),
+            must_have,
+        })
+    }
+}
+
 /// A query as sent: modality vectors under the schema's modality names, plus the fixed fields.
 #[derive(Debug, Clone, Default)]
 pub struct QueryBody {
@@ -129,23 +166,11 @@ impl QueryBody {
         if let Some(p) = &self.predicates {
             at_most(at("predicates"), p.len(), MAX_PREDICATE_NAMES)?;
         }
-        if let Some(f) = &self.filter {
-            at_most(
-                at("filter.exclude_ids"),
-                f.exclude_ids.as_ref().map_or(0, Vec::len),
-                MAX_EXCLUDE_IDS,
-            )?;
-            at_most(
-                at("filter.exclude_payload"),
-                f.exclude_payload.as_ref().map_or(0, Map::len),
-                MAX_EXCLUDE_PAYLOAD,
-            )?;
-            at_most(
-                at("filter.must_have"),
-                f.must_have.as_ref().map_or(0, Vec::len),
-                MAX_PREDICATE_NAMES,
-            )?;
-        }
+        let filter = self
+            .filter
+            .map(|f| f.into_filter(schema, &at("filter")))
+            .transpose()?
+            .unwrap_or_default();
         let predicates = self
             .predicates
             .as_deref()
@@ -168,14 +193,6 @@ impl QueryBody {
             .map(|p| p.check(&at("ef"), 1, MAX_EF))
             .transpose()?
             .map(|e| e as usize);
-        let mut filter = Filter::default();
-        if let Some(f) = self.filter {
-            filter.exclude_ids = f.exclude_ids.unwrap_or_default();
-            filter.exclude_payload = f.exclude_payload.unwrap_or_default().into_iter().collect();
-            if let Some(m) = &f.must_have {
-                filter.must_have = Some(predicate_bits(m, &at("filter.must_have"), schema)?);
-            }
-        }
         Ok(Query {
             vectors,
             predicates,

@@ -167,6 +167,7 @@ pub fn router(state: AppState, max_body: usize) -> Router {
         .route("/openapi.json", get(openapi_json))
         .merge(routes::collections::routes())
         .merge(routes::points::routes())
+        .merge(routes::reads::routes())
         .merge(routes::export::routes())
         .merge(
             routes::search::routes().route_layer(middleware::from_fn_with_state(

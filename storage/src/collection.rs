@@ -548,13 +548,18 @@ impl Collection {
     fn log_and_apply(&self, op: Op) -> Result<u64, StoreError> {
         let body = wal::encode(&op)?;
         let mut w = self.writer.lock();
+        self.append_and_apply(&mut w, &body, op)
+    }
+
+    /// Log `op` (encoded as `body`) and apply it, with the writer lock held.
+    fn append_and_apply(&self, w: &mut Writer, body: &[u8], op: Op) -> Result<u64, StoreError> {
         let lsn = w.next_lsn;
-        w.wal.append(lsn, &body)?;
+        w.wal.append(lsn, body)?;
         w.next_lsn += 1;
         self.state.write().apply(lsn, op);
         let (mem_rows, wal_bytes) = (self.state.read().mem_live_rows(), w.wal.bytes());
         if mem_rows >= self.compact_rows || wal_bytes >= self.compact_wal_bytes {
-            if let Err(e) = self.compact_locked(&mut w) {
+            if let Err(e) = self.compact_locked(w) {
                 // The write itself is durable in the log; compaction retries on the next write.
                 tracing::error!(collection = %self.name, error = %e, "compaction failed");
             }
@@ -583,6 +588,29 @@ impl Collection {
             self.log_and_apply(Op::Delete(present.clone()))?;
         }
         Ok(present)
+    }
+
+    /// Durably delete the live experiences `select` names in the state it is shown. The choice
+    /// and the delete happen under the writer lock, so no write lands in between: a row replaced
+    /// after the choice is never deleted by it. Returns the ids deleted (live ones, each once).
+    pub fn delete_where(
+        &self,
+        select: impl FnOnce(&State) -> Vec<String>,
+    ) -> Result<Vec<String>, StoreError> {
+        let mut w = self.writer.lock();
+        let ids = {
+            let s = self.state.read();
+            let mut seen = std::collections::HashSet::new();
+            let mut ids = select(&s);
+            ids.retain(|id| s.get(id).is_some() && seen.insert(id.clone()));
+            ids
+        };
+        if !ids.is_empty() {
+            let op = Op::Delete(ids.clone());
+            let body = wal::encode(&op)?;
+            self.append_and_apply(&mut w, &body, op)?;
+        }
+        Ok(ids)
     }
 
     pub fn get(&self, id: &str) -> Option<Experience> {

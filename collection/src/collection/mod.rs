@@ -2,13 +2,15 @@
 //! current index generation and the embedding cache that queries scan.
 //!
 //! Concerns live in their own files, each an `impl Collection` block: [`point_ops`] (writes and
-//! reads by id), [`search`](self::search) (queries), [`index_ops`] (index generations),
+//! reads by id), [`read_ops`] (reads by many ids and by filter, scroll, count, delete by
+//! filter), [`search`](self::search) (queries), [`index_ops`] (index generations),
 //! [`model_ops`] (training and the embedder choice) and [`info`] (what the collection reports).
 
 mod index_ops;
 mod info;
 mod model_ops;
 mod point_ops;
+mod read_ops;
 mod search;
 
 use std::sync::Arc;
@@ -27,6 +29,7 @@ use crate::models;
 use crate::search::cache::Cache;
 
 pub use info::{CollectionInfo, IndexInfo};
+pub use read_ops::{DeleteSelector, GetMany, Projection, ScrollPage, ScrollRequest};
 
 pub struct Collection {
     store: Arc<Store>,
@@ -38,6 +41,8 @@ pub struct Collection {
     model: RwLock<Option<Arc<dyn Embedder>>>,
     /// Why the on-disk generation was unusable at open; cleared by the next install.
     set_aside: RwLock<Option<String>>,
+    /// Live ids in order, for scrolls.
+    id_order: RwLock<read_ops::IdOrder>,
 }
 
 impl Collection {
@@ -60,6 +65,7 @@ impl Collection {
             index_dir: dir,
             model: RwLock::new(None),
             set_aside: RwLock::new(None),
+            id_order: RwLock::new(Default::default()),
         };
         if let Some(g) = generation {
             c.install(g);

@@ -8,6 +8,7 @@
 //! index generation, the cache holds only the unindexed tail.
 
 pub(crate) mod cache;
+mod row_match;
 pub(crate) mod scan;
 
 use std::collections::BTreeMap;

@@ -6,4 +6,5 @@ pub mod export;
 pub mod jobs;
 pub mod pipeline;
 pub mod points;
+pub mod reads;
 pub mod search;

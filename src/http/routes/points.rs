@@ -51,7 +51,7 @@ async fn ingest(
     Ok(Json(Accepted { accepted }))
 }
 
-async fn get_experience(
+pub(super) async fn get_experience(
     State(st): State<AppState>,
     Path((c, id)): Path<(String, String)>,
 ) -> Result<Json<ExperienceOut>, ApiError> {
@@ -65,7 +65,7 @@ async fn get_experience(
     ))
 }
 
-async fn delete_experience(
+pub(super) async fn delete_experience(
     State(st): State<AppState>,
     Path((c, id)): Path<(String, String)>,
 ) -> Result<Json<Deleted>, ApiError> {
