@@ -195,7 +195,7 @@ async fn scroll_walks_every_live_experience_once_under_writes_and_compaction() {
     const N: usize = 2000;
     let id = move |i: usize| format!("s{i:05}");
     // Every fourth is deleted during the scroll; a third carry HCSStop, which upserts keep.
-    let stop = move |i: usize| i % 3 == 0;
+    let stop = move |i: usize| i.is_multiple_of(3);
     let row = move |i: usize, speed: f64| {
         let preds: &[&str] = if stop(i) { &["HCSStop"] } else { &["HCSKeep"] };
         exp(&id(i), speed, preds, "v")
@@ -290,7 +290,7 @@ async fn scroll_walks_every_live_experience_once_under_writes_and_compaction() {
                 }
                 pages += 1;
                 passes(&writes, writes.load(Ordering::Relaxed)).await;
-                if pages % 8 == 0 {
+                if pages.is_multiple_of(8) {
                     passes(&compactions, compactions.load(Ordering::Relaxed)).await;
                 }
             }

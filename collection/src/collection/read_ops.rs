@@ -380,7 +380,7 @@ mod tests {
             ])
             .unwrap();
             c.delete(&id(150 + round % 50)).unwrap();
-            if round % 2 == 0 {
+            if round.is_multiple_of(2) {
                 c.compact().unwrap();
             }
         }
