@@ -14,5 +14,6 @@ pub mod index;
 pub mod ingest;
 pub mod lifecycle;
 pub mod query;
+pub mod reads;
 pub mod snapshots;
 pub mod train;

@@ -7,5 +7,6 @@ pub mod jobs;
 pub mod lifecycle;
 pub mod pipeline;
 pub mod points;
+pub mod reads;
 pub mod search;
 pub mod snapshots;
