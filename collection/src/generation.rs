@@ -16,8 +16,10 @@ use safeauto_storage::{write_atomic, Collection as Store, State, StoreError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::conventions::parse_payload;
 use crate::embedder::{row_vectors, EmbedError, EmbedInput, Embedder, EmbedderSpec};
 use crate::models::{self, ModelError};
+use crate::search::payload_index::{IndexedField, PayloadIndexSpec};
 
 /// Sidecar written next to each generation's index file.
 const SIDECAR: &str = "safeauto.json";
@@ -85,6 +87,8 @@ pub struct Generation {
     tomb: Mutex<Tombstones>,
     /// field -> JSON value text -> rows, built on first use of a field in `exclude_payload`.
     payload_rows: Mutex<HashMap<String, Arc<RowsByValue>>>,
+    /// The collection's declared payload indexes, built over this generation's rows.
+    payload_indexes: parking_lot::RwLock<HashMap<String, Arc<IndexedField>>>,
 }
 
 impl Generation {
@@ -128,7 +132,53 @@ impl Generation {
                 seen: s.change_pos(),
             }),
             payload_rows: Mutex::new(HashMap::new()),
+            payload_indexes: parking_lot::RwLock::new(HashMap::new()),
         }
+    }
+
+    /// The payload index of `field` (dotted path) over this generation's rows, if built.
+    pub fn payload_index(&self, field: &str) -> Option<Arc<IndexedField>> {
+        self.payload_indexes.read().get(field).cloned()
+    }
+
+    /// Entries of each payload index built over this generation, by field.
+    pub fn payload_index_entries(&self) -> HashMap<String, usize> {
+        self.payload_indexes
+            .read()
+            .iter()
+            .map(|(f, ix)| (f.clone(), ix.entries()))
+            .collect()
+    }
+
+    /// Bring the generation's payload indexes in line with `specs`: build the missing ones (or
+    /// those whose type changed) in one pass over the rows' payloads, drop the undeclared ones.
+    pub fn sync_payload_indexes(&self, s: &State, specs: &[PayloadIndexSpec]) {
+        let missing: Vec<&PayloadIndexSpec> = {
+            let have = self.payload_indexes.read();
+            specs
+                .iter()
+                .filter(|sp| have.get(&sp.field).is_none_or(|ix| ix.kind != sp.kind))
+                .collect()
+        };
+        let mut built = Vec::with_capacity(missing.len());
+        if !missing.is_empty() {
+            // Rows overwritten or deleted since the build are tombstones: their payload now is
+            // not the one the index row was built from, and they are never returned anyway.
+            let payloads: Vec<(u32, crate::conventions::Payload)> = (0..self.index.len() as u32)
+                .filter_map(|r| {
+                    let row = self.index.id(r).and_then(|id| s.get(id))?;
+                    (row.lsn() <= self.build_lsn).then(|| (r, parse_payload(row.payload())))
+                })
+                .collect();
+            for sp in missing {
+                let ix =
+                    IndexedField::build(sp.kind, &sp.key(), payloads.iter().map(|(r, p)| (*r, p)));
+                built.push((sp.field.clone(), Arc::new(ix)));
+            }
+        }
+        let mut have = self.payload_indexes.write();
+        have.retain(|f, _| specs.iter().any(|sp| sp.field == *f));
+        have.extend(built);
     }
 
     /// Rows that may be returned given the store's current state (tombstones caught up).

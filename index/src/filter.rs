@@ -80,6 +80,47 @@ impl RowFilter {
         self.len == 0
     }
 
+    /// Keep only the rows `other` allows too (rows beyond `other`'s range are dropped).
+    pub fn intersect_with(&mut self, other: &RowFilter) {
+        for (i, w) in self.words.iter_mut().enumerate() {
+            *w &= other.words.get(i).copied().unwrap_or(0);
+        }
+        self.recount();
+    }
+
+    /// Also allow the rows `other` allows (within this filter's range).
+    pub fn union_with(&mut self, other: &RowFilter) {
+        for (i, w) in self.words.iter_mut().enumerate() {
+            *w |= other.words.get(i).copied().unwrap_or(0);
+        }
+        self.mask_tail();
+        self.recount();
+    }
+
+    /// The rows of `0..len` this filter does not allow.
+    pub fn complement(&self) -> RowFilter {
+        let mut f = RowFilter {
+            words: self.words.iter().map(|w| !w).collect(),
+            len: self.len,
+            allowed: 0,
+        };
+        f.mask_tail();
+        f.recount();
+        f
+    }
+
+    fn mask_tail(&mut self) {
+        if !self.len.is_multiple_of(64) {
+            if let Some(last) = self.words.last_mut() {
+                *last &= (1u64 << (self.len % 64)) - 1;
+            }
+        }
+    }
+
+    fn recount(&mut self) {
+        self.allowed = self.words.iter().map(|w| w.count_ones() as usize).sum();
+    }
+
     /// Allowed rows in increasing order (word-at-a-time, so sparse filters iterate fast).
     pub fn iter(&self) -> impl Iterator<Item = u32> + '_ {
         self.words.iter().enumerate().flat_map(|(wi, &w)| {
@@ -120,5 +161,29 @@ mod tests {
         assert_eq!(g.iter().collect::<Vec<_>>(), vec![3, 64, 199]);
         assert_eq!(g.count(), 3);
         assert_eq!(RowFilter::all(130).iter().count(), 130);
+    }
+
+    #[test]
+    fn intersect_union_complement() {
+        let mut a = RowFilter::none(130);
+        let mut b = RowFilter::none(130);
+        for r in [1, 64, 129] {
+            a.allow(r);
+        }
+        for r in [64, 100] {
+            b.allow(r);
+        }
+        let mut i = a.clone();
+        i.intersect_with(&b);
+        assert_eq!(i.iter().collect::<Vec<_>>(), vec![64]);
+        assert_eq!(i.count(), 1);
+        let mut u = a.clone();
+        u.union_with(&b);
+        assert_eq!(u.iter().collect::<Vec<_>>(), vec![1, 64, 100, 129]);
+        assert_eq!(u.count(), 4);
+        let c = a.complement();
+        assert_eq!(c.count(), 127);
+        assert!(!c.contains(1) && c.contains(0) && !c.contains(130));
+        assert_eq!(c.iter().last(), Some(128));
     }
 }

@@ -6,12 +6,13 @@ use serde::de::{DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
 use serde::{Deserialize, Deserializer, Serialize};
 use serde_json::{Map, Value};
 
-use safeauto_collection::search::MAX_K;
+use safeauto_collection::search::{FilterReport, MAX_K};
 use safeauto_collection::{Answered, Filter, Query, QueryResult};
 use safeauto_storage::experience::{check_vector, join, predicate_bits};
 use safeauto_storage::{FieldError, Schema};
 
 use super::decode::{self, int_or, IntParam};
+use super::filter::{ConditionBody, GroupBody};
 
 /// Most queries in one batch request.
 pub const MAX_BATCH_QUERIES: usize = 10_000;
@@ -47,6 +48,12 @@ pub struct FilterBody {
     pub exclude_payload: Option<Map<String, Value>>,
     /// Predicates every hit must have.
     pub must_have: Option<Vec<String>>,
+    /// Conditions every hit meets (see [`super::filter`]).
+    pub must: Option<Vec<ConditionBody>>,
+    /// Conditions of which every hit meets at least one.
+    pub should: Option<Vec<ConditionBody>>,
+    /// Conditions no hit meets.
+    pub must_not: Option<Vec<ConditionBody>>,
 }
 
 /// A query as sent: modality vectors under the schema's modality names, plus the fixed fields.
@@ -175,6 +182,12 @@ impl QueryBody {
             if let Some(m) = &f.must_have {
                 filter.must_have = Some(predicate_bits(m, &at("filter.must_have"), schema)?);
             }
+            let lists = GroupBody {
+                must: f.must.as_deref(),
+                should: f.should.as_deref(),
+                must_not: f.must_not.as_deref(),
+            };
+            filter.cond = super::filter::convert(lists, &at("filter"), schema)?;
         }
         Ok(Query {
             vectors,
@@ -303,6 +316,9 @@ pub struct QueryResponse {
     pub scanned: usize,
     pub answered: Answered,
     pub generation: Option<u64>,
+    /// How the general filter was evaluated (only with `must` / `should` / `must_not`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub filter: Option<FilterReport>,
 }
 
 impl From<QueryResult> for QueryResponse {
@@ -330,6 +346,7 @@ impl From<QueryResult> for QueryResponse {
             scanned: r.scanned,
             answered: r.answered,
             generation: r.generation,
+            filter: r.filter,
         }
     }
 }

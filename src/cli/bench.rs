@@ -23,6 +23,10 @@ pub enum BenchCmd {
     /// ANN recall@k vs exact, QPS, p50/p99, build time, index size, open time, cold/warm first
     /// query, exact scan vs memory bandwidth; peers (hnswlib, FAISS) in the same run with --python.
     Recall(Box<super::index::RecallArgs>),
+    /// Filtered ANN recall@k vs exact and latency for filters keeping 50%, 10%, 1%, 0.1% of rows.
+    ///
+    /// Example: safeauto-db bench filter --n 100000 --no-video --json
+    Filter(super::bench_filter::BenchFilterArgs),
     /// Ingest throughput over HTTP (BDD-X-shaped with video) for each body format, each into a
     /// fresh server in the same run, and exact-query latency.
     Ingest {
@@ -87,6 +91,9 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
     // A blocking HTTP client driving a child process: no async runtime.
     if let BenchCmd::Crash(a) = cmd {
         return super::crash::run(a);
+    }
+    if let BenchCmd::Filter(a) = cmd {
+        return super::bench_filter::run(a);
     }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -167,7 +174,7 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
                 )
                 .await
             }
-            BenchCmd::Recall(_) | BenchCmd::Crash(_) => Ok(()),
+            BenchCmd::Recall(_) | BenchCmd::Crash(_) | BenchCmd::Filter(_) => Ok(()),
         }
     })
 }

@@ -2,6 +2,7 @@
 //! crates: parse flags, call, print a human report or (`--json`) the machine-readable one.
 
 mod bench;
+mod bench_filter;
 mod bench_milvus;
 mod crash;
 mod data;

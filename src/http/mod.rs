@@ -175,6 +175,7 @@ pub fn router(state: AppState, max_body: usize) -> Router {
             )),
         )
         .merge(routes::jobs::routes())
+        .merge(routes::payload_index::routes())
         .merge(routes::pipeline::routes())
         .fallback(not_found)
         .layer(middleware::from_fn(guard::content_type))

@@ -24,6 +24,8 @@ pub struct CollectionInfo {
     pub unindexed: usize,
     /// Trained projector models of the collection.
     pub models: Vec<String>,
+    /// Declared payload indexes.
+    pub payload_indexes: Vec<super::payload_index_ops::PayloadIndexInfo>,
     /// Where the experiences live.
     pub backend: crate::backend_types::BackendInfo,
 }
@@ -66,6 +68,7 @@ impl Collection {
             index_set_aside: self.index_set_aside(),
             unindexed: self.unindexed_rows(),
             models: self.models(),
+            payload_indexes: self.payload_indexes(),
             backend: crate::backend_types::BackendInfo::Embedded,
         })
     }

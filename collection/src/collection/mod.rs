@@ -8,6 +8,7 @@
 mod index_ops;
 mod info;
 mod model_ops;
+mod payload_index_ops;
 mod point_ops;
 mod search;
 
@@ -27,6 +28,7 @@ use crate::models;
 use crate::search::cache::Cache;
 
 pub use info::{CollectionInfo, IndexInfo};
+pub use payload_index_ops::PayloadIndexInfo;
 
 pub struct Collection {
     store: Arc<Store>,
@@ -38,6 +40,8 @@ pub struct Collection {
     model: RwLock<Option<Arc<dyn Embedder>>>,
     /// Why the on-disk generation was unusable at open; cleared by the next install.
     set_aside: RwLock<Option<String>>,
+    /// The payload indexes the collection declares (kept in its directory).
+    payload_indexes: RwLock<Vec<crate::search::payload_index::PayloadIndexSpec>>,
 }
 
 impl Collection {
@@ -52,6 +56,7 @@ impl Collection {
             set_aside,
         } = generation::open(&store)?;
         let model = models::current(&store)?;
+        let payload_indexes = crate::search::payload_index::load(store.dir())?;
         let c = Collection {
             store,
             conventions,
@@ -60,6 +65,7 @@ impl Collection {
             index_dir: dir,
             model: RwLock::new(None),
             set_aside: RwLock::new(None),
+            payload_indexes: RwLock::new(payload_indexes),
         };
         if let Some(g) = generation {
             c.install(g);
@@ -125,6 +131,7 @@ impl Collection {
 
     /// Make a generation current: queries embed with its embedder and scan only its tail.
     pub(crate) fn install(&self, g: Generation) {
+        g.sync_payload_indexes(&self.store.read(), &self.payload_indexes.read());
         let g = Arc::new(g);
         let mut c = self.cache.write();
         *c = Cache::empty();

@@ -1,6 +1,6 @@
 //! Queries: one, or a batch under one snapshot (a single query is a batch of one).
 
-use std::collections::HashMap;
+use std::collections::{BTreeSet, HashMap};
 use std::time::Instant;
 
 use safeauto_index::RowFilter;
@@ -9,8 +9,9 @@ use safeauto_storage::State;
 use super::Collection;
 use crate::embedder::{EmbedError, EmbedInput, Embedder};
 use crate::generation::Generation;
+use crate::search::filter::generation_rows;
 use crate::search::scan::{scan_cache, select_top};
-use crate::search::{Answered, Filter, Query, QueryResult, SearchError, DEFAULT_EF};
+use crate::search::{Answered, Filter, FilterReport, Query, QueryResult, SearchError, DEFAULT_EF};
 
 impl Collection {
     pub(crate) fn embed_query(emb: &dyn Embedder, q: &Query) -> Result<Vec<f32>, EmbedError> {
@@ -95,13 +96,20 @@ impl Collection {
             late(i)?;
             let tq = Instant::now();
             let qe = &embedded[i];
+            // Filter keys no payload index answered; without a generation every row is scanned.
+            let mut unindexed = std::collections::BTreeSet::new();
+            if generation.is_none() {
+                if let Some(c) = &q.filter.cond {
+                    unindexed = c.keys();
+                }
+            }
             let (mut cands, answered) = match &generation {
                 None => (Vec::new(), Answered::Scan),
                 Some(g) => {
                     let hits = match batched.remove(&i) {
                         Some(h) => h,
                         None => {
-                            let filter = self.index_filter(&s, g, &q.filter);
+                            let filter = self.index_filter(&s, g, &q.filter, &mut unindexed);
                             if q.exact {
                                 g.index.exact(qe, q.k, Some(&filter))
                             } else {
@@ -150,13 +158,22 @@ impl Collection {
                 scanned,
                 answered,
                 generation: generation.as_ref().map(|g| g.number),
+                filter: q.filter.cond.as_ref().map(|_| FilterReport {
+                    unindexed_fields: unindexed.into_iter().collect(),
+                }),
             });
         }
         Ok(out)
     }
 
     /// The rows of the index generation a query may return.
-    fn index_filter(&self, s: &State, g: &Generation, f: &Filter) -> RowFilter {
+    fn index_filter(
+        &self,
+        s: &State,
+        g: &Generation,
+        f: &Filter,
+        unindexed: &mut BTreeSet<String>,
+    ) -> RowFilter {
         let mut filter = g.live_filter(s);
         for id in &f.exclude_ids {
             if let Some(r) = g.index.row_of(id) {
@@ -174,6 +191,9 @@ impl Collection {
             for r in g.rows_with_payload(s, field, value) {
                 filter.deny(r);
             }
+        }
+        if let Some(c) = f.cond.as_ref().filter(|c| !c.is_empty()) {
+            filter = generation_rows(g, s, &filter, c, unindexed);
         }
         filter
     }

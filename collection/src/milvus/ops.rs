@@ -138,6 +138,7 @@ impl MilvusCollection {
                     scanned: 0,
                     answered: Answered::Milvus,
                     generation: Some(g.number),
+                    filter: None,
                 });
             }
         }
@@ -335,6 +336,7 @@ impl Backend for MilvusCollection {
                 .as_ref()
                 .map_or(0, |i| usize::try_from(i.pending_rows).unwrap_or(0)),
             models: self.models(),
+            payload_indexes: Vec::new(),
             backend: BackendInfo::Milvus(MilvusInfo {
                 url: self.spec.url.clone(),
                 collection: self.alias.clone(),

@@ -278,6 +278,13 @@ pub(crate) fn to_hit(h: safeauto_milvus::Hit, schema: &Schema, with_vectors: boo
 /// (`queries[3]` in a batch): a payload value Milvus cannot compare (null, arrays, objects) or a
 /// key it cannot address.
 pub(crate) fn filter_expr(f: &Filter, spec: &CollectionSpec, at: &str) -> Result<Expr, FieldError> {
+    if f.cond.as_ref().is_some_and(|g| !g.is_empty()) {
+        return Err(FieldError::new(
+            "unsupported_filter",
+            join(at, "filter.must"),
+            "milvus: must/should/must_not filters need the embedded store",
+        ));
+    }
     let mut e = Expr::All;
     if !f.exclude_ids.is_empty() {
         e = e.and(Expr::exclude_ids(&f.exclude_ids));

@@ -8,6 +8,8 @@
 //! index generation, the cache holds only the unindexed tail.
 
 pub(crate) mod cache;
+pub mod filter;
+pub mod payload_index;
 pub(crate) mod scan;
 
 use std::collections::BTreeMap;
@@ -34,6 +36,8 @@ pub struct Filter {
     pub exclude_payload: Vec<(String, Value)>,
     /// Predicate bits every hit must have.
     pub must_have: Option<Vec<u64>>,
+    /// The general `must` / `should` / `must_not` conditions, if any.
+    pub cond: Option<filter::Group>,
 }
 
 /// A parsed query.
@@ -71,6 +75,18 @@ pub struct QueryResult {
     pub answered: Answered,
     /// The index generation that answered, if any.
     pub generation: Option<u64>,
+    /// How the query's general filter was evaluated (absent without one).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub filter: Option<FilterReport>,
+}
+
+/// How a query's general filter was evaluated.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct FilterReport {
+    /// Fields the filter compares that no payload index answered (`payload.weather`): their
+    /// conditions read every candidate row's payload. Rows written after the index generation
+    /// (and every row without one) are always checked row by row.
+    pub unindexed_fields: Vec<String>,
 }
 
 impl QueryResult {
@@ -83,6 +99,7 @@ impl QueryResult {
             scanned: 0,
             answered: Answered::Scan,
             generation: None,
+            filter: None,
         }
     }
 }
@@ -107,7 +124,10 @@ impl Query {
 
 impl Filter {
     pub fn is_empty(&self) -> bool {
-        self.exclude_ids.is_empty() && self.exclude_payload.is_empty() && self.must_have.is_none()
+        self.exclude_ids.is_empty()
+            && self.exclude_payload.is_empty()
+            && self.must_have.is_none()
+            && self.cond.as_ref().is_none_or(filter::Group::is_empty)
     }
 }
 

@@ -6,6 +6,7 @@ use safeauto_storage::experience::predicate_names;
 use safeauto_storage::{Loc, Schema, State};
 
 use super::cache::Cache;
+use super::filter::RowView;
 use super::{Filter, Hit, Query};
 use crate::conventions::parse_payload;
 use crate::embedder::row_vectors;
@@ -102,6 +103,11 @@ pub(crate) fn select_top(
                 .any(|(f, v)| payload.get(f) == Some(v))
             {
                 continue;
+            }
+            if let Some(c) = &q.filter.cond {
+                if !c.matches_view(&mut RowView::new(&row), Some(&payload)) {
+                    continue;
+                }
             }
             let vectors = q.with_vectors.then(|| {
                 schema

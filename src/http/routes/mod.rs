@@ -4,6 +4,7 @@
 pub mod collections;
 pub mod export;
 pub mod jobs;
+pub mod payload_index;
 pub mod pipeline;
 pub mod points;
 pub mod search;

@@ -1,0 +1,313 @@
+//! Payload indexes: which payload fields a collection indexes (kept in the collection directory)
+//! and, per index generation, the value -> rows maps that answer filter conditions on them
+//! without reading payloads.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use safeauto_index::RowFilter;
+use safeauto_storage::{write_atomic, StoreError};
+
+use super::filter::{Cond, PayloadKey, Scalar};
+use crate::conventions::Payload;
+
+/// The file in the collection directory that lists its payload indexes.
+pub const FILE: &str = "payload_indexes.json";
+/// Most payload indexes one collection may declare.
+pub const MAX_PAYLOAD_INDEXES: usize = 64;
+const FORMAT: u32 = 1;
+
+/// What values a payload index holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PayloadIndexKind {
+    /// Strings: answers `match.value` / `match.any` with strings.
+    Keyword,
+    /// Numbers: answers `range` and `match` with integers.
+    Integer,
+    /// Numbers: answers `range`.
+    Float,
+}
+
+/// One declared payload index.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PayloadIndexSpec {
+    /// The payload field, dotted for nested objects (`next.speed`).
+    pub field: String,
+    #[serde(rename = "type")]
+    pub kind: PayloadIndexKind,
+}
+
+impl PayloadIndexSpec {
+    pub fn key(&self) -> PayloadKey {
+        PayloadKey {
+            path: self.field.split('.').map(str::to_string).collect(),
+        }
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct IndexFile {
+    format: u32,
+    indexes: Vec<PayloadIndexSpec>,
+}
+
+/// The payload indexes declared in a collection directory (none when the file is absent).
+pub fn load(dir: &Path) -> Result<Vec<PayloadIndexSpec>, StoreError> {
+    let path = dir.join(FILE);
+    let bytes = match std::fs::read(&path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(StoreError::io(&path, e)),
+    };
+    let f: IndexFile = serde_json::from_slice(&bytes).map_err(|e| StoreError::Corrupt {
+        path: path.clone(),
+        reason: format!("not a payload index list: {e}"),
+    })?;
+    if f.format != FORMAT {
+        return Err(StoreError::Corrupt {
+            path,
+            reason: format!("payload index list format {} (expected {FORMAT})", f.format),
+        });
+    }
+    Ok(f.indexes)
+}
+
+/// Replace the list (temporary file, rename, directory fsync: a crash leaves old or new).
+pub fn save(dir: &Path, specs: &[PayloadIndexSpec]) -> Result<(), StoreError> {
+    let json = serde_json::to_vec_pretty(&IndexFile {
+        format: FORMAT,
+        indexes: specs.to_vec(),
+    })
+    .map_err(|e| StoreError::encode("payload index list", e))?;
+    write_atomic(&dir.join(FILE), &json)
+}
+
+/// One payload index built over an index generation's rows.
+#[derive(Debug)]
+pub struct IndexedField {
+    pub kind: PayloadIndexKind,
+    keywords: HashMap<String, Vec<u32>>,
+    /// (value, row), sorted by value: ranges are two binary searches.
+    numbers: Vec<(f64, u32)>,
+}
+
+impl IndexedField {
+    /// Index `field` of the given (row, payload) pairs.
+    pub fn build<'a>(
+        kind: PayloadIndexKind,
+        key: &PayloadKey,
+        rows: impl Iterator<Item = (u32, &'a Payload)>,
+    ) -> IndexedField {
+        let mut f = IndexedField {
+            kind,
+            keywords: HashMap::new(),
+            numbers: Vec::new(),
+        };
+        for (r, p) in rows {
+            if let Some(v) = key.lookup(p) {
+                f.add(r, v);
+            }
+        }
+        f.numbers
+            .sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        f
+    }
+
+    fn add(&mut self, r: u32, v: &serde_json::Value) {
+        use serde_json::Value;
+        match (self.kind, v) {
+            (_, Value::Array(items)) => {
+                for x in items {
+                    if !x.is_array() {
+                        self.add(r, x);
+                    }
+                }
+            }
+            (PayloadIndexKind::Keyword, Value::String(s)) => {
+                self.keywords.entry(s.clone()).or_default().push(r);
+            }
+            (PayloadIndexKind::Integer | PayloadIndexKind::Float, Value::Number(n)) => {
+                if let Some(x) = n.as_f64() {
+                    self.numbers.push((x, r));
+                }
+            }
+            _ => {}
+        }
+    }
+
+    /// (value, row) entries the index holds.
+    pub fn entries(&self) -> usize {
+        self.keywords.values().map(Vec::len).sum::<usize>() + self.numbers.len()
+    }
+
+    fn number_rows(&self, lo: f64, lo_incl: bool, hi: f64, hi_incl: bool, out: &mut RowFilter) {
+        let start = self
+            .numbers
+            .partition_point(|(x, _)| if lo_incl { *x < lo } else { *x <= lo });
+        for &(x, r) in &self.numbers[start..] {
+            if x > hi || (!hi_incl && x == hi) {
+                break;
+            }
+            out.allow(r);
+        }
+    }
+
+    fn scalar_rows(&self, s: &Scalar, out: &mut RowFilter) -> bool {
+        match (self.kind, s) {
+            (PayloadIndexKind::Keyword, Scalar::Keyword(k)) => {
+                for &r in self.keywords.get(k).into_iter().flatten() {
+                    out.allow(r);
+                }
+                true
+            }
+            (PayloadIndexKind::Integer, Scalar::Integer(i)) => {
+                let x = *i as f64;
+                self.number_rows(x, true, x, true, out);
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// The rows (of `0..n`) that satisfy `c`, or `None` when this index cannot answer it (a
+    /// range on a keyword index, a string on a numeric one): the caller reads payloads then.
+    pub fn rows(&self, c: &Cond, n: usize) -> Option<RowFilter> {
+        let mut out = RowFilter::none(n);
+        match c {
+            Cond::Match { value, .. } => self.scalar_rows(value, &mut out).then_some(out),
+            Cond::MatchAny { any, .. } => any
+                .iter()
+                .all(|s| self.scalar_rows(s, &mut out))
+                .then_some(out),
+            Cond::Range { bounds, .. } if self.kind != PayloadIndexKind::Keyword => {
+                let (lo, lo_incl) = match (bounds.gt, bounds.gte) {
+                    (Some(a), Some(b)) if a >= b => (a, false),
+                    (_, Some(b)) => (b, true),
+                    (Some(a), None) => (a, false),
+                    (None, None) => (f64::NEG_INFINITY, true),
+                };
+                let (hi, hi_incl) = match (bounds.lt, bounds.lte) {
+                    (Some(a), Some(b)) if a <= b => (a, false),
+                    (_, Some(b)) => (b, true),
+                    (Some(a), None) => (a, false),
+                    (None, None) => (f64::INFINITY, true),
+                };
+                self.number_rows(lo, lo_incl, hi, hi_incl, &mut out);
+                Some(out)
+            }
+            _ => None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::filter::Bounds;
+    use super::*;
+    use crate::conventions::parse_payload;
+
+    #[test]
+    fn answers_what_a_payload_scan_answers() {
+        let payloads: Vec<Payload> = (0..50)
+            .map(|i| {
+                parse_payload(&format!(
+                    r#"{{"n": {i}, "w": "{}", "tags": ["t{}", "all"]}}"#,
+                    if i % 3 == 0 { "rain" } else { "sun" },
+                    i % 5
+                ))
+            })
+            .collect();
+        let rows = || payloads.iter().enumerate().map(|(i, p)| (i as u32, p));
+        let key = |k: &str| PayloadKey {
+            path: vec![k.to_string()],
+        };
+        let ints = IndexedField::build(PayloadIndexKind::Integer, &key("n"), rows());
+        let words = IndexedField::build(PayloadIndexKind::Keyword, &key("w"), rows());
+        let tags = IndexedField::build(PayloadIndexKind::Keyword, &key("tags"), rows());
+        let conds = [
+            (
+                &ints,
+                Cond::Range {
+                    key: key("n"),
+                    bounds: Bounds {
+                        gt: Some(10.0),
+                        lte: Some(20.0),
+                        ..Bounds::default()
+                    },
+                },
+            ),
+            (
+                &ints,
+                Cond::Match {
+                    key: key("n"),
+                    value: Scalar::Integer(7),
+                },
+            ),
+            (
+                &words,
+                Cond::Match {
+                    key: key("w"),
+                    value: Scalar::Keyword("rain".into()),
+                },
+            ),
+            (
+                &tags,
+                Cond::MatchAny {
+                    key: key("tags"),
+                    any: vec![Scalar::Keyword("t1".into()), Scalar::Keyword("t4".into())],
+                },
+            ),
+        ];
+        for (ix, c) in &conds {
+            let got: Vec<u32> = ix
+                .rows(c, 50)
+                .map(|f| f.iter().collect())
+                .unwrap_or_default();
+            let want: Vec<u32> = (0..50u32)
+                .filter(|&i| {
+                    let g = super::super::filter::Group {
+                        must: vec![c.clone()],
+                        ..Default::default()
+                    };
+                    let exp = safeauto_storage::Experience {
+                        id: i.to_string(),
+                        vectors: Default::default(),
+                        predicates: vec![],
+                        text: None,
+                        text_embedding: None,
+                        payload: serde_json::to_string(&payloads[i as usize]).unwrap_or_default(),
+                    };
+                    let row = safeauto_storage::RowRef::Mem(&exp, 1);
+                    g.matches_view(&mut super::super::filter::RowView::new(&row), None)
+                })
+                .collect();
+            assert!(!want.is_empty(), "{c:?}");
+            assert_eq!(got, want, "{c:?}");
+        }
+        let range = Cond::Range {
+            key: key("w"),
+            bounds: Bounds {
+                gt: Some(1.0),
+                ..Bounds::default()
+            },
+        };
+        assert!(words.rows(&range, 50).is_none());
+    }
+
+    #[test]
+    fn list_round_trips_through_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(load(dir.path()).unwrap().is_empty());
+        let specs = vec![PayloadIndexSpec {
+            field: "video_id".into(),
+            kind: PayloadIndexKind::Keyword,
+        }];
+        save(dir.path(), &specs).unwrap();
+        assert_eq!(load(dir.path()).unwrap(), specs);
+        std::fs::write(dir.path().join(FILE), b"{").unwrap();
+        assert!(load(dir.path()).is_err());
+    }
+}
