@@ -192,7 +192,7 @@ async fn check_all(s: &TestServer, data: &[Value], stage: &str) -> Vec<Value> {
         assert!(!want.is_empty(), "{stage}: filter {i} keeps nothing");
         assert!(want.len() < data.len(), "{stage}: filter {i} keeps all");
         for exact in [true, false] {
-            let q = json!({"control": probe["control"], "k": 5000, "exact": exact, "filter": f});
+            let q = json!({"control": probe["control"], "k": 1000, "exact": exact, "filter": f});
             let (st, r) = post(&url, &q).await;
             assert_eq!(st, 200, "{stage}: {r}");
             assert_eq!(hit_ids(&r), want, "{stage}: filter {i} exact={exact}: {f}");
@@ -246,7 +246,7 @@ async fn every_condition_kind_matches_brute_force_on_every_path() {
     assert_eq!(st, 202, "{job}");
     assert_eq!(
         wait_job_at(&s.url(&format!("/v1/jobs/{}", job["id"]))).await["state"],
-        "done"
+        "succeeded"
     );
     let u = check_all(&s, &data, "generation, no payload index").await;
     assert_eq!(u, vec![json!("payload.weather")]);
@@ -295,7 +295,7 @@ async fn every_condition_kind_matches_brute_force_on_every_path() {
     // The old filter fields keep working next to the new ones.
     let (st, r) = post(
         &s.url("/v1/collections/bx/query"),
-        &json!({"control": data[0]["control"], "k": 5000, "filter": {
+        &json!({"control": data[0]["control"], "k": 1000, "filter": {
             "exclude_ids": [data[0]["id"]],
             "exclude_payload": {"weather": "rain"},
             "must": [{"key": "payload.n", "range": {"lt": 25}}]
@@ -525,7 +525,7 @@ async fn payload_indexes_persist_across_reopen_and_are_reported() {
     let (_, job) = post(&s.url("/v1/collections/bx/index"), &json!({})).await;
     assert_eq!(
         wait_job_at(&s.url(&format!("/v1/jobs/{}", job["id"]))).await["state"],
-        "done"
+        "succeeded"
     );
     let with_weather = data
         .iter()
@@ -544,6 +544,7 @@ async fn payload_indexes_persist_across_reopen_and_are_reported() {
 
     // Reopened: the declarations are read back and built over the generation again.
     let s = TestServer::start(dir.path()).await;
+    let url = s.url("/v1/collections/bx/payload-index");
     let (_, info) = get(&s.url("/v1/collections/bx")).await;
     assert_eq!(info["payload_indexes"][0]["field"], "weather");
     assert_eq!(
