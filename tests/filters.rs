@@ -146,6 +146,21 @@ fn filters() -> Vec<Value> {
     ]
 }
 
+/// Creates collection `bx` (schema bddx) holding `data`.
+async fn bx_with(s: &TestServer, data: &[Value]) {
+    post(
+        &s.url("/v1/collections"),
+        &json!({"name": "bx", "schema": "bddx"}),
+    )
+    .await;
+    let (st, r) = post(
+        &s.url("/v1/collections/bx/experiences"),
+        &json!({ "experiences": data }),
+    )
+    .await;
+    assert_eq!(st, 200, "{r}");
+}
+
 async fn put(url: &str, body: &Value) -> (u16, Value) {
     let r = reqwest::Client::new()
         .put(url)
@@ -226,17 +241,7 @@ async fn every_condition_kind_matches_brute_force_on_every_path() {
     let dir = tempfile::tempdir().unwrap();
     let s = TestServer::start(dir.path()).await;
     let mut data = rows(400, 5, "f");
-    post(
-        &s.url("/v1/collections"),
-        &json!({"name": "bx", "schema": "bddx"}),
-    )
-    .await;
-    let (st, r) = post(
-        &s.url("/v1/collections/bx/experiences"),
-        &json!({"experiences": data}),
-    )
-    .await;
-    assert_eq!(st, 200, "{r}");
+    bx_with(&s, &data).await;
 
     // No index generation: everything is scanned, so every field is unindexed.
     let u = check_all(&s, &data, "scan").await;
@@ -323,17 +328,8 @@ async fn every_condition_kind_matches_brute_force_on_every_path() {
 async fn bad_filters_are_400s_naming_the_field() {
     let dir = tempfile::tempdir().unwrap();
     let s = TestServer::start(dir.path()).await;
-    post(
-        &s.url("/v1/collections"),
-        &json!({"name": "bx", "schema": "bddx"}),
-    )
-    .await;
     let data = rows(20, 1, "b");
-    post(
-        &s.url("/v1/collections/bx/experiences"),
-        &json!({"experiences": data}),
-    )
-    .await;
+    bx_with(&s, &data).await;
     let ctrl = data[0]["control"].clone();
     let ok = json!({"key": "payload.n", "match": {"value": 1}});
     let many_any: Vec<i64> = (0..1025).collect();
@@ -450,17 +446,8 @@ async fn bad_filters_are_400s_naming_the_field() {
 async fn payload_indexes_persist_across_reopen_and_are_reported() {
     let dir = tempfile::tempdir().unwrap();
     let s = TestServer::start(dir.path()).await;
-    post(
-        &s.url("/v1/collections"),
-        &json!({"name": "bx", "schema": "bddx"}),
-    )
-    .await;
     let data = rows(200, 2, "p");
-    post(
-        &s.url("/v1/collections/bx/experiences"),
-        &json!({"experiences": data}),
-    )
-    .await;
+    bx_with(&s, &data).await;
     let url = s.url("/v1/collections/bx/payload-index");
     // Bad bodies change nothing.
     for (body, code, field) in [

@@ -5,6 +5,8 @@ use axum::extract::State;
 use axum::routing::{delete, put};
 use axum::{Json, Router};
 
+use safeauto_collection::Collection;
+
 use crate::api;
 use crate::api::payload_index::PayloadIndexResponse;
 use crate::http::error::ApiError;
@@ -31,11 +33,7 @@ async fn create(
         let coll = svc.collection(&c)?;
         let field = spec.field.clone();
         let changed = coll.create_payload_index(spec)?;
-        Ok(PayloadIndexResponse {
-            field,
-            changed,
-            payload_indexes: coll.payload_indexes(),
-        })
+        Ok(answer(&coll, field, changed))
     })
     .await?;
     Ok(Json(r))
@@ -50,12 +48,16 @@ async fn drop_index(
     let r = blocking(move || {
         let coll = svc.collection(&c)?;
         let changed = coll.drop_payload_index(&field)?;
-        Ok(PayloadIndexResponse {
-            field,
-            changed,
-            payload_indexes: coll.payload_indexes(),
-        })
+        Ok(answer(&coll, field, changed))
     })
     .await?;
     Ok(Json(r))
+}
+
+fn answer(coll: &Collection, field: String, changed: bool) -> PayloadIndexResponse {
+    PayloadIndexResponse {
+        field,
+        changed,
+        payload_indexes: coll.payload_indexes(),
+    }
 }
