@@ -6,12 +6,13 @@ use serde::de::{DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
 use serde::{Deserialize, Deserializer, Serialize};
 use serde_json::{Map, Value};
 
-use safeauto_collection::search::MAX_K;
+use safeauto_collection::search::{FilterReport, MAX_K};
 use safeauto_collection::{Answered, Filter, Query, QueryResult};
 use safeauto_storage::experience::{check_vector, join, predicate_bits};
 use safeauto_storage::{FieldError, Schema};
 
 use super::decode::{self, int_or, IntParam};
+use super::filter::{ConditionBody, GroupBody};
 
 /// Most queries in one batch request.
 pub const MAX_BATCH_QUERIES: usize = 10_000;
@@ -47,13 +48,19 @@ pub struct FilterBody {
     pub exclude_payload: Option<Map<String, Value>>,
     /// Predicates every hit must have.
     pub must_have: Option<Vec<String>>,
+    /// Conditions every hit meets (see [`super::filter`]).
+    pub must: Option<Vec<ConditionBody>>,
+    /// Conditions of which every hit meets at least one.
+    pub should: Option<Vec<ConditionBody>>,
+    /// Conditions no hit meets.
+    pub must_not: Option<Vec<ConditionBody>>,
 }
 
 impl FilterBody {
     /// Check the filter's limits and predicate names; `at` is the filter's own JSON path
     /// (`filter`, `queries[3].filter`).
-    pub fn into_filter(self, schema: &Schema, at: &str) -> Result<Filter, FieldError> {
-        let at = |f: &str| join(at, f);
+    pub fn into_filter(self, schema: &Schema, path: &str) -> Result<Filter, FieldError> {
+        let at = |f: &str| join(path, f);
         at_most(
             at("exclude_ids"),
             self.exclude_ids.as_ref().map_or(0, Vec::len),
@@ -82,6 +89,15 @@ impl FilterBody {
                 .into_iter()
                 .collect(),
             must_have,
+            cond: super::filter::convert(
+                GroupBody {
+                    must: self.must.as_deref(),
+                    should: self.should.as_deref(),
+                    must_not: self.must_not.as_deref(),
+                },
+                path,
+                schema,
+            )?,
         })
     }
 }
@@ -320,6 +336,9 @@ pub struct QueryResponse {
     pub scanned: usize,
     pub answered: Answered,
     pub generation: Option<u64>,
+    /// How the general filter was evaluated (only with `must` / `should` / `must_not`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub filter: Option<FilterReport>,
 }
 
 impl From<QueryResult> for QueryResponse {
@@ -347,6 +366,7 @@ impl From<QueryResult> for QueryResponse {
             scanned: r.scanned,
             answered: r.answered,
             generation: r.generation,
+            filter: r.filter,
         }
     }
 }

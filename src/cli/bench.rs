@@ -26,6 +26,10 @@ pub enum BenchCmd {
     /// Snapshot create and restore time of a collection of synthetic experiences, against
     /// `cp -r`, `tar` and reading the files once, in the same run.
     Snapshot(super::bench_snapshot::BenchSnapshotArgs),
+    /// Filtered ANN recall@k vs exact and latency for filters keeping 50%, 10%, 1%, 0.1% of rows.
+    ///
+    /// Example: safeauto-db bench filter --n 100000 --no-video --json
+    Filter(super::bench_filter::BenchFilterArgs),
     /// Ingest throughput over HTTP (BDD-X-shaped with video) for each body format, each into a
     /// fresh server in the same run, and exact-query latency.
     Ingest {
@@ -93,6 +97,9 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
     }
     if let BenchCmd::Crash(a) = cmd {
         return super::crash::run(a);
+    }
+    if let BenchCmd::Filter(a) = cmd {
+        return super::bench_filter::run(a);
     }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -173,7 +180,10 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
                 )
                 .await
             }
-            BenchCmd::Recall(_) | BenchCmd::Crash(_) | BenchCmd::Snapshot(_) => Ok(()),
+            BenchCmd::Recall(_)
+            | BenchCmd::Crash(_)
+            | BenchCmd::Snapshot(_)
+            | BenchCmd::Filter(_) => Ok(()),
         }
     })
 }

@@ -176,6 +176,7 @@ pub fn router(state: AppState, max_body: usize) -> Router {
             )),
         )
         .merge(routes::jobs::routes())
+        .merge(routes::payload_index::routes())
         .merge(routes::pipeline::routes())
         .merge(routes::lifecycle::routes())
         .merge(routes::snapshots::routes())

@@ -9,6 +9,7 @@
 mod index_ops;
 mod info;
 mod model_ops;
+mod payload_index_ops;
 mod point_ops;
 mod read_ops;
 mod search;
@@ -31,6 +32,7 @@ use crate::search::cache::Cache;
 
 pub use info::{CollectionInfo, IndexInfo};
 pub use read_ops::{DeleteSelector, GetMany, Projection, ScrollPage, ScrollRequest};
+pub use payload_index_ops::PayloadIndexInfo;
 
 pub struct Collection {
     store: Arc<Store>,
@@ -44,6 +46,8 @@ pub struct Collection {
     set_aside: RwLock<Option<String>>,
     /// Live ids in order, for scrolls.
     id_order: RwLock<read_ops::IdOrder>,
+    /// The payload indexes the collection declares (kept in its directory).
+    payload_indexes: RwLock<Vec<crate::search::payload_index::PayloadIndexSpec>>,
 }
 
 impl Collection {
@@ -58,6 +62,7 @@ impl Collection {
             set_aside,
         } = generation::open(&store)?;
         let model = models::current(&store)?;
+        let payload_indexes = crate::search::payload_index::load(store.dir())?;
         let c = Collection {
             store,
             conventions,
@@ -67,6 +72,7 @@ impl Collection {
             model: RwLock::new(None),
             set_aside: RwLock::new(None),
             id_order: RwLock::new(Default::default()),
+            payload_indexes: RwLock::new(payload_indexes),
         };
         if let Some(g) = generation {
             c.install(g);
@@ -132,6 +138,7 @@ impl Collection {
 
     /// Make a generation current: queries embed with its embedder and scan only its tail.
     pub(crate) fn install(&self, g: Generation) {
+        g.sync_payload_indexes(&self.store.read(), &self.payload_indexes.read());
         let g = Arc::new(g);
         let mut c = self.cache.write();
         *c = Cache::empty();

@@ -175,7 +175,7 @@ impl Collection {
         for id in ids.range::<str, _>((start, Bound::Unbounded)) {
             let Some(loc) = s.loc(id) else { continue };
             let Some(row) = s.row(loc) else { continue };
-            if !req.filter.matches(&s, loc, &row, self.conventions()) {
+            if !req.filter.matches(&row) {
                 continue;
             }
             if page.experiences.len() == limit {
@@ -195,19 +195,18 @@ impl Collection {
             return s.len();
         }
         s.live()
-            .filter(|(loc, row)| filter.matches(&s, *loc, row, self.conventions()))
+            .filter(|(_, row)| filter.matches(row))
             .count()
     }
 
     /// Durably delete the selected experiences, chosen and deleted with no write in between;
     /// returns how many were deleted (ids that are not there count for nothing).
     pub fn delete_selected(&self, sel: &DeleteSelector) -> Result<usize, CollectionError> {
-        let conv = self.conventions();
         let deleted = self.store.delete_where(|s| match sel {
             DeleteSelector::Ids(ids) => ids.clone(),
             DeleteSelector::Filter(f) => s
                 .live()
-                .filter(|(loc, row)| f.matches(s, *loc, row, conv))
+                .filter(|(_, row)| f.matches(row))
                 .map(|(_, row)| row.id().to_string())
                 .collect(),
         })?;
