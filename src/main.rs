@@ -1,9 +1,7 @@
-use clap::Parser;
-
 fn main() -> std::process::ExitCode {
     // Before any thread starts: training in-process is 1.4x faster when freed buffers stay mapped.
     safeauto_embed::keep_freed_memory();
-    let cli = safeauto_db::cli::Cli::parse();
+    let cli = safeauto_db::cli::parse();
     match safeauto_db::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

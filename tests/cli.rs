@@ -228,3 +228,118 @@ fn eval_retrieval_reports_variants_and_label_yardsticks() {
     assert!(o["covered"].as_f64().unwrap() > 0.8, "{o}");
     assert!(o["gain_same_set_random"].as_f64().unwrap() > 0.0, "{o}");
 }
+
+/// Every flag and positional of every subcommand, and the missing help lines and examples.
+fn help_gaps(cmd: &clap::Command, path: &str, gaps: &mut Vec<String>) {
+    for a in cmd.get_arguments() {
+        if a.is_hide_set() {
+            continue;
+        }
+        let name = a
+            .get_long()
+            .map(|l| format!("--{l}"))
+            .unwrap_or_else(|| a.get_id().to_string());
+        let help = a.get_help().or(a.get_long_help()).map(|h| h.to_string());
+        if help.is_none_or(|h| h.trim().is_empty()) {
+            gaps.push(format!("{path} {name}: no help line"));
+        }
+    }
+    let example = cmd
+        .get_after_help()
+        .map(|h| h.to_string())
+        .unwrap_or_default();
+    if !(example.contains("Example") && example.contains(path)) {
+        gaps.push(format!("{path}: no `Example: {path} ...` in --help"));
+    }
+    for sc in cmd.get_subcommands().filter(|s| s.get_name() != "help") {
+        help_gaps(sc, &format!("{path} {}", sc.get_name()), gaps);
+    }
+}
+
+#[test]
+fn every_flag_has_help_and_every_subcommand_an_example() {
+    use clap::CommandFactory;
+    let mut cmd = safeauto_db::cli::Cli::command();
+    cmd.build();
+    let mut gaps = Vec::new();
+    for sc in cmd.get_subcommands().filter(|s| s.get_name() != "help") {
+        help_gaps(sc, &format!("safeauto-db {}", sc.get_name()), &mut gaps);
+    }
+    assert!(gaps.is_empty(), "{} gaps:\n{}", gaps.len(), gaps.join("\n"));
+    // What --help prints carries the example; key values from the environment stay hidden.
+    let out = Command::new(BIN)
+        .args(["serve", "--help"])
+        .env("SAFEAUTO_API_KEY", "help-secret-key")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("Example: "), "{text}");
+    assert!(text.contains("SAFEAUTO_API_KEY"), "{text}");
+    assert!(!text.contains("help-secret-key"), "{text}");
+}
+
+#[test]
+fn every_reporting_command_takes_json() {
+    use clap::CommandFactory;
+    fn leaves(cmd: &clap::Command, path: String, out: &mut Vec<(String, bool)>) {
+        let subs: Vec<_> = cmd
+            .get_subcommands()
+            .filter(|s| s.get_name() != "help")
+            .collect();
+        if subs.is_empty() {
+            out.push((
+                path,
+                cmd.get_arguments().any(|a| a.get_long() == Some("json")),
+            ));
+        }
+        for s in subs {
+            leaves(s, format!("{path} {}", s.get_name()), out);
+        }
+    }
+    let mut cmd = safeauto_db::cli::Cli::command();
+    cmd.build();
+    let mut all = Vec::new();
+    leaves(&cmd, "safeauto-db".into(), &mut all);
+    // `serve` runs a server (its `--print-config` prints JSON); it reports nothing else.
+    let missing: Vec<&str> = all
+        .iter()
+        .filter(|(p, json)| !json && p != "safeauto-db serve")
+        .map(|(p, _)| p.as_str())
+        .collect();
+    assert!(missing.is_empty(), "without --json: {missing:?}");
+    assert!(all.len() > 20, "{all:?}");
+}
+
+#[test]
+fn compact_and_use_embedder_report_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    run(&["create", "--data", d, "--collection", "bx", "--json"]);
+    let r = run(&["compact", "--data", d, "--collection", "bx", "--json"]);
+    assert_eq!(r, json!({"collection": "bx", "compacted": false}));
+    let r = run(&[
+        "use-embedder",
+        "--data",
+        d,
+        "--collection",
+        "bx",
+        "baseline",
+        "--json",
+    ]);
+    assert_eq!(r["collection"], "bx");
+    assert_eq!(r["embedder"], "baseline", "{r}");
+}
+
+#[test]
+fn every_serve_flag_has_an_environment_variable() {
+    use clap::CommandFactory;
+    let mut cmd = safeauto_db::cli::Cli::command();
+    cmd.build();
+    let serve = cmd.find_subcommand("serve").unwrap();
+    let without: Vec<&str> = serve
+        .get_arguments()
+        .filter_map(|a| a.get_long().filter(|_| a.get_env().is_none()))
+        .filter(|l| !["help", "print-config"].contains(l))
+        .collect();
+    assert!(without.is_empty(), "serve flags without env: {without:?}");
+}

@@ -19,13 +19,19 @@ pub enum BenchCmd {
     /// Crash campaign: kill -9 a child `serve` at random moments of ingest, overwrite, delete,
     /// compaction and index build; after each restart every acknowledged write must be there and
     /// identical and no unacknowledged batch partly visible.
+    #[command(after_help = "Example: safeauto-db bench crash --trials 100 --json")]
     Crash(super::crash::CrashArgs),
     /// ANN recall@k vs exact, QPS, p50/p99, build time, index size, open time, cold/warm first
     /// query, exact scan vs memory bandwidth; peers (hnswlib, FAISS) in the same run with --python.
+    #[command(after_help = "Example: safeauto-db bench recall --source lowrank --n 100000 --json")]
     Recall(Box<super::index::RecallArgs>),
     /// Ingest throughput over HTTP (BDD-X-shaped with video) for each body format, each into a
     /// fresh server in the same run, and exact-query latency.
+    #[command(
+        after_help = "Example: safeauto-db bench ingest --n 100000 --format json,arrow --json"
+    )]
     Ingest {
+        /// Experiences to ingest.
         #[arg(long, default_value_t = 100_000)]
         n: usize,
         /// Body formats to time, one after the other.
@@ -45,24 +51,34 @@ pub enum BenchCmd {
         /// Exact queries to time after ingest.
         #[arg(long, default_value_t = 200)]
         queries: usize,
+        /// Leave out the video modality.
         #[arg(long)]
         no_video: bool,
+        /// Seed of the synthetic data.
         #[arg(long, default_value_t = 42)]
         seed: u64,
+        /// Print the machine-readable report (JSON) instead of the human one.
         #[arg(long)]
         json: bool,
     },
     /// REST top-K query throughput and latency at several concurrency levels.
+    #[command(
+        after_help = "Example: safeauto-db bench http --n 100000 --no-video --concurrency 1,8,32 --json"
+    )]
     Http {
+        /// Experiences to ingest.
         #[arg(long, default_value_t = 100_000)]
         n: usize,
+        /// Concurrent clients to measure at, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "1,8,32")]
         concurrency: Vec<usize>,
         /// Requests per concurrency level.
         #[arg(long, default_value_t = 2000)]
         requests: usize,
+        /// Hits per query.
         #[arg(long, default_value_t = 10)]
         k: usize,
+        /// Leave out the video modality.
         #[arg(long)]
         no_video: bool,
         /// Send `exact: true`.
@@ -71,10 +87,12 @@ pub enum BenchCmd {
         /// Skip building the HNSW index generation (queries then scan).
         #[arg(long)]
         no_index: bool,
+        /// Seed of the synthetic data.
         #[arg(long, default_value_t = 42)]
         seed: u64,
         #[command(flatten)]
         milvus: super::bench_milvus::MilvusArgs,
+        /// Print the machine-readable report (JSON) instead of the human one.
         #[arg(long)]
         json: bool,
     },

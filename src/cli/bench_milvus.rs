@@ -29,6 +29,7 @@ pub struct MilvusArgs {
     /// The Milvus proxy for --backend milvus.
     #[arg(long, env = "SAFEAUTO_MILVUS_URL")]
     pub milvus_url: Option<String>,
+    /// Shards of the Milvus collection.
     #[arg(long, default_value_t = 1)]
     pub milvus_shards: u32,
 }

@@ -36,8 +36,10 @@ const COLLECTION: &str = "crash";
 
 #[derive(Args, Debug)]
 pub struct CrashArgs {
+    /// Kill-and-restart trials, spread over the kinds of work.
     #[arg(long, default_value_t = 100)]
     pub trials: usize,
+    /// Seed of the trial schedule and the data.
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
     /// Longest a trial's work runs before the kill, in milliseconds (each delay is uniform in
@@ -47,6 +49,7 @@ pub struct CrashArgs {
     /// Keep the data directory here (it must not exist yet) instead of a temporary one.
     #[arg(long)]
     pub data: Option<PathBuf>,
+    /// Print the machine-readable report (JSON) instead of the human one.
     #[arg(long)]
     pub json: bool,
 }

@@ -209,6 +209,7 @@ pub fn import_bddx_real(
 pub struct QueryArgs {
     #[command(flatten)]
     data: DataDir,
+    /// Collection name.
     #[arg(long)]
     collection: String,
     /// A query body (JSON file in the REST query format).
@@ -224,6 +225,7 @@ pub struct QueryArgs {
     /// With --bddx-real: never return clips of the query's own video.
     #[arg(long)]
     exclude_same_video: bool,
+    /// Hits per query.
     #[arg(long, default_value_t = 2)]
     k: usize,
     /// Force an exact scan.
@@ -317,6 +319,7 @@ pub struct SynthArgs {
     /// Number of experiences.
     #[arg(long, default_value_t = 10_000)]
     n: usize,
+    /// Seed of the generator (the same seed writes the same experiences).
     #[arg(long, default_value_t = 42)]
     seed: u64,
     /// Leave out the 1024-d video embedding.
@@ -334,6 +337,7 @@ pub struct SynthArgs {
     schema: String,
     #[command(flatten)]
     data: DataDir,
+    /// Ids are `PREFIX-N` (and video ids `PREFIX-video-N`).
     #[arg(long, default_value = "synth")]
     id_prefix: String,
 }

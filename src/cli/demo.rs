@@ -30,6 +30,7 @@ pub struct DemoArgs {
     /// Held-out synthetic queries.
     #[arg(long, default_value_t = 200)]
     queries: usize,
+    /// Seed of the synthetic data.
     #[arg(long, default_value_t = 7)]
     seed: u64,
     #[command(flatten)]

@@ -28,14 +28,19 @@ use crate::data::columnar::{self, Export};
 /// Which column of the file holds each field (`--video emb` reads the `emb` column as video).
 #[derive(Args, Debug, Clone)]
 pub struct ColumnMap {
+    /// Column holding the ids.
     #[arg(long = "id", default_value = "id")]
     id_col: String,
+    /// Column holding the video embedding.
     #[arg(long = "video", default_value = "video")]
     video_col: String,
+    /// Column holding the control signal.
     #[arg(long = "control", default_value = "control")]
     control_col: String,
+    /// Column holding the predicate list.
     #[arg(long = "predicates", default_value = "predicates")]
     predicates_col: String,
+    /// Column holding the scenario text.
     #[arg(long = "text", default_value = "text")]
     text_col: String,
 }
@@ -60,6 +65,7 @@ impl ColumnMap {
 pub struct Target {
     #[command(flatten)]
     data: DataDir,
+    /// Collection name.
     #[arg(long)]
     collection: String,
     /// Schema of the collection if it must be created (a built-in name or a schema file).
@@ -78,6 +84,7 @@ pub struct ParquetArgs {
     target: Target,
     #[command(flatten)]
     columns: ColumnMap,
+    /// The Parquet file to import.
     file: PathBuf,
 }
 
@@ -109,8 +116,10 @@ pub enum ExportFormat {
 pub struct ExportArgs {
     #[command(flatten)]
     data: DataDir,
+    /// Collection name.
     #[arg(long)]
     collection: String,
+    /// Output format: `parquet` or `arrow` (an Arrow IPC stream file).
     #[arg(long, value_enum)]
     format: ExportFormat,
     /// Add the unified embedding (the vector the index searches) as an `embedding` column.
@@ -122,6 +131,7 @@ pub struct ExportArgs {
     /// Rows per record batch.
     #[arg(long, default_value_t = 4096)]
     batch: usize,
+    /// The file to write.
     out: PathBuf,
     #[command(flatten)]
     json: JsonFlag,

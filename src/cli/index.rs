@@ -20,6 +20,7 @@ pub struct IndexArgs {
     /// HNSW links per node (level 0 keeps 2m).
     #[arg(long, default_value_t = 16)]
     pub m: usize,
+    /// HNSW candidate list size while building (higher: better graph, slower build).
     #[arg(long, default_value_t = 200)]
     pub ef_construction: usize,
     /// Build threads (0: all cores).
@@ -98,17 +99,22 @@ pub struct RecallArgs {
     /// `file` (--vectors).
     #[arg(long, default_value = "synth", value_parser = ["synth", "lowrank", "file"])]
     source: String,
+    /// Vectors indexed.
     #[arg(long, default_value_t = 100_000)]
     n: usize,
+    /// Vector dimension (for `synth` and `lowrank`; a file's is given here too).
     #[arg(long, default_value_t = 128)]
     dim: usize,
     /// Raw little-endian f32 vectors (n x dim) for --source file.
     #[arg(long)]
     vectors: Option<PathBuf>,
+    /// Queries measured (held out of the index).
     #[arg(long, default_value_t = 1000)]
     queries: usize,
+    /// Neighbours per query (recall@k).
     #[arg(long, default_value_t = 10)]
     k: usize,
+    /// Search list sizes to measure at, comma-separated (one recall/QPS point each).
     #[arg(
         long,
         value_delimiter = ',',
@@ -130,6 +136,7 @@ pub struct RecallArgs {
     /// Write the JSON report here too.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Seed of the data and the queries.
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// With --backend milvus: BDD-X-shaped experiences without the 1024-d video.

@@ -3,23 +3,28 @@
 
 mod bench;
 mod bench_milvus;
+mod config;
 mod crash;
 mod data;
 mod demo;
 mod demo_ml;
 mod files;
 mod index;
+mod logging;
 mod pipeline;
 mod progress;
 mod repair;
+mod serve;
 mod train;
 
-use std::net::SocketAddr;
 use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 
+pub use config::{parse, parse_from, ConfigError, ParseError};
+pub use logging::LogFormat;
 pub use progress::Progress;
+pub use serve::{ServeArgs, ServeLimits};
 
 #[derive(Debug, thiserror::Error)]
 pub enum CliError {
@@ -76,9 +81,13 @@ impl From<safeauto_storage::SchemaError> for CliError {
     about = "Multimodal retrieval database for driving experiences, with MLN safety verification (SafeAuto)"
 )]
 pub struct Cli {
-    /// Log filter (tracing EnvFilter syntax), e.g. `info`, `safeauto_db=debug`.
-    #[arg(long, global = true, env = "SAFEAUTO_LOG", default_value = "warn")]
-    pub log: String,
+    /// Log filter (tracing EnvFilter syntax), e.g. `info`, `safeauto_db=debug`. Without it
+    /// `RUST_LOG` applies, else `info` for `serve` and `warn` for the other commands.
+    #[arg(long, global = true, env = "SAFEAUTO_LOG")]
+    pub log: Option<String>,
+    /// Log lines on stderr as text (colours only on a terminal) or as one JSON object each.
+    #[arg(long, global = true, env = "SAFEAUTO_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
     #[command(subcommand)]
     pub cmd: Cmd,
 }
@@ -98,105 +107,18 @@ pub struct JsonFlag {
     pub json: bool,
 }
 
-/// Timeouts, caps and the Host allow-list of `serve`.
-#[derive(Args, Debug, Clone)]
-pub struct ServeLimits {
-    /// Host names (or IP literals) the server answers for, comma-separated; `*` for any.
-    /// Default: the loopback names when bound to a loopback address, any host otherwise.
-    #[arg(long)]
-    pub allowed_hosts: Option<String>,
-    /// Seconds a connection may take to send a request head, counted from when it is accepted
-    /// or from the end of its previous answer (so it also closes idle keep-alive connections).
-    #[arg(long, default_value_t = 10.0)]
-    pub header_timeout_s: f64,
-    /// Seconds a request body may take to arrive in full (408 past it).
-    #[arg(long, default_value_t = 60.0)]
-    pub body_timeout_s: f64,
-    /// Seconds a query or batch query may run (503 `deadline_exceeded` past it).
-    #[arg(long, default_value_t = 30.0)]
-    pub query_timeout_s: f64,
-    /// Connections served at once; the next are answered 503 `overloaded` and closed.
-    #[arg(long, default_value_t = 512)]
-    pub max_connections: usize,
-    /// On SIGTERM or SIGINT, seconds to let in-flight requests and jobs finish.
-    #[arg(long, default_value_t = 30.0)]
-    pub shutdown_grace_s: f64,
-    /// Memory budget of one training job, in MiB: a job whose estimate is larger is refused
-    /// before it starts.
-    #[arg(long, default_value_t = 4096)]
-    pub job_memory_mb: u64,
-}
-
-fn seconds(flag: &str, s: f64) -> Result<std::time::Duration, CliError> {
-    std::time::Duration::try_from_secs_f64(s)
-        .ok()
-        .filter(|d| !d.is_zero())
-        .ok_or_else(|| CliError::Input(format!("--{flag}: expected a positive number of seconds")))
-}
-
-impl ServeLimits {
-    fn limits(&self, addr: &SocketAddr) -> Result<crate::http::Limits, CliError> {
-        use crate::http::AllowedHosts;
-        if self.max_connections == 0 {
-            return Err(CliError::Input("--max-connections: at least 1".into()));
-        }
-        Ok(crate::http::Limits {
-            allowed_hosts: std::sync::Arc::new(
-                self.allowed_hosts
-                    .as_deref()
-                    .map_or_else(|| AllowedHosts::default_for(addr), AllowedHosts::parse),
-            ),
-            header_timeout: seconds("header-timeout-s", self.header_timeout_s)?,
-            body_timeout: seconds("body-timeout-s", self.body_timeout_s)?,
-            query_deadline: seconds("query-timeout-s", self.query_timeout_s)?,
-            max_connections: self.max_connections,
-            shutdown_grace: seconds("shutdown-grace-s", self.shutdown_grace_s)?,
-        })
-    }
-}
-
-/// Resolves on SIGTERM (how containers, systemd and Kubernetes stop a service) or SIGINT.
-async fn stop_signal() -> &'static str {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{signal, SignalKind};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => tokio::select! {
-                _ = term.recv() => "SIGTERM",
-                _ = tokio::signal::ctrl_c() => "SIGINT",
-            },
-            Err(e) => {
-                tracing::warn!(error = %e, "cannot listen for SIGTERM; only SIGINT stops the server");
-                let _ = tokio::signal::ctrl_c().await;
-                "SIGINT"
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
-        "SIGINT"
-    }
-}
-
 #[derive(Subcommand, Debug)]
 pub enum Cmd {
-    /// Run the REST API server.
-    Serve {
-        #[command(flatten)]
-        data: DataDir,
-        #[arg(long, default_value = "127.0.0.1:7878")]
-        addr: SocketAddr,
-        /// Largest accepted request body, in MiB.
-        #[arg(long, default_value_t = 64)]
-        max_body_mb: usize,
-        #[command(flatten)]
-        limits: ServeLimits,
-        /// The MLLM `/drive` uses.
-        #[command(flatten)]
-        mllm: pipeline::MllmArgs,
-    },
+    /// Run the REST API server. Every flag can also be set by its environment variable
+    /// (`SAFEAUTO_ADDR`, `SAFEAUTO_API_KEY`, ...) or a `--config FILE.toml` key.
+    #[command(
+        after_help = "Example: SAFEAUTO_API_KEY=$(cat key) safeauto-db serve --data ./db --addr 0.0.0.0:7878"
+    )]
+    Serve(serve::ServeArgs),
     /// Create a collection.
+    #[command(
+        after_help = "Example: safeauto-db create --data ./db --collection bx --schema bddx"
+    )]
     Create {
         #[command(flatten)]
         data: DataDir,
@@ -213,11 +135,16 @@ pub enum Cmd {
     },
     /// Ingest experiences from a JSONL file (one ingest-API experience per line). The whole file
     /// is validated before anything is written.
+    #[command(
+        after_help = "Example: safeauto-db ingest --data ./db --collection bx experiences.jsonl"
+    )]
     Ingest {
         #[command(flatten)]
         data: DataDir,
+        /// Collection name.
         #[arg(long)]
         collection: String,
+        /// JSONL file, one experience per line in the ingest API's format.
         file: PathBuf,
         /// Experiences per durable batch.
         #[arg(long, default_value_t = 2000)]
@@ -226,28 +153,46 @@ pub enum Cmd {
         json: JsonFlag,
     },
     /// Import a published dataset format.
+    #[command(
+        after_help = "Example: safeauto-db import bddx-real --data ./db --collection bx ../shared/data/bddx-real/train.jsonl"
+    )]
     Import {
         #[command(subcommand)]
         format: ImportFormat,
     },
     /// Write a collection to a Parquet file or an Arrow IPC stream file (the columns Arrow
     /// ingest reads), batch by batch.
+    #[command(
+        after_help = "Example: safeauto-db export --data ./db --collection bx --format parquet bx.parquet"
+    )]
     Export(files::ExportArgs),
     /// Query a collection.
+    #[command(
+        after_help = "Example: safeauto-db query --data ./db --collection bx --body schemas/examples/query.json --json"
+    )]
     Query(data::QueryArgs),
     /// Generate seeded synthetic BDD-X-shaped experiences (JSONL to a file, or straight into a collection).
+    #[command(after_help = "Example: safeauto-db synth --n 1000 --seed 7 --out synth.jsonl")]
     Synth(data::SynthArgs),
     /// Compact a collection's log into a segment.
+    #[command(after_help = "Example: safeauto-db compact --data ./db --collection bx --json")]
     Compact {
         #[command(flatten)]
         data: DataDir,
+        /// Collection name.
         #[arg(long)]
         collection: String,
+        #[command(flatten)]
+        json: JsonFlag,
     },
     /// Build an HNSW index generation over the collection's unified embeddings and make it current.
+    #[command(
+        after_help = "Example: safeauto-db build-index --data ./db --collection bx --m 16 --ef-construction 200"
+    )]
     BuildIndex {
         #[command(flatten)]
         data: DataDir,
+        /// Collection name.
         #[arg(long)]
         collection: String,
         #[command(flatten)]
@@ -256,24 +201,36 @@ pub enum Cmd {
         json: JsonFlag,
     },
     /// Markov Logic Network tools: check, infer, learn, eval.
+    #[command(after_help = "Example: safeauto-db mln check schemas/bddx.mln")]
     Mln {
         #[command(subcommand)]
         cmd: pipeline::MlnCmd,
     },
     /// Drive situations through retrieval, the MLLM and MLN verification; print outcome + trace.
+    #[command(
+        after_help = "Example: safeauto-db drive --data ./db --collection bx --bddx-real dev.jsonl --limit 5"
+    )]
     Drive(pipeline::DriveArgs),
     /// Train the learned driving policy on a collection (saved under its models directory; use
     /// it with `drive --mllm learned` and `eval drive --mllm learned`).
+    #[command(after_help = "Example: safeauto-db train-policy --data ./db --collection bx --json")]
     TrainPolicy(pipeline::TrainPolicyArgs),
     /// Evaluators: parser, drive, control, retrieval.
+    #[command(
+        after_help = "Example: safeauto-db eval retrieval --data ./db --collection bx --queries dev.jsonl"
+    )]
     Eval {
         #[command(subcommand)]
         what: pipeline::EvalCmd,
     },
     /// Train the SafeAuto ranking projector on a collection (unified embedding mirroring text similarity).
+    #[command(
+        after_help = "Example: safeauto-db train --data ./db --collection bx --preset contrastive"
+    )]
     Train {
         #[command(flatten)]
         data: DataDir,
+        /// Collection name.
         #[arg(long)]
         collection: String,
         #[command(flatten)]
@@ -282,17 +239,26 @@ pub enum Cmd {
         json: JsonFlag,
     },
     /// Choose the embedder queries use: `baseline` or a model id.
+    #[command(
+        after_help = "Example: safeauto-db use-embedder --data ./db --collection bx baseline"
+    )]
     UseEmbedder {
         #[command(flatten)]
         data: DataDir,
+        /// Collection name.
         #[arg(long)]
         collection: String,
+        /// `baseline`, or the id of a model trained on this collection (`train` prints it).
         model: String,
+        #[command(flatten)]
+        json: JsonFlag,
     },
     /// The main job on an embedded default: build a database, ingest, query, print a report.
+    #[command(after_help = "Example: safeauto-db demo --json")]
     Demo(demo::DemoArgs),
     /// Verify every file of a data directory (log records, segment CRCs, manifests, index
     /// generations, models) without changing anything; exit status 1 when a file is damaged.
+    #[command(after_help = "Example: safeauto-db check --data ./db --json")]
     Check {
         #[command(flatten)]
         data: DataDir,
@@ -306,17 +272,21 @@ pub enum Cmd {
     /// sides of the damage, moves the damaged bytes aside into `<collection>/salvage/` and says
     /// which acknowledged records were lost. Runs beside a server that could not open the
     /// collection (which then reopens it); refused while a process has it open.
+    #[command(after_help = "Example: safeauto-db repair --data ./db --collection bx --salvage")]
     Repair {
         #[command(flatten)]
         data: DataDir,
+        /// Collection name.
         #[arg(long)]
         collection: String,
+        /// Keep every intact record on both sides of the damage (the only repair there is).
         #[arg(long)]
         salvage: bool,
         #[command(flatten)]
         json: JsonFlag,
     },
     /// Measurements (all report JSON with --json).
+    #[command(after_help = "Example: safeauto-db bench ingest --n 100000 --json")]
     Bench {
         #[command(subcommand)]
         what: bench::BenchCmd,
@@ -327,16 +297,27 @@ pub enum Cmd {
 pub enum ImportFormat {
     /// A Parquet file, read by record batches (columns as Arrow ingest reads them; `--video
     /// COL` etc. map other names). Every row is validated before the first is written.
+    #[command(
+        after_help = "Example: safeauto-db import parquet --data ./db --collection bx --video emb bx.parquet"
+    )]
     Parquet(files::ParquetArgs),
     /// `.npy` arrays (memory-mapped) with one id per line of a text file, and optionally a
     /// Parquet file of the other columns. Every row is validated before the first is written.
+    #[command(
+        after_help = "Example: safeauto-db import npy --data ./db --collection bx --ids ids.txt --video video.npy --meta meta.parquet"
+    )]
     Npy(files::NpyArgs),
     /// The bddx-real JSONL format (see DEVELOPERS.md).
+    #[command(
+        after_help = "Example: safeauto-db import bddx-real --data ./db --collection bx ../shared/data/bddx-real/train.jsonl --json"
+    )]
     BddxReal {
         #[command(flatten)]
         data: DataDir,
+        /// Collection name.
         #[arg(long)]
         collection: String,
+        /// A bddx-real JSONL file (`train.jsonl`, `dev.jsonl`).
         file: PathBuf,
         /// Create the collection (schema bddx) if it does not exist.
         #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
@@ -344,15 +325,6 @@ pub enum ImportFormat {
         #[command(flatten)]
         json: JsonFlag,
     },
-}
-
-fn init_tracing(filter: &str) {
-    let filter = tracing_subscriber::EnvFilter::try_new(filter)
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .try_init();
 }
 
 /// Print a report: JSON when asked, else its human rendering.
@@ -368,54 +340,16 @@ pub fn emit(json: bool, value: &serde_json::Value, human: impl FnOnce() -> Strin
 }
 
 pub fn run(cli: Cli) -> Result<(), CliError> {
-    init_tracing(&cli.log);
+    let default_level = match cli.cmd {
+        Cmd::Serve(_) => "info",
+        _ => "warn",
+    };
+    logging::init(
+        &logging::filter_text(cli.log.as_deref(), default_level),
+        cli.log_format,
+    )?;
     match cli.cmd {
-        Cmd::Serve {
-            data,
-            addr,
-            max_body_mb,
-            limits,
-            mllm,
-        } => {
-            if cli.log == "warn" {
-                init_tracing("info");
-            }
-            let pipeline = mllm.pipeline()?;
-            let server_limits = limits.limits(&addr)?;
-            let grace = server_limits.shutdown_grace;
-            let svc = crate::data::open(&data.data)?;
-            svc.set_job_memory_budget(limits.job_memory_mb.saturating_mul(1 << 20));
-            let svc = std::sync::Arc::new(svc);
-            let rt = tokio::runtime::Runtime::new()
-                .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
-            let cfg = crate::http::ServerConfig {
-                max_body: max_body_mb << 20,
-                pipeline,
-                limits: server_limits,
-            };
-            let jobs_svc = svc.clone();
-            rt.block_on(async move {
-                let server = crate::http::start(svc, addr, cfg).await?;
-                // Tests and scripts read this line to learn the port when binding to :0.
-                println!("listening on {}", server.base_url());
-                let signal = stop_signal().await;
-                let cancelled = jobs_svc.jobs.cancel_all();
-                tracing::info!(signal, cancelled_jobs = cancelled, "shutting down");
-                let t0 = std::time::Instant::now();
-                server.stop().await?;
-                // Cancelled jobs stop at their next batch; a job past the grace is cut off by
-                // the exit, which leaves its collection as it was (nothing is activated).
-                while jobs_svc.jobs.running() > 0 && t0.elapsed() < grace {
-                    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
-                }
-                tracing::info!("stopped");
-                Ok::<(), std::io::Error>(())
-            })
-            .map_err(|e| CliError::Other(format!("server on {addr}: {e}")))?;
-            // Dropping the last handle closes every collection (its log is fsync'ed per write).
-            drop(rt);
-            Ok(())
-        }
+        Cmd::Serve(a) => serve::serve(a),
         Cmd::Create {
             data,
             collection,
@@ -449,17 +383,22 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Cmd::Export(a) => files::export(a),
         Cmd::Query(a) => data::query(a),
         Cmd::Synth(a) => data::synth(a),
-        Cmd::Compact { data, collection } => {
+        Cmd::Compact {
+            data,
+            collection,
+            json,
+        } => {
             let svc = crate::data::open(&data.data)?;
             let did = svc.backend(&collection)?.compact()?;
-            println!(
-                "{}",
+            let report = serde_json::json!({"collection": collection, "compacted": did});
+            emit(json.json, &report, || {
                 if did {
                     "compacted"
                 } else {
                     "nothing to compact"
                 }
-            );
+                .to_string()
+            });
             Ok(())
         }
         Cmd::BuildIndex {
@@ -482,7 +421,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             data,
             collection,
             model,
-        } => train::use_embedder(&data, &collection, &model),
+            json,
+        } => train::use_embedder(&data, &collection, &model, json.json),
         Cmd::Check {
             data,
             collection,

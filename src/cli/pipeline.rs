@@ -83,26 +83,37 @@ pub enum Vote {
 /// Which MLLM drives (shared by `serve`, `drive` and `eval drive`).
 #[derive(Args, Debug, Clone)]
 pub struct MllmArgs {
-    #[arg(long, value_enum, default_value = "retrieval")]
+    /// Which MLLM answers: the built-in retrieval policy, an OpenAI-compatible endpoint, or the learned policy.
+    #[arg(long, env = "SAFEAUTO_MLLM", value_enum, default_value = "retrieval")]
     pub mllm: MllmKind,
     /// Base URL of the OpenAI-compatible API ("/chat/completions" is appended).
-    #[arg(long, default_value = "http://127.0.0.1:8000/v1")]
+    #[arg(
+        long,
+        env = "SAFEAUTO_MLLM_URL",
+        default_value = "http://127.0.0.1:8000/v1"
+    )]
     pub mllm_url: String,
-    #[arg(long, default_value = "safeauto-video-llava")]
+    /// Model name sent to the OpenAI-compatible endpoint.
+    #[arg(
+        long,
+        env = "SAFEAUTO_MLLM_MODEL",
+        default_value = "safeauto-video-llava"
+    )]
     pub mllm_model: String,
     /// Name of the environment variable holding the API key (none sent if unset).
-    #[arg(long)]
+    #[arg(long, env = "SAFEAUTO_MLLM_API_KEY_ENV")]
     pub mllm_api_key_env: Option<String>,
-    #[arg(long, default_value_t = 60.0)]
+    /// Seconds one MLLM request may take.
+    #[arg(long, env = "SAFEAUTO_MLLM_TIMEOUT_S", default_value_t = 60.0)]
     pub mllm_timeout_s: f64,
     /// Extra attempts after a failed request (with exponential backoff).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, env = "SAFEAUTO_MLLM_RETRIES", default_value_t = 2)]
     pub mllm_retries: u32,
     /// How the retrieval policy answers.
-    #[arg(long, value_enum, default_value = "weighted")]
+    #[arg(long, env = "SAFEAUTO_VOTE", value_enum, default_value = "weighted")]
     pub vote: Vote,
     /// With `--mllm learned`: the policy id (default: the collection's newest).
-    #[arg(long)]
+    #[arg(long, env = "SAFEAUTO_POLICY")]
     pub policy: Option<String>,
 }
 
@@ -213,37 +224,56 @@ impl DriveFlags {
 #[derive(Subcommand, Debug)]
 pub enum MlnCmd {
     /// Parse a rule file and list its warnings (errors under --strict).
+    #[command(
+        after_help = "Example: safeauto-db mln check schemas/bddx.mln --worlds schemas/bddx.worlds --strict"
+    )]
     Check {
+        /// The MLN rule file (`.mln`).
         rules: PathBuf,
+        /// The possible-worlds file (default: every assignment of the action predicates).
         #[arg(long)]
         worlds: Option<PathBuf>,
+        /// A weights file (overrides the weights written in the rule file).
         #[arg(long)]
         weights: Option<PathBuf>,
+        /// Treat warnings as errors.
         #[arg(long)]
         strict: bool,
         #[command(flatten)]
         json: JsonFlag,
     },
     /// Exact inference: marginals, MAP world, world probabilities, log Z.
+    #[command(
+        after_help = "Example: safeauto-db mln infer --rules schemas/bddx.mln --worlds schemas/bddx.worlds --evidence evidence.json --json"
+    )]
     Infer {
+        /// The MLN rule file (`.mln`).
         #[arg(long)]
         rules: PathBuf,
+        /// The possible-worlds file (default: every assignment of the action predicates).
         #[arg(long)]
         worlds: Option<PathBuf>,
+        /// A weights file (overrides the weights written in the rule file).
         #[arg(long)]
         weights: Option<PathBuf>,
         /// JSON object of observed predicate -> true/false (unnamed ones are false), or a list.
         #[arg(long)]
         evidence: PathBuf,
+        /// Treat warnings as errors.
         #[arg(long)]
         strict: bool,
         #[command(flatten)]
         json: JsonFlag,
     },
     /// Learn the soft weights (conditional log-likelihood) and write a weights file.
+    #[command(
+        after_help = "Example: safeauto-db mln learn --rules schemas/bddx.mln --data ../shared/data/bddx-real/train_predicates.csv --out learned.weights"
+    )]
     Learn {
+        /// The MLN rule file (`.mln`).
         #[arg(long)]
         rules: PathBuf,
+        /// The possible-worlds file (default: every assignment of the action predicates).
         #[arg(long)]
         worlds: Option<PathBuf>,
         /// Starting weights.
@@ -255,6 +285,7 @@ pub enum MlnCmd {
         /// Mix in N simulated examples.
         #[arg(long)]
         simulate: Option<usize>,
+        /// Seed of the simulated examples.
         #[arg(long, default_value_t = 0)]
         sim_seed: u64,
         /// Share of simulated examples in the mix (default: all of them added).
@@ -263,8 +294,10 @@ pub enum MlnCmd {
         /// `paper` (gradient ascent, the paper's settings) or `newton`.
         #[arg(long, default_value = "newton")]
         optimizer: String,
+        /// L2 penalty on the weights.
         #[arg(long, default_value_t = 1e-5)]
         lambda: f64,
+        /// Write the learned weights to this weights file (default: only report them).
         #[arg(long)]
         out: Option<PathBuf>,
         #[command(flatten)]
@@ -272,16 +305,23 @@ pub enum MlnCmd {
     },
     /// Accuracy of the MAP world against labels on a held-out file, or (--bddx-report) the full
     /// BDD-X table over the shipped rule sets.
+    #[command(
+        after_help = "Example: safeauto-db mln eval --bddx-report --data ../shared/data/bddx-real --json"
+    )]
     Eval {
+        /// The MLN rule file (`.mln`).
         #[arg(long, required_unless_present = "bddx_report")]
         rules: Option<PathBuf>,
+        /// The possible-worlds file (default: every assignment of the action predicates).
         #[arg(long)]
         worlds: Option<PathBuf>,
+        /// A weights file (overrides the weights written in the rule file).
         #[arg(long)]
         weights: Option<PathBuf>,
         /// Labelled file; with --bddx-report, the folder holding train_predicates.csv and dev.jsonl.
         #[arg(long)]
         data: PathBuf,
+        /// Print the full BDD-X table over the shipped rule sets instead.
         #[arg(long)]
         bddx_report: bool,
         /// Folder of the shipped rule files (for --bddx-report).
@@ -291,8 +331,10 @@ pub enum MlnCmd {
         /// (the defaults are those of `cargo run -p safeauto-mln --example bddx_report`).
         #[arg(long, default_value_t = 20_000)]
         sim_n: usize,
+        /// Seed of the simulated examples.
         #[arg(long, default_value_t = 7)]
         sim_seed: u64,
+        /// Share of simulated examples in the mix.
         #[arg(long, default_value_t = 0.25)]
         sim_fraction: f64,
         #[command(flatten)]
@@ -303,6 +345,9 @@ pub enum MlnCmd {
 #[derive(Subcommand, Debug)]
 pub enum EvalCmd {
     /// Retrieval quality (act@1, sim@k, gain@k) of the baseline and projector variants.
+    #[command(
+        after_help = "Example: safeauto-db eval retrieval --data ./db --collection bx --queries ../shared/data/bddx-real/dev.jsonl --k 2"
+    )]
     Retrieval(super::train::RetrievalArgs),
     /// Exact-set accuracy of the action-text parsers (rules alone, the learned classifier alone,
     /// and their combination) against `action_predicates`, per file and over all rows.
@@ -313,6 +358,9 @@ pub enum EvalCmd {
     /// and prints those cross-validated numbers). Not held-out: the rules on bddx-real
     /// train.jsonl and dev.jsonl, which they were written from, and so the rules' share of the
     /// combination there; every number on train.jsonl.
+    #[command(
+        after_help = "Example: safeauto-db eval parser --queries ../shared/data/bddx-real/dev.jsonl --json"
+    )]
     Parser {
         /// bddx-real JSONL files (repeatable).
         #[arg(long, required = true)]
@@ -327,11 +375,16 @@ pub enum EvalCmd {
         json: JsonFlag,
     },
     /// Drive every bddx-real row of a file against a collection and score the outcomes.
+    #[command(
+        after_help = "Example: safeauto-db eval drive --data ./db --collection bx --queries ../shared/data/bddx-real/dev.jsonl --limit 50 --json"
+    )]
     Drive {
         #[command(flatten)]
         data: DataDir,
+        /// Collection name.
         #[arg(long)]
         collection: String,
+        /// Query rows in the bddx-real JSONL format (not in the collection).
         #[arg(long)]
         queries: PathBuf,
         /// Only the first N rows.
@@ -345,9 +398,14 @@ pub enum EvalCmd {
         json: JsonFlag,
     },
     /// Score external control predictions (COCO-caption style) against ground truth.
+    #[command(
+        after_help = "Example: safeauto-db eval control --pred predictions.json --gt ground_truth.json --halved-course"
+    )]
     Control {
+        /// Predictions file (JSON).
         #[arg(long)]
         pred: PathBuf,
+        /// Ground-truth file (JSON).
         #[arg(long)]
         gt: PathBuf,
         /// Both files hold halved course (SafeAuto's convention): compare x2.
@@ -407,6 +465,7 @@ impl From<DuplicatesChoice> for Duplicates {
 pub struct DriveArgs {
     #[command(flatten)]
     data: DataDir,
+    /// Collection name.
     #[arg(long)]
     collection: String,
     /// bddx-real JSONL rows to drive.
@@ -817,16 +876,19 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
 pub struct TrainPolicyArgs {
     #[command(flatten)]
     data: DataDir,
+    /// Collection name.
     #[arg(long)]
     collection: String,
     /// Retrieved experiences the policy reads.
     #[arg(long)]
     k: Option<usize>,
+    /// Training epochs.
     #[arg(long)]
     epochs: Option<usize>,
     /// Networks per head, averaged.
     #[arg(long)]
     ensemble: Option<usize>,
+    /// Seed of initialisation and batching.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     #[command(flatten)]

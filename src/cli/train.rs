@@ -20,28 +20,37 @@ pub struct TrainArgs {
     /// 1, 100 epochs, text target only). Every flag below overrides its preset's value.
     #[arg(long, default_value = "contrastive", value_parser = safeauto_collection::train::PRESETS)]
     pub preset: String,
+    /// Training epochs (overrides the preset).
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// Batch size (overrides the preset).
     #[arg(long)]
     pub batch: Option<usize>,
+    /// Learning rate (overrides the preset).
     #[arg(long)]
     pub lr: Option<f64>,
     /// Text-side temperature of the ranking loss.
     #[arg(long)]
     pub tau: Option<f32>,
+    /// Hidden width of the projector (overrides the preset).
     #[arg(long)]
     pub hidden: Option<usize>,
+    /// Seed of initialisation and batching.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Text encoder of the training targets: `tfidf`, `minilm` or `provided` (the stored text embeddings).
     #[arg(long, default_value = "tfidf", value_parser = ["tfidf", "minilm", "provided"])]
     pub text_encoder: String,
     /// sentence-transformers folder of all-MiniLM-L6-v2 (else $SAFEAUTO_MINILM_DIR).
     #[arg(long)]
     pub minilm_dir: Option<PathBuf>,
+    /// Train without the video modality.
     #[arg(long)]
     pub no_video: bool,
+    /// Train without the control modality.
     #[arg(long)]
     pub no_control: bool,
+    /// Train without the predicate bits.
     #[arg(long)]
     pub no_predicates: bool,
     /// Feed raw control values as the released SafeAuto code does (default: standardised).
@@ -129,10 +138,18 @@ pub fn train(
     Ok(())
 }
 
-pub fn use_embedder(data: &DataDir, collection: &str, model: &str) -> Result<(), CliError> {
+pub fn use_embedder(
+    data: &DataDir,
+    collection: &str,
+    model: &str,
+    json: bool,
+) -> Result<(), CliError> {
     let svc = crate::data::open(&data.data)?;
     let name = svc.backend(collection)?.use_embedder(model)?;
-    println!("queries of {collection:?} now use {name}");
+    let report = serde_json::json!({"collection": collection, "embedder": name});
+    super::emit(json, &report, || {
+        format!("queries of {collection:?} now use {name}")
+    });
     Ok(())
 }
 
@@ -146,6 +163,7 @@ pub struct RetrievalArgs {
     /// Query experiences in the bddx-real JSONL format (not in the collection).
     #[arg(long)]
     pub queries: PathBuf,
+    /// Neighbours retrieved per query.
     #[arg(long, default_value_t = 2)]
     pub k: usize,
     /// Variants to compare (see --help text of each in the report).
@@ -164,6 +182,7 @@ pub struct RetrievalArgs {
     /// sentence-transformers folder of all-MiniLM-L6-v2 (else $SAFEAUTO_MINILM_DIR).
     #[arg(long)]
     pub minilm_dir: Option<PathBuf>,
+    /// Seed of initialisation and batching.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[command(flatten)]

@@ -4,6 +4,7 @@
 //!
 //! [`start`] is the one way a server comes up: `serve`, the benches and the tests all use it.
 
+pub mod auth;
 pub mod error;
 pub mod extract;
 pub mod guard;
@@ -11,6 +12,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod routes;
 mod serve;
+mod startup;
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -27,10 +29,12 @@ use serde_json::Value;
 
 use safeauto_collection::Service;
 
+pub use auth::{ApiKey, ApiKeys};
 use error::ApiError;
 pub use guard::{AllowedHosts, Limits};
 use metrics::{Metrics, RequestLabels, RouteLabels};
 pub use routes::pipeline::PipelineConfig;
+pub use startup::{start_opening, Opening, StartError};
 
 /// Default request body limit. One 1024-d experience is ~12 KB of JSON, so this holds ~5k.
 pub const DEFAULT_MAX_BODY: usize = 64 << 20;
@@ -41,6 +45,7 @@ pub struct AppState {
     pub metrics: Arc<Metrics>,
     pub pipeline: PipelineConfig,
     pub limits: Limits,
+    pub keys: Arc<ApiKeys>,
 }
 
 /// How a server is configured.
@@ -52,6 +57,10 @@ pub struct ServerConfig {
     pub pipeline: PipelineConfig,
     /// Timeouts, the connection cap and the Host allow-list.
     pub limits: Limits,
+    /// The API keys (none: every route is open).
+    pub keys: ApiKeys,
+    /// Serve a non-loopback address without keys (refused otherwise).
+    pub allow_unauthenticated: bool,
 }
 
 impl Default for ServerConfig {
@@ -60,6 +69,8 @@ impl Default for ServerConfig {
             max_body: DEFAULT_MAX_BODY,
             pipeline: PipelineConfig::default(),
             limits: Limits::default(),
+            keys: ApiKeys::none(),
+            allow_unauthenticated: false,
         }
     }
 }
@@ -140,13 +151,23 @@ async fn track(
         .unwrap_or_else(|| "unmatched".into());
     let t0 = Instant::now();
     let resp = next.run(req).await;
+    let took = t0.elapsed().as_secs_f64();
+    // The one log line of a request: no path parameters, query strings or headers (keys).
+    tracing::info!(
+        target: "safeauto_db::request",
+        method = %method,
+        route = %route,
+        status = resp.status().as_u16(),
+        latency_ms = took * 1e3,
+        "request"
+    );
     st.metrics
         .latency
         .get_or_create(&RouteLabels {
             method: method.clone(),
             route: route.clone(),
         })
-        .observe(t0.elapsed().as_secs_f64());
+        .observe(took);
     st.metrics
         .requests
         .get_or_create(&RequestLabels {
@@ -162,6 +183,7 @@ async fn track(
 pub fn router(state: AppState, max_body: usize) -> Router {
     Router::new()
         .route("/healthz", get(healthz))
+        .route("/livez", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_text))
         .route("/openapi.json", get(openapi_json))
@@ -178,6 +200,10 @@ pub fn router(state: AppState, max_body: usize) -> Router {
         .merge(routes::pipeline::routes())
         .fallback(not_found)
         .layer(middleware::from_fn(guard::content_type))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_key,
+        ))
         .layer(middleware::from_fn_with_state(state.clone(), guard::hosts))
         .layer(middleware::from_fn_with_state(
             state.clone(),
@@ -228,25 +254,43 @@ impl RunningServer {
     }
 }
 
+/// The API's router over an opened service.
+fn app(svc: Arc<Service>, cfg: ServerConfig) -> Router {
+    let state = AppState {
+        svc,
+        metrics: Arc::new(Metrics::new()),
+        pipeline: cfg.pipeline,
+        limits: cfg.limits,
+        keys: Arc::new(cfg.keys),
+    };
+    router(state, cfg.max_body)
+}
+
+type ServeTask = tokio::task::JoinHandle<std::io::Result<()>>;
+
+/// Bind `addr` (an open non-loopback address only with consent) and run the accept loop over
+/// `app`: the bound address, the stop sender and the loop's task.
+async fn serve_on(
+    addr: SocketAddr,
+    cfg: &ServerConfig,
+    app: Router,
+) -> std::io::Result<(SocketAddr, tokio::sync::oneshot::Sender<()>, ServeTask)> {
+    auth::check_bind(&addr, &cfg.keys, cfg.allow_unauthenticated)?;
+    let listener = tokio::net::TcpListener::bind(addr).await?;
+    let addr = listener.local_addr()?;
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(serve::accept_loop(listener, app, cfg.limits.clone(), rx));
+    tracing::info!(%addr, api_keys = cfg.keys.enabled(), "listening");
+    Ok((addr, tx, task))
+}
+
 /// Bind `addr` and serve the API over `svc` until stopped.
 pub async fn start(
     svc: Arc<Service>,
     addr: SocketAddr,
     cfg: ServerConfig,
 ) -> std::io::Result<RunningServer> {
-    let limits = cfg.limits.clone();
-    let state = AppState {
-        svc: svc.clone(),
-        metrics: Arc::new(Metrics::new()),
-        pipeline: cfg.pipeline,
-        limits: limits.clone(),
-    };
-    let listener = tokio::net::TcpListener::bind(addr).await?;
-    let addr = listener.local_addr()?;
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let app = router(state, cfg.max_body);
-    let task = tokio::spawn(serve::accept_loop(listener, app, limits, rx));
-    tracing::info!(%addr, "listening");
+    let (addr, tx, task) = serve_on(addr, &cfg, app(svc.clone(), cfg.clone())).await?;
     Ok(RunningServer {
         addr,
         svc,
