@@ -288,7 +288,7 @@ fn every_reporting_command_takes_json() {
             .collect();
         if subs.is_empty() {
             out.push((
-                path,
+                path.clone(),
                 cmd.get_arguments().any(|a| a.get_long() == Some("json")),
             ));
         }

@@ -340,6 +340,8 @@ pub struct SynthArgs {
     /// Ids are `PREFIX-N` (and video ids `PREFIX-video-N`).
     #[arg(long, default_value = "synth")]
     id_prefix: String,
+    #[command(flatten)]
+    json: JsonFlag,
 }
 
 pub fn synth(a: SynthArgs) -> Result<(), CliError> {
@@ -368,7 +370,10 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
         }
         w.flush().map_err(|e| CliError::io(out, e))?;
         bar.finish();
-        println!("wrote {} experiences to {}", a.n, out.display());
+        let report = serde_json::json!({"wrote": a.n, "out": out.display().to_string()});
+        emit(a.json.json, &report, || {
+            format!("wrote {} experiences to {}", a.n, out.display())
+        });
         return Ok(());
     }
     let Some(coll) = &a.collection else {
@@ -390,6 +395,9 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
     }
     n += c.upsert(batch)?;
     bar.finish();
-    println!("ingested {n} synthetic experiences into {coll:?}");
+    let report = serde_json::json!({"ingested": n, "collection": coll});
+    emit(a.json.json, &report, || {
+        format!("ingested {n} synthetic experiences into {coll:?}")
+    });
     Ok(())
 }
