@@ -25,6 +25,7 @@ use crate::data::synth::{Synth, SynthConfig};
 const BUCKETS: u32 = 1000;
 
 #[derive(Args, Debug)]
+#[command(after_help = "Example: safeauto-db bench filter --n 100000 --no-video --json")]
 pub struct BenchFilterArgs {
     /// Experiences in the collection.
     #[arg(long, default_value_t = 100_000)]
@@ -32,6 +33,7 @@ pub struct BenchFilterArgs {
     /// Queries per filter (drawn from the same generator with another seed).
     #[arg(long, default_value_t = 200)]
     pub queries: usize,
+    /// Hits per query (recall@k is measured against the exact top-k).
     #[arg(long, default_value_t = 10)]
     pub k: usize,
     /// HNSW beam width of the ANN queries.
@@ -43,8 +45,10 @@ pub struct BenchFilterArgs {
     /// Leave `bucket` without a payload index (filters then read every indexed row's payload).
     #[arg(long)]
     pub no_payload_index: bool,
+    /// Seed of the synthetic data and the queries.
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
+    /// Print the machine-readable report (JSON) instead of the human one.
     #[arg(long)]
     pub json: bool,
 }

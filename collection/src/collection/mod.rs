@@ -31,8 +31,8 @@ use crate::models;
 use crate::search::cache::Cache;
 
 pub use info::{CollectionInfo, IndexInfo};
-pub use read_ops::{DeleteSelector, GetMany, Projection, ScrollPage, ScrollRequest};
 pub use payload_index_ops::PayloadIndexInfo;
+pub use read_ops::{DeleteSelector, GetMany, Projection, ScrollPage, ScrollRequest};
 
 pub struct Collection {
     store: Arc<Store>,

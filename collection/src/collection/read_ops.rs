@@ -194,9 +194,7 @@ impl Collection {
         if filter.is_empty() {
             return s.len();
         }
-        s.live()
-            .filter(|(_, row)| filter.matches(row))
-            .count()
+        s.live().filter(|(_, row)| filter.matches(row)).count()
     }
 
     /// Durably delete the selected experiences, chosen and deleted with no write in between;
