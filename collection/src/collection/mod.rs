@@ -6,6 +6,7 @@
 //! filter), [`search`](self::search) (queries), [`index_ops`] (index generations),
 //! [`model_ops`] (training and the embedder choice) and [`info`] (what the collection reports).
 
+mod filter_rows;
 mod index_ops;
 mod info;
 mod model_ops;

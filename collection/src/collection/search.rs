@@ -6,10 +6,10 @@ use std::time::Instant;
 use safeauto_index::RowFilter;
 use safeauto_storage::State;
 
+use super::filter_rows::generation_rows;
 use super::Collection;
 use crate::embedder::{EmbedError, EmbedInput, Embedder};
 use crate::generation::Generation;
-use crate::search::filter::generation_rows;
 use crate::search::scan::{scan_cache, select_top};
 use crate::search::{Answered, Filter, FilterReport, Query, QueryResult, SearchError, DEFAULT_EF};
 
