@@ -22,7 +22,12 @@ pub struct IndexBody {
 
 impl IndexBody {
     pub fn params(&self) -> Result<IndexParams, FieldError> {
-        let mut p = IndexParams::default();
+        // Over the API (as in `build-index`) a build is f32 unless a quantization is named: the
+        // same default on every backend (Milvus indexes f32 only).
+        let mut p = IndexParams {
+            quantization: Quantization::None,
+            ..IndexParams::default()
+        };
         if let Some(m) = &self.m {
             p.m = m.check("m", 2, 64)? as usize;
         }
@@ -61,7 +66,7 @@ pub fn quantization(name: &str) -> Option<Quantization> {
 /// An index body; an empty body means the defaults.
 pub fn parse(bytes: &[u8]) -> Result<IndexParams, FieldError> {
     if bytes.iter().all(u8::is_ascii_whitespace) {
-        return Ok(IndexParams::default());
+        return IndexBody::default().params();
     }
     decode::object::<IndexBody>(bytes)?.params()
 }
