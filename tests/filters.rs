@@ -161,17 +161,6 @@ async fn bx_with(s: &TestServer, data: &[Value]) {
     assert_eq!(st, 200, "{r}");
 }
 
-async fn put(url: &str, body: &Value) -> (u16, Value) {
-    let r = reqwest::Client::new()
-        .put(url)
-        .json(body)
-        .send()
-        .await
-        .expect("send");
-    let status = r.status().as_u16();
-    (status, r.json().await.unwrap_or(Value::Null))
-}
-
 fn hit_ids(r: &Value) -> BTreeSet<String> {
     r["hits"]
         .as_array()

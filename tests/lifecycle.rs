@@ -29,14 +29,7 @@ async fn create(s: &TestServer, name: &str, rows: usize) {
 }
 
 async fn put_alias(s: &TestServer, alias: &str, body: &Value) -> (u16, Value) {
-    let r = reqwest::Client::new()
-        .put(s.url(&format!("/v1/aliases/{alias}")))
-        .json(body)
-        .send()
-        .await
-        .unwrap();
-    let st = r.status().as_u16();
-    (st, r.json().await.unwrap_or(Value::Null))
+    put(&s.url(&format!("/v1/aliases/{alias}")), body).await
 }
 
 fn query() -> Value {

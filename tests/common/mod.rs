@@ -63,6 +63,17 @@ pub async fn post(url: &str, body: &Value) -> (u16, Value) {
     (status, r.json().await.unwrap_or(Value::Null))
 }
 
+pub async fn put(url: &str, body: &Value) -> (u16, Value) {
+    let r = reqwest::Client::new()
+        .put(url)
+        .json(body)
+        .send()
+        .await
+        .expect("send");
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
 pub async fn post_raw(url: &str, body: Vec<u8>, content_type: &str) -> (u16, Value) {
     let r = reqwest::Client::new()
         .post(url)
