@@ -6,12 +6,13 @@ mod common;
 use std::sync::Arc;
 
 use arrow_array::builder::{ListBuilder, StringBuilder};
+use arrow_array::cast::AsArray;
 use arrow_array::{
     ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray,
 };
 use arrow_schema::{DataType, Field, Schema};
 use common::*;
-use serde_json::json;
+use serde_json::{json, Value};
 
 const ARROW: &str = "application/vnd.apache.arrow.stream";
 
@@ -418,6 +419,46 @@ async fn export_then_import_gives_identical_experiences() {
     assert_eq!(st, 400, "{}", String::from_utf8_lossy(&body));
     let (st, _) = export(&s, "nope", "").await;
     assert_eq!(st, 404);
+    s.stop().await;
+}
+
+/// `GET .../export?filter=` takes a query's filter as JSON text; a bad one is a 400 naming it.
+#[tokio::test]
+async fn export_takes_a_query_filter() {
+    let (_dir, s) = server(&["a"]).await;
+    let r = post_raw(
+        &s.url("/v1/collections/a/experiences"),
+        ipc(&[good(12, 0)]),
+        ARROW,
+    )
+    .await;
+    assert_eq!(r.0, 200, "{}", r.1);
+    let with = |f: &str| {
+        reqwest::Url::parse_with_params(&s.url("/v1/collections/a/export"), &[("filter", f)])
+            .unwrap()
+    };
+    let f = json!({
+        "must": [{"key": "payload.frame", "range": {"gte": 3, "lt": 9}}],
+        "must_not": [{"predicate": "HCSStop"}],
+    });
+    let r = reqwest::get(with(&f.to_string())).await.unwrap();
+    assert_eq!(r.status(), 200);
+    let got: Vec<String> = read_ipc(&r.bytes().await.unwrap())
+        .iter()
+        .flat_map(|b| {
+            let col = b.column_by_name("id").unwrap().as_string::<i32>().clone();
+            (0..col.len()).map(move |i| col.value(i).to_string())
+        })
+        .collect();
+    // Frames 3..9 without HCSStop (the even rows have it).
+    assert_eq!(got, ["e3", "e5", "e7"]);
+    for bad in [r#"{"must": [{"range": {"gt": 1}}]}"#, "{", r#"{"must": [{"predicate": "Nope"}]}"#] {
+        let r = reqwest::get(with(bad)).await.unwrap();
+        assert_eq!(r.status(), 400, "{bad}");
+        let v: Value = r.json().await.unwrap();
+        let field = v["error"]["field"].as_str().unwrap_or("");
+        assert!(field.starts_with("filter"), "{bad}: {v}");
+    }
     s.stop().await;
 }
 

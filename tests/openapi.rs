@@ -12,11 +12,23 @@ use serde_json::{json, Value};
 
 const METHODS: [&str; 5] = ["get", "post", "put", "delete", "patch"];
 
-/// A concrete URL path for a documented one: collection `c`, experience `a`, job 1.
+/// A concrete URL path for a documented one: collection `c`, experience, job, alias, snapshot
+/// and payload field `1`.
 fn concrete(path: &str, c: &str) -> String {
-    path.replace("{c}", c)
-        .replace("{id}", "1")
-        .replace("{job}", "1")
+    let mut out = path.replace("{c}", c);
+    for p in ["{id}", "{job}", "{a}", "{name}", "{field}"] {
+        out = out.replace(p, "1");
+    }
+    out
+}
+
+/// Whether the concrete path `path` is an instance of the template `template`.
+fn instance_of(path: &str, template: &str) -> bool {
+    let (p, t): (Vec<&str>, Vec<&str>) = (path.split('/').collect(), template.split('/').collect());
+    p.len() == t.len()
+        && p.iter()
+            .zip(&t)
+            .all(|(a, b)| a == b || (b.starts_with('{') && b.ends_with('}')))
 }
 
 async fn send(method: &str, url: &str) -> (u16, Value) {
@@ -60,7 +72,12 @@ async fn every_documented_operation_is_served_with_its_method_and_no_other() {
         let url = s.url(&concrete(path, "nope"));
         for m in METHODS {
             let (status, body) = send(m, &url).await;
-            if item.get(m).is_some() {
+            // `.../experiences/scroll` is also the experience whose id is `scroll`: a method
+            // the `{id}` template documents is served there too.
+            let by_template = doc["paths"].as_object().unwrap().iter().any(|(t, it)| {
+                t != path && it.get(m).is_some() && instance_of(path, t)
+            });
+            if item.get(m).is_some() || by_template {
                 assert!(
                     status != 405 && body["error"]["code"] != "route_not_found",
                     "{m} {path} is documented but the router answers {status} {body}"
@@ -311,7 +328,39 @@ async fn real_answers_match_the_documented_schemas() {
     let (st, body) = get(&s.url("/v1/jobs/x")).await;
     assert_eq!(st, 400);
     check_answer(doc, "get", "/v1/jobs/{id}", st, &body);
-    let (st, body) = delete(&s.url("/v1/collections/bx/experiences/a")).await;
+    let read = |verb: &str| format!("/v1/collections/{{c}}/experiences/{verb}");
+    let url = |verb: &str| s.url(&format!("/v1/collections/bx/experiences/{verb}"));
+    let filter = json!({"must": [{"predicate": "StopSign"}]});
+    for (verb, body) in [
+        ("get", json!({"ids": ["a", "zz"]})),
+        ("scroll", json!({"limit": 1, "filter": filter})),
+        ("count", json!({"filter": filter})),
+        ("count", json!({"filter": {"must": [{"nope": 1}]}})),
+    ] {
+        let (st, answer) = post(&url(verb), &body).await;
+        check_answer(doc, "post", &read(verb), st, &answer);
+    }
+    let (st, body) = put(
+        &s.url("/v1/collections/bx/payload-index"),
+        &json!({"field": "video_id", "type": "keyword"}),
+    )
+    .await;
+    assert_eq!(st, 200, "{body}");
+    check_answer(doc, "put", "/v1/collections/{c}/payload-index", st, &body);
+    let (st, body) = put(&s.url("/v1/aliases/live"), &json!({"collection": "bx"})).await;
+    assert_eq!(st, 200, "{body}");
+    check_answer(doc, "put", "/v1/aliases/{a}", st, &body);
+    let (st, body) = get(&s.url("/v1/aliases")).await;
+    check_answer(doc, "get", "/v1/aliases", st, &body);
+    let (st, body) = post(&s.url("/v1/collections/bx/snapshots"), &json!({})).await;
+    assert_eq!(st, 201, "{body}");
+    check_answer(doc, "post", "/v1/collections/{c}/snapshots", st, &body);
+    let (st, body) = get(&s.url("/v1/collections/bx/snapshots")).await;
+    check_answer(doc, "get", "/v1/collections/{c}/snapshots", st, &body);
+    let (st, body) = post(&url("delete"), &json!({"filter": filter})).await;
+    assert_eq!((st, body["deleted"].as_u64()), (200, Some(1)), "{body}");
+    check_answer(doc, "post", &read("delete"), st, &body);
+    let (st, body) = delete(&s.url("/v1/collections/bx/experiences/b")).await;
     check_answer(
         doc,
         "delete",

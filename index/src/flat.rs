@@ -41,6 +41,12 @@ pub fn top_k(
     Ok(top_k_unchecked(matrix, dim, n, query, k, filter))
 }
 
+/// Whether the exact scan under `f` visits only the allowed rows (instead of scoring the whole
+/// matrix and dropping denied rows).
+pub(crate) fn is_sparse(f: &RowFilter, n: usize) -> bool {
+    f.count() < n / 8
+}
+
 pub(crate) fn top_k_unchecked(
     matrix: &[f32],
     dim: usize,
@@ -52,7 +58,7 @@ pub(crate) fn top_k_unchecked(
     let mut top = TopK::new(k);
     match filter {
         // Sparse filter: touch only the allowed rows.
-        Some(f) if f.count() < n / 8 => {
+        Some(f) if is_sparse(f, n) => {
             let dot = kernel::dot_fn();
             for r in f.iter().take_while(|&r| (r as usize) < n) {
                 let s = dot(&matrix[r as usize * dim..(r as usize + 1) * dim], query);
@@ -61,14 +67,11 @@ pub(crate) fn top_k_unchecked(
         }
         _ => {
             let mut buf = vec![0f32; BLOCK];
-            let q = MatRef::from_column_major_slice(query, dim, 1);
-            for (b, block) in matrix.chunks(BLOCK * dim).enumerate() {
+            for (b, block) in matrix[..n * dim].chunks(BLOCK * dim).enumerate() {
                 let rows = block.len() / dim;
-                // faer's matrix-vector kernel measured faster than our dot loop here
-                // (benches/index_kernels.rs: scores_100k_x128/*).
-                let v = MatRef::from_row_major_slice(block, rows, dim);
-                let out = MatMut::from_column_major_slice_mut(&mut buf[..rows], rows, 1);
-                faer::linalg::matmul::matmul(out, Accum::Replace, v, q, 1.0f32, Par::Seq);
+                // The dispatched AVX-512 scan measured at least as fast as faer's matrix-vector
+                // product (benches/index_kernels.rs: scores_100k_x*/dispatched vs faer_gemv).
+                kernel::scores_into(block, dim, query, &mut buf[..rows]);
                 let base = (b * BLOCK) as u32;
                 let th = top.threshold();
                 for (i, &s) in buf[..rows].iter().enumerate() {
@@ -108,7 +111,7 @@ pub(crate) fn top_k_batch_unchecked(
     k: usize,
     filter: Option<&RowFilter>,
 ) -> Vec<Vec<Hit>> {
-    if nq <= 1 || filter.is_some_and(|f| f.count() < n / 8) {
+    if nq <= 1 || filter.is_some_and(|f| is_sparse(f, n)) {
         // GEMM does not pay for one query or for a sparse filter.
         return queries
             .chunks_exact(dim)

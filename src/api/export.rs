@@ -3,9 +3,11 @@
 
 use serde::Deserialize;
 
-use safeauto_storage::experience::predicate_bits;
+use safeauto_storage::experience::{join, predicate_bits};
 use safeauto_storage::{FieldError, Schema};
 
+use super::decode;
+use super::query::FilterBody;
 use crate::data::columnar::ExportOptions;
 
 /// Most rows in one exported record batch.
@@ -22,7 +24,14 @@ pub struct ExportParams {
     /// Rows per record batch (default 4096).
     #[param(minimum = 1, maximum = 65536)]
     pub batch_size: Option<usize>,
+    /// A filter as a query takes it, as JSON text (URL-encoded in a query string), e.g.
+    /// `{"must": [{"key": "payload.video_id", "match": {"value": "v1"}}]}`.
+    #[param(max_length = 65536)]
+    pub filter: Option<String>,
 }
+
+/// Longest filter text an export takes.
+pub const MAX_FILTER_BYTES: usize = 64 << 10;
 
 impl ExportParams {
     pub fn options(&self, schema: &Schema) -> Result<ExportOptions, FieldError> {
@@ -44,9 +53,30 @@ impl ExportParams {
                 ))
             }
         };
+        let filter = match self.filter.as_deref().map(str::trim) {
+            None | Some("") => None,
+            Some(text) if text.len() > MAX_FILTER_BYTES => {
+                return Err(FieldError::new(
+                    "too_large",
+                    "filter",
+                    format!("a filter is at most {MAX_FILTER_BYTES} bytes of JSON"),
+                ))
+            }
+            Some(text) => {
+                let body: FilterBody = decode::object(text.as_bytes()).map_err(|e| {
+                    let field = match e.field.as_str() {
+                        "" => "filter".to_string(),
+                        f => join("filter", f),
+                    };
+                    FieldError::new(e.code, field, e.message)
+                })?;
+                Some(body.into_filter(schema, "filter")?)
+            }
+        };
         Ok(ExportOptions {
             with_embedding: self.with_embedding.unwrap_or(false),
             must_have,
+            filter,
             batch_rows,
         })
     }

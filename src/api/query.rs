@@ -6,12 +6,13 @@ use serde::de::{DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
 use serde::{Deserialize, Deserializer, Serialize};
 use serde_json::{Map, Value};
 
-use safeauto_collection::search::MAX_K;
+use safeauto_collection::search::{FilterReport, MAX_K};
 use safeauto_collection::{Answered, Filter, Query, QueryResult};
 use safeauto_storage::experience::{check_vector, join, predicate_bits};
 use safeauto_storage::{FieldError, Schema};
 
 use super::decode::{self, int_or, IntParam};
+use super::filter::{ConditionBody, GroupBody};
 
 /// Most queries in one batch request.
 pub const MAX_BATCH_QUERIES: usize = 10_000;
@@ -47,6 +48,58 @@ pub struct FilterBody {
     pub exclude_payload: Option<Map<String, Value>>,
     /// Predicates every hit must have.
     pub must_have: Option<Vec<String>>,
+    /// Conditions every hit meets (see [`super::filter`]).
+    pub must: Option<Vec<ConditionBody>>,
+    /// Conditions of which every hit meets at least one.
+    pub should: Option<Vec<ConditionBody>>,
+    /// Conditions no hit meets.
+    pub must_not: Option<Vec<ConditionBody>>,
+}
+
+impl FilterBody {
+    /// Check the filter's limits and predicate names; `at` is the filter's own JSON path
+    /// (`filter`, `queries[3].filter`).
+    pub fn into_filter(self, schema: &Schema, path: &str) -> Result<Filter, FieldError> {
+        let at = |f: &str| join(path, f);
+        at_most(
+            at("exclude_ids"),
+            self.exclude_ids.as_ref().map_or(0, Vec::len),
+            MAX_EXCLUDE_IDS,
+        )?;
+        at_most(
+            at("exclude_payload"),
+            self.exclude_payload.as_ref().map_or(0, Map::len),
+            MAX_EXCLUDE_PAYLOAD,
+        )?;
+        at_most(
+            at("must_have"),
+            self.must_have.as_ref().map_or(0, Vec::len),
+            MAX_PREDICATE_NAMES,
+        )?;
+        let must_have = self
+            .must_have
+            .as_deref()
+            .map(|m| predicate_bits(m, &at("must_have"), schema))
+            .transpose()?;
+        Ok(Filter {
+            exclude_ids: self.exclude_ids.unwrap_or_default(),
+            exclude_payload: self
+                .exclude_payload
+                .unwrap_or_default()
+                .into_iter()
+                .collect(),
+            must_have,
+            cond: super::filter::convert(
+                GroupBody {
+                    must: self.must.as_deref(),
+                    should: self.should.as_deref(),
+                    must_not: self.must_not.as_deref(),
+                },
+                path,
+                schema,
+            )?,
+        })
+    }
 }
 
 /// A query as sent: modality vectors under the schema's modality names, plus the fixed fields.
@@ -129,23 +182,11 @@ impl QueryBody {
         if let Some(p) = &self.predicates {
             at_most(at("predicates"), p.len(), MAX_PREDICATE_NAMES)?;
         }
-        if let Some(f) = &self.filter {
-            at_most(
-                at("filter.exclude_ids"),
-                f.exclude_ids.as_ref().map_or(0, Vec::len),
-                MAX_EXCLUDE_IDS,
-            )?;
-            at_most(
-                at("filter.exclude_payload"),
-                f.exclude_payload.as_ref().map_or(0, Map::len),
-                MAX_EXCLUDE_PAYLOAD,
-            )?;
-            at_most(
-                at("filter.must_have"),
-                f.must_have.as_ref().map_or(0, Vec::len),
-                MAX_PREDICATE_NAMES,
-            )?;
-        }
+        let filter = self
+            .filter
+            .map(|f| f.into_filter(schema, &at("filter")))
+            .transpose()?
+            .unwrap_or_default();
         let predicates = self
             .predicates
             .as_deref()
@@ -168,14 +209,6 @@ impl QueryBody {
             .map(|p| p.check(&at("ef"), 1, MAX_EF))
             .transpose()?
             .map(|e| e as usize);
-        let mut filter = Filter::default();
-        if let Some(f) = self.filter {
-            filter.exclude_ids = f.exclude_ids.unwrap_or_default();
-            filter.exclude_payload = f.exclude_payload.unwrap_or_default().into_iter().collect();
-            if let Some(m) = &f.must_have {
-                filter.must_have = Some(predicate_bits(m, &at("filter.must_have"), schema)?);
-            }
-        }
         Ok(Query {
             vectors,
             predicates,
@@ -312,6 +345,9 @@ pub struct QueryResponse {
     pub answered: Answered,
     /// The index generation that answered, if any.
     pub generation: Option<u64>,
+    /// How the general filter was evaluated (only with `must` / `should` / `must_not`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub filter: Option<FilterReport>,
 }
 
 impl From<QueryResult> for QueryResponse {
@@ -339,6 +375,7 @@ impl From<QueryResult> for QueryResponse {
             scanned: r.scanned,
             answered: r.answered,
             generation: r.generation,
+            filter: r.filter,
         }
     }
 }

@@ -19,13 +19,24 @@ pub enum BenchCmd {
     /// Crash campaign: kill -9 a child `serve` at random moments of ingest, overwrite, delete,
     /// compaction and index build; after each restart every acknowledged write must be there and
     /// identical and no unacknowledged batch partly visible.
+    #[command(after_help = "Example: safeauto-db bench crash --trials 100 --json")]
     Crash(super::crash::CrashArgs),
     /// ANN recall@k vs exact, QPS, p50/p99, build time, index size, open time, cold/warm first
     /// query, exact scan vs memory bandwidth; peers (hnswlib, FAISS) in the same run with --python.
+    #[command(after_help = "Example: safeauto-db bench recall --source lowrank --n 100000 --json")]
     Recall(Box<super::index::RecallArgs>),
+    /// Snapshot create and restore time of a collection of synthetic experiences, against
+    /// `cp -r`, `tar` and reading the files once, in the same run.
+    Snapshot(super::bench_snapshot::BenchSnapshotArgs),
+    /// Filtered ANN recall@k vs exact and latency for filters keeping 50%, 10%, 1%, 0.1% of rows.
+    Filter(super::bench_filter::BenchFilterArgs),
     /// Ingest throughput over HTTP (BDD-X-shaped with video) for each body format, each into a
     /// fresh server in the same run, and exact-query latency.
+    #[command(
+        after_help = "Example: safeauto-db bench ingest --n 100000 --format json,arrow --json"
+    )]
     Ingest {
+        /// Experiences to ingest.
         #[arg(long, default_value_t = 100_000)]
         n: usize,
         /// Body formats to time, one after the other.
@@ -45,24 +56,34 @@ pub enum BenchCmd {
         /// Exact queries to time after ingest.
         #[arg(long, default_value_t = 200)]
         queries: usize,
+        /// Leave out the video modality.
         #[arg(long)]
         no_video: bool,
+        /// Seed of the synthetic data.
         #[arg(long, default_value_t = 42)]
         seed: u64,
+        /// Print the machine-readable report (JSON) instead of the human one.
         #[arg(long)]
         json: bool,
     },
     /// REST top-K query throughput and latency at several concurrency levels.
+    #[command(
+        after_help = "Example: safeauto-db bench http --n 100000 --no-video --concurrency 1,8,32 --json"
+    )]
     Http {
+        /// Experiences to ingest.
         #[arg(long, default_value_t = 100_000)]
         n: usize,
+        /// Concurrent clients to measure at, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "1,8,32")]
         concurrency: Vec<usize>,
         /// Requests per concurrency level.
         #[arg(long, default_value_t = 2000)]
         requests: usize,
+        /// Hits per query.
         #[arg(long, default_value_t = 10)]
         k: usize,
+        /// Leave out the video modality.
         #[arg(long)]
         no_video: bool,
         /// Send `exact: true`.
@@ -71,10 +92,12 @@ pub enum BenchCmd {
         /// Skip building the HNSW index generation (queries then scan).
         #[arg(long)]
         no_index: bool,
+        /// Seed of the synthetic data.
         #[arg(long, default_value_t = 42)]
         seed: u64,
         #[command(flatten)]
         milvus: super::bench_milvus::MilvusArgs,
+        /// Print the machine-readable report (JSON) instead of the human one.
         #[arg(long)]
         json: bool,
     },
@@ -85,8 +108,14 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
         return super::index::bench_recall(*a);
     }
     // A blocking HTTP client driving a child process: no async runtime.
+    if let BenchCmd::Snapshot(a) = cmd {
+        return super::bench_snapshot::run(a);
+    }
     if let BenchCmd::Crash(a) = cmd {
         return super::crash::run(a);
+    }
+    if let BenchCmd::Filter(a) = cmd {
+        return super::bench_filter::run(a);
     }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -167,7 +196,10 @@ pub fn run(cmd: BenchCmd) -> Result<(), CliError> {
                 )
                 .await
             }
-            BenchCmd::Recall(_) | BenchCmd::Crash(_) => Ok(()),
+            BenchCmd::Recall(_)
+            | BenchCmd::Crash(_)
+            | BenchCmd::Snapshot(_)
+            | BenchCmd::Filter(_) => Ok(()),
         }
     })
 }
@@ -186,7 +218,7 @@ struct Server {
     base: String,
     svc: Arc<Service>,
     running: Option<RunningServer>,
-    _dir: tempfile::TempDir,
+    dir: tempfile::TempDir,
 }
 
 async fn start_server() -> Result<Server, CliError> {
@@ -211,7 +243,7 @@ async fn start_server() -> Result<Server, CliError> {
         base: format!("{}/v1/collections/bench", running.base_url()),
         svc,
         running: Some(running),
-        _dir: dir,
+        dir,
     })
 }
 
@@ -371,7 +403,9 @@ async fn ingest_run(
     let bytes: usize = batches.iter().map(Vec::len).sum();
     let client = reqwest::Client::new();
     let url = format!("{}/experiences", server.base);
+    let nbatches = batches.len() as u64;
     let bar = Progress::new(n as u64, format.name());
+    let written0 = super::disk_ceiling::written_bytes();
     let t0 = Instant::now();
     let queue = Arc::new(parking_lot::Mutex::new(batches.into_iter()));
     let mut tasks = Vec::new();
@@ -398,6 +432,23 @@ async fn ingest_run(
     }
     let secs = t0.elapsed().as_secs_f64();
     bar.finish();
+    // Peer: the same bytes made durable in as many fsync'ed appends, on the same filesystem.
+    let written = super::disk_ceiling::written_bytes()
+        .zip(written0)
+        .map(|(a, b)| a.saturating_sub(b));
+    let ceiling = match written {
+        Some(w) if w > 0 => {
+            let s = super::disk_ceiling::durable_write_seconds(server.dir.path(), w, nbatches)
+                .map_err(|e| CliError::Other(format!("disk ceiling: {e}")))?;
+            json!({
+                "bytes_written": w,
+                "seconds": s,
+                "per_second": accepted as f64 / s,
+                "format_over_ceiling": s / secs,
+            })
+        }
+        _ => Value::Null,
+    };
     let figures = json!({
         "format": format.name(),
         "experiences": accepted,
@@ -405,6 +456,7 @@ async fn ingest_run(
         "per_second": accepted as f64 / secs,
         "body_mb": bytes as f64 / 1e6,
         "mb_per_second": bytes as f64 / secs / 1e6,
+        "disk_ceiling": ceiling,
     });
     Ok((server, figures))
 }
@@ -509,6 +561,15 @@ async fn bench_ingest(
                 r["per_second"].as_f64().unwrap_or(0.0),
                 r["mb_per_second"].as_f64().unwrap_or(0.0),
             ));
+            if let Some(c) = r["disk_ceiling"].as_object() {
+                s.push_str(&format!(
+                    "        the disk alone writes those {:.0} MB durably in {:.1} s = {:.0} experiences/s: this format ran at {:.2}x of it\n",
+                    c["bytes_written"].as_f64().unwrap_or(0.0) / 1e6,
+                    c["seconds"].as_f64().unwrap_or(0.0),
+                    c["per_second"].as_f64().unwrap_or(0.0),
+                    c["format_over_ceiling"].as_f64().unwrap_or(0.0),
+                ));
+            }
         }
         for (k, v) in &ratios {
             s.push_str(&format!("{k}: {:.2}x\n", v.as_f64().unwrap_or(0.0)));

@@ -209,6 +209,7 @@ pub fn import_bddx_real(
 pub struct QueryArgs {
     #[command(flatten)]
     data: DataDir,
+    /// Collection name.
     #[arg(long)]
     collection: String,
     /// A query body (JSON file in the REST query format).
@@ -224,6 +225,7 @@ pub struct QueryArgs {
     /// With --bddx-real: never return clips of the query's own video.
     #[arg(long)]
     exclude_same_video: bool,
+    /// Hits per query.
     #[arg(long, default_value_t = 2)]
     k: usize,
     /// Force an exact scan.
@@ -317,6 +319,7 @@ pub struct SynthArgs {
     /// Number of experiences.
     #[arg(long, default_value_t = 10_000)]
     n: usize,
+    /// Seed of the generator (the same seed writes the same experiences).
     #[arg(long, default_value_t = 42)]
     seed: u64,
     /// Leave out the 1024-d video embedding.
@@ -334,8 +337,11 @@ pub struct SynthArgs {
     schema: String,
     #[command(flatten)]
     data: DataDir,
+    /// Ids are `PREFIX-N` (and video ids `PREFIX-video-N`).
     #[arg(long, default_value = "synth")]
     id_prefix: String,
+    #[command(flatten)]
+    json: JsonFlag,
 }
 
 pub fn synth(a: SynthArgs) -> Result<(), CliError> {
@@ -364,7 +370,10 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
         }
         w.flush().map_err(|e| CliError::io(out, e))?;
         bar.finish();
-        println!("wrote {} experiences to {}", a.n, out.display());
+        let report = serde_json::json!({"wrote": a.n, "out": out.display().to_string()});
+        emit(a.json.json, &report, || {
+            format!("wrote {} experiences to {}", a.n, out.display())
+        });
         return Ok(());
     }
     let Some(coll) = &a.collection else {
@@ -386,6 +395,9 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
     }
     n += c.upsert(batch)?;
     bar.finish();
-    println!("ingested {n} synthetic experiences into {coll:?}");
+    let report = serde_json::json!({"ingested": n, "collection": coll});
+    emit(a.json.json, &report, || {
+        format!("ingested {n} synthetic experiences into {coll:?}")
+    });
     Ok(())
 }

@@ -503,6 +503,8 @@ pub struct ExportOptions {
     pub with_embedding: bool,
     /// Only rows with every one of these predicate bits set.
     pub must_have: Option<Vec<u64>>,
+    /// Only rows the filter selects (the filter of a query or a scroll).
+    pub filter: Option<safeauto_collection::Filter>,
     /// Rows per record batch.
     pub batch_rows: usize,
 }
@@ -512,6 +514,7 @@ impl Default for ExportOptions {
         ExportOptions {
             with_embedding: false,
             must_have: None,
+            filter: None,
             batch_rows: 4096,
         }
     }
@@ -555,7 +558,7 @@ impl Export {
             .store()
             .read()
             .live()
-            .filter(|(_, r)| has(r.predicates()))
+            .filter(|(_, r)| has(r.predicates()) && opts.filter.as_ref().is_none_or(|f| f.matches(r)))
             .map(|(_, r)| r.id().to_string())
             .collect();
         Ok(Export {

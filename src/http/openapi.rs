@@ -45,11 +45,12 @@ use utoipa::{IntoParams, Modify, OpenApi, PartialSchema, ToSchema};
     components(schemas(Error)),
     tags(
         (name = "operations", description = "Probes, metrics and this document"),
-        (name = "collections", description = "Create, list, describe and compact collections"),
+        (name = "collections", description = "Create, list, describe, compact and drop collections; aliases; payload indexes"),
         (name = "experiences", description = "Ingest, read, delete and export experiences"),
         (name = "search", description = "Similarity queries"),
         (name = "jobs", description = "Index builds, training and the job registry"),
         (name = "pipeline", description = "MLN verification, prompts and drives"),
+        (name = "snapshots", description = "Backups of a collection as one tar, and their restore"),
     )
 )]
 pub struct ApiDoc;
@@ -111,6 +112,42 @@ pub struct ExperiencePath {
     pub id: String,
 }
 
+/// `/v1/aliases/{a}`: an alias.
+#[derive(IntoParams)]
+#[into_params(parameter_in = Path)]
+#[allow(dead_code)]
+pub struct AliasPath {
+    /// The alias (the collection name rules).
+    #[param(pattern = r"^[A-Za-z0-9_-]{1,64}$")]
+    pub a: String,
+}
+
+/// `{c}/snapshots/{name}`: one snapshot of a collection.
+#[derive(IntoParams)]
+#[into_params(parameter_in = Path)]
+#[allow(dead_code)]
+pub struct SnapshotPath {
+    /// The collection's name.
+    #[param(pattern = r"^[A-Za-z0-9_-]{1,64}$")]
+    pub c: String,
+    /// The snapshot's name, as creating or listing it answered.
+    #[param(pattern = r"^[A-Za-z0-9_-]{1,64}$")]
+    pub name: String,
+}
+
+/// `{c}/payload-index/{field}`: one payload index.
+#[derive(IntoParams)]
+#[into_params(parameter_in = Path)]
+#[allow(dead_code)]
+pub struct PayloadIndexPath {
+    /// The collection's name.
+    #[param(pattern = r"^[A-Za-z0-9_-]{1,64}$")]
+    pub c: String,
+    /// The payload field, dotted for nested fields.
+    #[param(min_length = 1, max_length = 264)]
+    pub field: String,
+}
+
 /// `/v1/jobs/{id}`: a job.
 #[derive(IntoParams)]
 #[into_params(parameter_in = Path)]
@@ -150,6 +187,9 @@ fn def_name(def: &str) -> &'static str {
     match def {
         "schema" => "CollectionSchema",
         "experience" => "Experience",
+        "filter" => "Filter",
+        "condition" => "FilterCondition",
+        "match_value" => "MatchValue",
         _ => "UnnamedDefinition",
     }
 }
@@ -264,6 +304,28 @@ file_schema!(
     "error.schema.json"
 );
 
+/// A filter, as the `filter` of a query, scroll, count or delete: the `filter` definition of
+/// `query.schema.json` (registered with the [`Query`] component's definitions).
+pub struct Filter;
+
+impl PartialSchema for Filter {
+    fn schema() -> RefOr<Schema> {
+        let defs = from_file(Query::TEXT).1;
+        let filter = defs.into_iter().find(|(name, _)| name == "Filter");
+        verbatim(filter.map(|(_, s)| s).unwrap_or_default())
+    }
+}
+
+impl ToSchema for Filter {
+    fn name() -> Cow<'static, str> {
+        Cow::Borrowed("Filter")
+    }
+
+    fn schemas(out: &mut Vec<(String, RefOr<Schema>)>) {
+        Query::schemas(out);
+    }
+}
+
 /// Every component served from a schema file, with its file name (for the test that they agree).
 pub fn file_components() -> Vec<(&'static str, &'static str, &'static str)> {
     macro_rules! entry {
@@ -345,6 +407,35 @@ pub struct CollectionInfoDoc {
     /// `{"kind": "embedded"}` or `{"kind": "milvus", ...}`.
     #[schema(value_type = Object)]
     pub backend: Value,
+}
+
+/// A snapshot (the storage layer's `SnapshotInfo`).
+#[derive(ToSchema)]
+#[schema(as = SnapshotInfo)]
+#[allow(dead_code)]
+pub struct SnapshotInfoDoc {
+    /// The name to download or delete it by.
+    pub name: String,
+    /// Bytes of the tar.
+    pub size: u64,
+    /// The log sequence number it was cut at: it holds every write acknowledged before.
+    pub lsn: u64,
+    pub created_unix: u64,
+    /// The collection it was taken of.
+    pub collection: String,
+}
+
+/// A payload index (the collection layer's `PayloadIndexInfo`).
+#[derive(ToSchema)]
+#[schema(as = PayloadIndexInfo)]
+#[allow(dead_code)]
+pub struct PayloadIndexInfoDoc {
+    pub field: String,
+    /// `keyword`, `integer` or `float`.
+    #[schema(pattern = "^(keyword|integer|float)$")]
+    pub r#type: String,
+    /// (value, row) entries built over the current index generation; null without one.
+    pub generation_entries: Option<u64>,
 }
 
 /// `POST .../query/batch`: several queries answered in one snapshot.

@@ -392,14 +392,19 @@ class Client:
         with_embedding: bool = False,
         predicates: Optional[Sequence[str]] = None,
         batch_size: Optional[int] = None,
+        filter: Optional[Mapping[str, Any]] = None,
     ) -> Iterator[pa.RecordBatch]:
         """Every experience, as the export stream's record batches, read as they arrive (the
-        columns Arrow ingest takes; ``with_embedding`` adds the unified ``embedding``)."""
+        columns Arrow ingest takes; ``with_embedding`` adds the unified ``embedding``).
+        ``predicates`` keeps rows with all of them; ``filter`` is a query's filter
+        (``must``/``should``/``must_not``, ``exclude_ids``, ...)."""
         params: Dict[str, Any] = {}
         if with_embedding:
             params["with_embedding"] = "true"
         if predicates:
             params["predicates"] = ",".join(predicates)
+        if filter is not None:
+            params["filter"] = json.dumps(filter)
         if batch_size:
             params["batch_size"] = batch_size
         resp = self._send(
@@ -419,9 +424,11 @@ class Client:
         collection: str,
         with_embedding: bool = False,
         predicates: Optional[Sequence[str]] = None,
+        filter: Optional[Mapping[str, Any]] = None,
     ) -> pa.Table:
-        """The whole collection as a ``pyarrow.Table`` (``.to_pandas()`` for a DataFrame)."""
-        batches = list(self.scroll(collection, with_embedding, predicates))
+        """The collection (or the rows ``predicates``/``filter`` select) as a ``pyarrow.Table``
+        (``.to_pandas()`` for a DataFrame)."""
+        batches = list(self.scroll(collection, with_embedding, predicates, filter=filter))
         if not batches:
             # An empty stream still carries its schema; read it again for that.
             resp = self._send("GET", f"/v1/collections/{collection}/export")

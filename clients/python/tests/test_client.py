@@ -61,6 +61,16 @@ def test_upsert_query_export_round_trip(client, collection):
     stop = client.export_arrow(collection, predicates=["HCSStop"], with_embedding=True)
     assert stop.num_rows == 500
     assert "embedding" in stop.column_names
+    # A query's filter selects the exported rows: frames 100..199 among the HCSStop ones.
+    picked = client.export_arrow(collection, filter={
+        "must": [{"key": "payload.frame", "range": {"gte": 100, "lt": 200}}],
+        "must_not": [{"predicate": "HCSKeep"}, {"predicate": "SolidRedLight"}],
+    })
+    expect = sorted(ids[i] for i in range(100, 200) if PREDS[i % 3] == "HCSStop")
+    assert sorted(picked.column("id").to_pylist()) == expect
+    with pytest.raises(SafeAutoError) as err:
+        client.export_arrow(collection, filter={"must": [{"nope": 1}]})
+    assert err.value.status == 400 and err.value.field.startswith("filter")
 
     # The export goes back in unchanged.
     client.create_collection(collection + "copy")

@@ -2,14 +2,19 @@
 //! current index generation and the embedding cache that queries scan.
 //!
 //! Concerns live in their own files, each an `impl Collection` block: [`point_ops`] (writes and
-//! reads by id), [`search`](self::search) (queries), [`index_ops`] (index generations),
+//! reads by id), [`read_ops`] (reads by many ids and by filter, scroll, count, delete by
+//! filter), [`search`](self::search) (queries), [`index_ops`] (index generations),
 //! [`model_ops`] (training and the embedder choice) and [`info`] (what the collection reports).
 
+mod filter_rows;
 mod index_ops;
 mod info;
 mod model_ops;
+mod payload_index_ops;
 mod point_ops;
+mod read_ops;
 mod search;
+mod snapshot_ops;
 
 use std::sync::Arc;
 
@@ -27,6 +32,8 @@ use crate::models;
 use crate::search::cache::Cache;
 
 pub use info::{CollectionInfo, IndexInfo};
+pub use payload_index_ops::PayloadIndexInfo;
+pub use read_ops::{DeleteSelector, GetMany, Projection, ScrollPage, ScrollRequest};
 
 pub struct Collection {
     store: Arc<Store>,
@@ -38,6 +45,10 @@ pub struct Collection {
     model: RwLock<Option<Arc<dyn Embedder>>>,
     /// Why the on-disk generation was unusable at open; cleared by the next install.
     set_aside: RwLock<Option<String>>,
+    /// Live ids in order, for scrolls.
+    id_order: RwLock<read_ops::IdOrder>,
+    /// The payload indexes the collection declares (kept in its directory).
+    payload_indexes: RwLock<Vec<crate::search::payload_index::PayloadIndexSpec>>,
 }
 
 impl Collection {
@@ -52,6 +63,7 @@ impl Collection {
             set_aside,
         } = generation::open(&store)?;
         let model = models::current(&store)?;
+        let payload_indexes = crate::search::payload_index::load(store.dir())?;
         let c = Collection {
             store,
             conventions,
@@ -60,6 +72,8 @@ impl Collection {
             index_dir: dir,
             model: RwLock::new(None),
             set_aside: RwLock::new(None),
+            id_order: RwLock::new(Default::default()),
+            payload_indexes: RwLock::new(payload_indexes),
         };
         if let Some(g) = generation {
             c.install(g);
@@ -125,6 +139,7 @@ impl Collection {
 
     /// Make a generation current: queries embed with its embedder and scan only its tail.
     pub(crate) fn install(&self, g: Generation) {
+        g.sync_payload_indexes(&self.store.read(), &self.payload_indexes.read());
         let g = Arc::new(g);
         let mut c = self.cache.write();
         *c = Cache::empty();

@@ -2,10 +2,10 @@
 //! as it is read (bounded memory whatever the collection's size).
 
 use axum::body::{Body, Bytes};
-use axum::extract::rejection::QueryRejection;
-use axum::extract::{Query, State};
+use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::Response;
+use futures::StreamExt;
 use tokio::sync::mpsc;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -13,7 +13,7 @@ use utoipa_axum::routes;
 use crate::api::export::ExportParams;
 use crate::data::columnar::{Export, ExportError};
 use crate::http::error::ApiError;
-use crate::http::extract::Path;
+use crate::http::extract::{Path, Query};
 use crate::http::openapi::{CollectionPath, Error};
 use crate::http::{blocking, AppState};
 
@@ -21,12 +21,16 @@ pub fn routes() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(export))
 }
 
-type Chunk = Result<Bytes, std::io::Error>;
+/// What the writer thread hands the response: bytes, or why the export stopped.
+enum Piece {
+    Data(Bytes),
+    Failed(ExportError),
+}
 
 /// Bytes written by the IPC writer, handed to the response body at each flush; a send fails
 /// once the client has gone, which stops the export.
 struct ChannelWriter {
-    tx: mpsc::Sender<Chunk>,
+    tx: mpsc::Sender<Piece>,
     buf: Vec<u8>,
 }
 
@@ -42,7 +46,7 @@ impl std::io::Write for ChannelWriter {
         }
         let chunk = Bytes::from(std::mem::take(&mut self.buf));
         self.tx
-            .blocking_send(Ok(chunk))
+            .blocking_send(Piece::Data(chunk))
             .map_err(|_| std::io::Error::new(std::io::ErrorKind::BrokenPipe, "client went away"))
     }
 }
@@ -71,16 +75,8 @@ fn failed(e: &ExportError) -> ApiError {
 async fn export(
     State(st): State<AppState>,
     Path(c): Path<String>,
-    q: Result<Query<ExportParams>, QueryRejection>,
+    Query(q): Query<ExportParams>,
 ) -> Result<Response, ApiError> {
-    let Query(q) = q.map_err(|r| {
-        ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "invalid_query",
-            r.body_text(),
-            Some("query"),
-        )
-    })?;
     let svc = st.svc.clone();
     let export = blocking(move || {
         let coll = svc.collection(&c)?;
@@ -88,22 +84,37 @@ async fn export(
         Export::new(coll, &opts).map_err(|e| failed(&e))
     })
     .await?;
-    let (tx, rx) = mpsc::channel::<Chunk>(4);
+    let (tx, mut rx) = mpsc::channel::<Piece>(4);
     tokio::task::spawn_blocking(move || {
         let w = ChannelWriter {
             tx: tx.clone(),
             buf: Vec::new(),
         };
         if let Err(e) = export.write_ipc(w, |_| {}) {
-            tracing::warn!(error = %failed(&e).message, "export stopped");
-            // The status is sent already: an error chunk cuts the body short, so the client
-            // sees an incomplete stream rather than a complete-looking one.
-            let _ = tx.blocking_send(Err(std::io::Error::other(e.to_string())));
+            let _ = tx.blocking_send(Piece::Failed(e));
         }
     });
-    let stream = futures::stream::unfold(rx, |mut rx| async move {
-        rx.recv().await.map(|chunk| (chunk, rx))
+    // The status goes out with the first batch, so an export that fails before any row is
+    // written (an embedding that cannot be computed) is answered with its error, not a 200
+    // whose body is cut short.
+    let first = match rx.recv().await {
+        Some(Piece::Data(b)) => Some(b),
+        Some(Piece::Failed(e)) => return Err(failed(&e)),
+        None => None,
+    };
+    let rest = futures::stream::unfold(rx, |mut rx| async move {
+        let chunk = match rx.recv().await? {
+            Piece::Data(b) => Ok(b),
+            Piece::Failed(e) => {
+                tracing::warn!(error = %failed(&e).message, "export stopped");
+                // The status is sent already: an error chunk cuts the body short, so the
+                // client sees an incomplete stream rather than a complete-looking one.
+                Err(std::io::Error::other(e.to_string()))
+            }
+        };
+        Some((chunk, rx))
     });
+    let stream = futures::stream::iter(first.map(Ok::<_, std::io::Error>)).chain(rest);
     Response::builder()
         .header(header::CONTENT_TYPE, "application/vnd.apache.arrow.stream")
         .body(Body::from_stream(stream))

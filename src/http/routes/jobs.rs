@@ -199,7 +199,11 @@ async fn get_job(
 
 /// A job of `kind` on collection `c`, `job` from the path.
 fn job_of(st: &AppState, kind: JobKind, c: &str, job: &str) -> Result<Json<JobStatus>, ApiError> {
-    Ok(Json(st.svc.jobs.get_for(job_id(job, "job")?, kind, c)?))
+    Ok(Json(st.svc.jobs.get_for(
+        job_id(job, "job")?,
+        kind,
+        &st.svc.resolve(c),
+    )?))
 }
 
 #[utoipa::path(get, path = "/v1/collections/{c}/train/{job}", operation_id = "train_status",

@@ -4,6 +4,10 @@
 pub mod collections;
 pub mod export;
 pub mod jobs;
+pub mod lifecycle;
+pub mod payload_index;
 pub mod pipeline;
 pub mod points;
+pub mod reads;
 pub mod search;
+pub mod snapshots;

@@ -78,7 +78,7 @@ async fn ingest(
         (status = 404, description = "No such collection or experience", body = Error),
         (status = 503, description = "The collection did not open", body = Error),
     ))]
-async fn get_experience(
+pub(super) async fn get_experience(
     State(st): State<AppState>,
     Path((c, id)): Path<(String, String)>,
 ) -> Result<Json<ExperienceOut>, ApiError> {
@@ -100,7 +100,7 @@ async fn get_experience(
         (status = 404, description = "No such collection or experience", body = Error),
         (status = 503, description = "The collection did not open", body = Error),
     ))]
-async fn delete_experience(
+pub(super) async fn delete_experience(
     State(st): State<AppState>,
     Path((c, id)): Path<(String, String)>,
 ) -> Result<Json<Deleted>, ApiError> {

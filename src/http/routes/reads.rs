@@ -1,0 +1,158 @@
+//! `/v1/collections/{c}/experiences/{get,scroll,count,delete}`: reads by id and by filter, and
+//! deletes by ids or by filter, each within one snapshot of the collection.
+
+use axum::extract::State;
+use axum::Json;
+use utoipa_axum::router::{OpenApiRouter, UtoipaMethodRouter};
+use utoipa_axum::routes;
+
+use crate::api::reads::{
+    self, CountBody, CountResponse, DeleteBody, DeleteResponse, GetBody, GetResponse, ScrollBody,
+    ScrollResponse,
+};
+use crate::http::error::ApiError;
+use crate::http::extract::{Body, Path};
+use crate::http::openapi::{CollectionPath, Error};
+use crate::http::routes::points;
+use crate::http::{blocking, AppState};
+
+pub fn routes() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(also_by_id("get", routes!(get_many)))
+        .routes(also_by_id("scroll", routes!(scroll)))
+        .routes(also_by_id("count", routes!(count)))
+        .routes(also_by_id("delete", routes!(delete)))
+}
+
+/// These paths shadow `GET`/`DELETE .../experiences/{id}` for the ids `get`, `scroll`, `count`
+/// and `delete`: those methods still reach the experience of that id (documented by the
+/// `{id}` path, which these ids are instances of).
+fn also_by_id(
+    id: &'static str,
+    (schemas, paths, m): UtoipaMethodRouter<AppState>,
+) -> UtoipaMethodRouter<AppState> {
+    let m = m
+        .get(move |st: State<AppState>, Path(c): Path<String>| {
+            points::get_experience(st, Path((c, id.to_string())))
+        })
+        .delete(move |st: State<AppState>, Path(c): Path<String>| {
+            points::delete_experience(st, Path((c, id.to_string())))
+        });
+    (schemas, paths, m)
+}
+
+#[utoipa::path(post, path = "/v1/collections/{c}/experiences/get", operation_id = "get_experiences",
+    tag = "experiences", summary = "Fetch up to 10,000 experiences by id, in one snapshot",
+    params(CollectionPath),
+    request_body(content = GetBody, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The experiences found, and the ids that are not in the collection", body = GetResponse),
+        (status = 400, description = "A bad id list; the body names the field", body = Error),
+        (status = 404, description = "No such collection", body = Error),
+        (status = 409, description = "The backend does not serve this read", body = Error),
+        (status = 415, description = "Not application/json", body = Error),
+        (status = 503, description = "The collection did not open", body = Error),
+    ))]
+async fn get_many(
+    State(st): State<AppState>,
+    Path(c): Path<String>,
+    body: Body,
+) -> Result<Json<GetResponse>, ApiError> {
+    body.json()?;
+    let svc = st.svc.clone();
+    let r = blocking(move || {
+        let coll = svc.collection(&c)?;
+        let (ids, p) = reads::parse_get(&body.bytes)?;
+        Ok(GetResponse::new(coll.get_many(&ids, p), coll.schema(), p))
+    })
+    .await?;
+    Ok(Json(r))
+}
+
+#[utoipa::path(post, path = "/v1/collections/{c}/experiences/scroll", operation_id = "scroll",
+    tag = "experiences", summary = "Page through the live experiences in id order, optionally filtered",
+    params(CollectionPath),
+    request_body(content = ScrollBody, content_type = "application/json"),
+    responses(
+        (status = 200, description = "One page; send `next_offset` back as `offset` for the next (null: done)", body = ScrollResponse),
+        (status = 400, description = "A bad limit, offset or filter; the body names the field", body = Error),
+        (status = 404, description = "No such collection", body = Error),
+        (status = 409, description = "The backend does not scroll", body = Error),
+        (status = 415, description = "Not application/json", body = Error),
+        (status = 503, description = "The collection did not open", body = Error),
+    ))]
+async fn scroll(
+    State(st): State<AppState>,
+    Path(c): Path<String>,
+    body: Body,
+) -> Result<Json<ScrollResponse>, ApiError> {
+    body.json()?;
+    let svc = st.svc.clone();
+    let r = blocking(move || {
+        let coll = svc.collection(&c)?;
+        let req = reads::parse_scroll(&body.bytes, coll.schema())?;
+        Ok(ScrollResponse::new(
+            coll.scroll(&req),
+            coll.schema(),
+            req.projection,
+        ))
+    })
+    .await?;
+    Ok(Json(r))
+}
+
+#[utoipa::path(post, path = "/v1/collections/{c}/experiences/count", operation_id = "count",
+    tag = "experiences", summary = "Count the live experiences a filter selects (exact)",
+    params(CollectionPath),
+    request_body(content = CountBody, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The count", body = CountResponse),
+        (status = 400, description = "A bad filter; the body names the field", body = Error),
+        (status = 404, description = "No such collection", body = Error),
+        (status = 409, description = "The backend does not count", body = Error),
+        (status = 415, description = "Not application/json", body = Error),
+        (status = 503, description = "The collection did not open", body = Error),
+    ))]
+async fn count(
+    State(st): State<AppState>,
+    Path(c): Path<String>,
+    body: Body,
+) -> Result<Json<CountResponse>, ApiError> {
+    body.json()?;
+    let svc = st.svc.clone();
+    let count = blocking(move || {
+        let coll = svc.collection(&c)?;
+        let f = reads::parse_count(&body.bytes, coll.schema())?;
+        Ok(coll.count_matching(&f))
+    })
+    .await?;
+    Ok(Json(CountResponse { count }))
+}
+
+#[utoipa::path(post, path = "/v1/collections/{c}/experiences/delete", operation_id = "delete_experiences",
+    tag = "experiences", summary = "Delete by ids or by filter (durable before the answer)",
+    params(CollectionPath),
+    request_body(content = DeleteBody, content_type = "application/json"),
+    responses(
+        (status = 200, description = "How many were deleted", body = DeleteResponse),
+        (status = 400, description = "Neither or both of ids and filter, an empty filter, or a bad one; the body names the field", body = Error),
+        (status = 404, description = "No such collection", body = Error),
+        (status = 409, description = "The backend does not delete by filter", body = Error),
+        (status = 415, description = "Not application/json", body = Error),
+        (status = 503, description = "The collection did not open", body = Error),
+    ))]
+async fn delete(
+    State(st): State<AppState>,
+    Path(c): Path<String>,
+    body: Body,
+) -> Result<Json<DeleteResponse>, ApiError> {
+    body.json()?;
+    let svc = st.svc.clone();
+    let deleted = blocking(move || {
+        let coll = svc.collection(&c)?;
+        let sel = reads::parse_delete(&body.bytes, coll.schema())?;
+        Ok(coll.delete_selected(&sel)?)
+    })
+    .await?;
+    Ok(Json(DeleteResponse { deleted }))
+}
