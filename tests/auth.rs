@@ -163,11 +163,7 @@ fn writes() -> Vec<(&'static str, &'static str, Option<Value>)> {
         ("POST", "/v1/collections/bx/snapshots", Some(json!({}))),
         // A download is a whole copy of the collection (a backup), not a read.
         ("GET", "/v1/collections/bx/snapshots/s1", None),
-        (
-            "PUT",
-            "/v1/aliases/live",
-            Some(json!({"collection": "bx"})),
-        ),
+        ("PUT", "/v1/aliases/live", Some(json!({"collection": "bx"}))),
         (
             "PUT",
             "/v1/collections/bx/payload-index",

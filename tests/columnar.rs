@@ -8,7 +8,8 @@ use std::sync::Arc;
 use arrow_array::builder::{ListBuilder, StringBuilder};
 use arrow_array::cast::AsArray;
 use arrow_array::{
-    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, StringArray,
+    Array, ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
+    StringArray,
 };
 use arrow_schema::{DataType, Field, Schema};
 use common::*;
@@ -447,18 +448,48 @@ async fn export_takes_a_query_filter() {
         .iter()
         .flat_map(|b| {
             let col = b.column_by_name("id").unwrap().as_string::<i32>().clone();
-            (0..col.len()).map(move |i| col.value(i).to_string())
+            col.iter()
+                .map(|v| v.unwrap().to_string())
+                .collect::<Vec<_>>()
         })
         .collect();
     // Frames 3..9 without HCSStop (the even rows have it).
     assert_eq!(got, ["e3", "e5", "e7"]);
-    for bad in [r#"{"must": [{"range": {"gt": 1}}]}"#, "{", r#"{"must": [{"predicate": "Nope"}]}"#] {
+    for bad in [
+        r#"{"must": [{"range": {"gt": 1}}]}"#,
+        "{",
+        r#"{"must": [{"predicate": "Nope"}]}"#,
+    ] {
         let r = reqwest::get(with(bad)).await.unwrap();
         assert_eq!(r.status(), 400, "{bad}");
         let v: Value = r.json().await.unwrap();
         let field = v["error"]["field"].as_str().unwrap_or("");
         assert!(field.starts_with("filter"), "{bad}: {v}");
     }
+    s.stop().await;
+}
+
+/// Experiences with no vector and no predicate have a zero-wide embedding: the export still
+/// carries one (empty) embedding per row, and a failure before the first batch would be an
+/// error status, never a 200 cut short.
+#[tokio::test]
+async fn an_export_of_rows_with_nothing_to_embed_keeps_its_rows() {
+    let (_dir, s) = server(&[]).await;
+    let schema = json!({"name": "bare", "modalities": {"a": {"dim": 2}}});
+    let r = post(
+        &s.url("/v1/collections"),
+        &json!({"name": "z", "schema": schema}),
+    )
+    .await;
+    assert_eq!(r.0, 201, "{}", r.1);
+    let batch = json!({"experiences": [{"id": "x"}, {"id": "y"}]});
+    let r = post(&s.url("/v1/collections/z/experiences"), &batch).await;
+    assert_eq!(r.0, 200, "{}", r.1);
+    let (st, bytes) = export(&s, "z", "?with_embedding=true").await;
+    assert_eq!(st, 200);
+    let b = read_ipc(&bytes);
+    assert_eq!(b.iter().map(RecordBatch::num_rows).sum::<usize>(), 2);
+    assert_eq!(b[0].column_by_name("embedding").unwrap().len(), 2);
     s.stop().await;
 }
 

@@ -22,15 +22,6 @@ fn concrete(path: &str, c: &str) -> String {
     out
 }
 
-/// Whether the concrete path `path` is an instance of the template `template`.
-fn instance_of(path: &str, template: &str) -> bool {
-    let (p, t): (Vec<&str>, Vec<&str>) = (path.split('/').collect(), template.split('/').collect());
-    p.len() == t.len()
-        && p.iter()
-            .zip(&t)
-            .all(|(a, b)| a == b || (b.starts_with('{') && b.ends_with('}')))
-}
-
 async fn send(method: &str, url: &str) -> (u16, Value) {
     let client = reqwest::Client::new();
     let req = match method {
@@ -72,12 +63,7 @@ async fn every_documented_operation_is_served_with_its_method_and_no_other() {
         let url = s.url(&concrete(path, "nope"));
         for m in METHODS {
             let (status, body) = send(m, &url).await;
-            // `.../experiences/scroll` is also the experience whose id is `scroll`: a method
-            // the `{id}` template documents is served there too.
-            let by_template = doc["paths"].as_object().unwrap().iter().any(|(t, it)| {
-                t != path && it.get(m).is_some() && instance_of(path, t)
-            });
-            if item.get(m).is_some() || by_template {
+            if item.get(m).is_some() {
                 assert!(
                     status != 405 && body["error"]["code"] != "route_not_found",
                     "{m} {path} is documented but the router answers {status} {body}"

@@ -362,19 +362,42 @@ fn cli_scroll_and_count() {
     std::fs::write(&jsonl, lines.join("\n")).unwrap();
     run_json(&["create", "--data", data, "--collection", "bx", "--json"]);
     let path = jsonl.to_str().unwrap();
-    run_json(&["ingest", "--data", data, "--collection", "bx", path, "--json"]);
+    run_json(&[
+        "ingest",
+        "--data",
+        data,
+        "--collection",
+        "bx",
+        path,
+        "--json",
+    ]);
     let red = r#"{"must": [{"predicate": "SolidRedLight"}]}"#;
     let c = run_json(&["count", "--data", data, "--collection", "bx", "--json"]);
     assert_eq!(c["count"], 30);
     let c = run_json(&[
-        "count", "--data", data, "--collection", "bx", "--filter", red, "--json",
+        "count",
+        "--data",
+        data,
+        "--collection",
+        "bx",
+        "--filter",
+        red,
+        "--json",
     ]);
     assert_eq!(c["count"], 10);
     let mut seen = Vec::new();
     let mut offset: Option<String> = None;
     for _ in 0..10 {
         let mut args = vec![
-            "scroll", "--data", data, "--collection", "bx", "--limit", "3", "--filter", red,
+            "scroll",
+            "--data",
+            data,
+            "--collection",
+            "bx",
+            "--limit",
+            "3",
+            "--filter",
+            red,
             "--json",
         ];
         if let Some(o) = &offset {
@@ -394,7 +417,15 @@ fn cli_scroll_and_count() {
     assert_eq!(seen, want);
     for bad in ["{", r#"{"must": [{"predicate": "Nope"}]}"#] {
         let out = std::process::Command::new(BIN)
-            .args(["count", "--data", data, "--collection", "bx", "--filter", bad])
+            .args([
+                "count",
+                "--data",
+                data,
+                "--collection",
+                "bx",
+                "--filter",
+                bad,
+            ])
             .output()
             .unwrap();
         assert!(!out.status.success(), "{bad}");

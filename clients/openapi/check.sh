@@ -2,7 +2,7 @@
 # The OpenAPI checks against a live server, each of which fails the run:
 #   (a) the served /openapi.json passes openapi-spec-validator;
 #   (b) a client generated from it by openapi-python-client creates a collection, ingests,
-#       queries, and scrolls where the document has a scroll route (smoke.py);
+#       queries and scrolls (smoke.py);
 #   (c) schemathesis sends requests generated from the document and finds no 5xx and no answer
 #       that contradicts it (a bounded number of examples per operation).
 #
@@ -10,7 +10,7 @@
 #
 # BINARY defaults to $CARGO_TARGET_DIR/release/safeauto-db (target/ of the repository when
 # CARGO_TARGET_DIR is unset). The virtual environment goes to $SAFEAUTO_OPENAPI_VENV (default
-# ${TMPDIR:-/tmp}/safeauto-openapi-venv); SAFEAUTO_OPENAPI_EXAMPLES sets schemathesis's examples
+# ${TMPDIR:-/tmp}/safeauto-openapi-venv-<python>); SAFEAUTO_OPENAPI_EXAMPLES sets schemathesis's examples
 # per operation (default 10). Without python3 the checks are skipped (exit 0).
 set -euo pipefail
 
@@ -18,10 +18,21 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 repo="$(cd "$here/../.." && pwd)"
 target="${CARGO_TARGET_DIR:-$repo/target}"
 bin="${1:-$target/release/safeauto-db}"
-venv="${SAFEAUTO_OPENAPI_VENV:-${TMPDIR:-/tmp}/safeauto-openapi-venv}"
+# The newest Python there is: CPython 3.11.7's ast.parse fails inside Hypothesis on this
+# document's deep schemas ("SystemError: AST constructor recursion depth mismatch", a CPython bug
+# fixed in later releases), which schemathesis reports as a runtime error.
+py=""
+for c in python3.13 python3.12 "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.1[23]*/bin/python3 python3; do
+    # A pyenv shim of a version that is not selected exists but does not run.
+    if command -v "$c" >/dev/null 2>&1 && "$c" -c 'import sys' >/dev/null 2>&1; then
+        py="$c"
+        break
+    fi
+done
+venv="${SAFEAUTO_OPENAPI_VENV:-${TMPDIR:-/tmp}/safeauto-openapi-venv-$("${py:-true}" -c 'import sys; print("%d.%d" % sys.version_info[:2])' 2>/dev/null)}"
 examples="${SAFEAUTO_OPENAPI_EXAMPLES:-10}"
 
-if ! command -v python3 >/dev/null 2>&1; then
+if [ -z "$py" ]; then
     echo "skipped: python3 is not installed, so the OpenAPI checks cannot run"
     exit 0
 fi
@@ -31,7 +42,7 @@ if [ ! -x "$bin" ]; then
 fi
 
 if [ ! -x "$venv/bin/python" ]; then
-    python3 -m venv "$venv"
+    "$py" -m venv "$venv"
 fi
 "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r "$here/requirements.txt"
 
@@ -94,6 +105,6 @@ grep -iA3 "warning" "$work/generate.log" || true
 exclude="${SAFEAUTO_OPENAPI_EXCLUDE-positive_data_acceptance,negative_data_rejection,unsupported_method}"
 echo "== (c) schemathesis --checks all${exclude:+ --exclude-checks $exclude}, $examples examples per operation"
 # From the scratch directory: schemathesis keeps a .schemathesis/ folder in its working directory.
-(cd "$work" && "$venv/bin/schemathesis" run "$work/openapi.json" --url "$url" --checks all \
+(cd "$work" && SCHEMATHESIS_HOOKS=st_hooks PYTHONPATH="$here" "$venv/bin/schemathesis" run "$work/openapi.json" --url "$url" --checks all \
     ${exclude:+--exclude-checks "$exclude"} \
     --max-examples "$examples" --seed 1 --workers 2 --generation-database none --no-color)

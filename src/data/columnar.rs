@@ -398,16 +398,20 @@ pub fn arrow_schema(schema: &Schema, embedding_dim: Option<usize>) -> SchemaRef 
     Arc::new(ArrowSchema::new(fields))
 }
 
+/// `rows` lists of `dim` floats; the row count is given, not derived from `values.len() / dim`,
+/// so a 0-wide list (an embedding of a schema with nothing to embed) keeps its rows.
 fn fixed_list(
     values: Vec<f32>,
     dim: usize,
+    rows: usize,
     valid: Option<Vec<bool>>,
 ) -> Result<ArrayRef, ArrowError> {
-    Ok(Arc::new(FixedSizeListArray::try_new(
+    Ok(Arc::new(FixedSizeListArray::try_new_with_length(
         Arc::new(Field::new("item", DataType::Float32, false)),
         dim as i32,
         Arc::new(Float32Array::from(values)),
         valid.map(NullBuffer::from),
+        rows,
     )?))
 }
 
@@ -433,7 +437,7 @@ pub fn batch(
             valid.push(r.vector(name).is_some());
         }
         let nulls = valid.iter().any(|v| !v).then_some(valid);
-        cols.push(fixed_list(values, spec.dim, nulls)?);
+        cols.push(fixed_list(values, spec.dim, rows.len(), nulls)?);
     }
     let mut preds = ListBuilder::new(StringBuilder::new()).with_field(Arc::new(Field::new(
         "item",
@@ -471,7 +475,7 @@ pub fn batch(
         rows.iter().map(|r| r.payload()),
     )));
     if let Some((e, d)) = embedding {
-        cols.push(fixed_list(e.to_vec(), d, None)?);
+        cols.push(fixed_list(e.to_vec(), d, rows.len(), None)?);
     }
     RecordBatch::try_new(out, cols)
 }
@@ -558,7 +562,9 @@ impl Export {
             .store()
             .read()
             .live()
-            .filter(|(_, r)| has(r.predicates()) && opts.filter.as_ref().is_none_or(|f| f.matches(r)))
+            .filter(|(_, r)| {
+                has(r.predicates()) && opts.filter.as_ref().is_none_or(|f| f.matches(r))
+            })
             .map(|(_, r)| r.id().to_string())
             .collect();
         Ok(Export {

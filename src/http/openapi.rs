@@ -38,7 +38,7 @@ use utoipa::{IntoParams, Modify, OpenApi, PartialSchema, ToSchema};
 #[openapi(
     info(
         title = "safeauto-db",
-        description = "Multimodal retrieval database for driving experiences, with MLN safety verification (SafeAuto, ICML 2025). Every error is the JSON envelope `Error`. Any route may also answer 414 (URI too long), 421 (Host not allowed, see --allowed-hosts) or 503 `overloaded` (past --max-connections)."
+        description = "Multimodal retrieval database for driving experiences, with MLN safety verification (SafeAuto, ICML 2025). Every error is the JSON envelope `Error`. Each operation also lists the statuses any route may answer: 401/403 (API keys), 414 and 431 (a request line or headers too large, answered before routing), 421 (Host not allowed, see --allowed-hosts) and 503 `overloaded` (past --max-connections)."
     ),
     modifiers(&Security),
     security((), ("api_key" = []), ("bearer" = [])),
@@ -84,9 +84,59 @@ impl Modify for Security {
 pub fn document() -> &'static Value {
     static DOC: OnceLock<Value> = OnceLock::new();
     DOC.get_or_init(|| {
-        serde_json::to_value(super::api(None).into_openapi())
-            .unwrap_or_else(|e| serde_json::json!({"error": e.to_string()}))
+        let mut doc = super::api(None).into_openapi();
+        add_common_responses(&mut doc);
+        serde_json::to_value(doc).unwrap_or_else(|e| serde_json::json!({"error": e.to_string()}))
     })
+}
+
+/// Statuses every operation may answer besides its own, listed on each so that a generated
+/// client knows them: the key check (not on the probes), the Host check, the connection cap,
+/// and the HTTP layer's refusals that come before routing (without a body).
+fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
+    use utoipa::openapi::{ContentBuilder, Ref, Response, ResponseBuilder};
+    let error = |d: &str| -> Response {
+        ResponseBuilder::new()
+            .description(d)
+            .content(
+                "application/json",
+                ContentBuilder::new()
+                    .schema(Some(Ref::from_schema_name("Error")))
+                    .build(),
+            )
+            .build()
+    };
+    let bare = |d: &str| -> Response { ResponseBuilder::new().description(d).build() };
+    for (path, item) in doc.paths.paths.iter_mut() {
+        let probe = matches!(path.as_str(), "/healthz" | "/livez" | "/readyz");
+        let ops = [
+            &mut item.get,
+            &mut item.put,
+            &mut item.post,
+            &mut item.delete,
+            &mut item.patch,
+        ];
+        for op in ops.into_iter().flatten() {
+            let r = &mut op.responses.responses;
+            let mut add = |code: &str, resp: Response| {
+                r.entry(code.to_string()).or_insert(RefOr::T(resp));
+            };
+            if !probe {
+                add(
+                    "401",
+                    error("No key, or not this server's key (a server started with --api-key)"),
+                );
+                add("403", error("The read-only key, on a route that writes"));
+            }
+            add("414", bare("The request target is longer than the server reads (answered before routing, without a body)"));
+            add(
+                "421",
+                error("The Host header is not one that --allowed-hosts names"),
+            );
+            add("431", bare("The request headers are larger than the server reads (answered before routing, without a body)"));
+            add("503", error("Past --max-connections (`overloaded`)"));
+        }
+    }
 }
 
 /// `{c}`: a collection.
@@ -130,8 +180,8 @@ pub struct SnapshotPath {
     /// The collection's name.
     #[param(pattern = r"^[A-Za-z0-9_-]{1,64}$")]
     pub c: String,
-    /// The snapshot's name, as creating or listing it answered.
-    #[param(pattern = r"^[A-Za-z0-9_-]{1,64}$")]
+    /// The snapshot's name, as creating or listing it answered (`<collection>-<unix ms>`).
+    #[param(pattern = r"^[A-Za-z0-9_-]+-[0-9]+$", max_length = 64)]
     pub name: String,
 }
 
@@ -423,6 +473,16 @@ pub struct SnapshotInfoDoc {
     pub created_unix: u64,
     /// The collection it was taken of.
     pub collection: String,
+}
+
+/// How a query's general filter was evaluated (the search layer's `FilterReport`).
+#[derive(ToSchema)]
+#[schema(as = FilterReport)]
+#[allow(dead_code)]
+pub struct FilterReportDoc {
+    /// Fields the filter compares that no payload index answered: their conditions read each
+    /// candidate row's payload.
+    pub unindexed_fields: Vec<String>,
 }
 
 /// A payload index (the collection layer's `PayloadIndexInfo`).

@@ -3,9 +3,10 @@
 
 use axum::extract::State;
 use axum::Json;
-use utoipa_axum::router::{OpenApiRouter, UtoipaMethodRouter};
+use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use crate::api::collections::ExperienceOut;
 use crate::api::reads::{
     self, CountBody, CountResponse, DeleteBody, DeleteResponse, GetBody, GetResponse, ScrollBody,
     ScrollResponse,
@@ -13,33 +14,86 @@ use crate::api::reads::{
 use crate::http::error::ApiError;
 use crate::http::extract::{Body, Path};
 use crate::http::openapi::{CollectionPath, Error};
-use crate::http::routes::points;
+use crate::http::routes::points::{self, Deleted};
 use crate::http::{blocking, AppState};
 
 pub fn routes() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
-        .routes(also_by_id("get", routes!(get_many)))
-        .routes(also_by_id("scroll", routes!(scroll)))
-        .routes(also_by_id("count", routes!(count)))
-        .routes(also_by_id("delete", routes!(delete)))
+        .routes(routes!(get_many, get_named_get, delete_named_get))
+        .routes(routes!(scroll, get_named_scroll, delete_named_scroll))
+        .routes(routes!(count, get_named_count, delete_named_count))
+        .routes(routes!(delete, get_named_delete, delete_named_delete))
 }
 
-/// These paths shadow `GET`/`DELETE .../experiences/{id}` for the ids `get`, `scroll`, `count`
-/// and `delete`: those methods still reach the experience of that id (documented by the
-/// `{id}` path, which these ids are instances of).
-fn also_by_id(
-    id: &'static str,
-    (schemas, paths, m): UtoipaMethodRouter<AppState>,
-) -> UtoipaMethodRouter<AppState> {
-    let m = m
-        .get(move |st: State<AppState>, Path(c): Path<String>| {
-            points::get_experience(st, Path((c, id.to_string())))
-        })
-        .delete(move |st: State<AppState>, Path(c): Path<String>| {
-            points::delete_experience(st, Path((c, id.to_string())))
-        });
-    (schemas, paths, m)
+/// `GET` and `DELETE` of `.../experiences/<verb>`: the experience whose id is `<verb>`. The
+/// POST routes of these four paths shadow `.../experiences/{id}` for those ids; the by-id
+/// methods stay, each documented on its own path.
+macro_rules! by_id {
+    ($get:ident, $delete:ident, $path:literal, $id:literal, $get_op:literal, $delete_op:literal) => {
+        #[utoipa::path(get, path = $path, operation_id = $get_op, tag = "experiences",
+            summary = "Fetch the experience whose id is this path's last segment (the POST on this path is a read of many)",
+            params(CollectionPath),
+            responses(
+                (status = 200, description = "The experience in the ingest format", body = serde_json::Value),
+                (status = 404, description = "No such collection or experience", body = Error),
+                (status = 503, description = "The collection did not open", body = Error),
+            ))]
+        async fn $get(
+            st: State<AppState>,
+            Path(c): Path<String>,
+        ) -> Result<Json<ExperienceOut>, ApiError> {
+            points::get_experience(st, Path((c, $id.to_string()))).await
+        }
+
+        #[utoipa::path(delete, path = $path, operation_id = $delete_op, tag = "experiences",
+            summary = "Delete the experience whose id is this path's last segment (durable before the answer)",
+            params(CollectionPath),
+            responses(
+                (status = 200, description = "Deleted", body = Deleted),
+                (status = 404, description = "No such collection or experience", body = Error),
+                (status = 503, description = "The collection did not open", body = Error),
+            ))]
+        async fn $delete(
+            st: State<AppState>,
+            Path(c): Path<String>,
+        ) -> Result<Json<Deleted>, ApiError> {
+            points::delete_experience(st, Path((c, $id.to_string()))).await
+        }
+    };
 }
+
+by_id!(
+    get_named_get,
+    delete_named_get,
+    "/v1/collections/{c}/experiences/get",
+    "get",
+    "get_experience_named_get",
+    "delete_experience_named_get"
+);
+by_id!(
+    get_named_scroll,
+    delete_named_scroll,
+    "/v1/collections/{c}/experiences/scroll",
+    "scroll",
+    "get_experience_named_scroll",
+    "delete_experience_named_scroll"
+);
+by_id!(
+    get_named_count,
+    delete_named_count,
+    "/v1/collections/{c}/experiences/count",
+    "count",
+    "get_experience_named_count",
+    "delete_experience_named_count"
+);
+by_id!(
+    get_named_delete,
+    delete_named_delete,
+    "/v1/collections/{c}/experiences/delete",
+    "delete",
+    "get_experience_named_delete",
+    "delete_experience_named_delete"
+);
 
 #[utoipa::path(post, path = "/v1/collections/{c}/experiences/get", operation_id = "get_experiences",
     tag = "experiences", summary = "Fetch up to 10,000 experiences by id, in one snapshot",

@@ -52,7 +52,9 @@ pub fn remove_stale_uploads(root: &std::path::Path) {
         }
         match std::fs::remove_file(&p) {
             Ok(()) => tracing::info!(file = %p.display(), "removed an upload an earlier run left"),
-            Err(e) => tracing::warn!(file = %p.display(), error = %e, "could not remove a stale upload"),
+            Err(e) => {
+                tracing::warn!(file = %p.display(), error = %e, "could not remove a stale upload")
+            }
         }
     }
 }
