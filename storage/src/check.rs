@@ -9,7 +9,9 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use crate::collection::{leftovers, read_collection_file, read_manifest, segment_path, wal_path};
+use crate::collection::{
+    leftovers, live_logs, read_collection_file, read_manifest, segment_path, wal_path,
+};
 use crate::error::{client_path, StoreError};
 use crate::segment::Segment;
 use crate::wal::{self, Damage, Format};
@@ -270,11 +272,53 @@ pub fn check_collection(root: &Path, name: &str) -> CollectionReport {
             ),
         });
     }
-    rep.push(check_log(
-        root,
-        &wal_path(&dir, manifest.wal),
-        manifest.flushed_lsn,
-    ));
+    match live_logs(&dir, &manifest) {
+        Ok((current, next)) => {
+            let cur = check_log(root, &current, manifest.flushed_lsn);
+            let cur_last = cur
+                .log
+                .as_ref()
+                .and_then(|l| l.last_lsn)
+                .map_or(manifest.flushed_lsn, |l| l.max(manifest.flushed_lsn));
+            rep.push(cur);
+            // A compaction was in flight: the log after the current one holds the writes since.
+            if let Some(next) = next {
+                let mut f = check_log(root, &next, cur_last);
+                let first = f.log.as_ref().and_then(|l| l.first_lsn);
+                match first {
+                    Some(first) if first != cur_last + 1 => {
+                        f.status = Status::Error;
+                        f.detail = format!(
+                            "starts at LSN {first}, but the logs before it end at LSN {cur_last}; \
+                             the collection does not open"
+                        );
+                    }
+                    _ if f.status == Status::Ok => {
+                        f.status = Status::Warning;
+                        f.detail = format!(
+                            "{}; continues log {} (a compaction was in flight: it resumes at the \
+                             next open)",
+                            f.detail, manifest.wal
+                        );
+                    }
+                    _ => {}
+                }
+                rep.push(f);
+            }
+        }
+        Err(e) => {
+            let p = e
+                .path()
+                .map_or_else(|| wal_path(&dir, manifest.wal), Path::to_path_buf);
+            rep.push(file(
+                root,
+                &p,
+                "log",
+                Status::Error,
+                relative_message(root, &e),
+            ));
+        }
+    }
     for p in leftovers(&dir, &manifest) {
         rep.push(file(
             root,

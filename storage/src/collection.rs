@@ -4,22 +4,54 @@
 //! acknowledged write survives a process crash or power loss (given a disk that honours fsync).
 //! A batch is one log record and is applied to memory only after it is durable: a rejected or
 //! failed batch changes nothing.
+//!
+//! # Compaction beside writes
+//!
+//! When the memory tail reaches its row threshold (or the log its byte threshold), the write that
+//! crossed it *seals* the current log `wal-N` at its last LSN `L` and opens `wal-(N+1)` (created
+//! and its directory fsync'ed) for the writes that follow; it takes the tail's rows and the
+//! deletes since the last flush (all with LSN <= L) as the *cut* and is acknowledged without
+//! waiting. A background thread writes the cut as a segment, then, under the writer lock, commits
+//! the manifest (`segments += [new]`, `wal = N+1`, `flushed_lsn = L`; the manifest rename is the
+//! one commit point), lets only the cut's rows leave the memory tail and removes `wal-N`. One
+//! compaction runs at a time per collection; while one runs, a writer that finds the tail at
+//! twice the row threshold (or the logs at twice the byte threshold) waits for it.
+//!
+//! So between a seal and its commit a collection has **two logs**: the manifest names `wal-N`
+//! and `wal-(N+1)` continues it. Recovery ([`Collection::open`]) accepts exactly that:
+//! - `wal-N` is replayed (records with LSN <= `flushed_lsn` skipped), then `wal-(N+1)` if it
+//!   exists, whose first record must carry the LSN after the last one before it (the last of
+//!   `wal-N`, or `flushed_lsn`); the cut is taken again from the state after `wal-N` and its
+//!   compaction resumes in the background;
+//! - a log older than `wal-N` is a leftover of a committed compaction and is removed, as is an
+//!   empty log beyond `wal-(N+1)`;
+//! - a log that does not continue is refused with [`StoreError::Corrupt`] naming it, and nothing
+//!   is removed: `wal-(N+1)` without `wal-N`, a non-empty `wal-(N+2)` or later, or a `wal-(N+1)`
+//!   whose LSNs overlap or skip past those before it;
+//! - an unfinished segment (`segments/*.tmp`, or a segment the manifest does not name) is a
+//!   leftover, as before.
+//!
+//! A failed compaction (a full disk) removes the segment it wrote and logs the error; writes go on
+//! into the logs, and a later write (or [`Collection::compact`]) retries the same cut. If nothing
+//! was written to `wal-(N+1)` yet, the seal is undone instead (the empty log is removed).
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use parking_lot::{Mutex, RwLock};
+use parking_lot::{Condvar, Mutex, MutexGuard, RwLock};
 use serde::{Deserialize, Serialize};
 
-use crate::durable::{fsync_dir, replace_file, write_atomic, ReplaceError};
+use crate::durable::{fsync_dir, write_atomic};
 use crate::error::StoreError;
 use crate::experience::Experience;
 use crate::faults::fault;
 use crate::schema::Schema;
-use crate::segment::{self, RowIn, Segment};
+use crate::segment::Segment;
 use crate::wal::{self, Op, Wal};
+
+mod compaction;
 
 /// When the in-memory tail holds this many rows, it is compacted into a segment.
 pub const DEFAULT_COMPACT_ROWS: usize = 100_000;
@@ -118,8 +150,9 @@ pub struct State {
     seg_live: Vec<Vec<u64>>,
     mem: Vec<Option<MemRow>>,
     ids: HashMap<String, Loc>,
-    /// Ids deleted since the last compaction; written into the next segment.
-    deleted_since_flush: BTreeSet<String>,
+    /// Ids deleted since the last compaction, with the LSN of the delete; written into the next
+    /// segment (a compaction in flight clears only those up to its cut).
+    deleted_since_flush: BTreeMap<String, u64>,
     /// Bumped by every applied operation.
     pub version: u64,
     /// Bumped when the memory tail is compacted (mem row numbers restart).
@@ -265,7 +298,7 @@ impl State {
                 for id in ids {
                     self.record_change(&id);
                     self.unlink(&id);
-                    self.deleted_since_flush.insert(id);
+                    self.deleted_since_flush.insert(id, lsn);
                 }
             }
         }
@@ -296,9 +329,25 @@ impl State {
 }
 
 struct Writer {
+    /// The log new writes go to.
     wal: Wal,
+    /// The sealed log whose cut a compaction is turning into a segment (or will retry).
+    sealed: Option<Wal>,
     manifest: Manifest,
     next_lsn: u64,
+    /// The compaction of the sealed log, while there is one.
+    job: Option<compaction::Job>,
+}
+
+/// What a collection shares with its background compaction.
+struct Shared {
+    name: String,
+    schema: Arc<Schema>,
+    dir: PathBuf,
+    writer: Mutex<Writer>,
+    state: RwLock<State>,
+    /// Notified (with the writer lock) whenever a compaction attempt ends.
+    done: Condvar,
 }
 
 /// Summary numbers of a collection.
@@ -315,9 +364,7 @@ pub struct CollectionStats {
 pub struct Collection {
     pub name: String,
     pub schema: Arc<Schema>,
-    dir: PathBuf,
-    writer: Mutex<Writer>,
-    state: RwLock<State>,
+    shared: Arc<Shared>,
     compact_rows: usize,
     compact_wal_bytes: u64,
     // Held for the collection's lifetime: a second process opening the same directory fails.
@@ -368,16 +415,39 @@ fn file_name(p: &Path) -> &str {
     p.file_name().and_then(|n| n.to_str()).unwrap_or("")
 }
 
+/// The sequence number of a log file named `wal-NNNNNN.log`.
+fn log_seq(name: &str) -> Option<u64> {
+    name.strip_prefix("wal-")?
+        .strip_suffix(".log")?
+        .parse()
+        .ok()
+}
+
+fn is_empty_file(p: &Path) -> bool {
+    fs::metadata(p).is_ok_and(|m| m.len() == 0)
+}
+
 /// Leftovers of interrupted work that the manifest does not name: temporary files of atomic
 /// writes (`*.tmp`), unfinished segments (`segments/*.tmp`), segments written by a compaction
-/// whose manifest never committed, and logs older or newer than the current one.
+/// whose manifest never committed, logs older than the current one (a committed compaction
+/// flushed them) and empty logs past the one that continues it. The log after the current one
+/// is not a leftover: it holds the writes acknowledged while the current one was compacted.
 pub(crate) fn leftovers(dir: &Path, manifest: &Manifest) -> Vec<PathBuf> {
-    let current = wal_path(dir, manifest.wal);
     let mut out = Vec::new();
     for e in fs::read_dir(dir).into_iter().flatten().flatten() {
         let p = e.path();
         let n = file_name(&p);
-        if (n.starts_with("wal-") && p != current) || n.ends_with(".tmp") {
+        let leftover = n.ends_with(".tmp")
+            || (n.starts_with("wal-")
+                && match log_seq(n) {
+                    Some(seq) => {
+                        seq < manifest.wal
+                            || (seq > manifest.wal.saturating_add(1) && is_empty_file(&p))
+                    }
+                    // Not a name this store gives a log.
+                    None => true,
+                });
+        if leftover {
             out.push(p);
         }
     }
@@ -398,6 +468,50 @@ pub(crate) fn leftovers(dir: &Path, manifest: &Manifest) -> Vec<PathBuf> {
     }
     out.sort();
     out
+}
+
+/// The logs recovery replays: the one the manifest names and, if a compaction of it was in
+/// flight, the one that continues it. A log that cannot continue them (a gap in the sequence)
+/// is refused with an error naming it; nothing is removed.
+pub(crate) fn live_logs(
+    dir: &Path,
+    manifest: &Manifest,
+) -> Result<(PathBuf, Option<PathBuf>), StoreError> {
+    let current = wal_path(dir, manifest.wal);
+    let next = wal_path(dir, manifest.wal.saturating_add(1));
+    let mut later: Vec<PathBuf> = fs::read_dir(dir)
+        .map_err(|e| StoreError::io(dir, e))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            log_seq(file_name(p)).is_some_and(|seq| seq > manifest.wal.saturating_add(1))
+                && !is_empty_file(p)
+        })
+        .collect();
+    later.sort();
+    if let Some(p) = later.into_iter().next() {
+        return Err(StoreError::Corrupt {
+            reason: format!(
+                "this log holds records but does not continue the logs of the manifest \
+                 (log {} and at most the one after it); refusing to open rather than drop it",
+                manifest.wal
+            ),
+            path: p,
+        });
+    }
+    if !next.exists() {
+        return Ok((current, None));
+    }
+    if !current.exists() {
+        return Err(StoreError::Corrupt {
+            reason: format!(
+                "this log continues log {}, which is missing; refusing to open",
+                manifest.wal
+            ),
+            path: next,
+        });
+    }
+    Ok((current, Some(next)))
 }
 
 fn remove_path(p: &Path) -> std::io::Result<()> {
@@ -482,12 +596,13 @@ impl Collection {
                 }
             }
         }
+        let (current, next) = live_logs(dir, &manifest)?;
         let mut state = State {
             segments: Vec::new(),
             seg_live: Vec::new(),
             mem: Vec::new(),
             ids: HashMap::new(),
-            deleted_since_flush: BTreeSet::new(),
+            deleted_since_flush: BTreeMap::new(),
             version: 0,
             mem_epoch: 0,
             last_lsn: manifest.flushed_lsn,
@@ -498,33 +613,78 @@ impl Collection {
             let seg = Segment::open(&segment_path(dir, id), id)?;
             state.push_segment(Arc::new(seg));
         }
-        let (wal, replay) = Wal::open(&wal_path(dir, manifest.wal), manifest.flushed_lsn)?;
+        let (wal, replay) = Wal::open(&current, manifest.flushed_lsn)?;
         let mut replayed = 0usize;
+        let mut cut_bytes = replay.truncated_bytes;
         for (lsn, op) in replay.ops {
             if lsn > manifest.flushed_lsn {
                 state.apply(lsn, op);
                 replayed += 1;
             }
         }
+        let (wal, sealed, job) = match next {
+            None => (wal, None, None),
+            Some(next) => {
+                // The current log was sealed for a compaction that did not commit: the state
+                // now is the one it was cut from, so the same cut is taken again.
+                let cut = compaction::Cut::take(&state, &manifest);
+                let (next_wal, replay) = Wal::open(&next, state.last_lsn)?;
+                if let Some(&(first, _)) = replay.ops.first() {
+                    if first != state.last_lsn + 1 {
+                        return Err(StoreError::Corrupt {
+                            reason: format!(
+                                "this log starts at LSN {first}, but the logs before it end at \
+                                 LSN {}: it must start at {}",
+                                state.last_lsn,
+                                state.last_lsn + 1
+                            ),
+                            path: next,
+                        });
+                    }
+                }
+                cut_bytes += replay.truncated_bytes;
+                for (lsn, op) in replay.ops {
+                    state.apply(lsn, op);
+                    replayed += 1;
+                }
+                (next_wal, Some(wal), Some(compaction::Job::new(cut)))
+            }
+        };
         tracing::info!(
             collection = %cfile.name,
             segments = state.segments.len(),
             replayed,
-            cut_bytes = replay.truncated_bytes,
+            cut_bytes,
             experiences = state.len(),
+            resumed_compaction = job.is_some(),
             "collection opened"
         );
         let next_lsn = state.last_lsn + 1;
-        Ok(Collection {
-            name: cfile.name,
-            schema: Arc::new(cfile.schema),
+        let schema = Arc::new(cfile.schema);
+        let shared = Arc::new(Shared {
+            name: cfile.name.clone(),
+            schema: schema.clone(),
             dir: dir.to_path_buf(),
             writer: Mutex::new(Writer {
                 wal,
+                sealed,
                 manifest,
                 next_lsn,
+                job,
             }),
             state: RwLock::new(state),
+            done: Condvar::new(),
+        });
+        {
+            let mut w = shared.writer.lock();
+            if w.job.is_some() {
+                Shared::spawn_locked(&shared, &mut w);
+            }
+        }
+        Ok(Collection {
+            name: cfile.name,
+            schema,
+            shared,
             compact_rows: DEFAULT_COMPACT_ROWS,
             compact_wal_bytes: DEFAULT_COMPACT_WAL_BYTES,
             _lock: lock,
@@ -537,25 +697,48 @@ impl Collection {
     }
 
     pub fn dir(&self) -> &Path {
-        &self.dir
+        &self.shared.dir
     }
 
-    /// Run `f` while no write can commit, with the current log, its length and the last LSN:
-    /// the log's first `len` bytes then hold exactly the writes up to that LSN (a snapshot's cut).
-    pub(crate) fn with_writes_paused<T>(&self, f: impl FnOnce(&Path, u64, u64) -> T) -> T {
-        let w = self.writer.lock();
-        let lsn = self.state.read().last_lsn;
-        f(w.wal.path(), w.wal.bytes(), lsn)
+    /// Run `f` while no write can commit, with every log (the sealed one first while a compaction
+    /// is in flight), the length of each and the last LSN: those first bytes of the logs then hold
+    /// exactly the writes up to that LSN that no committed segment holds (a snapshot's cut).
+    pub(crate) fn with_writes_paused<T>(&self, f: impl FnOnce(&[(PathBuf, u64)], u64) -> T) -> T {
+        let w = self.shared.writer.lock();
+        let lsn = self.shared.state.read().last_lsn;
+        let logs: Vec<(PathBuf, u64)> = w
+            .sealed
+            .iter()
+            .chain(std::iter::once(&w.wal))
+            .map(|l| (l.path().to_path_buf(), l.bytes()))
+            .collect();
+        f(&logs, lsn)
     }
 
     /// Read access to the current state.
     pub fn read(&self) -> parking_lot::RwLockReadGuard<'_, State> {
-        self.state.read()
+        self.shared.state.read()
+    }
+
+    /// The writer lock, once the memory tail is within its bound: while a compaction runs and
+    /// the tail (or the logs) hold twice what triggers one, a writer waits for it to end.
+    fn writer(&self) -> MutexGuard<'_, Writer> {
+        let mut w = self.shared.writer.lock();
+        while w.job.as_ref().is_some_and(compaction::Job::running) && self.over_bound(&w) {
+            self.shared.done.wait(&mut w);
+        }
+        w
+    }
+
+    fn over_bound(&self, w: &Writer) -> bool {
+        let logs = w.wal.bytes() + w.sealed.as_ref().map_or(0, Wal::bytes);
+        self.read().mem_live_rows() >= self.compact_rows.saturating_mul(2)
+            || logs >= self.compact_wal_bytes.saturating_mul(2)
     }
 
     fn log_and_apply(&self, op: Op) -> Result<u64, StoreError> {
         let body = wal::encode(&op)?;
-        let mut w = self.writer.lock();
+        let mut w = self.writer();
         self.append_and_apply(&mut w, &body, op)
     }
 
@@ -564,12 +747,22 @@ impl Collection {
         let lsn = w.next_lsn;
         w.wal.append(lsn, body)?;
         w.next_lsn += 1;
-        self.state.write().apply(lsn, op);
-        let (mem_rows, wal_bytes) = (self.state.read().mem_live_rows(), w.wal.bytes());
-        if mem_rows >= self.compact_rows || wal_bytes >= self.compact_wal_bytes {
-            if let Err(e) = self.compact_locked(w) {
-                // The write itself is durable in the log; compaction retries on the next write.
-                tracing::error!(collection = %self.name, error = %e, "compaction failed");
+        self.shared.state.write().apply(lsn, op);
+        match w.job.as_ref().map(compaction::Job::running) {
+            Some(true) => {}
+            // A cut whose compaction failed (or was resumed at open and failed): retry it.
+            Some(false) => Shared::spawn_locked(&self.shared, w),
+            None => {
+                let mem_rows = self.read().mem_live_rows();
+                if mem_rows >= self.compact_rows || w.wal.bytes() >= self.compact_wal_bytes {
+                    match self.shared.seal_locked(w) {
+                        Ok(()) => Shared::spawn_locked(&self.shared, w),
+                        // The write itself is durable in the log; a later write tries again.
+                        Err(e) => {
+                            tracing::error!(collection = %self.name, error = %e, "could not seal the log for a compaction")
+                        }
+                    }
+                }
             }
         }
         Ok(lsn)
@@ -605,9 +798,9 @@ impl Collection {
         &self,
         select: impl FnOnce(&State) -> Vec<String>,
     ) -> Result<Vec<String>, StoreError> {
-        let mut w = self.writer.lock();
+        let mut w = self.writer();
         let ids = {
-            let s = self.state.read();
+            let s = self.read();
             let mut seen = std::collections::HashSet::new();
             let mut ids = select(&s);
             ids.retain(|id| s.get(id).is_some() && seen.insert(id.clone()));
@@ -625,115 +818,70 @@ impl Collection {
         self.read().get(id).map(|r| r.to_experience())
     }
 
-    /// Move the memory tail into a new segment and start a fresh log.
+    /// Move the memory tail into segments and start a fresh log; returns once every write
+    /// acknowledged before the call is in a segment (false: there was nothing to move). Waits
+    /// for a compaction in flight, retries one that failed, then seals and compacts the rest on
+    /// this thread; writes go on meanwhile.
     pub fn compact(&self) -> Result<bool, StoreError> {
-        let mut w = self.writer.lock();
-        self.compact_locked(&mut w)
+        let mut w = self.shared.writer.lock();
+        while w.job.as_ref().is_some_and(compaction::Job::running) {
+            self.shared.done.wait(&mut w);
+        }
+        let mut did = false;
+        if w.job.is_some() {
+            self.shared.run_here(&mut w)?;
+            did = true;
+        }
+        let pending = {
+            let s = self.read();
+            !s.mem.is_empty() || !s.deleted_since_flush.is_empty()
+        };
+        if pending {
+            self.shared.seal_locked(&mut w)?;
+            self.shared.run_here(&mut w)?;
+            did = true;
+        }
+        Ok(did)
     }
 
-    fn compact_locked(&self, w: &mut Writer) -> Result<bool, StoreError> {
-        let (rows, deleted, flushed_lsn) = {
-            let s = self.state.read();
-            if s.mem.is_empty() && s.deleted_since_flush.is_empty() {
-                return Ok(false);
-            }
-            let rows: Vec<(u32, Arc<Experience>, u64)> = s
-                .mem
-                .iter()
-                .enumerate()
-                .filter_map(|(i, m)| m.as_ref().map(|m| (i as u32, m.exp.clone(), m.lsn)))
-                .collect();
-            (
-                rows,
-                s.deleted_since_flush.iter().cloned().collect::<Vec<_>>(),
-                s.last_lsn,
-            )
-        };
-        let seg_id = w.manifest.segments.last().map_or(1, |l| l + 1);
-        let seg_dir = segment_path(&self.dir, seg_id);
-        let new_wal_seq = w.manifest.wal + 1;
-        let new_wal_path = wal_path(&self.dir, new_wal_seq);
-        // Neither is named by the manifest, so both can only be leftovers of a failed attempt.
-        for p in [&seg_dir, &new_wal_path] {
-            if p.exists() {
-                remove_path(p).map_err(|e| StoreError::io(p, e))?;
-            }
+    /// Wait until no compaction is running (one may still wait for a retry after a failure).
+    pub fn wait_for_compaction(&self) {
+        let mut w = self.shared.writer.lock();
+        while w.job.as_ref().is_some_and(compaction::Job::running) {
+            self.shared.done.wait(&mut w);
         }
-        // Until the manifest commits, a failure removes what this attempt wrote: on a full disk
-        // the space comes back and the next write retries.
-        let abandon = |e: StoreError| {
-            let _ = remove_path(&seg_dir);
-            let _ = fs::remove_file(&new_wal_path);
-            e
-        };
-        let modalities: BTreeMap<String, usize> = self
-            .schema
-            .modalities
-            .iter()
-            .map(|(k, v)| (k.clone(), v.dim))
-            .collect();
-        let row_in: Vec<RowIn<'_>> = rows
-            .iter()
-            .map(|(_, e, lsn)| RowIn { exp: e, lsn: *lsn })
-            .collect();
-        segment::write(
-            &seg_dir,
-            &row_in,
-            &deleted,
-            &modalities,
-            self.schema.predicate_words(),
-        )?;
-        let seg = Arc::new(Segment::open(&seg_dir, seg_id).map_err(abandon)?);
-        let (new_wal, _) = Wal::open(&new_wal_path, flushed_lsn).map_err(abandon)?;
-        let mut manifest = w.manifest.clone();
-        manifest.segments.push(seg_id);
-        manifest.wal = new_wal_seq;
-        manifest.flushed_lsn = flushed_lsn;
-        let mjson = serde_json::to_vec_pretty(&manifest)
-            .map_err(|e| abandon(StoreError::encode("manifest", e)))?;
-        // The manifest rename is the commit point: before it the old log and segments rule.
-        let keep_old_wal = match replace_file(&manifest_path(&self.dir), &mjson) {
-            Ok(()) => false,
-            Err(ReplaceError {
-                renamed: false,
-                error,
-            }) => return Err(abandon(error)),
-            Err(ReplaceError {
-                renamed: true,
-                error,
-            }) => {
-                // Committed, but the rename may not be durable yet: keep the old log until the
-                // next open finds the new manifest (it then removes the old log itself).
-                tracing::warn!(collection = %self.name, error = %error, "manifest renamed but its directory fsync failed; keeping the old log");
-                true
-            }
-        };
-        let old_wal = std::mem::replace(&mut w.wal, new_wal);
-        w.manifest = manifest;
-        {
-            let mut s = self.state.write();
-            s.mem.clear();
-            s.deleted_since_flush.clear();
-            s.mem_epoch += 1;
-            s.push_segment(seg);
-        }
-        if !keep_old_wal {
-            let _ = fs::remove_file(old_wal.path());
-        }
-        tracing::info!(collection = %self.name, segment = seg_id, rows = rows.len(), deleted = deleted.len(), "compacted");
-        Ok(true)
     }
 
     pub fn stats(&self) -> CollectionStats {
-        let w = self.writer.lock();
+        let w = self.shared.writer.lock();
         let s = self.read();
         CollectionStats {
             experiences: s.len(),
             segments: s.segments.len(),
             segment_rows: s.segments.iter().map(|x| x.rows()).sum(),
             memory_rows: s.mem_live_rows(),
-            wal_bytes: w.wal.bytes(),
+            wal_bytes: w.wal.bytes() + w.sealed.as_ref().map_or(0, Wal::bytes),
             last_lsn: s.last_lsn,
+        }
+    }
+}
+
+impl Drop for Collection {
+    /// A compaction in flight is waited for: it holds the directory's files until it ends, and a
+    /// second open of the directory must not race it. A cut waiting for a retry is left; the next
+    /// open replays its sealed log and compacts it.
+    fn drop(&mut self) {
+        let handle = self
+            .shared
+            .writer
+            .lock()
+            .job
+            .as_mut()
+            .and_then(compaction::Job::take_handle);
+        if let Some(h) = handle {
+            if h.join().is_err() {
+                tracing::error!(collection = %self.name, "the compaction thread panicked");
+            }
         }
     }
 }

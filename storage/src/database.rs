@@ -6,6 +6,8 @@
 //! <data>/collections/<name>/collection.json   name + schema
 //!                           MANIFEST.json     live segments, current log, flushed LSN
 //!                           wal-000001.log    the log since the last compaction
+//!                           wal-000002.log    while a compaction of wal-000001 runs: the
+//!                                             writes since it was sealed (see `collection`)
 //!                           segments/seg-000001/...   column files (see `segment`)
 //!                           LOCK              held by the process that has it open
 //! <data>/LOCK                                 held by the process serving the directory
@@ -345,6 +347,8 @@ mod tests {
             c.upsert(vec![exp(&format!("e{i}"), i as f64, &[])])
                 .unwrap();
         }
+        // Compactions run beside the writes; once the last one ends, three have committed.
+        c.wait_for_compaction();
         assert!(c.stats().segments >= 3);
         assert_eq!(c.read().len(), 10);
         drop(c);

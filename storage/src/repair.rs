@@ -17,7 +17,7 @@ use std::path::Path;
 use serde::Serialize;
 
 use crate::check::relative;
-use crate::collection::{lock, read_manifest, wal_path};
+use crate::collection::{live_logs, lock, read_manifest};
 use crate::durable::{fsync_dir, write_atomic};
 use crate::error::StoreError;
 use crate::wal::{self, Format};
@@ -58,16 +58,22 @@ pub struct SalvageReport {
     pub lost: Vec<Lost>,
     /// The file holding the damaged bytes, relative to the data directory.
     pub damaged_file: Option<String>,
+    /// The log after this one, salvaged the same way, where a compaction was in flight.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub next: Option<Box<SalvageReport>>,
 }
 
 impl SalvageReport {
-    /// Acknowledged records known to be lost (ranges of unknown size count as one).
+    /// Acknowledged records known to be lost (ranges of unknown size count as one), in this log
+    /// and the one after it.
     pub fn records_lost_at_least(&self) -> u64 {
-        self.lost.iter().map(|l| l.count.unwrap_or(1)).sum()
+        self.lost.iter().map(|l| l.count.unwrap_or(1)).sum::<u64>()
+            + self.next.as_ref().map_or(0, |n| n.records_lost_at_least())
     }
 }
 
-/// Salvage the current log of collection `name` in data directory `root`.
+/// Salvage the current log of collection `name` in data directory `root` (and the log after it,
+/// where a compaction was in flight).
 pub fn salvage(root: &Path, name: &str) -> Result<SalvageReport, StoreError> {
     let dir = root.join("collections").join(name);
     if !dir.join("collection.json").exists() {
@@ -75,8 +81,28 @@ pub fn salvage(root: &Path, name: &str) -> Result<SalvageReport, StoreError> {
     }
     let _lock = lock(&dir)?;
     let manifest = read_manifest(&dir)?;
-    let path = wal_path(&dir, manifest.wal);
-    let (bytes, s) = wal::read(&path, manifest.flushed_lsn)?;
+    let (current, next) = live_logs(&dir, &manifest)?;
+    let mut report = salvage_log(root, name, &dir, &current, manifest.flushed_lsn)?;
+    if let Some(next) = next {
+        let after = wal::read(&current, manifest.flushed_lsn)?
+            .1
+            .records
+            .last()
+            .map_or(manifest.flushed_lsn, |r| r.lsn.max(manifest.flushed_lsn));
+        report.next = Some(Box::new(salvage_log(root, name, &dir, &next, after)?));
+    }
+    Ok(report)
+}
+
+fn salvage_log(
+    root: &Path,
+    name: &str,
+    dir: &Path,
+    path: &Path,
+    flushed_lsn: u64,
+) -> Result<SalvageReport, StoreError> {
+    let path = path.to_path_buf();
+    let (bytes, s) = wal::read(&path, flushed_lsn)?;
     let mut bad: Vec<(wal::Damage, bool)> = s.damage.iter().cloned().map(|d| (d, false)).collect();
     let mut kept = Vec::new();
     for r in &s.records {
@@ -106,6 +132,7 @@ pub fn salvage(root: &Path, name: &str) -> Result<SalvageReport, StoreError> {
         bytes_set_aside: 0,
         lost: Vec::new(),
         damaged_file: None,
+        next: None,
     };
     if bad.is_empty() && s.format == Format::V2 {
         return Ok(report);
@@ -128,7 +155,7 @@ pub fn salvage(root: &Path, name: &str) -> Result<SalvageReport, StoreError> {
             .iter()
             .rev()
             .find(|r| r.offset < d.offset)
-            .map_or(manifest.flushed_lsn, |r| r.lsn);
+            .map_or(flushed_lsn, |r| r.lsn);
         let before_lsn = kept.iter().find(|r| r.offset > d.offset).map(|r| r.lsn);
         report.lost.push(Lost {
             after_lsn,
@@ -157,7 +184,7 @@ pub fn salvage(root: &Path, name: &str) -> Result<SalvageReport, StoreError> {
             &sdir.join(format!("{log_name}.{stamp}.damaged.json")),
             &json,
         )?;
-        fsync_dir(&dir)?;
+        fsync_dir(dir)?;
         report.damaged_file = Some(relative(root, &dpath));
     }
     let log: Vec<u8> = kept

@@ -6,7 +6,9 @@
 //! `SNAPSHOT.json`: the collection, the LSN it was cut at and the size and CRC-32 of every
 //! member. Segments and manifests are replaced by rename, never rewritten, so a file opened
 //! while the writer is paused keeps the content it had then; the log is the one file that
-//! grows, and only its bytes up to the cut are copied. The pause lasts as long as listing the
+//! grows, and only its bytes up to the cut are copied (while a compaction is in flight there are
+//! two logs, the sealed one and the one after it, and both are copied that way; the segment it
+//! is writing is not named by the manifest and is left out). The pause lasts as long as listing the
 //! directory and opening its files takes; the copying happens after it.
 //!
 //! A restore extracts into a directory no collection is read from, verifies every member
@@ -177,19 +179,26 @@ fn walk(
 fn capture(
     c: &Collection,
     exclude: &dyn Fn(&Path) -> bool,
-    wal: &Path,
-    wal_len: u64,
+    logs: &[(PathBuf, u64)],
     lsn: u64,
 ) -> Result<Capture, SnapshotError> {
     let root = c.dir();
     let manifest = coll::read_manifest(root)?;
     let leftovers: BTreeSet<PathBuf> = coll::leftovers(root, &manifest).into_iter().collect();
+    let live_segments: BTreeSet<PathBuf> = manifest
+        .segments
+        .iter()
+        .map(|&id| coll::segment_path(root, id))
+        .collect();
+    let segments_dir = root.join("segments");
     let skip = |p: &Path| {
         let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        // The lock belongs to the process; temporary files are unfinished writes.
+        // The lock belongs to the process; temporary files are unfinished writes; a segment the
+        // manifest does not name may be one a compaction is writing right now.
         (p.parent() == Some(root) && name == "LOCK")
             || name.ends_with(".tmp")
             || leftovers.contains(p)
+            || (p.parent() == Some(segments_dir.as_path()) && !live_segments.contains(p))
             || exclude(p)
     };
     let (mut dirs, mut files) = (Vec::new(), Vec::new());
@@ -200,10 +209,9 @@ fn capture(
             continue;
         };
         let file = File::open(&p).map_err(io_err(&p))?;
-        let size = if p == wal {
-            wal_len
-        } else {
-            file.metadata().map_err(io_err(&p))?.len()
+        let size = match logs.iter().find(|(log, _)| *log == p) {
+            Some(&(_, len)) => len,
+            None => file.metadata().map_err(io_err(&p))?.len(),
         };
         out.push(Captured {
             rel,
@@ -301,7 +309,7 @@ pub fn create(
     if out.exists() || tmp.exists() {
         return Err(SnapshotError::Exists(name.to_string()));
     }
-    let cap = c.with_writes_paused(|wal, wal_len, lsn| capture(c, exclude, wal, wal_len, lsn))?;
+    let cap = c.with_writes_paused(|logs, lsn| capture(c, exclude, logs, lsn))?;
     let created_unix = now_unix();
     let written = write_tar(&tmp, &c.name, created_unix, cap);
     let manifest = match written {

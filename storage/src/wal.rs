@@ -44,6 +44,17 @@
 //! Version 1 has no header checksum, so there a damaged length that points past the end of the
 //! file looks like a torn tail; the reader first searches the rest of the file for intact
 //! version-1 records (matching LSN and CRC) and calls it corruption if it finds one.
+//!
+//! # Files
+//!
+//! A collection's log is `wal-NNNNNN.log`, `N` the sequence number the manifest names. While a
+//! compaction is in flight there are two: `wal-N`, sealed (no more appends) at LSN `L`, and
+//! `wal-(N+1)`, which takes the writes after the seal. `wal-(N+1)` has no header of its own: its
+//! first record carries LSN `L + 1` (LSNs are consecutive across the two files, since a failed
+//! append never consumes one), and that is what recovery checks; an empty `wal-(N+1)` is a seal
+//! that no write followed yet. The compaction's manifest commit names `wal-(N+1)` with
+//! `flushed_lsn = L`, after which `wal-N` is removed. Which files recovery accepts, and which
+//! it refuses, is described in the `collection` module.
 
 use std::fs::{File, OpenOptions};
 use std::io::Write;
@@ -598,6 +609,26 @@ impl Wal {
 
     pub fn bytes(&self) -> u64 {
         self.bytes
+    }
+
+    /// Before the log is sealed (no more appends): cut back what a failed append left, so the
+    /// file ends at its last acknowledged record.
+    pub fn seal(&mut self) -> Result<(), StoreError> {
+        if self.dirty {
+            self.file
+                .set_len(self.bytes)
+                .and_then(|()| self.file.sync_all())
+                .map_err(|e| StoreError::io(&self.path, e))?;
+            self.dirty = false;
+        }
+        Ok(())
+    }
+
+    /// fsync the file (its length and metadata included).
+    pub fn sync(&self) -> Result<(), StoreError> {
+        self.file
+            .sync_all()
+            .map_err(|e| StoreError::io(&self.path, e))
     }
 
     pub fn path(&self) -> &Path {
