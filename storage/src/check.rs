@@ -286,11 +286,11 @@ pub fn check_collection(root: &Path, name: &str) -> CollectionReport {
                 let mut f = check_log(root, &next, cur_last);
                 let first = f.log.as_ref().and_then(|l| l.first_lsn);
                 match first {
-                    Some(first) if first != cur_last + 1 => {
+                    Some(first) if first <= cur_last => {
                         f.status = Status::Error;
                         f.detail = format!(
-                            "starts at LSN {first}, but the logs before it end at LSN {cur_last}; \
-                             the collection does not open"
+                            "starts at LSN {first}, but the logs before it reach LSN {cur_last}: \
+                             their records overlap; the collection does not open"
                         );
                     }
                     _ if f.status == Status::Ok => {

@@ -20,14 +20,14 @@
 //! So between a seal and its commit a collection has **two logs**: the manifest names `wal-N`
 //! and `wal-(N+1)` continues it. Recovery ([`Collection::open`]) accepts exactly that:
 //! - `wal-N` is replayed (records with LSN <= `flushed_lsn` skipped), then `wal-(N+1)` if it
-//!   exists, whose first record must carry the LSN after the last one before it (the last of
-//!   `wal-N`, or `flushed_lsn`); the cut is taken again from the state after `wal-N` and its
-//!   compaction resumes in the background;
+//!   exists, whose first record must carry an LSN after the last one before it (the last of
+//!   `wal-N`, or `flushed_lsn`; written by this store it is the next one); the cut is taken again
+//!   from the state after `wal-N` and its compaction resumes in the background;
 //! - a log older than `wal-N` is a leftover of a committed compaction and is removed, as is an
 //!   empty log beyond `wal-(N+1)`;
 //! - a log that does not continue is refused with [`StoreError::Corrupt`] naming it, and nothing
-//!   is removed: `wal-(N+1)` without `wal-N`, a non-empty `wal-(N+2)` or later, or a `wal-(N+1)`
-//!   whose LSNs overlap or skip past those before it;
+//!   is removed: `wal-(N+1)` without `wal-N`, a non-empty `wal-(N+2)` or later (a gap in the
+//!   sequence), or a `wal-(N+1)` whose LSNs overlap those before it;
 //! - an unfinished segment (`segments/*.tmp`, or a segment the manifest does not name) is a
 //!   leftover, as before.
 //!
@@ -629,14 +629,15 @@ impl Collection {
                 // now is the one it was cut from, so the same cut is taken again.
                 let cut = compaction::Cut::take(&state, &manifest);
                 let (next_wal, replay) = Wal::open(&next, state.last_lsn)?;
+                // Its LSNs must follow those before it. (A gap is allowed, as inside one log: a
+                // salvage that set damaged records aside leaves one, and reports it.)
                 if let Some(&(first, _)) = replay.ops.first() {
-                    if first != state.last_lsn + 1 {
+                    if first <= state.last_lsn {
                         return Err(StoreError::Corrupt {
                             reason: format!(
-                                "this log starts at LSN {first}, but the logs before it end at \
-                                 LSN {}: it must start at {}",
-                                state.last_lsn,
-                                state.last_lsn + 1
+                                "this log starts at LSN {first}, but the logs before it reach \
+                                 LSN {}: their records overlap",
+                                state.last_lsn
                             ),
                             path: next,
                         });

@@ -50,9 +50,9 @@
 //! A collection's log is `wal-NNNNNN.log`, `N` the sequence number the manifest names. While a
 //! compaction is in flight there are two: `wal-N`, sealed (no more appends) at LSN `L`, and
 //! `wal-(N+1)`, which takes the writes after the seal. `wal-(N+1)` has no header of its own: its
-//! first record carries LSN `L + 1` (LSNs are consecutive across the two files, since a failed
-//! append never consumes one), and that is what recovery checks; an empty `wal-(N+1)` is a seal
-//! that no write followed yet. The compaction's manifest commit names `wal-(N+1)` with
+//! first record carries LSN `L + 1` (a failed append never consumes an LSN), and recovery refuses
+//! it if that LSN is not past `L` (the records of the two files would overlap); an empty
+//! `wal-(N+1)` is a seal that no write followed yet. The compaction's manifest commit names `wal-(N+1)` with
 //! `flushed_lsn = L`, after which `wal-N` is removed. Which files recovery accepts, and which
 //! it refuses, is described in the `collection` module.
 

@@ -16,6 +16,8 @@ use std::sync::{mpsc, Mutex};
 use std::time::Duration;
 
 use common::{exp, make, rows};
+use safeauto_storage::check::{check_dir, Status};
+use safeauto_storage::repair::salvage;
 use safeauto_storage::snapshot;
 use safeauto_storage::{wal, Collection, Database, Experience, StoreError};
 
@@ -157,21 +159,28 @@ fn after_seal(c: &Collection, model: &mut Model) {
     model.delete(c, &["k3"]); // overwritten, then deleted after the cut
 }
 
-#[test]
-fn writes_during_a_background_compaction_end_as_the_model_says() {
-    let scenario = fail::FailScenario::setup();
-    let dir = tempfile::tempdir().unwrap();
+/// A collection whose compaction is held after the seal, with the writes of `after_seal` done
+/// meanwhile.
+fn held(root: &Path) -> (PathBuf, Collection, Model, Gate) {
     let mut model = Model::default();
-    let (coll, c) = setup(dir.path(), 8, &mut model);
+    let (coll, c) = setup(root, 8, &mut model);
     let gate = Gate::arm("compaction.segment");
     fill_and_seal(&c, &mut model);
     gate.wait();
     assert_eq!(
         logs(&coll),
         ["wal-000001.log", "wal-000002.log"],
-        "sealed log and the next one"
+        "the sealed log and the next one"
     );
     after_seal(&c, &mut model);
+    (coll, c, model, gate)
+}
+
+#[test]
+fn writes_during_a_background_compaction_end_as_the_model_says() {
+    let scenario = fail::FailScenario::setup();
+    let dir = tempfile::tempdir().unwrap();
+    let (coll, c, mut model, gate) = held(dir.path());
     model.check(&c, "while the compaction is held");
     gate.release();
     c.wait_for_compaction();
@@ -205,12 +214,7 @@ fn a_crash_at_each_step_of_a_compaction_reopens_to_exactly_the_acknowledged_writ
         "compaction.log_removal",
     ] {
         let dir = tempfile::tempdir().unwrap();
-        let mut model = Model::default();
-        let (coll, c) = setup(dir.path(), 8, &mut model);
-        let first = Gate::arm("compaction.segment");
-        fill_and_seal(&c, &mut model);
-        first.wait();
-        after_seal(&c, &mut model);
+        let (coll, c, mut model, first) = held(dir.path());
         let crash = tempfile::tempdir().unwrap();
         let copy = if point == "compaction.segment" {
             let copy = crash_copy(&coll, crash.path());
@@ -244,19 +248,31 @@ fn a_crash_at_each_step_of_a_compaction_reopens_to_exactly_the_acknowledged_writ
 
 /// A crash image with a compaction in flight: logs 1 (sealed) and 2 (writes since).
 fn two_logs(root: &Path, crash: &Path) -> PathBuf {
-    let mut model = Model::default();
-    let (_, c) = setup(root, 8, &mut model);
-    let gate = Gate::arm("compaction.segment");
-    fill_and_seal(&c, &mut model);
-    gate.wait();
-    after_seal(&c, &mut model);
-    let copy = crash_copy(&root.join("collections/bx"), crash);
+    let (coll, c, _, gate) = held(root);
+    let copy = crash_copy(&coll, crash);
     gate.release();
     drop(c);
     copy
 }
 
+/// The status the offline checker gives each log of the crash image under `root`.
+fn checked_logs(root: &Path) -> Vec<(String, Status)> {
+    let rep = check_dir(root, Some("bx")).unwrap();
+    rep.collections[0]
+        .files
+        .iter()
+        .filter(|f| f.kind == "log")
+        .map(|f| (f.file.clone(), f.status))
+        .collect()
+}
+
 fn refused(copy: &Path, file: &str) {
+    let root = copy.parent().and_then(Path::parent).unwrap();
+    assert!(
+        checked_logs(root).contains(&(format!("collections/bx/{file}"), Status::Error)),
+        "check names {file}: {:?}",
+        checked_logs(root)
+    );
     let before = logs(copy);
     match Collection::open(copy) {
         Err(e @ StoreError::Corrupt { .. }) => {
@@ -302,9 +318,16 @@ fn a_log_that_does_not_continue_is_refused_naming_it() {
     fs::remove_file(copy.join("wal-000001.log")).unwrap();
     refused(&copy, "wal-000002.log");
 
-    // Unchanged, the same image opens.
+    // Unchanged, the same image checks without errors and opens.
     let (dir, crash) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let copy = two_logs(dir.path(), crash.path());
+    assert_eq!(
+        checked_logs(crash.path()),
+        [
+            ("collections/bx/wal-000001.log".to_string(), Status::Ok),
+            ("collections/bx/wal-000002.log".to_string(), Status::Warning),
+        ]
+    );
     drop(Collection::open(&copy).unwrap());
     scenario.teardown();
 }
@@ -384,12 +407,7 @@ fn a_writer_waits_once_the_tail_doubles_while_a_compaction_runs() {
 fn a_snapshot_taken_mid_compaction_restores_exactly_the_acknowledged_writes() {
     let scenario = fail::FailScenario::setup();
     let dir = tempfile::tempdir().unwrap();
-    let mut model = Model::default();
-    let (_coll, c) = setup(dir.path(), 8, &mut model);
-    let gate = Gate::arm("compaction.segment");
-    fill_and_seal(&c, &mut model);
-    gate.wait();
-    after_seal(&c, &mut model);
+    let (_coll, c, mut model, gate) = held(dir.path());
     let snaps = dir.path().join("snaps");
     snapshot::create(&c, &snaps, "mid", &|_| false).unwrap();
     let at_snapshot = model.clone();
@@ -412,12 +430,7 @@ fn a_snapshot_taken_mid_compaction_restores_exactly_the_acknowledged_writes() {
 fn an_explicit_compact_waits_for_the_one_in_flight_and_empties_the_tail() {
     let scenario = fail::FailScenario::setup();
     let dir = tempfile::tempdir().unwrap();
-    let mut model = Model::default();
-    let (coll, c) = setup(dir.path(), 8, &mut model);
-    let gate = Gate::arm("compaction.segment");
-    fill_and_seal(&c, &mut model);
-    gate.wait();
-    after_seal(&c, &mut model);
+    let (coll, c, model, gate) = held(dir.path());
     std::thread::scope(|s| {
         let compacting = s.spawn(|| c.compact().unwrap());
         gate.release();
@@ -430,6 +443,38 @@ fn an_explicit_compact_waits_for_the_one_in_flight_and_empties_the_tail() {
     drop(c);
     let c = Collection::open(&coll).unwrap();
     model.check(&c, "after reopen");
+    drop(c);
+    scenario.teardown();
+}
+
+#[test]
+fn salvage_repairs_the_log_after_a_sealed_one() {
+    let scenario = fail::FailScenario::setup();
+    let (dir, crash) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let copy = two_logs(dir.path(), crash.path());
+    let next = copy.join("wal-000002.log");
+    let (bytes, scan) = wal::read(&next, 0).unwrap();
+    let first = scan.records[0];
+    let mut damaged = bytes.clone();
+    damaged[first.offset as usize + wal::HEADER + 4] ^= 0x40;
+    fs::write(&next, &damaged).unwrap();
+    match Collection::open(&copy) {
+        Err(StoreError::WalCorrupt { path, .. }) => assert_eq!(path, next),
+        Err(e) => panic!("expected the damaged log refused, got {e}"),
+        Ok(_) => panic!("a damaged log was opened"),
+    }
+    let r = salvage(crash.path(), "bx").unwrap();
+    assert!(!r.changed, "the sealed log is intact");
+    let n = r.next.as_ref().expect("the log after it was salvaged");
+    assert!(n.changed);
+    assert_eq!(n.set_aside.len(), 1);
+    assert_eq!(n.records_kept, scan.records.len() - 1);
+    assert_eq!(r.records_lost_at_least(), 1);
+    // Every record but the damaged one is replayed, the cut's compaction included.
+    let c = Collection::open(&copy).unwrap();
+    c.wait_for_compaction();
+    assert_eq!(c.stats().segments, 2);
+    assert_eq!(c.read().last_lsn, scan.records.last().unwrap().lsn);
     drop(c);
     scenario.teardown();
 }
