@@ -8,6 +8,7 @@
 
 pub mod collections;
 pub mod decode;
+pub mod doc_schemas;
 pub mod drive;
 pub mod export;
 pub mod filter;

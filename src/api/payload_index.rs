@@ -29,7 +29,7 @@ pub struct PayloadIndexBody {
 pub struct PayloadIndexResponse {
     pub field: String,
     pub changed: bool,
-    #[schema(value_type = Vec<crate::http::openapi::PayloadIndexInfoDoc>)]
+    #[schema(value_type = Vec<crate::api::doc_schemas::PayloadIndexInfoDoc>)]
     pub payload_indexes: Vec<PayloadIndexInfo>,
 }
 

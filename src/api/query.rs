@@ -347,7 +347,7 @@ pub struct QueryResponse {
     pub generation: Option<u64>,
     /// How the general filter was evaluated (only with `must` / `should` / `must_not`).
     #[serde(skip_serializing_if = "Option::is_none")]
-    #[schema(value_type = Option<crate::http::openapi::FilterReportDoc>)]
+    #[schema(value_type = Option<crate::api::doc_schemas::FilterReportDoc>)]
     pub filter: Option<FilterReport>,
 }
 

@@ -38,7 +38,7 @@ pub struct GetBody {
 #[derive(Debug, Clone, Default, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ScrollBody {
-    #[schema(value_type = Option<crate::http::openapi::Filter>)]
+    #[schema(value_type = Option<crate::api::doc_schemas::Filter>)]
     pub filter: Option<FilterBody>,
     /// Experiences per page, 1..=10,000 (default 100).
     #[schema(value_type = Option<u64>, minimum = 1, maximum = 10000)]
@@ -54,7 +54,7 @@ pub struct ScrollBody {
 #[serde(deny_unknown_fields)]
 pub struct CountBody {
     /// Absent: count every live experience.
-    #[schema(value_type = Option<crate::http::openapi::Filter>)]
+    #[schema(value_type = Option<crate::api::doc_schemas::Filter>)]
     pub filter: Option<FilterBody>,
 }
 
@@ -65,7 +65,7 @@ pub struct DeleteBody {
     #[schema(min_items = 1, max_items = 10000)]
     pub ids: Option<Vec<String>>,
     /// Not empty: an empty filter would select everything.
-    #[schema(value_type = Option<crate::http::openapi::Filter>)]
+    #[schema(value_type = Option<crate::api::doc_schemas::Filter>)]
     pub filter: Option<FilterBody>,
 }
 

@@ -30,7 +30,7 @@ pub struct UploadParams {
 /// `GET /v1/collections/{c}/snapshots`.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 pub struct SnapshotList {
-    #[schema(value_type = Vec<crate::http::openapi::SnapshotInfoDoc>)]
+    #[schema(value_type = Vec<crate::api::doc_schemas::SnapshotInfoDoc>)]
     pub snapshots: Vec<SnapshotInfo>,
 }
 
