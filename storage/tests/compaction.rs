@@ -76,6 +76,14 @@ impl Model {
             );
         }
     }
+    /// Close `c`, open its directory again and check what recovery gives back.
+    fn check_reopened(&self, c: Collection, dir: &std::path::Path, when: &str) -> Collection {
+        drop(c);
+        let c = Collection::open(dir).unwrap();
+        self.check(&c, when);
+        c
+    }
+
     fn check(&self, c: &Collection, when: &str) {
         let want: Vec<Experience> = self.0.values().cloned().collect();
         let got = rows(c);
@@ -193,14 +201,10 @@ fn writes_during_a_background_compaction_end_as_the_model_says() {
     model.delete(&c, &["k4"]);
     model.upsert(&c, vec![exp("k5", 5)]);
     model.check(&c, "after writes to the new segment's rows");
-    drop(c);
-    let c = Collection::open(&coll).unwrap();
-    model.check(&c, "after reopen");
+    let c = model.check_reopened(c, &coll, "after reopen");
     assert!(c.compact().unwrap());
     assert_eq!(c.stats().memory_rows, 0);
-    drop(c);
-    let c = Collection::open(&coll).unwrap();
-    model.check(&c, "after a second compaction and reopen");
+    let c = model.check_reopened(c, &coll, "after a second compaction and reopen");
     drop(c);
     scenario.teardown();
 }
@@ -363,9 +367,7 @@ fn a_failed_background_compaction_removes_its_segment_and_a_later_write_retries(
     c.wait_for_compaction();
     assert_eq!(c.stats().segments, 2, "the retry committed");
     model.check(&c, "after the retry");
-    drop(c);
-    let c = Collection::open(&coll).unwrap();
-    model.check(&c, "after reopen");
+    let c = model.check_reopened(c, &coll, "after reopen");
     drop(c);
     scenario.teardown();
 }
@@ -440,9 +442,7 @@ fn an_explicit_compact_waits_for_the_one_in_flight_and_empties_the_tail() {
     assert_eq!((st.segments, st.memory_rows), (3, 0));
     assert_eq!(logs(&coll), ["wal-000003.log"]);
     model.check(&c, "after the explicit compaction");
-    drop(c);
-    let c = Collection::open(&coll).unwrap();
-    model.check(&c, "after reopen");
+    let c = model.check_reopened(c, &coll, "after reopen");
     drop(c);
     scenario.teardown();
 }
