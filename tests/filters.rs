@@ -146,21 +146,6 @@ fn filters() -> Vec<Value> {
     ]
 }
 
-/// Creates collection `bx` (schema bddx) holding `data`.
-async fn bx_with(s: &TestServer, data: &[Value]) {
-    post(
-        &s.url("/v1/collections"),
-        &json!({"name": "bx", "schema": "bddx"}),
-    )
-    .await;
-    let (st, r) = post(
-        &s.url("/v1/collections/bx/experiences"),
-        &json!({ "experiences": data }),
-    )
-    .await;
-    assert_eq!(st, 200, "{r}");
-}
-
 fn hit_ids(r: &Value) -> BTreeSet<String> {
     r["hits"]
         .as_array()

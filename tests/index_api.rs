@@ -34,21 +34,6 @@ fn ids(r: &Value) -> Vec<String> {
         .collect()
 }
 
-/// Creates collection `bx` (schema bddx) and ingests `data`, which must be accepted.
-async fn bx_with(s: &TestServer, data: &[Value]) {
-    post(
-        &s.url("/v1/collections"),
-        &json!({"name": "bx", "schema": "bddx"}),
-    )
-    .await;
-    let (st, r) = post(
-        &s.url("/v1/collections/bx/experiences"),
-        &json!({"experiences": data}),
-    )
-    .await;
-    assert_eq!(st, 200, "{r}");
-}
-
 async fn wait_job(s: &TestServer, job: &Value) -> Value {
     wait_job_at(&s.url(&format!("/v1/jobs/{}", job["id"]))).await
 }

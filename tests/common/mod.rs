@@ -74,6 +74,21 @@ pub async fn put(url: &str, body: &Value) -> (u16, Value) {
     (status, r.json().await.unwrap_or(Value::Null))
 }
 
+/// Creates collection `bx` (schema bddx) and ingests `data`, which must be accepted.
+pub async fn bx_with(s: &TestServer, data: &[Value]) {
+    post(
+        &s.url("/v1/collections"),
+        &json!({"name": "bx", "schema": "bddx"}),
+    )
+    .await;
+    let (st, r) = post(
+        &s.url("/v1/collections/bx/experiences"),
+        &json!({"experiences": data}),
+    )
+    .await;
+    assert_eq!(st, 200, "{r}");
+}
+
 pub async fn post_raw(url: &str, body: Vec<u8>, content_type: &str) -> (u16, Value) {
     let r = reqwest::Client::new()
         .post(url)
