@@ -102,6 +102,89 @@ fn q(f: impl FnOnce(&mut Value)) -> Value {
     v
 }
 
+/// Errors in the middle of a large batch, which the server reads in parallel: the error names the
+/// row (counted without blank NDJSON lines) and the element, and nothing of the batch is written.
+fn large_batch_cases(t: &mut Table) {
+    type Edit = fn(&mut [Value]);
+    let cases: [(&str, Edit, &'static str, &str); 6] = [
+        (
+            "string NaN in row 700",
+            |rows| rows[700]["control"][17] = json!("NaN"),
+            "invalid_type",
+            "experiences[700].control[17]",
+        ),
+        (
+            "1e39 in row 700",
+            |rows| rows[700]["control"][17] = json!(1e39),
+            "non_finite",
+            "experiences[700].control[17]",
+        ),
+        (
+            "video 1023 dims in row 700",
+            |rows| rows[700]["video"] = json!(vec![0.5; 1023]),
+            "dimension_mismatch",
+            "experiences[700].video",
+        ),
+        (
+            "unknown predicate in row 700",
+            |rows| rows[700]["predicates"] = json!(["HCSKeep", "Nope"]),
+            "unknown_predicate",
+            "experiences[700].predicates[1]",
+        ),
+        (
+            "row 3 unknown predicate, row 700 string in control",
+            |rows| {
+                rows[3]["predicates"] = json!(["Nope"]);
+                rows[700]["control"][17] = json!("x");
+            },
+            "invalid_type",
+            "experiences[700].control[17]",
+        ),
+        (
+            "row 700 repeats the id of row 3",
+            |rows| rows[700]["id"] = rows[3]["id"].clone(),
+            "duplicate_id",
+            "experiences[700].id",
+        ),
+    ];
+    for (name, edit, code, field) in cases {
+        let mut rows: Vec<Value> = (0..1000)
+            .map(|i| exp(&format!("big{i}"), i as f64 * 0.01, &["HCSKeep"], "v"))
+            .collect();
+        for r in rows.iter_mut().step_by(50) {
+            r["video"] = json!(vec![0.25; 1024]);
+        }
+        edit(&mut rows);
+        t.json(
+            &format!("1000 rows, {name}"),
+            "POST",
+            ING,
+            json!({ "experiences": rows }),
+            400,
+            code,
+            Some(field),
+        );
+        let mut nd = String::new();
+        for (i, r) in rows.iter().enumerate() {
+            if i % 100 == 99 {
+                nd.push_str("\n  \r\n");
+            }
+            nd.push_str(&r.to_string());
+            nd.push('\n');
+        }
+        t.raw(
+            &format!("NDJSON 1000 rows with blank lines, {name}"),
+            "POST",
+            ING,
+            Some("application/x-ndjson"),
+            nd,
+            400,
+            code,
+            Some(field),
+        );
+    }
+}
+
 fn ingest_cases(t: &mut Table) {
     let bad = |t: &mut Table, name: &str, f: &dyn Fn(&mut Value), code, field: &str| {
         t.json(name, "POST", ING, one(e(f)), 400, code, Some(field));
@@ -2303,6 +2386,7 @@ async fn every_bad_input_is_refused_and_writes_nothing() {
 
     let mut t = Table::default();
     ingest_cases(&mut t);
+    large_batch_cases(&mut t);
     collection_cases(&mut t);
     experience_cases(&mut t);
     query_cases(&mut t);

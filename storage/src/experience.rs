@@ -7,6 +7,9 @@
 //! from serde with the path `serde_path_to_error` tracked; semantic ones (dimensions, predicate
 //! names, finite values, id rules) are checked by hand. Both name the exact field
 //! (`experiences[3].control[5]`).
+//!
+//! Tracking the path costs on every element, so text is first read without it
+//! ([`draft_fast`]); the tracked parse runs only where that fails, to name the field.
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -267,6 +270,34 @@ impl<'de> Visitor<'de> for DraftSeed<'_> {
     }
 }
 
+/// Deepest payload [`draft_fast`] answers for. serde_json stops at 128 levels counted from the
+/// root of the text it parses, and a row of a JSON array body sits two levels below the body's
+/// root: payloads near the limit are left to the tracked parse of the whole body to decide.
+const FAST_PAYLOAD_DEPTH: usize = 100;
+
+fn depth(v: &Value) -> usize {
+    match v {
+        Value::Array(a) => 1 + a.iter().map(depth).max().unwrap_or(0),
+        Value::Object(o) => 1 + o.values().map(depth).max().unwrap_or(0),
+        _ => 0,
+    }
+}
+
+/// Deserialise one experience object from JSON text without tracking the path (tracking wraps
+/// every element of every vector). `None` for anything it does not take as it stands (any error,
+/// a very deep payload): [`draft_tracked`] then parses the same text, which accepts exactly what
+/// this accepts, gives the same draft, and names the field of an error.
+pub fn draft_fast(text: &str, schema: &Schema) -> Option<ExperienceDraft> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    let d = DraftSeed { schema }.deserialize(&mut de).ok()?;
+    de.end().ok()?;
+    let deep = d
+        .payload
+        .as_ref()
+        .is_some_and(|p| 1 + p.values().map(depth).max().unwrap_or(0) > FAST_PAYLOAD_DEPTH);
+    (!deep).then_some(d)
+}
+
 /// Run a seed through `serde_path_to_error`, so a failure says where it happened.
 pub fn deserialize_tracked<'de, S, D>(
     seed: S,
@@ -281,8 +312,21 @@ where
         .map_err(|e| serde_path_to_error::Error::new(track.path(), e))
 }
 
-/// Deserialise one experience object from JSON text; `prefix` is its JSON path.
+/// Deserialise one experience object from JSON text; `prefix` is its JSON path. Valid text takes
+/// the fast way ([`draft_fast`]); only text that fails it pays for the tracked parse.
 pub fn draft_from_str(
+    text: &str,
+    prefix: &str,
+    schema: &Schema,
+) -> Result<ExperienceDraft, DecodeError> {
+    match draft_fast(text, schema) {
+        Some(d) => Ok(d),
+        None => draft_tracked(text, prefix, schema),
+    }
+}
+
+/// [`draft_from_str`] without the fast way: every element's path tracked.
+pub fn draft_tracked(
     text: &str,
     prefix: &str,
     schema: &Schema,
@@ -488,6 +532,67 @@ mod tests {
         c[5] = 1e300; // finite f64, infinite f32
         let err = parse_experience(&json!({"id": "a", "control": c}), "", &s).unwrap_err();
         assert_eq!((err.field.as_str(), err.code), ("control[5]", "non_finite"));
+    }
+
+    fn tracked(text: &str, s: &Schema) -> Result<ExperienceDraft, DecodeError> {
+        draft_tracked(text, "", s)
+    }
+
+    #[test]
+    fn the_fast_draft_is_the_tracked_draft() {
+        let s = bddx();
+        let video: Vec<f32> = (0..1024).map(|i| (i as f32 * 0.37).sin()).collect();
+        let texts = [
+            json!({"id": "a", "control": control(), "video": video, "predicates": ["HCSStop"],
+                   "text": "t", "payload": {"z": [1, {"y": null}], "a": 0.1}})
+            .to_string(),
+            // null modality, duplicate keys (the last wins in both), unknown keys kept for
+            // validation to name, an empty text embedding, whitespace everywhere.
+            r#" { "id" : "b" , "video" : null, "control": [ 1, 2 ], "control": [3],
+                 "extra": {"deep": [[]]}, "text_embedding": [ ], "id": "c" } "#
+                .to_string(),
+            r#"{"control": [1e-50, -0, 123456789012345678901234567890]}"#.to_string(),
+        ];
+        for t in &texts {
+            let fast = draft_fast(t, &s).unwrap_or_else(|| panic!("fast refused {t}"));
+            assert_eq!(fast, tracked(t, &s).unwrap(), "{t}");
+            assert_eq!(draft_from_str(t, "", &s).unwrap(), fast);
+        }
+    }
+
+    #[test]
+    fn the_fast_draft_leaves_every_structural_error_to_the_tracked_parse() {
+        let s = bddx();
+        for (t, field) in [
+            (r#"{"id": "a", "control": [1, "NaN", 2]}"#, "control[1]"),
+            (r#"{"id": "a", "control": [1, null]}"#, "control[1]"),
+            (r#"{"id": "a", "video": [[1]]}"#, "video[0]"),
+            (r#"{"id": "a", "control": {"x": 1}}"#, "control"),
+            (r#"{"id": 3, "control": [1]}"#, "id"),
+            (
+                r#"{"id": "a", "text_embedding": ["x"]}"#,
+                "text_embedding[0]",
+            ),
+        ] {
+            assert!(draft_fast(t, &s).is_none(), "{t}");
+            match draft_from_str(t, "", &s) {
+                Err(DecodeError::Shape(f)) => assert_eq!(f.field, field, "{t}"),
+                other => panic!("{t}: expected a shape error, got {other:?}"),
+            }
+        }
+        // Past f32's range: read as infinity by both, for validation to name.
+        let t = r#"{"id": "a", "control": [1, 1e39]}"#;
+        let d = draft_fast(t, &s).unwrap();
+        assert_eq!(d.vectors[0].1.as_deref(), Some(&[1.0, f32::INFINITY][..]));
+        assert_eq!(d, tracked(t, &s).unwrap());
+        // A payload close to serde_json's depth limit is left to the tracked parse.
+        let deep = format!(
+            r#"{{"id": "a", "payload": {{"k": {}1{}}}}}"#,
+            "[".repeat(110),
+            "]".repeat(110)
+        );
+        assert!(draft_fast(&deep, &s).is_none(), "{deep}");
+        assert!(tracked(&deep, &s).is_ok());
     }
 
     #[test]
