@@ -300,7 +300,7 @@ mod tests {
                 "non_finite",
             ),
             (
-                |r| r["control"] = json!([1.0; 27]),
+                |r| r["control"] = json!(vec![1.0; 27]),
                 "experiences[700].control",
                 "dimension_mismatch",
             ),
