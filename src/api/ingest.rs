@@ -262,7 +262,9 @@ mod tests {
         let got = from_json(&j, &s);
         assert_eq!(got, from_json_tracked(&j, &s));
         assert_eq!(from_ndjson(&nd, &s), from_ndjson_tracked(&nd, &s));
-        assert_eq!(from_ndjson(&nd, &s), got);
+        // The two formats agree but for where a message says the error is (line and column).
+        let named = |r: Result<Vec<Experience>, FieldError>| r.map_err(|e| (e.code, e.field));
+        assert_eq!(named(from_ndjson(&nd, &s)), named(got.clone()));
         got
     }
 
