@@ -298,6 +298,68 @@ async fn every_condition_kind_matches_brute_force_on_every_path() {
     s.stop().await;
 }
 
+/// Payload indexes over the rows no index generation covers: a segment written by compaction
+/// and the memory tail after it (new rows, an overwrite that moves a filtered field, a delete).
+/// The scan answers exactly as brute force and reads no payloads for the indexed fields.
+#[tokio::test]
+async fn payload_indexes_answer_the_scan_over_segments_and_the_memory_tail() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = TestServer::start(dir.path()).await;
+    let mut data = rows(300, 8, "f");
+    bx_with(&s, &data).await;
+    for (f, t) in [
+        ("weather", "keyword"),
+        ("n", "integer"),
+        ("speed", "float"),
+        ("tags", "keyword"),
+        ("next.lane", "integer"),
+    ] {
+        let (st, r) = put(
+            &s.url("/v1/collections/bx/payload-index"),
+            &json!({"field": f, "type": t}),
+        )
+        .await;
+        assert_eq!(st, 200, "{r}");
+    }
+    let u = check_all(&s, &data, "scan of the memory tail, payload indexes").await;
+    assert!(u.is_empty(), "{u:?}");
+
+    let (st, r) = post(&s.url("/v1/collections/bx/compact"), &json!({})).await;
+    assert_eq!((st, &r["compacted"]), (200, &json!(true)), "{r}");
+    let u = check_all(&s, &data, "scan of a segment, payload indexes").await;
+    assert!(u.is_empty(), "{u:?}");
+
+    let tail = rows(80, 9, "g");
+    let mut moved = data[4].clone();
+    let w = moved["payload"]["weather"].clone();
+    moved["payload"]["weather"] = json!(if w == "rain" { "sun" } else { "rain" });
+    moved["payload"]["n"] = json!(46);
+    let (st, r) = post(
+        &s.url("/v1/collections/bx/experiences"),
+        &json!({"experiences": tail.iter().chain([&moved]).collect::<Vec<_>>()}),
+    )
+    .await;
+    assert_eq!(st, 200, "{r}");
+    let gone = data.remove(7);
+    let (st, _) = delete(&s.url(&format!(
+        "/v1/collections/bx/experiences/{}",
+        gone["id"].as_str().unwrap()
+    )))
+    .await;
+    assert_eq!(st, 200);
+    data[4] = moved;
+    data.extend(tail);
+    let u = check_all(&s, &data, "scan of a segment and a memory tail").await;
+    assert!(u.is_empty(), "{u:?}");
+
+    // Dropping an index goes back to reading that field from payloads, with the same answers.
+    let (st, _) = delete(&s.url("/v1/collections/bx/payload-index/weather")).await;
+    assert_eq!(st, 200);
+    let u = check_all(&s, &data, "scan after a drop").await;
+    assert_eq!(u, vec![json!("payload.weather")]);
+    s.stop().await;
+}
+
 #[tokio::test]
 async fn bad_filters_are_400s_naming_the_field() {
     let dir = tempfile::tempdir().unwrap();

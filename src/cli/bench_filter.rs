@@ -1,7 +1,9 @@
 //! `safeauto-db bench filter`: recall@k of filtered ANN queries against exact search, and both
 //! latencies, for range filters that keep 50%, 10%, 1% and 0.1% of the rows (plus the unfiltered
-//! query as the peer). Runs in-process on a temporary database of synthetic BDD-X-shaped rows
-//! whose payload carries `bucket`, a seeded uniform integer in 0..1000.
+//! query as the peer); and, before the index is built, the exact scan of every row with and
+//! without a payload index on the filtered field. Runs in-process on a temporary database of
+//! synthetic BDD-X-shaped rows whose payload carries `bucket`, a seeded uniform integer in
+//! 0..1000.
 
 use std::collections::HashSet;
 use std::time::Instant;
@@ -45,12 +47,82 @@ pub struct BenchFilterArgs {
     /// Leave `bucket` without a payload index (filters then read every indexed row's payload).
     #[arg(long)]
     pub no_payload_index: bool,
+    /// Queries per filter for the scan without an index generation (with and without the
+    /// payload index), which reads every row per query.
+    #[arg(long, default_value_t = 40)]
+    pub scan_queries: usize,
     /// Seed of the synthetic data and the queries.
     #[arg(long, default_value_t = 42)]
     pub seed: u64,
     /// Print the machine-readable report (JSON) instead of the human one.
     #[arg(long)]
     pub json: bool,
+}
+
+/// (label, threshold of `bucket < t`); None is the unfiltered peer.
+const CASES: [(&str, Option<u32>); 5] = [
+    ("none", None),
+    ("50%", Some(500)),
+    ("10%", Some(100)),
+    ("1%", Some(10)),
+    ("0.1%", Some(1)),
+];
+
+/// The exact scan of a collection without an index generation (every row is tail), per filter:
+/// latency without a payload index on `bucket` and, when `indexed`, with one declared (then
+/// dropped again), and whether both gave the same hits.
+fn scan_rows(
+    coll: &safeauto_collection::Collection,
+    queries: &[Query],
+    indexed: bool,
+) -> Result<Vec<Value>, CliError> {
+    let spec = PayloadIndexSpec {
+        field: "bucket".into(),
+        kind: PayloadIndexKind::Integer,
+    };
+    let bar = Progress::new((CASES.len() * queries.len() * 2) as u64, "scan");
+    let run = |filter: &Filter| -> Result<(Vec<f64>, Vec<Vec<String>>), CliError> {
+        let (mut ms, mut hits) = (Vec::new(), Vec::new());
+        for q in queries {
+            let mut q = q.clone();
+            q.filter = filter.clone();
+            let t = Instant::now();
+            let r = coll.query(&q).map_err(CollectionError::from)?;
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+            hits.push(r.hits.into_iter().map(|h| h.id).collect());
+            bar.inc(1);
+        }
+        ms.sort_by(f64::total_cmp);
+        Ok((ms, hits))
+    };
+    let mut rows = Vec::new();
+    for (label, threshold) in CASES {
+        let filter = threshold.map_or_else(Filter::default, bucket_filter);
+        // Warm the embedding cache (and, declared, the payload indexes) outside the timing.
+        if let Some(q) = queries.first() {
+            coll.query(q).map_err(CollectionError::from)?;
+        }
+        let (plain_ms, plain_hits) = run(&filter)?;
+        let mut row = json!({
+            "filter": label,
+            "scan_ms_p50": percentile(&plain_ms, 50.0),
+        });
+        if indexed {
+            coll.create_payload_index(spec.clone())?;
+            if let Some(q) = queries.first() {
+                coll.query(q).map_err(CollectionError::from)?;
+            }
+            let (ix_ms, ix_hits) = run(&filter)?;
+            coll.drop_payload_index(&spec.field)?;
+            row["indexed_scan_ms_p50"] = json!(percentile(&ix_ms, 50.0));
+            row["indexed_over_plain_latency"] =
+                json!(percentile(&ix_ms, 50.0) / percentile(&plain_ms, 50.0).max(1e-9));
+            row["same_hits"] = json!(ix_hits == plain_hits);
+        }
+        rows.push(row);
+    }
+    bar.finish();
+    Ok(rows)
 }
 
 fn bucket_filter(threshold: u32) -> Filter {
@@ -102,6 +174,22 @@ pub fn run(a: BenchFilterArgs) -> Result<(), CliError> {
     coll.upsert(batch)?;
     bar.finish();
     let load_s = t_load.elapsed().as_secs_f64();
+    // The scan below times queries, not a compaction finishing beside them.
+    coll.store().wait_for_compaction();
+    let queries: Vec<Query> = Synth::new(SynthConfig {
+        n: a.queries,
+        seed: a.seed ^ 0x9E37_79B9,
+        video: !a.no_video,
+        id_prefix: "q".into(),
+    })
+    .map(|r| Ok(Query::like(&r.to_experience(&schema)?, &schema, a.k)))
+    .collect::<Result<_, CliError>>()?;
+
+    let scan = scan_rows(
+        &coll,
+        &queries[..a.scan_queries.min(queries.len())],
+        !a.no_payload_index,
+    )?;
     if !a.no_payload_index {
         coll.create_payload_index(PayloadIndexSpec {
             field: "bucket".into(),
@@ -120,23 +208,7 @@ pub fn run(a: BenchFilterArgs) -> Result<(), CliError> {
         .generation()
         .ok_or_else(|| CliError::Other("the index build installed no generation".into()))?;
 
-    let queries: Vec<Query> = Synth::new(SynthConfig {
-        n: a.queries,
-        seed: a.seed ^ 0x9E37_79B9,
-        video: !a.no_video,
-        id_prefix: "q".into(),
-    })
-    .map(|r| Ok(Query::like(&r.to_experience(&schema)?, &schema, a.k)))
-    .collect::<Result<_, CliError>>()?;
-
-    // (label, threshold of `bucket < t`); None is the unfiltered peer.
-    let cases: [(&str, Option<u32>); 5] = [
-        ("none", None),
-        ("50%", Some(500)),
-        ("10%", Some(100)),
-        ("1%", Some(10)),
-        ("0.1%", Some(1)),
-    ];
+    let cases = CASES;
     let bar = Progress::new((cases.len() * queries.len()) as u64, "query");
     let mut rows = Vec::new();
     for (label, threshold) in cases {
@@ -223,6 +295,8 @@ pub fn run(a: BenchFilterArgs) -> Result<(), CliError> {
         "payload_index": !a.no_payload_index,
         "load_seconds": load_s,
         "build_seconds": build_s,
+        "scan_queries": a.scan_queries.min(a.queries),
+        "scan_without_generation": scan,
         "results": rows,
     });
     emit(a.json, &report, || human(&report));
@@ -245,6 +319,23 @@ fn human(r: &Value) -> String {
             row["min_recall"].as_f64().unwrap_or(f64::NAN),
             row["ann_ms_p50"].as_f64().unwrap_or(f64::NAN),
             row["exact_ms_p50"].as_f64().unwrap_or(f64::NAN),
+        ));
+    }
+    s.push_str("without an index generation (exact scan), p50 ms:\nfilter  plain      payload index  ratio  same hits\n");
+    for row in r["scan_without_generation"]
+        .as_array()
+        .into_iter()
+        .flatten()
+    {
+        s.push_str(&format!(
+            "{:<7} {:>9.3} {:>14.3} {:>6.3}  {}\n",
+            row["filter"].as_str().unwrap_or(""),
+            row["scan_ms_p50"].as_f64().unwrap_or(f64::NAN),
+            row["indexed_scan_ms_p50"].as_f64().unwrap_or(f64::NAN),
+            row["indexed_over_plain_latency"]
+                .as_f64()
+                .unwrap_or(f64::NAN),
+            row["same_hits"],
         ));
     }
     s

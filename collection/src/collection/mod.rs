@@ -153,15 +153,16 @@ impl Collection {
 
     /// The embedding cache, brought up to date with the store's state `s`.
     pub(crate) fn cache_for(&self, s: &State) -> Result<RwLockReadGuard<'_, Cache>, EmbedError> {
+        let specs = self.payload_indexes.read().clone();
         {
             let c = self.cache.read();
-            if c.fresh(s) {
+            if c.fresh(s, &specs) {
                 return Ok(c);
             }
         }
         let mut c = self.cache.write();
-        if !c.fresh(s) {
-            c.refresh(&self.store.schema, s)?;
+        if !c.fresh(s, &specs) {
+            c.refresh(&self.store.schema, s, &specs)?;
         }
         Ok(RwLockWriteGuard::downgrade(c))
     }

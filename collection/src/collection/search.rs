@@ -100,7 +100,7 @@ impl Collection {
             let mut unindexed = std::collections::BTreeSet::new();
             if generation.is_none() {
                 if let Some(c) = &q.filter.cond {
-                    unindexed = c.keys();
+                    unindexed = cache.tail.unanswered(c);
                 }
             }
             let (mut cands, answered) = match &generation {
@@ -140,7 +140,20 @@ impl Collection {
             };
             let indexed = cands.len();
             let min_lsn = generation.as_ref().map_or(0, |g| g.build_lsn);
-            cands.extend(scan_cache(&cache, &s, qe, emb.dim(), min_lsn, &q.filter));
+            let tail = q
+                .filter
+                .cond
+                .as_ref()
+                .and_then(|c| cache.tail.candidates(&s, c));
+            cands.extend(scan_cache(
+                &cache,
+                &s,
+                qe,
+                emb.dim(),
+                min_lsn,
+                &q.filter,
+                tail.as_ref(),
+            ));
             let scanned = cands.len() - indexed;
             let hits = select_top(&s, &schema, cands, q);
             out.push(QueryResult {

@@ -5,6 +5,8 @@ use std::sync::Arc;
 
 use safeauto_storage::{Loc, RowRef, Schema, State};
 
+use super::payload_index::PayloadIndexSpec;
+use super::tail_index::TailIndexes;
 use super::REFIT_FRACTION;
 use crate::embedder::{row_vectors, Baseline, EmbedError, EmbedInput, Embedder};
 
@@ -20,6 +22,8 @@ pub(crate) struct Cache {
     pub(crate) segs: HashMap<u64, Arc<Vec<f32>>>,
     pub(crate) mem_epoch: u64,
     pub(crate) mem: Vec<f32>,
+    /// The declared payload indexes over the same rows.
+    pub(crate) tail: TailIndexes,
 }
 
 impl Cache {
@@ -32,6 +36,7 @@ impl Cache {
             segs: HashMap::new(),
             mem_epoch: 0,
             mem: Vec::new(),
+            tail: TailIndexes::empty(),
         }
     }
 
@@ -42,11 +47,12 @@ impl Cache {
         }
     }
 
-    pub(crate) fn fresh(&self, s: &State) -> bool {
+    pub(crate) fn fresh(&self, s: &State, specs: &[PayloadIndexSpec]) -> bool {
         let Some(e) = &self.embedder else {
             return false;
         };
         !self.stale_fit(s)
+            && self.tail.fresh(s, specs, self.min_lsn)
             && self.mem_epoch == s.mem_epoch
             && self.mem.len() == s.mem_rows() * e.dim()
             && s.segments
@@ -54,7 +60,13 @@ impl Cache {
                 .all(|seg| seg.meta.max_lsn <= self.min_lsn || self.segs.contains_key(&seg.id))
     }
 
-    pub(crate) fn refresh(&mut self, schema: &Schema, s: &State) -> Result<(), EmbedError> {
+    pub(crate) fn refresh(
+        &mut self,
+        schema: &Schema,
+        s: &State,
+        specs: &[PayloadIndexSpec],
+    ) -> Result<(), EmbedError> {
+        self.tail.refresh(s, specs, self.min_lsn);
         if self.embedder.is_none() || self.stale_fit(s) {
             self.embedder = Some(Arc::new(Baseline::fit_live(schema, s)));
             self.fitted_rows = s.len();

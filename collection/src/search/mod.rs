@@ -11,6 +11,7 @@ pub(crate) mod cache;
 pub mod filter;
 pub mod payload_index;
 pub(crate) mod scan;
+pub(crate) mod tail_index;
 
 use std::collections::BTreeMap;
 

@@ -2,7 +2,7 @@
 //! and, per index generation, the value -> rows maps that answer filter conditions on them
 //! without reading payloads.
 
-use std::collections::HashMap;
+use std::collections::{BTreeSet, HashMap};
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use safeauto_index::RowFilter;
 use safeauto_storage::{write_atomic, StoreError};
 
-use super::filter::{Cond, PayloadKey, Scalar};
+use super::filter::{Cond, Group, PayloadKey, Scalar};
 use crate::conventions::Payload;
 
 /// The file in the collection directory that lists its payload indexes.
@@ -101,19 +101,36 @@ impl IndexedField {
         key: &PayloadKey,
         rows: impl Iterator<Item = (u32, &'a Payload)>,
     ) -> IndexedField {
-        let mut f = IndexedField {
+        let mut f = IndexedField::new(kind);
+        for (r, p) in rows {
+            f.insert(key, r, p);
+        }
+        f.seal();
+        f
+    }
+
+    /// An empty index, for [`IndexedField::insert`] and [`IndexedField::seal`].
+    pub fn new(kind: PayloadIndexKind) -> IndexedField {
+        IndexedField {
             kind,
             keywords: HashMap::new(),
             numbers: Vec::new(),
-        };
-        for (r, p) in rows {
-            if let Some(v) = key.lookup(p) {
-                f.add(r, v);
-            }
         }
-        f.numbers
+    }
+
+    /// Add the `key` field of row `r`'s payload; not searchable for ranges until
+    /// [`IndexedField::seal`].
+    pub fn insert(&mut self, key: &PayloadKey, r: u32, p: &Payload) {
+        if let Some(v) = key.lookup(p) {
+            self.add(r, v);
+        }
+    }
+
+    /// Sort what was inserted. Stable, so a sorted prefix and a new run are merged, which keeps
+    /// extending a growing memory tail cheap.
+    pub fn seal(&mut self) {
+        self.numbers
             .sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        f
     }
 
     fn add(&mut self, r: u32, v: &serde_json::Value) {
@@ -155,34 +172,50 @@ impl IndexedField {
         }
     }
 
-    fn scalar_rows(&self, s: &Scalar, out: &mut RowFilter) -> bool {
-        match (self.kind, s) {
-            (PayloadIndexKind::Keyword, Scalar::Keyword(k)) => {
+    fn scalar_rows(&self, s: &Scalar, out: &mut RowFilter) {
+        match s {
+            Scalar::Keyword(k) => {
                 for &r in self.keywords.get(k).into_iter().flatten() {
                     out.allow(r);
                 }
-                true
             }
-            (PayloadIndexKind::Integer, Scalar::Integer(i)) => {
+            Scalar::Integer(i) => {
                 let x = *i as f64;
                 self.number_rows(x, true, x, true, out);
-                true
             }
-            _ => false,
+            _ => {}
         }
     }
 
-    /// The rows (of `0..n`) that satisfy `c`, or `None` when this index cannot answer it (a
-    /// range on a keyword index, a string on a numeric one): the caller reads payloads then.
+    /// Whether an index of this kind answers `c` (a range on a keyword index, or a string on a
+    /// numeric one, it does not: payloads are read then).
+    pub fn answers(kind: PayloadIndexKind, c: &Cond) -> bool {
+        let fits = |s: &Scalar| {
+            matches!(
+                (kind, s),
+                (PayloadIndexKind::Keyword, Scalar::Keyword(_))
+                    | (PayloadIndexKind::Integer, Scalar::Integer(_))
+            )
+        };
+        match c {
+            Cond::Match { value, .. } => fits(value),
+            Cond::MatchAny { any, .. } => any.iter().all(fits),
+            Cond::Range { .. } => kind != PayloadIndexKind::Keyword,
+            Cond::Group(_) | Cond::Predicate { .. } | Cond::HasId(_) => false,
+        }
+    }
+
+    /// The rows (of `0..n`) that satisfy `c`, or `None` when this index cannot answer it
+    /// ([`IndexedField::answers`]): the caller reads payloads then.
     pub fn rows(&self, c: &Cond, n: usize) -> Option<RowFilter> {
+        if !Self::answers(self.kind, c) {
+            return None;
+        }
         let mut out = RowFilter::none(n);
         match c {
-            Cond::Match { value, .. } => self.scalar_rows(value, &mut out).then_some(out),
-            Cond::MatchAny { any, .. } => any
-                .iter()
-                .all(|s| self.scalar_rows(s, &mut out))
-                .then_some(out),
-            Cond::Range { bounds, .. } if self.kind != PayloadIndexKind::Keyword => {
+            Cond::Match { value, .. } => self.scalar_rows(value, &mut out),
+            Cond::MatchAny { any, .. } => any.iter().for_each(|s| self.scalar_rows(s, &mut out)),
+            Cond::Range { bounds, .. } => {
                 let (lo, lo_incl) = match (bounds.gt, bounds.gte) {
                     (Some(a), Some(b)) if a >= b => (a, false),
                     (_, Some(b)) => (b, true),
@@ -196,11 +229,135 @@ impl IndexedField {
                     (None, None) => (f64::INFINITY, true),
                 };
                 self.number_rows(lo, lo_incl, hi, hi_incl, &mut out);
-                Some(out)
             }
-            _ => None,
+            Cond::Group(_) | Cond::Predicate { .. } | Cond::HasId(_) => return None,
+        }
+        Some(out)
+    }
+}
+
+/// What the payload indexes alone say about which rows pass a filter group.
+enum Narrowed {
+    /// Exactly these rows pass.
+    Exact(RowFilter),
+    /// Every row that passes is among these (some condition had no index to answer it).
+    Superset(RowFilter),
+    /// No index narrowed anything.
+    Any,
+}
+
+/// Rows of `0..n` that may pass `g`, read from the payload indexes alone (`index_of` gives the
+/// index of a dotted field, if there is one): a superset of the rows that pass, since conditions
+/// no index answers keep every row; `None` when no index narrows anything. The caller still checks
+/// each candidate against the whole filter, so only the rows left out are decided here.
+pub fn candidate_rows<'a>(
+    g: &Group,
+    n: usize,
+    index_of: &dyn Fn(&str) -> Option<&'a IndexedField>,
+) -> Option<RowFilter> {
+    match narrow_group(g, n, index_of) {
+        Narrowed::Exact(f) | Narrowed::Superset(f) => Some(f),
+        Narrowed::Any => None,
+    }
+}
+
+fn narrow_group<'a>(
+    g: &Group,
+    n: usize,
+    index_of: &dyn Fn(&str) -> Option<&'a IndexedField>,
+) -> Narrowed {
+    let mut acc: Option<RowFilter> = None;
+    let mut exact = true;
+    let mut meet = |f: RowFilter| match &mut acc {
+        Some(a) => a.intersect_with(&f),
+        None => acc = Some(f),
+    };
+    for c in &g.must {
+        match narrow_cond(c, n, index_of) {
+            Narrowed::Exact(f) => meet(f),
+            Narrowed::Superset(f) => {
+                meet(f);
+                exact = false;
+            }
+            Narrowed::Any => exact = false,
         }
     }
+    if !g.should.is_empty() {
+        let mut any = RowFilter::none(n);
+        let mut known = true;
+        for c in &g.should {
+            match narrow_cond(c, n, index_of) {
+                Narrowed::Exact(f) => any.union_with(&f),
+                Narrowed::Superset(f) => {
+                    any.union_with(&f);
+                    exact = false;
+                }
+                Narrowed::Any => {
+                    known = false;
+                    break;
+                }
+            }
+        }
+        if known {
+            meet(any);
+        } else {
+            exact = false;
+        }
+    }
+    for c in &g.must_not {
+        // Only an exact answer can be turned into the rows to keep.
+        match narrow_cond(c, n, index_of) {
+            Narrowed::Exact(f) => meet(f.complement()),
+            Narrowed::Superset(_) | Narrowed::Any => exact = false,
+        }
+    }
+    match (acc, exact) {
+        (Some(f), true) => Narrowed::Exact(f),
+        (Some(f), false) => Narrowed::Superset(f),
+        (None, true) => Narrowed::Exact(RowFilter::all(n)),
+        (None, false) => Narrowed::Any,
+    }
+}
+
+fn narrow_cond<'a>(
+    c: &Cond,
+    n: usize,
+    index_of: &dyn Fn(&str) -> Option<&'a IndexedField>,
+) -> Narrowed {
+    let key = match c {
+        Cond::Group(g) => return narrow_group(g, n, index_of),
+        Cond::Predicate { .. } | Cond::HasId(_) => return Narrowed::Any,
+        Cond::Match { key, .. } | Cond::MatchAny { key, .. } | Cond::Range { key, .. } => key,
+    };
+    match index_of(&key.field()).and_then(|ix| ix.rows(c, n)) {
+        Some(f) => Narrowed::Exact(f),
+        None => Narrowed::Any,
+    }
+}
+
+/// Payload keys of `g` (as filters name them) whose conditions no index of `specs` answers: the
+/// fields a filter reads from payloads.
+pub fn unanswered_keys(g: &Group, specs: &[PayloadIndexSpec]) -> BTreeSet<String> {
+    fn walk(g: &Group, specs: &[PayloadIndexSpec], out: &mut BTreeSet<String>) {
+        for c in g.must.iter().chain(&g.should).chain(&g.must_not) {
+            match c {
+                Cond::Group(g) => walk(g, specs, out),
+                Cond::Predicate { .. } | Cond::HasId(_) => {}
+                Cond::Match { key, .. } | Cond::MatchAny { key, .. } | Cond::Range { key, .. } => {
+                    let field = key.field();
+                    if !specs
+                        .iter()
+                        .any(|sp| sp.field == field && IndexedField::answers(sp.kind, c))
+                    {
+                        out.insert(key.key());
+                    }
+                }
+            }
+        }
+    }
+    let mut out = BTreeSet::new();
+    walk(g, specs, &mut out);
+    out
 }
 
 #[cfg(test)]
@@ -295,6 +452,92 @@ mod tests {
             },
         };
         assert!(words.rows(&range, 50).is_none());
+    }
+
+    /// What the indexes alone can say: exact where every condition is indexed, a superset where
+    /// one is not, and nothing from a `must_not` whose answer is only a superset.
+    #[test]
+    fn candidate_rows_keep_every_row_that_may_pass() {
+        let payloads: Vec<Payload> = (0..40)
+            .map(|i| {
+                parse_payload(&format!(
+                    r#"{{"n": {i}, "w": "{}"}}"#,
+                    if i % 4 == 0 { "rain" } else { "sun" }
+                ))
+            })
+            .collect();
+        let key = |k: &str| PayloadKey {
+            path: vec![k.to_string()],
+        };
+        let rows = || payloads.iter().enumerate().map(|(i, p)| (i as u32, p));
+        let n = IndexedField::build(PayloadIndexKind::Integer, &key("n"), rows());
+        let w = IndexedField::build(PayloadIndexKind::Keyword, &key("w"), rows());
+        let index_of = |f: &str| match f {
+            "n" => Some(&n),
+            "w" => Some(&w),
+            _ => None,
+        };
+        let rain = Cond::Match {
+            key: key("w"),
+            value: Scalar::Keyword("rain".into()),
+        };
+        let above_10 = Cond::Range {
+            key: key("n"),
+            bounds: Bounds {
+                gt: Some(10.0),
+                ..Bounds::default()
+            },
+        };
+        let pred = Cond::Predicate {
+            name: "StopSign".into(),
+            bits: vec![1],
+        };
+        let got =
+            |g: Group| candidate_rows(&g, 40, &index_of).map(|f| f.iter().collect::<Vec<_>>());
+        // rain and not above 10: exactly 0, 4, 8.
+        assert_eq!(
+            got(Group {
+                must: vec![rain.clone()],
+                must_not: vec![above_10.clone()],
+                ..Group::default()
+            }),
+            Some(vec![0, 4, 8])
+        );
+        // An unindexed condition beside an indexed one: the indexed one still narrows.
+        let g = Group {
+            must: vec![rain.clone(), pred.clone()],
+            ..Group::default()
+        };
+        assert_eq!(got(g).map(|v| v.len()), Some(10));
+        // `must_not` of that group is not the complement of a superset: nothing is ruled out.
+        let g = Group {
+            must_not: vec![Cond::Group(Group {
+                must: vec![rain.clone(), pred.clone()],
+                ..Group::default()
+            })],
+            ..Group::default()
+        };
+        assert_eq!(got(g), None);
+        // `should` with one unindexed branch rules nothing out; with all indexed, the union.
+        let g = Group {
+            should: vec![rain.clone(), pred],
+            ..Group::default()
+        };
+        assert_eq!(got(g), None);
+        let g = Group {
+            should: vec![rain, above_10],
+            ..Group::default()
+        };
+        assert_eq!(got(g).map(|v| v.len()), Some(10 + 29 - 7));
+        // A field without an index narrows nothing.
+        let g = Group {
+            must: vec![Cond::Match {
+                key: key("other"),
+                value: Scalar::Keyword("x".into()),
+            }],
+            ..Group::default()
+        };
+        assert_eq!(got(g), None);
     }
 
     #[test]

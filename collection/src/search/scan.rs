@@ -7,12 +7,39 @@ use safeauto_storage::{Loc, Schema, State};
 
 use super::cache::Cache;
 use super::filter::RowView;
+use super::tail_index::TailCandidates;
 use super::{Filter, Hit, Query};
 use crate::conventions::parse_payload;
 use crate::embedder::row_vectors;
-use safeauto_index::kernel::scores_into;
+use safeauto_index::kernel::{dot, scores_into};
+use safeauto_index::RowFilter;
 
-/// Exact scores of cached rows written after `min_lsn` that pass the cheap filters.
+/// Scores of the rows of `m` (row-major, `dim` wide) that `allow` keeps (every row without it),
+/// as (row, score). A sparse `allow` scores only its rows; otherwise one tight pass over the whole
+/// matrix is cheaper than picking rows out of it.
+fn scored(m: &[f32], dim: usize, qe: &[f32], allow: Option<&RowFilter>) -> Vec<(usize, f32)> {
+    let rows = m.len() / dim;
+    match allow {
+        Some(a) if a.count() * 4 < rows => a
+            .iter()
+            .map(|r| r as usize)
+            .filter(|&r| r < rows)
+            .map(|r| (r, dot(&m[r * dim..(r + 1) * dim], qe)))
+            .collect(),
+        _ => {
+            let mut scores = vec![0f32; rows];
+            scores_into(m, dim, qe, &mut scores);
+            scores
+                .into_iter()
+                .enumerate()
+                .filter(|&(r, _)| allow.is_none_or(|a| a.contains(r as u32)))
+                .collect()
+        }
+    }
+}
+
+/// Exact scores of cached rows written after `min_lsn` that pass the cheap filters and that the
+/// payload indexes (`tail`) do not rule out.
 pub(crate) fn scan_cache(
     cache: &Cache,
     s: &State,
@@ -20,7 +47,9 @@ pub(crate) fn scan_cache(
     dim: usize,
     min_lsn: u64,
     f: &Filter,
+    tail: Option<&TailCandidates>,
 ) -> Vec<(f32, Loc)> {
+    let dim = dim.max(1);
     let excluded: HashSet<Loc> = f.exclude_ids.iter().filter_map(|id| s.loc(id)).collect();
     let must = f.must_have.as_deref();
     let passes_bits = |bits: &[u64]| {
@@ -35,11 +64,8 @@ pub(crate) fn scan_cache(
         let Some(m) = cache.segs.get(&seg.id) else {
             continue;
         };
-        cands.reserve(seg.rows());
-        // Score every row in one tight pass over the matrix, then apply the filters.
-        let mut scores = vec![0f32; m.len() / dim.max(1)];
-        scores_into(m, dim.max(1), qe, &mut scores);
-        for (r, &score) in scores.iter().enumerate() {
+        let allow = tail.and_then(|t| t.segs.get(&seg.id));
+        for (r, score) in scored(m, dim, qe, allow) {
             if !s.seg_row_live(si, r) || (min_lsn > 0 && seg.lsn_of(r) <= min_lsn) {
                 continue;
             }
@@ -56,10 +82,9 @@ pub(crate) fn scan_cache(
             cands.push((score, loc));
         }
     }
-    let mem_rows = s.mem_rows().min(cache.mem.len() / dim.max(1));
-    let mut scores = vec![0f32; mem_rows];
-    scores_into(&cache.mem[..mem_rows * dim], dim.max(1), qe, &mut scores);
-    for (i, &score) in scores.iter().enumerate() {
+    let mem_rows = s.mem_rows().min(cache.mem.len() / dim);
+    let allow = tail.and_then(|t| t.mem.as_ref());
+    for (i, score) in scored(&cache.mem[..mem_rows * dim], dim, qe, allow) {
         if !s.mem_live(i) {
             continue;
         }
