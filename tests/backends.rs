@@ -695,6 +695,43 @@ async fn scenario_restart_reopens_the_backend(b: &Backend) {
     cleanup(s, b).await;
 }
 
+async fn scenario_drop_removes_the_collection_everywhere(b: &Backend) {
+    let (dir, s) = with_collection(b, "drop").await;
+    let ing = s.url("/v1/collections/bx/experiences");
+    let (st, r) = post(&ing, &json!({"experiences": (0..20).map(|i| exp(&format!("e{i}"), i as f64 * 0.3, &["HCSKeep"], "v")).collect::<Vec<_>>()})).await;
+    assert_eq!(st, 200, "{b:?}: {r}");
+    let info = get(&s.url("/v1/collections/bx")).await.1;
+    let (st, r) = delete(&s.url("/v1/collections/bx")).await;
+    assert_eq!((st, &r["dropped"]), (200, &json!("bx")), "{b:?}: {r}");
+    assert_eq!(get(&s.url("/v1/collections/bx")).await.0, 404, "{b:?}");
+    let one = json!({"experiences": [exp("z", 1.0, &[], "v")]});
+    assert_eq!(post(&ing, &one).await.0, 404, "{b:?}");
+    let (_, list) = get(&s.url("/v1/collections")).await;
+    assert!(!list.to_string().contains("\"bx\""), "{b:?}: {list}");
+    assert!(!dir.path().join("collections/bx").exists(), "{b:?}");
+    if let Backend::Milvus { url } = b {
+        // Nothing of it is left in Milvus: neither the alias nor a generation.
+        let alias = info["backend"]["collection"].as_str().unwrap().to_string();
+        let c = safeauto_milvus::MilvusClient::connect(url, Default::default())
+            .await
+            .unwrap();
+        assert!(!c.exists(&alias).await.unwrap(), "alias {alias} survived");
+        let left: Vec<String> = c
+            .list_collections()
+            .await
+            .unwrap()
+            .into_iter()
+            .filter(|n| n.starts_with(&format!("{alias}_g")))
+            .collect();
+        assert!(left.is_empty(), "generations survived: {left:?}");
+    }
+    // Dropping it again is a 404; the name is free for a new, empty collection.
+    assert_eq!(delete(&s.url("/v1/collections/bx")).await.0, 404, "{b:?}");
+    create(&s, b, "drop_again").await;
+    assert_eq!(count(&s).await, 0, "{b:?}");
+    cleanup(s, b).await;
+}
+
 macro_rules! on_every_backend {
     ($($name:ident => $scenario:ident),* $(,)?) => {$(
         #[tokio::test]
@@ -716,6 +753,7 @@ on_every_backend!(
     train_and_choose_the_embedder => scenario_train_and_choose_the_embedder,
     verify_prompt_and_drive => scenario_verify_prompt_and_drive,
     restart_reopens_the_backend => scenario_restart_reopens_the_backend,
+    drop_removes_the_collection_everywhere => scenario_drop_removes_the_collection_everywhere,
 );
 
 // ---- Milvus-specific: what a client sees when Milvus is down, silent or misconfigured.

@@ -180,6 +180,9 @@ impl Service {
     /// but not yet open).
     pub fn backend(&self, name: &str) -> Result<Arc<dyn Backend>, CollectionError> {
         let name = &self.resolve(name);
+        if self.dropping.lock().contains(name) {
+            return Err(StoreError::NotFound(name.to_string()).into());
+        }
         if let Some(c) = self.remote.read().get(name) {
             return Ok(c.clone());
         }

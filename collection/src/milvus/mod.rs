@@ -279,6 +279,38 @@ impl MilvusCollection {
         &self.alias
     }
 
+    /// The local directory's store (schema, lock, models, `backend.json`).
+    pub(crate) fn store(&self) -> &Arc<Store> {
+        &self.store
+    }
+
+    /// Remove what the collection holds in Milvus: the alias first (so no reader reaches a
+    /// generation being dropped), then every generation (`{alias}_g{n}`). Missing ones are
+    /// skipped, so a drop cut short by a crash finishes when it is asked again.
+    pub(crate) fn drop_remote(&self) -> Result<(), CollectionError> {
+        let _w = self.writes.lock();
+        let (c, alias) = (self.client.clone(), self.alias.clone());
+        bridge::run(async move {
+            if c.exists(&alias).await? {
+                c.drop_alias(&alias).await?;
+            }
+            let prefix = format!("{alias}_g");
+            for name in c.list_collections().await? {
+                let generation = name
+                    .strip_prefix(&prefix)
+                    .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
+                if generation {
+                    c.drop_collection(&name).await?;
+                }
+            }
+            Ok::<(), MilvusError>(())
+        })?;
+        *self.current.write() = None;
+        *self.pending.lock() = None;
+        tracing::info!(collection = %self.store.name, alias = %self.alias, "dropped its Milvus collections");
+        Ok(())
+    }
+
     pub(crate) fn current(&self) -> Option<Arc<Generation>> {
         self.current.read().clone()
     }

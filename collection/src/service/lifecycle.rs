@@ -15,6 +15,7 @@ use safeauto_storage::{DropError, StoreError};
 use super::Service;
 use crate::collection::Collection;
 use crate::error::CollectionError;
+use crate::milvus::MilvusCollection;
 
 /// How long a drop waits for in-flight requests and cancelled jobs on the collection to end.
 pub const DROP_WAIT: Duration = Duration::from_secs(10);
@@ -119,14 +120,9 @@ impl Service {
             }
             .into());
         }
-        if self.remote.read().contains_key(name) {
-            return Err(CollectionError::NotEmbedded {
-                collection: name.to_string(),
-                what: "dropping",
-            }
-            .into());
-        }
-        let known = self.collections.read().contains_key(name)
+        let remote = self.remote_for_drop(name)?;
+        let known = remote.is_some()
+            || self.collections.read().contains_key(name)
             || self.failed.read().contains_key(name)
             || self.db.list()?.iter().any(|n| n == name);
         if !known {
@@ -154,9 +150,18 @@ impl Service {
                 self.jobs.running_for(name)
             )));
         }
+        if let Some(m) = &remote {
+            // The map and `remote` hold it; anything more is a request still running.
+            if !wait_until(deadline, || Arc::strong_count(m) <= 2) {
+                return Err(busy("requests on it are still running".into()));
+            }
+            // The remote part goes first: a drop that fails here (Milvus down) changes nothing
+            // here and can be asked again; the local directory alone would not find it again.
+            m.drop_remote()?;
+            self.remote.write().remove(name);
+        }
         let open = self.collections.read().get(name).cloned();
         if let Some(c) = &open {
-            // The map and `open` hold it; anything more is a request still running.
             if !wait_until(deadline, || Arc::strong_count(c) <= 2) {
                 return Err(busy("requests on it are still running".into()));
             }
@@ -168,8 +173,9 @@ impl Service {
         let held = c
             .as_ref()
             .map(|c| Arc::downgrade(c.store()))
+            .or_else(|| remote.as_ref().map(|m| Arc::downgrade(m.store())))
             .or_else(|| store.as_ref().map(Arc::downgrade));
-        drop((c, store));
+        drop((c, store, remote));
         if let Some(w) = held {
             // The store's LOCK is released with its last handle.
             if !wait_until(deadline, || w.strong_count() == 0) {
@@ -179,6 +185,26 @@ impl Service {
         self.db.drop_collection(name)?;
         tracing::info!(collection = name, cancelled_jobs = cancelled, "dropped");
         Ok(())
+    }
+
+    /// The Milvus-backed collection `name` is, opened if it is on disk but not yet open (so its
+    /// Milvus collections are never left behind by removing only the directory); `None` for an
+    /// embedded one.
+    fn remote_for_drop(
+        &self,
+        name: &str,
+    ) -> Result<Option<Arc<MilvusCollection>>, CollectionError> {
+        if let Some(m) = self.remote.read().get(name) {
+            return Ok(Some(m.clone()));
+        }
+        if !crate::milvus::is_milvus_dir(&self.db.collection_dir(name)) {
+            return Ok(None);
+        }
+        match self.open_collection(name) {
+            Err(CollectionError::NotEmbedded { .. }) => Ok(self.remote.read().get(name).cloned()),
+            Err(e) => Err(e),
+            Ok(_) => Ok(None),
+        }
     }
 
     fn snapshots_dir(&self, collection: &str) -> PathBuf {

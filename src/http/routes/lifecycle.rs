@@ -25,8 +25,9 @@ pub fn routes() -> OpenApiRouter<AppState> {
     responses(
         (status = 200, description = "Dropped", body = Dropped),
         (status = 404, description = "No such collection", body = Error),
-        (status = 409, description = "An alias names it (`collection_aliased`), requests did not finish within 10 s (`collection_busy`), or the backend does not drop", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
+        (status = 409, description = "An alias names it (`collection_aliased`), requests did not finish within 10 s (`collection_busy`)", body = Error),
+        (status = 502, description = "A Milvus-backed collection: Milvus refused to drop its collections (nothing changed here; ask again)", body = Error),
+        (status = 503, description = "The collection did not open, or (Milvus-backed) Milvus is unreachable: nothing changed, ask again", body = Error),
     ))]
 async fn drop_collection(
     State(st): State<AppState>,
