@@ -732,6 +732,97 @@ async fn scenario_drop_removes_the_collection_everywhere(b: &Backend) {
     cleanup(s, b).await;
 }
 
+/// The general filter (`must` / `should` / `must_not` of match, match.any, range, predicate,
+/// has_id and nested groups) answers on this backend exactly as on an embedded collection holding
+/// the same rows (whose answers `tests/filters.rs` checks against brute force).
+async fn scenario_general_filters_answer_as_the_embedded_store(b: &Backend) {
+    let (_d, s) = with_collection(b, "filters").await;
+    let r = post(
+        &s.url("/v1/collections"),
+        &json!({"name": "reference", "schema": "bddx"}),
+    )
+    .await;
+    assert_eq!(r.0, 201, "{}", r.1);
+    let preds = ["SolidRedLight", "StopSign", "HCSStop", "HCSRight"];
+    let weather = ["rain", "sun", "fog"];
+    let rows: Vec<Value> = (0..90)
+        .map(|i| {
+            let p: Vec<&str> = preds
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| (i / (j + 1)) % 2 == 0)
+                .map(|(_, p)| *p)
+                .collect();
+            let mut e = exp(&format!("f{i}"), (i % 17) as f64 * 0.7, &p, "v");
+            let mut payload = json!({
+                "n": i % 50,
+                "speed": (i * 7 % 30) as f64 + 0.5,
+                "tags": [format!("t{}", i % 5), "all"],
+                "next": {"lane": i % 3},
+            });
+            // Some rows lack the field: must_not keeps them, match and range drop them.
+            if i % 10 != 3 {
+                payload["weather"] = json!(weather[i % 3]);
+            }
+            e["payload"] = payload;
+            e
+        })
+        .collect();
+    for c in ["bx", "reference"] {
+        let (st, r) = post(
+            &s.url(&format!("/v1/collections/{c}/experiences")),
+            &json!({ "experiences": rows }),
+        )
+        .await;
+        assert_eq!(st, 200, "{b:?} {c}: {r}");
+    }
+    let filters = [
+        json!({"must": [{"key": "payload.weather", "match": {"value": "rain"}}]}),
+        json!({"must": [{"key": "payload.n", "match": {"any": [3, 7, 11, 40]}}]}),
+        json!({"must": [{"key": "payload.weather", "match": {"any": ["fog", "sun"]}}]}),
+        json!({"must": [{"key": "payload.speed", "range": {"gte": 5.0, "lt": 12.5}}]}),
+        json!({"must": [{"key": "payload.n", "range": {"gt": 45}}]}),
+        json!({"must": [{"predicate": "SolidRedLight"}]}),
+        json!({"must": [{"has_id": ["f3", "f17", "f89", "nope"]}]}),
+        json!({"must": [{"key": "payload.tags", "match": {"value": "t2"}}]}),
+        json!({"must": [{"key": "payload.tags", "match": {"any": ["t1", "t4"]}}]}),
+        json!({"must": [{"key": "payload.next.lane", "match": {"value": 1}}]}),
+        json!({"must_not": [{"key": "payload.weather", "match": {"value": "rain"}}]}),
+        json!({"should": [
+            {"key": "payload.weather", "match": {"value": "fog"}},
+            {"predicate": "StopSign"}
+        ]}),
+        json!({
+            "must": [
+                {"key": "payload.n", "range": {"lte": 30}},
+                {"should": [
+                    {"key": "payload.weather", "match": {"value": "sun"}},
+                    {"must": [{"predicate": "HCSStop"}], "must_not": [{"key": "payload.speed", "range": {"gt": 20}}]}
+                ]}
+            ],
+            "must_not": [{"predicate": "HCSRight"}],
+            "must_have": ["StopSign"],
+            "exclude_ids": ["f0"]
+        }),
+    ];
+    for (i, f) in filters.iter().enumerate() {
+        let body = q(1.0, &[], json!({"k": 1000, "filter": f}));
+        let (st, got) = post(&s.url("/v1/collections/bx/query"), &body).await;
+        assert_eq!(st, 200, "{b:?}: filter {i}: {got}");
+        let (st, want) = post(&s.url("/v1/collections/reference/query"), &body).await;
+        assert_eq!(st, 200, "reference: filter {i}: {want}");
+        let want = sorted(ids(&want));
+        assert!(
+            !want.is_empty() && want.len() < rows.len(),
+            "filter {i} keeps {} rows",
+            want.len()
+        );
+        assert_eq!(sorted(ids(&got)), want, "{b:?}: filter {i}: {f}");
+        assert!(got["filter"]["unindexed_fields"].is_array(), "{got}");
+    }
+    cleanup(s, b).await;
+}
+
 macro_rules! on_every_backend {
     ($($name:ident => $scenario:ident),* $(,)?) => {$(
         #[tokio::test]
@@ -754,6 +845,7 @@ on_every_backend!(
     verify_prompt_and_drive => scenario_verify_prompt_and_drive,
     restart_reopens_the_backend => scenario_restart_reopens_the_backend,
     drop_removes_the_collection_everywhere => scenario_drop_removes_the_collection_everywhere,
+    general_filters_answer_as_the_embedded_store => scenario_general_filters_answer_as_the_embedded_store,
 );
 
 // ---- Milvus-specific: what a client sees when Milvus is down, silent or misconfigured.

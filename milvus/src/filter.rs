@@ -125,6 +125,11 @@ pub enum Expr {
     Cmp(Field, CmpOp, Literal),
     In(Field, Vec<Literal>),
     NotIn(Field, Vec<Literal>),
+    /// The JSON array at a payload path holds the value (`json_contains`; false for a row whose
+    /// value there is not an array).
+    JsonContains(Field, Literal),
+    /// The JSON array at a payload path holds one of the values (`json_contains_any`).
+    JsonContainsAny(Field, Vec<Literal>),
     /// The row has every listed predicate bit.
     HasAll(Vec<u16>),
     /// The row has at least one listed predicate bit.
@@ -227,6 +232,42 @@ impl Expr {
                     write_literal(lit, out)?;
                 }
                 out.push_str("])");
+            }
+            Expr::JsonContains(field, lit) => {
+                let Field::Payload(_) = field else {
+                    return Err(FilterError::TypeMismatch {
+                        field: field_label(field),
+                        message: "json_contains needs a payload path".into(),
+                    });
+                };
+                check_literal(field, None, lit, false)?;
+                out.push_str("(json_contains(");
+                write_field(field, out)?;
+                out.push_str(", ");
+                write_literal(lit, out)?;
+                out.push_str("))");
+            }
+            Expr::JsonContainsAny(field, lits) => {
+                let Field::Payload(_) = field else {
+                    return Err(FilterError::TypeMismatch {
+                        field: field_label(field),
+                        message: "json_contains_any needs a payload path".into(),
+                    });
+                };
+                if lits.is_empty() {
+                    return Expr::In(Field::Id, vec![]).write(spec, out);
+                }
+                out.push_str("(json_contains_any(");
+                write_field(field, out)?;
+                out.push_str(", [");
+                for (i, lit) in lits.iter().enumerate() {
+                    check_literal(field, None, lit, false)?;
+                    if i > 0 {
+                        out.push_str(", ");
+                    }
+                    write_literal(lit, out)?;
+                }
+                out.push_str("]))");
             }
             Expr::HasAll(bits) | Expr::HasAny(bits) => {
                 if bits.is_empty() {

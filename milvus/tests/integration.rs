@@ -61,6 +61,25 @@ fn compare(row: &Row, field: &Field, lit: &Literal) -> Option<std::cmp::Ordering
     }
 }
 
+/// `json_contains(_any)`: the payload value is an array with an element equal to a literal.
+fn array_holds_any(row: &Row, f: &Field, lits: &[Literal]) -> bool {
+    let Field::Payload(path) = f else {
+        return false;
+    };
+    let Some(Value::Array(items)) = lookup(&row.payload, path) else {
+        return false;
+    };
+    items.iter().any(|x| {
+        lits.iter().any(|l| match (x, l) {
+            (Value::String(a), Literal::Str(b)) => a == b,
+            (Value::Bool(a), Literal::Bool(b)) => a == b,
+            (Value::Number(a), Literal::Int(b)) => a.as_f64() == Some(*b as f64),
+            (Value::Number(a), Literal::Float(b)) => a.as_f64() == Some(*b),
+            _ => false,
+        })
+    })
+}
+
 fn eval(e: &Expr, row: &Row) -> bool {
     use std::cmp::Ordering::*;
     match e {
@@ -78,6 +97,8 @@ fn eval(e: &Expr, row: &Row) -> bool {
         },
         Expr::In(f, lits) => lits.iter().any(|l| compare(row, f, l) == Some(Equal)),
         Expr::NotIn(f, lits) => !lits.iter().any(|l| compare(row, f, l) == Some(Equal)),
+        Expr::JsonContains(f, lit) => array_holds_any(row, f, std::slice::from_ref(lit)),
+        Expr::JsonContainsAny(f, lits) => array_holds_any(row, f, lits),
         Expr::HasAll(bits) => bits.iter().all(|b| row.predicates.contains(b)),
         Expr::HasAny(bits) => bits.iter().any(|b| row.predicates.contains(b)),
         Expr::And(v) => v.iter().all(|x| eval(x, row)),
@@ -165,6 +186,22 @@ fn filter_cases() -> Vec<(&'static str, Expr)> {
         ("has id", Expr::has_id(&["r0005", "r0010", "missing"])),
         ("lsn >=", Expr::Cmp(Field::Lsn, CmpOp::Ge, Literal::Int(30))),
         ("empty or", Expr::Or(vec![])),
+        (
+            "json contains",
+            Expr::JsonContains(Field::payload("tags"), "t1".into()),
+        ),
+        (
+            "json contains any",
+            Expr::JsonContainsAny(Field::payload("tags"), vec!["t0".into(), "t3".into()]),
+        ),
+        (
+            "json contains of a number",
+            Expr::JsonContains(Field::payload("tags"), Literal::Int(7)),
+        ),
+        (
+            "json contains on a value that is not an array",
+            Expr::JsonContains(Field::payload("split"), "train".into()),
+        ),
     ]
 }
 

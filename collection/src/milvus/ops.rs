@@ -18,7 +18,7 @@ use crate::collection::{Collection, CollectionInfo};
 use crate::conventions::PayloadConventions;
 use crate::error::CollectionError;
 use crate::models;
-use crate::search::{Answered, Query, QueryResult, SearchError, DEFAULT_EF};
+use crate::search::{Answered, FilterReport, Query, QueryResult, SearchError, DEFAULT_EF};
 use crate::train::{self, TrainOutcome, TrainRequest, TrainShape};
 
 /// The beam of an `exact` query. Milvus searches its HNSW index only, so an exact query searches
@@ -138,7 +138,10 @@ impl MilvusCollection {
                     scanned: 0,
                     answered: Answered::Milvus,
                     generation: Some(g.number),
-                    filter: None,
+                    // Milvus 2.3 has no index on JSON fields: it reads every payload key named.
+                    filter: qs[i].filter.cond.as_ref().map(|c| FilterReport {
+                        unindexed_fields: c.keys().into_iter().collect(),
+                    }),
                 });
             }
         }

@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use serde_json::Value;
 
-use safeauto_milvus::filter::PathSeg;
+use safeauto_milvus::filter::{CmpOp, PathSeg};
 use safeauto_milvus::{
     CollectionSpec, Expr, Field, Fields, Literal, Row, Scalar, ScalarKind, MAX_ARRAY, MAX_VARCHAR,
 };
@@ -14,6 +14,7 @@ use safeauto_storage::{Experience, FieldError, Schema};
 
 use crate::conventions::{parse_payload, Payload};
 use crate::embedder::{Baseline, EmbedError, EmbedInput, Embedder};
+use crate::search::filter::{Cond, Group, PayloadKey, Scalar as FilterScalar};
 use crate::search::{Filter, Hit};
 
 /// Where an experience's `text_embedding` rides in the Milvus payload (its dimension is free,
@@ -278,14 +279,10 @@ pub(crate) fn to_hit(h: safeauto_milvus::Hit, schema: &Schema, with_vectors: boo
 /// (`queries[3]` in a batch): a payload value Milvus cannot compare (null, arrays, objects) or a
 /// key it cannot address.
 pub(crate) fn filter_expr(f: &Filter, spec: &CollectionSpec, at: &str) -> Result<Expr, FieldError> {
-    if f.cond.as_ref().is_some_and(|g| !g.is_empty()) {
-        return Err(FieldError::new(
-            "unsupported_filter",
-            join(at, "filter.must"),
-            "milvus: must/should/must_not filters need the embedded store",
-        ));
-    }
     let mut e = Expr::All;
+    if let Some(g) = f.cond.as_ref().filter(|g| !g.is_empty()) {
+        e = e.and(group_expr(g, spec, &join(at, "filter"))?);
+    }
     if !f.exclude_ids.is_empty() {
         e = e.and(Expr::exclude_ids(&f.exclude_ids));
     }
@@ -318,6 +315,82 @@ pub(crate) fn filter_expr(f: &Filter, spec: &CollectionSpec, at: &str) -> Result
     e.render(spec).map_err(|err| {
         FieldError::new("unsupported_filter", join(at, "filter"), err.to_string())
     })?;
+    Ok(e)
+}
+
+/// A `must` / `should` / `must_not` group as a Milvus expression, read as the embedded store reads
+/// it (`search::filter`). Each condition is rendered on its own first, so an error names it
+/// (`filter.must[2]`).
+fn group_expr(g: &Group, spec: &CollectionSpec, at: &str) -> Result<Expr, FieldError> {
+    let list = |conds: &[Cond], name: &str| -> Result<Vec<Expr>, FieldError> {
+        conds
+            .iter()
+            .enumerate()
+            .map(|(i, c)| cond_expr(c, spec, &join(at, &format!("{name}[{i}]"))))
+            .collect()
+    };
+    let mut parts = list(&g.must, "must")?;
+    if !g.should.is_empty() {
+        parts.push(Expr::Or(list(&g.should, "should")?));
+    }
+    // Milvus makes a comparison on a key a row lacks false, so `not` keeps such rows, as a
+    // payload scan does.
+    parts.extend(list(&g.must_not, "must_not")?.into_iter().map(Expr::not));
+    Ok(Expr::And(parts))
+}
+
+fn scalar_literal(s: &FilterScalar) -> Literal {
+    match s {
+        FilterScalar::Keyword(k) => Literal::Str(k.clone()),
+        FilterScalar::Integer(i) => Literal::Int(*i),
+        FilterScalar::Bool(b) => Literal::Bool(*b),
+    }
+}
+
+fn cond_expr(c: &Cond, spec: &CollectionSpec, at: &str) -> Result<Expr, FieldError> {
+    let path = |key: &PayloadKey| {
+        Field::Payload(key.path.iter().map(|k| PathSeg::Key(k.clone())).collect())
+    };
+    let e = match c {
+        Cond::Group(g) => return group_expr(g, spec, at),
+        // The value itself, or (an array field) one of its elements.
+        Cond::Match { key, value } => {
+            let lit = scalar_literal(value);
+            Expr::Or(vec![
+                Expr::eq(path(key), lit.clone()),
+                Expr::JsonContains(path(key), lit),
+            ])
+        }
+        Cond::MatchAny { key, any } => {
+            let lits: Vec<Literal> = any.iter().map(scalar_literal).collect();
+            Expr::Or(vec![
+                Expr::In(path(key), lits.clone()),
+                Expr::JsonContainsAny(path(key), lits),
+            ])
+        }
+        Cond::Range { key, bounds } => {
+            let mut parts = Vec::new();
+            for (op, b) in [
+                (CmpOp::Gt, bounds.gt),
+                (CmpOp::Ge, bounds.gte),
+                (CmpOp::Lt, bounds.lt),
+                (CmpOp::Le, bounds.lte),
+            ] {
+                if let Some(x) = b {
+                    parts.push(Expr::Cmp(path(key), op, Literal::Float(x)));
+                }
+            }
+            Expr::And(parts)
+        }
+        Cond::Predicate { bits, .. } => Expr::HasAll(bit_indices(bits, spec.predicates)),
+        Cond::HasId(ids) => {
+            let mut ids: Vec<&String> = ids.iter().collect();
+            ids.sort();
+            Expr::has_id(&ids)
+        }
+    };
+    e.render(spec)
+        .map_err(|err| FieldError::new("unsupported_filter", at, format!("milvus: {err}")))?;
     Ok(e)
 }
 

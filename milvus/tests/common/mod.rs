@@ -78,7 +78,7 @@ pub fn rows(prefix: &str, n: usize, seed: u64) -> Vec<Row> {
                 ("video_id".to_string(), Scalar::Str(video.clone())),
                 ("speed".to_string(), Scalar::Float(i as f64)),
             ]);
-            let mut payload = json!({"video_id": video, "split": if i % 2 == 0 {"train"} else {"dev"}, "step": i});
+            let mut payload = json!({"video_id": video, "split": if i % 2 == 0 {"train"} else {"dev"}, "step": i, "tags": [format!("t{}", i % 4), "all", i % 9]});
             if i % 7 != 0 {
                 payload["note"] = json!(format!("n{}", i % 3));
             }
