@@ -337,3 +337,57 @@ fn serve_logs_at_info_by_default_and_the_level_flag_wins() {
     let err = stop(child);
     assert!(!err.contains("INFO"), "{err}");
 }
+
+#[test]
+fn the_compaction_threshold_is_a_serve_setting() {
+    let dir = tempfile::tempdir().unwrap();
+    let (child, base) = spawn(dir.path(), &[], &[("SAFEAUTO_COMPACT_ROWS", "5")]);
+    let client = reqwest::blocking::Client::new();
+    let r = client
+        .post(format!("{base}/v1/collections"))
+        .json(&json!({"name": "bx", "schema": "bddx"}))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    for i in 0..4 {
+        let batch: Vec<Value> = (0..3)
+            .map(|j| common::exp(&format!("e{i}-{j}"), 1.0, &[], "v"))
+            .collect();
+        let r = client
+            .post(format!("{base}/v1/collections/bx/experiences"))
+            .json(&json!({ "experiences": batch }))
+            .send()
+            .unwrap();
+        assert_eq!(r.status(), 200);
+    }
+    // The writes crossed 5 rows in the tail twice: compactions ran in the background, and none
+    // took a row with it.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    let info = loop {
+        let info: Value = client
+            .get(format!("{base}/v1/collections/bx"))
+            .send()
+            .unwrap()
+            .json()
+            .unwrap();
+        if info["segment_rows"].as_u64().unwrap_or(0) >= 5 || std::time::Instant::now() > deadline {
+            break info;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    assert!(info["segments"].as_u64().unwrap() >= 1, "{info}");
+    assert_eq!(info["experiences"], 12, "{info}");
+    stop(child);
+    // Zero is refused before anything is served.
+    let out = Command::new(BIN)
+        .args(["serve", "--compact-rows", "0", "--data"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--compact-rows"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

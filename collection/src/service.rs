@@ -11,7 +11,7 @@ use std::sync::Arc;
 use parking_lot::{Mutex, RwLock};
 
 use safeauto_index::{IndexError, IndexParams};
-use safeauto_storage::{Database, Schema, StoreError};
+use safeauto_storage::{CompactionPolicy, Database, Schema, StoreError};
 
 use crate::backend::{Backend, BackendSpec};
 use crate::collection::Collection;
@@ -136,8 +136,17 @@ impl Service {
         dir: &Path,
         conventions: Arc<dyn PayloadConventions>,
     ) -> Result<Service, CollectionError> {
+        Self::open_with_compaction(dir, conventions, CompactionPolicy::default())
+    }
+
+    /// [`Service::open_with`] with every embedded collection compacting by `compaction`.
+    pub fn open_with_compaction(
+        dir: &Path,
+        conventions: Arc<dyn PayloadConventions>,
+        compaction: CompactionPolicy,
+    ) -> Result<Service, CollectionError> {
         let svc = Service {
-            db: Database::open(dir)?,
+            db: Database::open_with(dir, compaction)?,
             conventions,
             collections: RwLock::new(BTreeMap::new()),
             remote: RwLock::new(BTreeMap::new()),

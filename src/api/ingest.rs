@@ -290,7 +290,9 @@ mod tests {
     #[test]
     fn an_error_in_row_700_names_row_700() {
         let base = rows(1000, false);
-        let edits: [(fn(&mut Value), &str, &str); 5] = [
+        // (damage done to row 700, the field the error names, its code)
+        type Edit = (fn(&mut Value), &'static str, &'static str);
+        let edits: [Edit; 5] = [
             (
                 |r| r["control"][17] = json!("NaN"),
                 "experiences[700].control[17]",

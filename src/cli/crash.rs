@@ -46,6 +46,10 @@ pub struct CrashArgs {
     /// 1..=this).
     #[arg(long, default_value_t = 400)]
     pub max_kill_ms: u64,
+    /// The served collection compacts in the background at this many rows in its memory tail
+    /// (`serve --compact-rows`), so kills also land while a compaction runs beside writes.
+    #[arg(long, default_value_t = 60)]
+    pub compact_rows: usize,
     /// Keep the data directory here (it must not exist yet) instead of a temporary one.
     #[arg(long)]
     pub data: Option<PathBuf>,
@@ -108,6 +112,9 @@ struct Totals {
     index_errors: u64,
     http_errors: u64,
     transport_errors_alive: u64,
+    /// Kills that left two logs on disk: a compaction was running beside the writes (or had just
+    /// committed and not yet removed the sealed log).
+    kills_mid_compaction: u64,
     kills: BTreeMap<&'static str, u64>,
     reopen_ms: Vec<f64>,
     ready_ms: Vec<f64>,
@@ -186,13 +193,18 @@ fn send(req: reqwest::blocking::RequestBuilder) -> Sent {
 }
 
 /// Start `serve` on `data`; returns the child, its base URL and how long it took to listen.
-fn spawn(exe: &Path, data: &Path) -> Result<(Child, String, Duration), CliError> {
+fn spawn(
+    exe: &Path,
+    data: &Path,
+    compact_rows: usize,
+) -> Result<(Child, String, Duration), CliError> {
     let t0 = Instant::now();
     let mut child = Command::new(exe)
         .arg("serve")
         .arg("--data")
         .arg(data)
         .args(["--addr", "127.0.0.1:0", "--log", "error"])
+        .args(["--compact-rows", &compact_rows.to_string()])
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -323,6 +335,21 @@ fn upsert_request(
     (req, Pending::Upsert(exps))
 }
 
+/// The write-ahead logs in a collection directory (`wal-NNNNNN.log`).
+fn logs_on_disk(dir: &Path) -> usize {
+    std::fs::read_dir(dir)
+        .map(|d| {
+            d.flatten()
+                .filter(|e| {
+                    let n = e.file_name();
+                    let n = n.to_string_lossy();
+                    n.starts_with("wal-") && n.ends_with(".log")
+                })
+                .count()
+        })
+        .unwrap_or(0)
+}
+
 /// Open the directory as a restarted server would and compare it with the model; the model then
 /// takes what is on disk (so a fault is counted once). False when the collection did not open
 /// (the campaign cannot go on).
@@ -429,7 +456,7 @@ pub fn run(a: CrashArgs) -> Result<(), CliError> {
     for trial in 0..a.trials {
         let phase = PHASES[trial % PHASES.len()];
         let delay = Duration::from_millis(w.rng.random_range(1..=a.max_kill_ms.max(1)));
-        let (mut child, base, ready) = spawn(&exe, &data)?;
+        let (mut child, base, ready) = spawn(&exe, &data, a.compact_rows)?;
         t.ready_ms.push(ready.as_secs_f64() * 1e3);
         let killed = Arc::new(AtomicBool::new(false));
         let k = killed.clone();
@@ -444,6 +471,9 @@ pub fn run(a: CrashArgs) -> Result<(), CliError> {
         let pending = drive(&mut w, &mut t, &base, phase, &killed);
         let _ = killer.join();
         *t.kills.entry(phase.name()).or_default() += 1;
+        if logs_on_disk(&data.join("collections").join(COLLECTION)) >= 2 {
+            t.kills_mid_compaction += 1;
+        }
         let opened = verify(&data, &mut w, &mut t, pending?)?;
         bar.inc(1);
         if !opened {
@@ -457,6 +487,8 @@ pub fn run(a: CrashArgs) -> Result<(), CliError> {
         "seed": a.seed,
         "max_kill_ms": a.max_kill_ms,
         "kills_by_phase": t.kills,
+        "compact_rows": a.compact_rows,
+        "kills_mid_compaction": t.kills_mid_compaction,
         "acked_batches": t.acked_batches,
         "acked_rows": t.acked_rows,
         "acked_deletes": t.acked_deletes,
@@ -480,7 +512,7 @@ pub fn run(a: CrashArgs) -> Result<(), CliError> {
         format!(
             "{} trials ({} kills during {}), {} acknowledged batches ({} rows), {} deletes, {} compactions, {} index builds\n\
              lost {}, corrupted {}, half-visible batches {}, unopenable {}, index errors {}\n\
-             in flight at the kill: {} applied, {} not; reopen {:.1} ms mean, {:.1} ms max; {:.1} s",
+             in flight at the kill: {} applied, {} not; {} kills while a background compaction ran (--compact-rows {}); reopen {:.1} ms mean, {:.1} ms max; {:.1} s",
             a.trials,
             t.kills.values().sum::<u64>(),
             t.kills.keys().copied().collect::<Vec<_>>().join("/"),
@@ -496,6 +528,8 @@ pub fn run(a: CrashArgs) -> Result<(), CliError> {
             t.index_errors,
             t.pending_applied,
             t.pending_dropped,
+            t.kills_mid_compaction,
+            a.compact_rows,
             report["reopen_ms"]["mean"].as_f64().unwrap_or(f64::NAN),
             report["reopen_ms"]["max"].as_f64().unwrap_or(f64::NAN),
             wall

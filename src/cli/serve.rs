@@ -36,6 +36,13 @@ pub struct ServeLimits {
     /// before it starts.
     #[arg(long, env = "SAFEAUTO_JOB_MEMORY_MB", default_value_t = 4096)]
     pub job_memory_mb: u64,
+    /// Live rows in a collection's memory tail that start a compaction into a segment (it runs in
+    /// the background; writers wait only when the tail reaches twice this).
+    #[arg(long, env = "SAFEAUTO_COMPACT_ROWS", default_value_t = safeauto_storage::collection::DEFAULT_COMPACT_ROWS)]
+    pub compact_rows: usize,
+    /// MiB of write-ahead log that start a compaction, whatever the row count.
+    #[arg(long, env = "SAFEAUTO_COMPACT_WAL_MB", default_value_t = safeauto_storage::collection::DEFAULT_COMPACT_WAL_BYTES >> 20)]
+    pub compact_wal_mb: u64,
 }
 
 fn seconds(flag: &str, s: f64) -> Result<std::time::Duration, CliError> {
@@ -156,9 +163,18 @@ pub fn serve(a: ServeArgs) -> Result<(), CliError> {
         .map_err(|e| CliError::Other(format!("tokio runtime: {e}")))?;
     let dir = a.data.data;
     let job_memory = a.limits.job_memory_mb.saturating_mul(1 << 20);
+    if a.limits.compact_rows == 0 || a.limits.compact_wal_mb == 0 {
+        return Err(CliError::Input(
+            "--compact-rows and --compact-wal-mb: at least 1".into(),
+        ));
+    }
+    let compaction = safeauto_storage::CompactionPolicy {
+        rows: a.limits.compact_rows,
+        wal_bytes: a.limits.compact_wal_mb.saturating_mul(1 << 20),
+    };
     let open =
         move || -> Result<safeauto_collection::Service, safeauto_collection::CollectionError> {
-            let svc = crate::data::open(&dir)?;
+            let svc = crate::data::open_with(&dir, compaction)?;
             svc.set_job_memory_budget(job_memory);
             Ok(svc)
         };

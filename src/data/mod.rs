@@ -16,6 +16,14 @@ pub fn open(dir: &Path) -> Result<Service, CollectionError> {
     Service::open_with(dir, Arc::new(bddx::Bddx))
 }
 
+/// [`open`] with the collections compacting by `compaction` (`serve --compact-rows`).
+pub fn open_with(
+    dir: &Path,
+    compaction: safeauto_storage::CompactionPolicy,
+) -> Result<Service, CollectionError> {
+    Service::open_with_compaction(dir, Arc::new(bddx::Bddx), compaction)
+}
+
 /// How the drive pipeline reads a collection's stored experiences, by its schema's family.
 pub fn reader_for(schema: &safeauto_storage::Schema) -> Arc<dyn safeauto_drive::ExperienceReader> {
     match safeauto_drive::Family::of(schema) {

@@ -33,11 +33,29 @@ use crate::snapshot::{self, RestoreLimits, SnapshotError, SnapshotManifest};
 /// place, a drop renamed aside but not yet removed. None is a valid name, so none ever opens.
 const PASSING: [&str; 3] = ["creating", "restoring", "dropping"];
 
+/// When a collection folds its memory tail into a segment: at `rows` live rows in the tail or
+/// `wal_bytes` of log, whichever comes first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CompactionPolicy {
+    pub rows: usize,
+    pub wal_bytes: u64,
+}
+
+impl Default for CompactionPolicy {
+    fn default() -> Self {
+        CompactionPolicy {
+            rows: collection::DEFAULT_COMPACT_ROWS,
+            wal_bytes: collection::DEFAULT_COMPACT_WAL_BYTES,
+        }
+    }
+}
+
 /// A database directory: a set of collections opened on demand and kept open.
 pub struct Database {
     root: PathBuf,
     open: RwLock<BTreeMap<String, Arc<Collection>>>,
     aliases: Aliases,
+    compaction: CompactionPolicy,
     // Held for the database's lifetime: one process serves a data directory (each collection
     // also has its own LOCK, for tools that open one collection).
     _lock: File,
@@ -48,6 +66,11 @@ impl Database {
     /// process or another, gets [`StoreError::Locked`]. Collections whose creation, restore or
     /// drop was cut short (`collections/<name>.creating`, `.restoring`, `.dropping`) are removed.
     pub fn open(root: &Path) -> Result<Database, StoreError> {
+        Self::open_with(root, CompactionPolicy::default())
+    }
+
+    /// [`Database::open`] with every collection it opens or creates compacting by `compaction`.
+    pub fn open_with(root: &Path, compaction: CompactionPolicy) -> Result<Database, StoreError> {
         let cdir = root.join("collections");
         fs::create_dir_all(&cdir).map_err(|e| StoreError::io(&cdir, e))?;
         let lock_path = root.join("LOCK");
@@ -77,8 +100,16 @@ impl Database {
             root: root.to_path_buf(),
             open: RwLock::new(BTreeMap::new()),
             aliases: Aliases::load(root)?,
+            compaction,
             _lock: lock,
         })
+    }
+
+    /// A collection opened from (or created in) its directory, with this database's compaction
+    /// policy.
+    fn hold(&self, mut c: Collection) -> Arc<Collection> {
+        c.set_compaction(self.compaction.rows, self.compaction.wal_bytes);
+        Arc::new(c)
     }
 
     /// The directory of a collection (whether or not it exists).
@@ -102,7 +133,7 @@ impl Database {
         if self.aliases.resolve(name).is_some() {
             return Err(StoreError::Exists(name.to_string()));
         }
-        let c = Arc::new(Collection::create(&self.dir_of(name), name, schema)?);
+        let c = self.hold(Collection::create(&self.dir_of(name), name, schema)?);
         open.insert(name.to_string(), c.clone());
         Ok(c)
     }
@@ -123,7 +154,7 @@ impl Database {
         if let Some(c) = open.get(name) {
             return Ok(c.clone());
         }
-        let c = Arc::new(Collection::open(&dir)?);
+        let c = self.hold(Collection::open(&dir)?);
         open.insert(name.to_string(), c.clone());
         Ok(c)
     }
@@ -233,7 +264,7 @@ impl Database {
             }
             fs::rename(&tmp, &dir).map_err(|e| StoreError::io(&dir, e))?;
             fsync_dir(&self.root.join("collections"))?;
-            let c = Arc::new(Collection::open(&dir)?);
+            let c = self.hold(Collection::open(&dir)?);
             open.insert(name.to_string(), c.clone());
             Ok(c)
         };

@@ -27,7 +27,7 @@ pub mod snapshot;
 pub mod wal;
 
 pub use collection::{Collection, CollectionStats, Loc, RowRef, State};
-pub use database::{Database, DropError};
+pub use database::{CompactionPolicy, Database, DropError};
 pub use durable::{fsync_dir, write_atomic};
 pub use error::{client_path, is_storage_full, StoreError};
 pub use experience::{Experience, FieldError};
