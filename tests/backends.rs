@@ -776,35 +776,10 @@ async fn scenario_general_filters_answer_as_the_embedded_store(b: &Backend) {
         .await;
         assert_eq!(st, 200, "{b:?} {c}: {r}");
     }
-    let filters = [
-        json!({"must": [{"key": "payload.weather", "match": {"value": "rain"}}]}),
-        json!({"must": [{"key": "payload.n", "match": {"any": [3, 7, 11, 40]}}]}),
-        json!({"must": [{"key": "payload.weather", "match": {"any": ["fog", "sun"]}}]}),
-        json!({"must": [{"key": "payload.speed", "range": {"gte": 5.0, "lt": 12.5}}]}),
-        json!({"must": [{"key": "payload.n", "range": {"gt": 45}}]}),
-        json!({"must": [{"predicate": "SolidRedLight"}]}),
-        json!({"must": [{"has_id": ["f3", "f17", "f89", "nope"]}]}),
-        json!({"must": [{"key": "payload.tags", "match": {"value": "t2"}}]}),
-        json!({"must": [{"key": "payload.tags", "match": {"any": ["t1", "t4"]}}]}),
-        json!({"must": [{"key": "payload.next.lane", "match": {"value": 1}}]}),
-        json!({"must_not": [{"key": "payload.weather", "match": {"value": "rain"}}]}),
-        json!({"should": [
-            {"key": "payload.weather", "match": {"value": "fog"}},
-            {"predicate": "StopSign"}
-        ]}),
-        json!({
-            "must": [
-                {"key": "payload.n", "range": {"lte": 30}},
-                {"should": [
-                    {"key": "payload.weather", "match": {"value": "sun"}},
-                    {"must": [{"predicate": "HCSStop"}], "must_not": [{"key": "payload.speed", "range": {"gt": 20}}]}
-                ]}
-            ],
-            "must_not": [{"predicate": "HCSRight"}],
-            "must_have": ["StopSign"],
-            "exclude_ids": ["f0"]
-        }),
-    ];
+    let mut filters = general_filters(&|i| format!("f{i}"));
+    // Beside the general lists, the older filter fields.
+    filters
+        .push(json!({"must": [{"key": "payload.n", "range": {"lt": 25}}], "exclude_ids": ["f0"]}));
     for (i, f) in filters.iter().enumerate() {
         let body = q(1.0, &[], json!({"k": 1000, "filter": f}));
         let (st, got) = post(&s.url("/v1/collections/bx/query"), &body).await;

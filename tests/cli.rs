@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{bddx_files, BIN};
+use common::{bddx_files, create_bx_blocking, BIN};
 use std::path::Path;
 use std::process::{Child, Command};
 
@@ -26,12 +26,7 @@ fn acknowledged_writes_survive_kill_9() {
     let dir = tempfile::tempdir().unwrap();
     let (mut child, base) = serve(dir.path());
     let client = reqwest::blocking::Client::new();
-    let r = client
-        .post(format!("{base}/v1/collections"))
-        .json(&json!({"name": "bx", "schema": "bddx"}))
-        .send()
-        .unwrap();
-    assert_eq!(r.status(), 201);
+    create_bx_blocking(&client, &base);
     let mut acked = Vec::new();
     for b in 0..20 {
         let batch: Vec<Value> = (0..50)

@@ -117,33 +117,59 @@ fn group_holds(g: &Value, e: &Value) -> bool {
 }
 
 fn filters() -> Vec<Value> {
-    vec![
-        json!({"must": [{"key": "payload.weather", "match": {"value": "rain"}}]}),
-        json!({"must": [{"key": "payload.n", "match": {"any": [3, 7, 11, 40]}}]}),
-        json!({"must": [{"key": "payload.weather", "match": {"any": ["fog", "sun"]}}]}),
-        json!({"must": [{"key": "payload.speed", "range": {"gte": 5.0, "lt": 12.5}}]}),
-        json!({"must": [{"key": "payload.n", "range": {"gt": 45}}]}),
-        json!({"must": [{"predicate": "SolidRedLight"}]}),
-        json!({"must": [{"has_id": ["f-3", "f-17", "f-99", "nope"]}]}),
-        json!({"must": [{"key": "payload.tags", "match": {"value": "t2"}}]}),
-        json!({"must": [{"key": "payload.next.lane", "match": {"value": 1}}]}),
-        json!({"must_not": [{"key": "payload.weather", "match": {"value": "rain"}}]}),
-        json!({"should": [
-            {"key": "payload.weather", "match": {"value": "fog"}},
-            {"predicate": "StopSign"}
-        ]}),
-        json!({
-            "must": [
-                {"key": "payload.n", "range": {"lte": 30}},
-                {"should": [
-                    {"key": "payload.weather", "match": {"value": "sun"}},
-                    {"must": [{"predicate": "HCSStop"}], "must_not": [{"key": "payload.speed", "range": {"gt": 20}}]}
-                ]}
-            ],
-            "must_not": [{"predicate": "HCSRight"}],
-            "must_have": ["StopSign"]
-        }),
-    ]
+    general_filters(&|i| format!("f-{i}"))
+}
+
+/// Declare a payload index of a fitting type on every field the filters read.
+async fn index_every_field(s: &TestServer) {
+    for (f, t) in [
+        ("weather", "keyword"),
+        ("n", "integer"),
+        ("speed", "float"),
+        ("tags", "keyword"),
+        ("next.lane", "integer"),
+    ] {
+        let (st, r) = put(
+            &s.url("/v1/collections/bx/payload-index"),
+            &json!({"field": f, "type": t}),
+        )
+        .await;
+        assert_eq!(st, 200, "{r}");
+        assert_eq!(r["changed"], true);
+    }
+}
+
+/// Write a tail after `data`: `tail` as new rows, row `moved` again with its weather flipped (and
+/// `n` set, when given), row `gone` deleted; `data` then holds what the collection should.
+async fn write_tail(
+    s: &TestServer,
+    data: &mut Vec<Value>,
+    tail: Vec<Value>,
+    moved: usize,
+    n: Option<i64>,
+    gone: usize,
+) {
+    let mut row = data[moved].clone();
+    let w = row["payload"]["weather"].clone();
+    row["payload"]["weather"] = json!(if w == "rain" { "sun" } else { "rain" });
+    if let Some(n) = n {
+        row["payload"]["n"] = json!(n);
+    }
+    let (st, r) = post(
+        &s.url("/v1/collections/bx/experiences"),
+        &json!({"experiences": tail.iter().chain([&row]).collect::<Vec<_>>()}),
+    )
+    .await;
+    assert_eq!(st, 200, "{r}");
+    let (st, _) = delete(&s.url(&format!(
+        "/v1/collections/bx/experiences/{}",
+        data[gone]["id"].as_str().unwrap()
+    )))
+    .await;
+    assert_eq!(st, 200);
+    data[moved] = row;
+    data.remove(gone);
+    data.extend(tail);
 }
 
 fn hit_ids(r: &Value) -> BTreeSet<String> {
@@ -230,45 +256,13 @@ async fn every_condition_kind_matches_brute_force_on_every_path() {
     let u = check_all(&s, &data, "generation, no payload index").await;
     assert_eq!(u, vec![json!("payload.weather")]);
 
-    for (f, t) in [
-        ("weather", "keyword"),
-        ("n", "integer"),
-        ("speed", "float"),
-        ("tags", "keyword"),
-        ("next.lane", "integer"),
-    ] {
-        let (st, r) = put(
-            &s.url("/v1/collections/bx/payload-index"),
-            &json!({"field": f, "type": t}),
-        )
-        .await;
-        assert_eq!(st, 200, "{r}");
-        assert_eq!(r["changed"], true);
-    }
+    index_every_field(&s).await;
     let u = check_all(&s, &data, "generation with payload indexes").await;
     assert!(u.is_empty(), "{u:?}");
 
     // A tail written after the generation (new rows, an overwrite that changes a filtered
     // field, a delete) is evaluated row by row and merged.
-    let tail = rows(60, 6, "g");
-    let mut moved = data[1].clone();
-    let w = moved["payload"]["weather"].clone();
-    moved["payload"]["weather"] = json!(if w == "rain" { "sun" } else { "rain" });
-    let (st, r) = post(
-        &s.url("/v1/collections/bx/experiences"),
-        &json!({"experiences": tail.iter().chain([&moved]).collect::<Vec<_>>()}),
-    )
-    .await;
-    assert_eq!(st, 200, "{r}");
-    let gone = data.remove(2);
-    let (st, _) = delete(&s.url(&format!(
-        "/v1/collections/bx/experiences/{}",
-        gone["id"].as_str().unwrap()
-    )))
-    .await;
-    assert_eq!(st, 200);
-    data[1] = moved;
-    data.extend(tail);
+    write_tail(&s, &mut data, rows(60, 6, "g"), 1, None, 2).await;
     check_all(&s, &data, "generation + tail").await;
 
     // The old filter fields keep working next to the new ones.
@@ -307,20 +301,7 @@ async fn payload_indexes_answer_the_scan_over_segments_and_the_memory_tail() {
     let s = TestServer::start(dir.path()).await;
     let mut data = rows(300, 8, "f");
     bx_with(&s, &data).await;
-    for (f, t) in [
-        ("weather", "keyword"),
-        ("n", "integer"),
-        ("speed", "float"),
-        ("tags", "keyword"),
-        ("next.lane", "integer"),
-    ] {
-        let (st, r) = put(
-            &s.url("/v1/collections/bx/payload-index"),
-            &json!({"field": f, "type": t}),
-        )
-        .await;
-        assert_eq!(st, 200, "{r}");
-    }
+    index_every_field(&s).await;
     let u = check_all(&s, &data, "scan of the memory tail, payload indexes").await;
     assert!(u.is_empty(), "{u:?}");
 
@@ -329,26 +310,7 @@ async fn payload_indexes_answer_the_scan_over_segments_and_the_memory_tail() {
     let u = check_all(&s, &data, "scan of a segment, payload indexes").await;
     assert!(u.is_empty(), "{u:?}");
 
-    let tail = rows(80, 9, "g");
-    let mut moved = data[4].clone();
-    let w = moved["payload"]["weather"].clone();
-    moved["payload"]["weather"] = json!(if w == "rain" { "sun" } else { "rain" });
-    moved["payload"]["n"] = json!(46);
-    let (st, r) = post(
-        &s.url("/v1/collections/bx/experiences"),
-        &json!({"experiences": tail.iter().chain([&moved]).collect::<Vec<_>>()}),
-    )
-    .await;
-    assert_eq!(st, 200, "{r}");
-    let gone = data.remove(7);
-    let (st, _) = delete(&s.url(&format!(
-        "/v1/collections/bx/experiences/{}",
-        gone["id"].as_str().unwrap()
-    )))
-    .await;
-    assert_eq!(st, 200);
-    data[4] = moved;
-    data.extend(tail);
+    write_tail(&s, &mut data, rows(80, 9, "g"), 4, Some(46), 7).await;
     let u = check_all(&s, &data, "scan of a segment and a memory tail").await;
     assert!(u.is_empty(), "{u:?}");
 

@@ -343,12 +343,7 @@ fn the_compaction_threshold_is_a_serve_setting() {
     let dir = tempfile::tempdir().unwrap();
     let (child, base) = spawn(dir.path(), &[], &[("SAFEAUTO_COMPACT_ROWS", "5")]);
     let client = reqwest::blocking::Client::new();
-    let r = client
-        .post(format!("{base}/v1/collections"))
-        .json(&json!({"name": "bx", "schema": "bddx"}))
-        .send()
-        .unwrap();
-    assert_eq!(r.status(), 201);
+    common::create_bx_blocking(&client, &base);
     for i in 0..4 {
         let batch: Vec<Value> = (0..3)
             .map(|j| common::exp(&format!("e{i}-{j}"), 1.0, &[], "v"))

@@ -231,3 +231,48 @@ pub fn spawn_serve(data: &Path, extra: &[&str]) -> (std::process::Child, String)
         .to_string();
     (child, base)
 }
+
+/// One filter of each condition kind (match, match.any, range, predicate, has_id, array fields,
+/// a nested path, must_not, should, nested groups with `must_have`) over payloads with
+/// `weather` (sometimes absent), `n`, `speed`, `tags` (an array) and `next.lane`; `id(i)` names
+/// the i-th row, for `has_id`.
+pub fn general_filters(id: &dyn Fn(usize) -> String) -> Vec<Value> {
+    vec![
+        json!({"must": [{"key": "payload.weather", "match": {"value": "rain"}}]}),
+        json!({"must": [{"key": "payload.n", "match": {"any": [3, 7, 11, 40]}}]}),
+        json!({"must": [{"key": "payload.weather", "match": {"any": ["fog", "sun"]}}]}),
+        json!({"must": [{"key": "payload.speed", "range": {"gte": 5.0, "lt": 12.5}}]}),
+        json!({"must": [{"key": "payload.n", "range": {"gt": 45}}]}),
+        json!({"must": [{"predicate": "SolidRedLight"}]}),
+        json!({"must": [{"has_id": [id(3), id(17), id(89), "nope"]}]}),
+        json!({"must": [{"key": "payload.tags", "match": {"value": "t2"}}]}),
+        json!({"must": [{"key": "payload.tags", "match": {"any": ["t1", "t4"]}}]}),
+        json!({"must": [{"key": "payload.next.lane", "match": {"value": 1}}]}),
+        json!({"must_not": [{"key": "payload.weather", "match": {"value": "rain"}}]}),
+        json!({"should": [
+            {"key": "payload.weather", "match": {"value": "fog"}},
+            {"predicate": "StopSign"}
+        ]}),
+        json!({
+            "must": [
+                {"key": "payload.n", "range": {"lte": 30}},
+                {"should": [
+                    {"key": "payload.weather", "match": {"value": "sun"}},
+                    {"must": [{"predicate": "HCSStop"}], "must_not": [{"key": "payload.speed", "range": {"gt": 20}}]}
+                ]}
+            ],
+            "must_not": [{"predicate": "HCSRight"}],
+            "must_have": ["StopSign"]
+        }),
+    ]
+}
+
+/// Create the bddx collection `bx` on a server started as a child process.
+pub fn create_bx_blocking(client: &reqwest::blocking::Client, base: &str) {
+    let r = client
+        .post(format!("{base}/v1/collections"))
+        .json(&json!({"name": "bx", "schema": "bddx"}))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 201);
+}

@@ -136,11 +136,10 @@ impl IndexedField {
     fn add(&mut self, r: u32, v: &serde_json::Value) {
         use serde_json::Value;
         match (self.kind, v) {
+            // Every element, nested arrays included, as a payload scan matches them.
             (_, Value::Array(items)) => {
                 for x in items {
-                    if !x.is_array() {
-                        self.add(r, x);
-                    }
+                    self.add(r, x);
                 }
             }
             (PayloadIndexKind::Keyword, Value::String(s)) => {
@@ -371,7 +370,7 @@ mod tests {
         let payloads: Vec<Payload> = (0..50)
             .map(|i| {
                 parse_payload(&format!(
-                    r#"{{"n": {i}, "w": "{}", "tags": ["t{}", "all"]}}"#,
+                    r#"{{"n": {i}, "w": "{}", "tags": ["t{}", ["all"]]}}"#,
                     if i % 3 == 0 { "rain" } else { "sun" },
                     i % 5
                 ))
@@ -415,6 +414,14 @@ mod tests {
                 Cond::MatchAny {
                     key: key("tags"),
                     any: vec![Scalar::Keyword("t1".into()), Scalar::Keyword("t4".into())],
+                },
+            ),
+            // An element of a nested array, as the scan finds it.
+            (
+                &tags,
+                Cond::Match {
+                    key: key("tags"),
+                    value: Scalar::Keyword("all".into()),
                 },
             ),
         ];
