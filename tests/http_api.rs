@@ -388,6 +388,31 @@ async fn oversized_bodies_are_413() {
     let r = post(&s.url("/v1/collections/bx/experiences"), &batch).await;
     assert_error(&r, 413, "body_too_large", None);
     assert_eq!(get(&s.url("/v1/collections/bx")).await.1["experiences"], 0);
+    // Routes that ignore their body still bound it, and do nothing past the bound.
+    let small = json!({"experiences": [exp("a", 1.0, &[], "v")]});
+    assert_eq!(
+        post(&s.url("/v1/collections/bx/experiences"), &small)
+            .await
+            .0,
+        200
+    );
+    let (_, before) = get(&s.url("/v1/collections/bx")).await;
+    let r = post(&s.url("/v1/collections/bx/compact"), &batch).await;
+    assert_error(&r, 413, "body_too_large", None);
+    let r = post(&s.url("/v1/collections/bx/snapshots"), &batch).await;
+    assert_error(&r, 413, "body_too_large", None);
+    let (_, after) = get(&s.url("/v1/collections/bx")).await;
+    assert_eq!(after["segments"], before["segments"], "no compaction ran");
+    assert_eq!(
+        get(&s.url("/v1/collections/bx/snapshots")).await.1["snapshots"],
+        json!([])
+    );
+    assert_eq!(
+        post(&s.url("/v1/collections/bx/compact"), &json!({}))
+            .await
+            .0,
+        200
+    );
     s.stop().await;
 }
 

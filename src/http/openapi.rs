@@ -111,6 +111,9 @@ fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
     let bare = |d: &str| -> Response { ResponseBuilder::new().description(d).build() };
     for (path, item) in doc.paths.paths.iter_mut() {
         let probe = matches!(path.as_str(), "/healthz" | "/livez" | "/readyz");
+        // The upload's `{c}` names the collection a restore creates, not one that must exist.
+        let collection =
+            path.starts_with("/v1/collections/{c}") && !path.ends_with("/snapshots/upload");
         let ops = [
             &mut item.get,
             &mut item.put,
@@ -123,6 +126,27 @@ fn add_common_responses(doc: &mut utoipa::openapi::OpenApi) {
             let mut add = |code: &str, resp: Response| {
                 r.entry(code.to_string()).or_insert(RefOr::T(resp));
             };
+            // What every collection route and every route with a body may answer; a route
+            // that says more about one of these documents it itself.
+            if collection {
+                add("404", error("No such collection"));
+                add(
+                    "503",
+                    error("The collection did not open (`collection_unavailable`), or past --max-connections (`overloaded`)"),
+                );
+            }
+            if op.request_body.is_some() {
+                add(
+                    "413",
+                    error("The body is larger than the route takes (--max-body-mb)"),
+                );
+                add(
+                    "415",
+                    error(
+                        "Not a content type the route takes (application/json unless it says more)",
+                    ),
+                );
+            }
             if !probe {
                 add(
                     "401",

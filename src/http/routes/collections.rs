@@ -46,8 +46,6 @@ pub struct Compacted {
         (status = 201, description = "Created", body = openapi::CollectionInfoDoc),
         (status = 400, description = "A bad name, schema or backend; the body names the field", body = Error),
         (status = 409, description = "The collection exists", body = Error),
-        (status = 413, description = "The body is too large", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
         (status = 503, description = "The backend is unavailable", body = Error),
     ))]
 async fn create_collection(
@@ -76,8 +74,6 @@ async fn list_collections(State(st): State<AppState>) -> Json<CollectionList> {
     params(CollectionPath),
     responses(
         (status = 200, description = "The collection", body = openapi::CollectionInfoDoc),
-        (status = 404, description = "No such collection", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn get_collection(
     State(st): State<AppState>,
@@ -94,14 +90,13 @@ async fn get_collection(
         description = "Ignored; like every POST it must be sent as application/json (`{}`), which closes cross-site requests"),
     responses(
         (status = 200, description = "Compacted", body = Compacted),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The backend does not compact", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn compact(
     State(st): State<AppState>,
     Path(c): Path<String>,
+    // Not read, but bounded like every body (413 past --max-body-mb).
+    _body: Body,
 ) -> Result<Json<Compacted>, ApiError> {
     let svc = st.svc.clone();
     let compacted = blocking(move || Ok(svc.backend(&c)?.compact()?)).await?;

@@ -68,9 +68,7 @@ fn failed(e: &ExportError) -> ApiError {
         (status = 200, description = "An Arrow IPC stream: id, one FixedSizeList<float32> column per modality, predicates, text, payload (and embedding)",
             body = Vec<u8>, content_type = "application/vnd.apache.arrow.stream"),
         (status = 400, description = "A bad query parameter; the body names it", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The backend does not export", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn export(
     State(st): State<AppState>,

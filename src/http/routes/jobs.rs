@@ -71,11 +71,7 @@ fn job_id(id: &str, field: &str) -> Result<u64, FieldError> {
     responses(
         (status = 202, description = "Started; poll /v1/jobs/{id}", body = JobStatusDoc),
         (status = 400, description = "A bad parameter, or a job too large for --job-memory-mb; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The collection cannot run this job now (empty, busy, or not supported by its backend)", body = Error),
-        (status = 413, description = "The body is too large", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn start_index(
     State(st): State<AppState>,
@@ -96,11 +92,7 @@ async fn start_index(
     responses(
         (status = 202, description = "Started; poll /v1/jobs/{id}", body = JobStatusDoc),
         (status = 400, description = "A bad parameter, or a job too large for --job-memory-mb; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The collection cannot run this job now (empty, busy, or not supported by its backend)", body = Error),
-        (status = 413, description = "The body is too large", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
         (status = 422, description = "The collection cannot train (e.g. a text encoder that needs texts it lacks)", body = Error),
     ))]
 async fn start_train(
@@ -124,11 +116,7 @@ async fn start_train(
     responses(
         (status = 202, description = "Started; poll /v1/jobs/{id}", body = JobStatusDoc),
         (status = 400, description = "A bad parameter, or a job too large for --job-memory-mb; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The collection cannot run this job now (empty, busy, or not supported by its backend)", body = Error),
-        (status = 413, description = "The body is too large", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn start_train_policy(
     State(st): State<AppState>,
@@ -158,9 +146,6 @@ async fn start_train_policy(
         (status = 400, description = "A bad body; the body names the field", body = Error),
         (status = 404, description = "No such collection or model", body = Error),
         (status = 409, description = "Not supported by the collection's backend", body = Error),
-        (status = 413, description = "The body is too large", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn use_embedder(
     State(st): State<AppState>,

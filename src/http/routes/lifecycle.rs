@@ -24,7 +24,6 @@ pub fn routes() -> OpenApiRouter<AppState> {
     params(CollectionPath),
     responses(
         (status = 200, description = "Dropped", body = Dropped),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "An alias names it (`collection_aliased`), requests did not finish within 10 s (`collection_busy`)", body = Error),
         (status = 502, description = "A Milvus-backed collection: Milvus refused to drop its collections (nothing changed here; ask again)", body = Error),
         (status = 503, description = "The collection did not open, or (Milvus-backed) Milvus is unreachable: nothing changed, ask again", body = Error),
@@ -57,7 +56,6 @@ async fn list_aliases(State(st): State<AppState>) -> Json<AliasList> {
         (status = 400, description = "A bad alias or collection name; the body names the field", body = Error),
         (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The alias would shadow a collection", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
     ))]
 async fn put_alias(
     State(st): State<AppState>,

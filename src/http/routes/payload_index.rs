@@ -29,10 +29,7 @@ pub fn routes() -> OpenApiRouter<AppState> {
     responses(
         (status = 200, description = "Whether it changed anything, and the collection's indexes now", body = PayloadIndexResponse),
         (status = 400, description = "A bad field name or type; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The backend has no payload indexes", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn create(
     State(st): State<AppState>,
@@ -57,9 +54,7 @@ async fn create(
     responses(
         (status = 200, description = "Whether there was one, and the collection's indexes now", body = PayloadIndexResponse),
         (status = 400, description = "A bad field name", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The backend has no payload indexes", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn drop_index(
     State(st): State<AppState>,

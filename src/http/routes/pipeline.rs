@@ -90,10 +90,6 @@ pub fn routes() -> OpenApiRouter<AppState> {
     responses(
         (status = 200, description = "The MLN verdict (see the Verify schema's description)", body = serde_json::Value),
         (status = 400, description = "A bad body (unknown predicate, no rules for the schema); the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
-        (status = 413, description = "The body is too large", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn verify_route(
     State(st): State<AppState>,
@@ -164,10 +160,6 @@ fn backend(
     responses(
         (status = 200, description = "{conversation: {turns, videos}, retrieved: [{id, score}]}", body = serde_json::Value),
         (status = 400, description = "A bad situation or option, or a schema that cannot drive; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
-        (status = 413, description = "The body is too large", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
         (status = 422, description = "The situation cannot be used (e.g. no usable control)", body = Error),
     ))]
 async fn prompt_route(
@@ -187,10 +179,6 @@ async fn prompt_route(
     responses(
         (status = 200, description = "The action and its trace (see the Drive schema's description)", body = serde_json::Value),
         (status = 400, description = "A bad situation, option or policy id; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
-        (status = 413, description = "The body is too large", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
         (status = 409, description = "The learned back-end was asked for and the collection has no trained policy", body = Error),
         (status = 422, description = "The situation cannot be used", body = Error),
         (status = 500, description = "The verification stage failed; error.stage and the trace so far", body = Error),

@@ -44,7 +44,6 @@ pub struct Deleted {
     responses(
         (status = 200, description = "Durable", body = Accepted),
         (status = 400, description = "A bad experience; the body names it, e.g. experiences[3].control; nothing is written", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 413, description = "The body or the batch is too large", body = Error),
         (status = 415, description = "Not JSON, NDJSON or Arrow", body = Error),
         (status = 503, description = "The collection did not open, or its backend is unavailable", body = Error),
@@ -76,7 +75,6 @@ async fn ingest(
     responses(
         (status = 200, description = "The experience: id, one field per modality, predicates, text, payload", body = serde_json::Value),
         (status = 404, description = "No such collection or experience", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 pub(super) async fn get_experience(
     State(st): State<AppState>,
@@ -98,7 +96,6 @@ pub(super) async fn get_experience(
     responses(
         (status = 200, description = "Deleted", body = Deleted),
         (status = 404, description = "No such collection or experience", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 pub(super) async fn delete_experience(
     State(st): State<AppState>,

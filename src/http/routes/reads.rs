@@ -36,7 +36,6 @@ macro_rules! by_id {
             responses(
                 (status = 200, description = "The experience in the ingest format", body = serde_json::Value),
                 (status = 404, description = "No such collection or experience", body = Error),
-                (status = 503, description = "The collection did not open", body = Error),
             ))]
         async fn $get(
             st: State<AppState>,
@@ -51,7 +50,6 @@ macro_rules! by_id {
             responses(
                 (status = 200, description = "Deleted", body = Deleted),
                 (status = 404, description = "No such collection or experience", body = Error),
-                (status = 503, description = "The collection did not open", body = Error),
             ))]
         async fn $delete(
             st: State<AppState>,
@@ -102,10 +100,7 @@ by_id!(
     responses(
         (status = 200, description = "The experiences found, and the ids that are not in the collection", body = GetResponse),
         (status = 400, description = "A bad id list; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The backend does not serve this read", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn get_many(
     State(st): State<AppState>,
@@ -130,10 +125,7 @@ async fn get_many(
     responses(
         (status = 200, description = "One page; send `next_offset` back as `offset` for the next (null: done)", body = ScrollResponse),
         (status = 400, description = "A bad limit, offset or filter; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The backend does not scroll", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn scroll(
     State(st): State<AppState>,
@@ -162,10 +154,7 @@ async fn scroll(
     responses(
         (status = 200, description = "The count", body = CountResponse),
         (status = 400, description = "A bad filter; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The backend does not count", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn count(
     State(st): State<AppState>,
@@ -190,10 +179,7 @@ async fn count(
     responses(
         (status = 200, description = "How many were deleted", body = DeleteResponse),
         (status = 400, description = "Neither or both of ids and filter, an empty filter, or a bad one; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "The backend does not delete by filter", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn delete(
     State(st): State<AppState>,

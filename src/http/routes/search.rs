@@ -27,9 +27,6 @@ pub fn routes() -> OpenApiRouter<AppState> {
     responses(
         (status = 200, description = "The hits, best first", body = QueryResponse),
         (status = 400, description = "A bad query; the body names the field", body = Error),
-        (status = 404, description = "No such collection", body = Error),
-        (status = 413, description = "The body is too large", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
         (status = 422, description = "A filter the backend cannot apply", body = Error),
         (status = 503, description = "Past the query deadline (--query-timeout-s), or the collection did not open", body = Error),
     ))]
@@ -56,9 +53,7 @@ async fn query(
     responses(
         (status = 200, description = "One answer per query, in order", body = BatchResponse),
         (status = 400, description = "A bad query; the body names it, e.g. queries[3].k", body = Error),
-        (status = 404, description = "No such collection", body = Error),
         (status = 413, description = "Too many queries or hits in one batch, or the body is too large", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
         (status = 422, description = "A filter the backend cannot apply", body = Error),
         (status = 503, description = "Past the query deadline (--query-timeout-s), or the collection did not open", body = Error),
     ))]

@@ -75,14 +75,13 @@ fn internal(e: impl std::fmt::Display) -> ApiError {
         description = "Ignored; like every POST it must be sent as application/json (`{}`)"),
     responses(
         (status = 201, description = "The snapshot", body = openapi::SnapshotInfoDoc),
-        (status = 404, description = "No such collection", body = Error),
         (status = 409, description = "A file changed while it was written (retry), a snapshot of that name exists, or the backend does not snapshot", body = Error),
-        (status = 415, description = "Not application/json", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn create_snapshot(
     State(st): State<AppState>,
     Path(c): Path<String>,
+    // Not read, but bounded like every body (413 past --max-body-mb).
+    _body: crate::http::extract::Body,
 ) -> Result<(StatusCode, Json<SnapshotInfo>), ApiError> {
     let svc = st.svc.clone();
     let info = blocking(move || Ok(svc.create_snapshot(&c)?)).await?;
@@ -94,8 +93,6 @@ async fn create_snapshot(
     params(CollectionPath),
     responses(
         (status = 200, description = "The snapshots, oldest first", body = SnapshotList),
-        (status = 404, description = "No such collection", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn list_snapshots(
     State(st): State<AppState>,
@@ -113,7 +110,6 @@ async fn list_snapshots(
         (status = 200, description = "Removed", body = SnapshotDeleted),
         (status = 400, description = "A bad snapshot name", body = Error),
         (status = 404, description = "No such collection or snapshot", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn delete_snapshot(
     State(st): State<AppState>,
@@ -138,7 +134,6 @@ type Chunk = Result<Bytes, std::io::Error>;
             body = Vec<u8>, content_type = "application/x-tar"),
         (status = 400, description = "A bad snapshot name", body = Error),
         (status = 404, description = "No such collection or snapshot", body = Error),
-        (status = 503, description = "The collection did not open", body = Error),
     ))]
 async fn download(
     State(st): State<AppState>,
