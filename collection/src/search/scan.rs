@@ -14,26 +14,31 @@ use crate::embedder::row_vectors;
 use safeauto_index::kernel::{dot, scores_into};
 use safeauto_index::RowFilter;
 
-/// Scores of the rows of `m` (row-major, `dim` wide) that `allow` keeps (every row without it),
-/// as (row, score). A sparse `allow` scores only its rows; otherwise one tight pass over the whole
+/// Calls `each(row, score)` for the rows of `m` (row-major, `dim` wide) that `allow` keeps (every
+/// row without it). A sparse `allow` scores only its rows; otherwise one tight pass over the whole
 /// matrix is cheaper than picking rows out of it.
-fn scored(m: &[f32], dim: usize, qe: &[f32], allow: Option<&RowFilter>) -> Vec<(usize, f32)> {
+fn for_each_score(
+    m: &[f32],
+    dim: usize,
+    qe: &[f32],
+    allow: Option<&RowFilter>,
+    mut each: impl FnMut(usize, f32),
+) {
     let rows = m.len() / dim;
     match allow {
-        Some(a) if a.count() * 4 < rows => a
-            .iter()
-            .map(|r| r as usize)
-            .filter(|&r| r < rows)
-            .map(|r| (r, dot(&m[r * dim..(r + 1) * dim], qe)))
-            .collect(),
+        Some(a) if a.count() * 4 < rows => {
+            for r in a.iter().map(|r| r as usize).filter(|&r| r < rows) {
+                each(r, dot(&m[r * dim..(r + 1) * dim], qe));
+            }
+        }
         _ => {
             let mut scores = vec![0f32; rows];
             scores_into(m, dim, qe, &mut scores);
-            scores
-                .into_iter()
-                .enumerate()
-                .filter(|&(r, _)| allow.is_none_or(|a| a.contains(r as u32)))
-                .collect()
+            for (r, score) in scores.into_iter().enumerate() {
+                if allow.is_none_or(|a| a.contains(r as u32)) {
+                    each(r, score);
+                }
+            }
         }
     }
 }
@@ -64,40 +69,41 @@ pub(crate) fn scan_cache(
         let Some(m) = cache.segs.get(&seg.id) else {
             continue;
         };
+        cands.reserve(seg.rows());
         let allow = tail.and_then(|t| t.segs.get(&seg.id));
-        for (r, score) in scored(m, dim, qe, allow) {
+        for_each_score(m, dim, qe, allow, |r, score| {
             if !s.seg_row_live(si, r) || (min_lsn > 0 && seg.lsn_of(r) <= min_lsn) {
-                continue;
+                return;
             }
             if must.is_some() && !passes_bits(seg.predicates(r)) {
-                continue;
+                return;
             }
             let loc = Loc::Seg {
                 seg: si as u32,
                 row: r as u32,
             };
             if !excluded.is_empty() && excluded.contains(&loc) {
-                continue;
+                return;
             }
             cands.push((score, loc));
-        }
+        });
     }
     let mem_rows = s.mem_rows().min(cache.mem.len() / dim);
     let allow = tail.and_then(|t| t.mem.as_ref());
-    for (i, score) in scored(&cache.mem[..mem_rows * dim], dim, qe, allow) {
+    for_each_score(&cache.mem[..mem_rows * dim], dim, qe, allow, |i, score| {
         if !s.mem_live(i) {
-            continue;
+            return;
         }
         let loc = Loc::Mem(i as u32);
-        let Some(row) = s.row(loc) else { continue };
+        let Some(row) = s.row(loc) else { return };
         if (min_lsn > 0 && row.lsn() <= min_lsn)
             || !passes_bits(row.predicates())
             || excluded.contains(&loc)
         {
-            continue;
+            return;
         }
         cands.push((score, loc));
-    }
+    });
     cands
 }
 
