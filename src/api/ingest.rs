@@ -2,10 +2,15 @@
 //! IPC stream (columns as in `data::columnar`). A batch is validated whole before anything is
 //! written: every item or nothing.
 //!
-//! JSON and NDJSON bodies are read the fast way first ([`fast`]: rows in parallel, no path
-//! tracking); a body that fails it is read again the tracked way, whose error names the field.
+//! JSON and NDJSON bodies are read the fast way first, while they arrive ([`Reader`], [`fast`]:
+//! rows in parallel, no path tracking); a body that fails it is read again the tracked way, whose
+//! error names the field.
 
 use std::fmt;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
+
+use bytes::{Bytes, BytesMut};
 
 use serde::de::{DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
 use serde::Deserializer;
@@ -134,12 +139,165 @@ fn reject_duplicate_ids(batch: &[Experience], first: usize) -> Result<(), FieldE
     Ok(())
 }
 
-/// A JSON ingest body.
-pub fn from_json(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, FieldError> {
-    if let Some(batch) = fast::json_rows(bytes).and_then(|rows| fast::batch(&rows, schema)) {
-        return batch;
+/// How an ingest body is encoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BodyFormat {
+    Json,
+    Ndjson,
+    Arrow,
+}
+
+/// Bytes of whole rows handed to the pool at a time: big enough that the hand-off is noise
+/// beside the parsing, small enough that the parsing keeps up with the body as it arrives.
+const STRETCH_BYTES: usize = 256 << 10;
+
+/// Reads an ingest body as it arrives: [`Reader::push`] each piece, then [`Reader::finish`].
+///
+/// Rows are cut out as soon as they are whole and read on the rayon pool, so receiving the body
+/// and reading it overlap. Nothing is decided before the end: the batch is every row, or (when
+/// any part of the body fails the fast reading) the tracked reading of the whole body, which
+/// names what is wrong.
+pub struct Reader {
+    schema: Arc<Schema>,
+    format: BodyFormat,
+    /// The bytes not cut yet.
+    buf: BytesMut,
+    /// Gone once the body is not one the fast path takes (and for Arrow).
+    cutter: Option<fast::Cutter>,
+    /// Every stretch cut so far, in order, for a tracked reading.
+    cut: Vec<Bytes>,
+    parsed: Vec<mpsc::Receiver<Option<Vec<Experience>>>>,
+    failed: Arc<AtomicBool>,
+    stretch_bytes: usize,
+}
+
+impl Reader {
+    /// A reader for a body of `format` announced as `size_hint` bytes.
+    pub fn new(schema: Arc<Schema>, format: BodyFormat, size_hint: usize) -> Self {
+        // Stretches cut off keep their share of the buffer, so it never has to hold the whole
+        // body: when it fills, only the uncut bytes move to a new one. Arrow is read at the end.
+        let reserve = match format {
+            BodyFormat::Arrow => size_hint,
+            _ => size_hint.min(8 * STRETCH_BYTES),
+        };
+        Reader {
+            schema,
+            format,
+            buf: BytesMut::with_capacity(reserve),
+            cutter: (format != BodyFormat::Arrow)
+                .then(|| fast::Cutter::new(format == BodyFormat::Ndjson)),
+            cut: Vec::new(),
+            parsed: Vec::new(),
+            failed: Arc::new(AtomicBool::new(false)),
+            stretch_bytes: STRETCH_BYTES,
+        }
     }
-    from_json_tracked(bytes, schema)
+
+    /// The next piece of the body.
+    pub fn push(&mut self, piece: &[u8]) {
+        self.buf.extend_from_slice(piece);
+        self.advance(false);
+    }
+
+    /// The body has ended: the validated batch, all or nothing.
+    pub fn finish(mut self) -> Result<Vec<Experience>, FieldError> {
+        if self.format == BodyFormat::Arrow {
+            return from_arrow(&self.buf, &self.schema);
+        }
+        self.advance(true);
+        if self.cutter.is_some() {
+            if let Some(batch) = self.gather() {
+                return batch;
+            }
+        }
+        let mut body =
+            Vec::with_capacity(self.cut.iter().map(Bytes::len).sum::<usize>() + self.buf.len());
+        for s in &self.cut {
+            body.extend_from_slice(s);
+        }
+        body.extend_from_slice(&self.buf);
+        match self.format {
+            BodyFormat::Ndjson => from_ndjson_tracked(&body, &self.schema),
+            _ => from_json_tracked(&body, &self.schema),
+        }
+    }
+
+    /// Scan the new bytes; hand a stretch of whole rows to the pool once there is enough (or
+    /// at the end).
+    fn advance(&mut self, end: bool) {
+        let Some(cutter) = &mut self.cutter else {
+            return;
+        };
+        let refused = matches!(cutter.scan(&self.buf, end), fast::Scan::Refuse)
+            || cutter.rows > MAX_BATCH
+            || self.failed.load(Ordering::Relaxed);
+        if refused {
+            self.cutter = None;
+            return;
+        }
+        loop {
+            let len = cutter.cut_len();
+            if len == 0 || (len < self.stretch_bytes && !end) {
+                return;
+            }
+            let (len, rows) = cutter.cut(&self.buf, self.stretch_bytes);
+            let stretch = self.buf.split_to(len).freeze();
+            self.cut.push(stretch.clone());
+            let (tx, rx) = mpsc::sync_channel(1);
+            let (schema, failed) = (self.schema.clone(), self.failed.clone());
+            rayon::spawn(move || {
+                // The receiver is gone only if the request was dropped.
+                let _ = tx.send(fast::parse(&stretch, &rows, &schema, &failed));
+            });
+            self.parsed.push(rx);
+        }
+    }
+
+    /// The rows of every stretch, once all are read; `None` unless every row is valid. A
+    /// duplicate id is refused here as in the tracked path (it needs every row valid).
+    fn gather(&mut self) -> Option<Result<Vec<Experience>, FieldError>> {
+        let mut batch = Vec::new();
+        let mut whole = true;
+        // Every stretch is waited for, so no read is still running when the tracked one starts.
+        for rx in self.parsed.drain(..) {
+            match rx.recv().ok().flatten() {
+                Some(rows) if whole => batch.extend(rows),
+                _ => whole = false,
+            }
+        }
+        if !whole || batch.len() > MAX_BATCH {
+            return None;
+        }
+        Some(reject_duplicate_ids(&batch, 0).map(|()| batch))
+    }
+}
+
+/// A whole JSON ingest body, read as the server reads one that arrives in a single piece.
+pub fn from_json(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, FieldError> {
+    read_whole(bytes, BodyFormat::Json, schema)
+}
+
+/// A whole NDJSON ingest body, read as the server reads one that arrives in a single piece.
+pub fn from_ndjson(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, FieldError> {
+    read_whole(bytes, BodyFormat::Ndjson, schema)
+}
+
+fn read_whole(
+    bytes: &[u8],
+    format: BodyFormat,
+    schema: &Schema,
+) -> Result<Vec<Experience>, FieldError> {
+    let mut r = Reader::new(Arc::new(schema.clone()), format, bytes.len());
+    r.push(bytes);
+    r.finish()
+}
+
+impl Drop for Reader {
+    /// A request that ends early (the client went away, the body was too large) stops the
+    /// reads still queued for it.
+    fn drop(&mut self) {
+        self.failed.store(true, Ordering::Relaxed);
+    }
 }
 
 /// A JSON ingest body read with the path tracked: the reference for what is accepted, and what
@@ -153,14 +311,6 @@ fn from_json_tracked(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, F
         .experiences
         .ok_or_else(|| FieldError::new("missing_field", "experiences", "required"))?;
     validate_batch(items, schema)
-}
-
-/// An NDJSON ingest body: one experience object per line (blank lines skipped).
-pub fn from_ndjson(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, FieldError> {
-    if let Some(batch) = fast::ndjson_rows(bytes).and_then(|rows| fast::batch(&rows, schema)) {
-        return batch;
-    }
-    from_ndjson_tracked(bytes, schema)
 }
 
 /// An NDJSON body read line by line with the path tracked.
@@ -255,16 +405,52 @@ mod tests {
             .into_bytes()
     }
 
+    /// Read `body` through a [`Reader`] handed pieces of random sizes (1 byte to `max_piece`),
+    /// cutting stretches at `stretch` bytes.
+    fn read(
+        body: &[u8],
+        format: BodyFormat,
+        rng: &mut Xoshiro256PlusPlus,
+        max_piece: usize,
+        stretch: usize,
+    ) -> Result<Vec<Experience>, FieldError> {
+        let mut r = Reader::new(Arc::new(schema()), format, 0);
+        r.stretch_bytes = stretch;
+        let mut rest = body;
+        while !rest.is_empty() {
+            let n = rng.random_range(1..=max_piece).min(rest.len());
+            r.push(&rest[..n]);
+            rest = &rest[n..];
+        }
+        r.finish()
+    }
+
+    fn json_in_pieces(
+        body: &[u8],
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> Result<Vec<Experience>, FieldError> {
+        read(body, BodyFormat::Json, rng, 4096, 2048)
+    }
+
+    fn ndjson_in_pieces(
+        body: &[u8],
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> Result<Vec<Experience>, FieldError> {
+        read(body, BodyFormat::Ndjson, rng, 4096, 2048)
+    }
+
     /// Both bodies of `rows` give what the tracked path gives, bit for bit.
     fn same_as_tracked(rows: &[Value]) -> Result<Vec<Experience>, FieldError> {
         let s = schema();
+        let rng = &mut Xoshiro256PlusPlus::seed_from_u64(rows.len() as u64);
         let (j, nd) = (json_body(rows), ndjson_body(rows));
-        let got = from_json(&j, &s);
+        let got = json_in_pieces(&j, rng);
         assert_eq!(got, from_json_tracked(&j, &s));
-        assert_eq!(from_ndjson(&nd, &s), from_ndjson_tracked(&nd, &s));
+        assert_eq!(from_json(&j, &s), got, "in one piece as in many");
+        assert_eq!(ndjson_in_pieces(&nd, rng), from_ndjson_tracked(&nd, &s));
         // The two formats agree but for where a message says the error is (line and column).
         let named = |r: Result<Vec<Experience>, FieldError>| r.map_err(|e| (e.code, e.field));
-        assert_eq!(named(from_ndjson(&nd, &s)), named(got.clone()));
+        assert_eq!(named(ndjson_in_pieces(&nd, rng)), named(got.clone()));
         got
     }
 
@@ -284,6 +470,33 @@ mod tests {
             {
                 assert_eq!(x.to_bits(), y.to_bits());
             }
+        }
+    }
+
+    /// The fast path does the work: stretches go to the pool while pieces still arrive, and
+    /// their rows are the batch, with no tracked reading.
+    #[test]
+    fn a_valid_body_is_read_in_stretches_as_it_arrives() {
+        let rows = rows(40, true);
+        for (body, format) in [
+            (json_body(&rows), BodyFormat::Json),
+            (ndjson_body(&rows), BodyFormat::Ndjson),
+        ] {
+            let mut r = Reader::new(Arc::new(schema()), format, body.len());
+            r.stretch_bytes = 64 << 10;
+            let half = body.len() / 2;
+            r.push(&body[..half]);
+            // Half of 40 rows of about 23 KB each: several stretches cut before the rest comes.
+            assert!(r.parsed.len() >= 4, "{} stretches", r.parsed.len());
+            r.push(&body[half..]);
+            r.advance(true);
+            assert!(r.cutter.is_some(), "the fast path took the body");
+            let fast = r.gather().expect("every row read the fast way").unwrap();
+            assert_eq!(fast.len(), 40);
+            assert_eq!(
+                fast,
+                from_json_tracked(&json_body(&rows), &schema()).unwrap()
+            );
         }
     }
 
@@ -351,10 +564,14 @@ mod tests {
                     }
                 }
             }
+            // Pieces and stretches small enough that a cut falls anywhere in the body.
+            let (max_piece, stretch) = (rng.random_range(1..64), rng.random_range(1..256));
             let (fast, tracked) = if round % 2 == 0 {
-                (from_json(&b, &s), from_json_tracked(&b, &s))
+                let r = read(&b, BodyFormat::Json, &mut rng, max_piece, stretch);
+                (r, from_json_tracked(&b, &s))
             } else {
-                (from_ndjson(&b, &s), from_ndjson_tracked(&b, &s))
+                let r = read(&b, BodyFormat::Ndjson, &mut rng, max_piece, stretch);
+                (r, from_ndjson_tracked(&b, &s))
             };
             assert_eq!(fast, tracked, "{}", String::from_utf8_lossy(&b));
             if fast.is_ok() {

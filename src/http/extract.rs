@@ -1,13 +1,16 @@
 //! Request extractors: the body (bytes and encoding, read within the body timeout) and path
 //! parameters, with axum's plain-text rejections turned into the JSON error envelope.
 
-use axum::body::Bytes;
+use std::time::Duration;
+
+use axum::body::{Bytes, HttpBody};
 use axum::extract::{FromRequest, FromRequestParts, Request};
 use axum::http::request::Parts;
 use axum::http::{header, StatusCode};
+use axum::RequestExt;
+use bytes::BytesMut;
+use futures::StreamExt;
 use serde::de::DeserializeOwned;
-
-use safeauto_storage::{Experience, Schema};
 
 use super::error::ApiError;
 use super::AppState;
@@ -28,6 +31,15 @@ pub struct Body {
     pub encoding: Encoding,
 }
 
+/// A request body not read yet, for a handler that reads it as it arrives (ingest).
+pub struct BodyStream {
+    body: axum::body::Body,
+    pub encoding: Encoding,
+    timeout: Duration,
+    /// The announced length (Content-Length), at most the body limit.
+    pub size_hint: usize,
+}
+
 fn unsupported(ct: &str) -> ApiError {
     ApiError::new(
         StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -37,7 +49,27 @@ fn unsupported(ct: &str) -> ApiError {
     )
 }
 
-impl FromRequest<AppState> for Body {
+/// The answer for a body that failed to arrive: over the limit (axum's `DefaultBodyLimit`,
+/// through `with_limited_body`), or cut off. The texts are axum's own extractors'.
+fn unreadable(e: axum::Error) -> ApiError {
+    let over_limit = {
+        let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&e);
+        std::iter::from_fn(|| {
+            let c = cause?;
+            cause = c.source();
+            Some(c)
+        })
+        .any(|c| c.is::<http_body_util::LengthLimitError>())
+    };
+    let text = format!("Failed to buffer the request body: {e}");
+    if over_limit {
+        ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "body_too_large", text, None)
+    } else {
+        ApiError::new(StatusCode::BAD_REQUEST, "unreadable_body", text, None)
+    }
+}
+
+impl FromRequest<AppState> for BodyStream {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &AppState) -> Result<Self, Self::Rejection> {
@@ -58,39 +90,55 @@ impl FromRequest<AppState> for Body {
             } else {
                 return Err(unsupported(&ct));
             };
-        let limit = state.limits.body_timeout;
-        let read = tokio::time::timeout(limit, Bytes::from_request(req, state)).await;
-        let bytes = match read {
-            Err(_) => {
-                return Err(ApiError::new(
-                    StatusCode::REQUEST_TIMEOUT,
-                    "request_timeout",
-                    format!(
-                        "the body did not arrive within {:.3} s (--body-timeout-s)",
-                        limit.as_secs_f64()
-                    ),
-                    None,
-                ))
+        let body = req.into_limited_body();
+        // Exact only for a Content-Length within the limit; a chunked body announces nothing.
+        let size_hint = usize::try_from(body.size_hint().exact().unwrap_or(0)).unwrap_or(0);
+        Ok(BodyStream {
+            body,
+            encoding,
+            timeout: state.limits.body_timeout,
+            size_hint,
+        })
+    }
+}
+
+impl BodyStream {
+    /// Hand each piece of the body to `f` as it arrives; the whole body within the body timeout.
+    pub async fn read(self, mut f: impl FnMut(&[u8])) -> Result<(), ApiError> {
+        let mut pieces = self.body.into_data_stream();
+        let read = async {
+            while let Some(piece) = pieces.next().await {
+                f(&piece.map_err(unreadable)?);
             }
-            Ok(r) => r.map_err(|r| {
-                if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                    ApiError::new(
-                        StatusCode::PAYLOAD_TOO_LARGE,
-                        "body_too_large",
-                        r.body_text(),
-                        None,
-                    )
-                } else {
-                    ApiError::new(
-                        StatusCode::BAD_REQUEST,
-                        "unreadable_body",
-                        r.body_text(),
-                        None,
-                    )
-                }
-            })?,
+            Ok(())
         };
-        Ok(Body { bytes, encoding })
+        match tokio::time::timeout(self.timeout, read).await {
+            Ok(r) => r,
+            Err(_) => Err(ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                "request_timeout",
+                format!(
+                    "the body did not arrive within {:.3} s (--body-timeout-s)",
+                    self.timeout.as_secs_f64()
+                ),
+                None,
+            )),
+        }
+    }
+}
+
+impl FromRequest<AppState> for Body {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &AppState) -> Result<Self, Self::Rejection> {
+        let stream = BodyStream::from_request(req, state).await?;
+        let encoding = stream.encoding;
+        let mut bytes = BytesMut::with_capacity(stream.size_hint);
+        stream.read(|piece| bytes.extend_from_slice(piece)).await?;
+        Ok(Body {
+            bytes: bytes.freeze(),
+            encoding,
+        })
     }
 }
 
@@ -107,14 +155,15 @@ impl Body {
         }
         Ok(&self.bytes)
     }
+}
 
-    /// The validated experiences of an ingest body.
-    pub fn experiences(&self, schema: &Schema) -> Result<Vec<Experience>, ApiError> {
-        Ok(match self.encoding {
-            Encoding::Json => api::ingest::from_json(&self.bytes, schema),
-            Encoding::Ndjson => api::ingest::from_ndjson(&self.bytes, schema),
-            Encoding::Arrow => api::ingest::from_arrow(&self.bytes, schema),
-        }?)
+impl From<Encoding> for api::ingest::BodyFormat {
+    fn from(e: Encoding) -> Self {
+        match e {
+            Encoding::Json => api::ingest::BodyFormat::Json,
+            Encoding::Ndjson => api::ingest::BodyFormat::Ndjson,
+            Encoding::Arrow => api::ingest::BodyFormat::Arrow,
+        }
     }
 }
 

@@ -1,87 +1,240 @@
-//! The fast way through a JSON or NDJSON ingest body: cut it into rows (the array's elements, or
-//! the lines), then read and validate the rows in parallel without tracking the JSON path
-//! ([`draft_fast`]). serde_json skipping over a row costs about as much as parsing it, so the
-//! array is cut by [`json_rows`] instead.
+//! The fast way through a JSON or NDJSON ingest body: cut it into rows as it arrives (the
+//! array's elements, or the lines), and read and validate each stretch of rows on the rayon pool
+//! without tracking the JSON path, while the rest of the body is still on its way.
 //!
-//! It answers only for a body it takes whole. For any other body it answers `None` and the caller
-//! reads the body the tracked way, which decides what is wrong exactly as it always has: the same
-//! precedence (a structural error anywhere before a semantic one), the same code and field. A bad
-//! batch is read twice; a good one once, without the tracking.
+//! It answers only for a body it takes whole. For any other body the reader falls back to the
+//! tracked reading of the whole body, which decides what is wrong exactly as it always has: the
+//! same precedence (a structural error anywhere before a semantic one), the same code and field.
+//! A bad batch is read twice; a good one once, without the tracking.
 
-use rayon::prelude::*;
+use std::ops::Range;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use safeauto_storage::experience::{draft_fast, validate};
-use safeauto_storage::{Experience, FieldError, Schema};
+use safeauto_storage::{Experience, Schema};
 
-use super::{reject_duplicate_ids, MAX_BATCH};
+/// Where a cut stretch of the body has its rows.
+pub(super) enum Rows {
+    /// The array elements at these byte ranges of the stretch (JSON).
+    Spans(Vec<Range<usize>>),
+    /// Its lines that are not blank (NDJSON).
+    Lines,
+}
 
-/// The rows of `{"experiences": [...]}`, each as its text; `None` for any other body.
+/// What [`Cutter::scan`] found.
+pub(super) enum Scan {
+    /// Scanned as far as the bytes go; [`Cutter::cut_len`] says how much can be cut.
+    More,
+    /// Not a body this path takes: read it the tracked way.
+    Refuse,
+}
+
+/// Where the JSON cutter is in `{"experiences": [ row, row, ... ] }`.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Json {
+    /// Matching the first of the opening tokens.
+    Head(usize),
+    /// At a row (or, right after `[`, at the `]` of an empty array).
+    Row { first: bool },
+    /// After a row: `,` or `]`.
+    AfterRow,
+    /// After the `]`: only `}` and whitespace may follow, checked at the end.
+    Tail,
+}
+
+const HEAD: [&[u8]; 4] = [b"{", b"\"experiences\"", b":", b"["];
+
+/// Cuts an arriving body at row boundaries, so each stretch before a cut holds whole rows.
 ///
-/// Cuts the array at its top-level commas by counting braces outside strings (memchr finds the
-/// next quote or brace), which is right for valid JSON. Nothing here decides validity: every row
-/// is then parsed whole by serde_json, and the bytes between rows must be exactly JSON's
-/// punctuation and whitespace, so a body whose rows all parse is valid JSON.
-pub(super) fn json_rows(bytes: &[u8]) -> Option<Vec<&str>> {
-    let text = std::str::from_utf8(bytes).ok()?;
-    let b = text.as_bytes();
-    let mut i = ws(b, 0);
-    for tok in [&b"{"[..], b"\"experiences\"", b":", b"["] {
-        i = ws(b, b.get(i..)?.strip_prefix(tok).map(|_| i + tok.len())?);
-    }
-    let mut rows = Vec::new();
-    if b.get(i) == Some(&b']') {
-        i += 1;
-    } else {
-        loop {
-            let end = object_end(b, i)?;
-            rows.push(&text[i..end]);
-            i = ws(b, end);
-            match b.get(i) {
-                Some(b',') => i = ws(b, i + 1),
-                Some(b']') => {
-                    i += 1;
-                    break;
-                }
-                _ => return None,
-            }
+/// Arrays are cut by counting braces outside strings (memchr finds the next quote or brace),
+/// which is right for valid JSON; nothing here decides validity: every row is then parsed whole
+/// by serde_json, and the bytes between rows must be exactly JSON's punctuation and whitespace,
+/// so a body whose rows all parse is valid JSON. NDJSON is cut after a newline.
+pub(super) struct Cutter {
+    json: Option<Json>,
+    /// Where scanning resumes, from the start of the uncut bytes.
+    at: usize,
+    /// How many bytes hold only whole rows (and the punctuation between them).
+    cut: usize,
+    spans: Vec<Range<usize>>,
+    /// Rows found so far in the whole body (JSON).
+    pub rows: usize,
+}
+
+impl Cutter {
+    pub fn new(ndjson: bool) -> Self {
+        Cutter {
+            json: (!ndjson).then_some(Json::Head(0)),
+            at: 0,
+            cut: 0,
+            spans: Vec::new(),
+            rows: 0,
         }
     }
-    i = ws(b, i);
-    (b.get(i) == Some(&b'}') && ws(b, i + 1) == b.len()).then_some(rows)
-}
 
-/// The rows of an NDJSON body: its lines that are not blank.
-pub(super) fn ndjson_rows(bytes: &[u8]) -> Option<Vec<&str>> {
-    let text = std::str::from_utf8(bytes).ok()?;
-    Some(text.lines().filter(|l| !l.trim().is_empty()).collect())
-}
-
-/// Read and validate rows as one batch, in parallel. `None` unless every row is a valid
-/// experience; a duplicate id is refused here as in the tracked path (it needs every row valid).
-pub(super) fn batch(rows: &[&str], schema: &Schema) -> Option<Result<Vec<Experience>, FieldError>> {
-    if rows.len() > MAX_BATCH {
-        return None;
+    /// Advance over `buf`, the uncut bytes of the body so far; `end` when no more will come.
+    pub fn scan(&mut self, buf: &[u8], end: bool) -> Scan {
+        let Some(mut state) = self.json else {
+            self.cut = if end {
+                buf.len()
+            } else {
+                memchr::memrchr(b'\n', &buf[self.cut..]).map_or(self.cut, |i| self.cut + i + 1)
+            };
+            return Scan::More;
+        };
+        let b = buf;
+        let mut i = self.at;
+        // Each pass takes one token or row; `break` when more bytes are needed.
+        loop {
+            i = ws(b, i);
+            if i == b.len() && state != Json::Tail {
+                break;
+            }
+            match state {
+                Json::Head(t) => {
+                    let tok = HEAD[t];
+                    let have = &b[i..b.len().min(i + tok.len())];
+                    if !tok.starts_with(have) {
+                        return Scan::Refuse;
+                    }
+                    if have.len() < tok.len() {
+                        break;
+                    }
+                    i += tok.len();
+                    state = if t + 1 < HEAD.len() {
+                        Json::Head(t + 1)
+                    } else {
+                        Json::Row { first: true }
+                    };
+                }
+                Json::Row { first } => match b[i] {
+                    b']' if first => {
+                        i += 1;
+                        state = Json::Tail;
+                    }
+                    b'{' => match object_end(b, i) {
+                        Some(e) => {
+                            self.spans.push(i..e);
+                            self.rows += 1;
+                            self.cut = e;
+                            i = e;
+                            state = Json::AfterRow;
+                        }
+                        None => break,
+                    },
+                    _ => return Scan::Refuse,
+                },
+                Json::AfterRow => {
+                    match b[i] {
+                        b',' => state = Json::Row { first: false },
+                        b']' => state = Json::Tail,
+                        _ => return Scan::Refuse,
+                    }
+                    i += 1;
+                }
+                Json::Tail => {
+                    if end {
+                        if b.get(i) != Some(&b'}') || ws(b, i + 1) != b.len() {
+                            return Scan::Refuse;
+                        }
+                        self.cut = b.len();
+                        i = b.len();
+                    }
+                    break;
+                }
+            }
+        }
+        self.at = i;
+        self.json = Some(state);
+        // Within JSON's grammar only the tail may end the body.
+        if end && state != Json::Tail {
+            return Scan::Refuse;
+        }
+        Scan::More
     }
-    let batch = rows
-        .par_iter()
-        .enumerate()
-        .map(|(i, text)| {
-            validate(
-                draft_fast(text, schema)?,
-                &format!("experiences[{i}]"),
-                schema,
-            )
-            .ok()
-        })
-        .collect::<Option<Vec<Experience>>>()?;
-    Some(reject_duplicate_ids(&batch, 0).map(|()| batch))
+
+    /// How many of the uncut bytes can be cut off: they hold whole rows only.
+    pub fn cut_len(&self) -> usize {
+        self.cut
+    }
+
+    /// Cut off a stretch of whole rows from the front of `buf` (the bytes scanned), about `max`
+    /// bytes long but at least one row: its length and its rows. Offsets restart after it.
+    pub fn cut(&mut self, buf: &[u8], max: usize) -> (usize, Rows) {
+        let (len, rows) = if self.json.is_none() {
+            let len = if self.cut <= max {
+                self.cut
+            } else if let Some(i) = memchr::memrchr(b'\n', &buf[..max]) {
+                i + 1
+            } else {
+                memchr::memchr(b'\n', &buf[max..self.cut]).map_or(self.cut, |i| max + i + 1)
+            };
+            (len, Rows::Lines)
+        } else {
+            let take = self
+                .spans
+                .iter()
+                .position(|r| r.end > max)
+                .unwrap_or(self.spans.len())
+                .max(1)
+                .min(self.spans.len());
+            let rest: Vec<_> = self.spans.drain(take..).collect();
+            let len = if rest.is_empty() {
+                self.cut
+            } else {
+                self.spans[take - 1].end
+            };
+            let taken = std::mem::replace(
+                &mut self.spans,
+                rest.into_iter()
+                    .map(|r| r.start - len..r.end - len)
+                    .collect(),
+            );
+            (len, Rows::Spans(taken))
+        };
+        self.at -= len;
+        self.cut -= len;
+        (len, rows)
+    }
 }
 
-/// One past the `}` that closes the object starting at `start` (braces outside strings counted).
+/// Read and validate the rows of one cut stretch; `None` unless every row is a valid
+/// experience. Gives up early once `failed` is set by another stretch, and sets it when it fails.
+pub(super) fn parse(
+    stretch: &[u8],
+    rows: &Rows,
+    schema: &Schema,
+    failed: &AtomicBool,
+) -> Option<Vec<Experience>> {
+    let one = |bytes: &[u8]| -> Option<Experience> {
+        if failed.load(Ordering::Relaxed) {
+            return None;
+        }
+        let text = std::str::from_utf8(bytes).ok()?;
+        // Errors are not kept, so the row's name in one does not matter.
+        validate(draft_fast(text, schema)?, "experiences", schema).ok()
+    };
+    let out = match rows {
+        Rows::Spans(spans) => spans.iter().map(|r| one(&stretch[r.clone()])).collect(),
+        // Cut after a newline (or at the end), so the stretch's lines are the body's.
+        Rows::Lines => match std::str::from_utf8(stretch) {
+            Ok(text) => text
+                .lines()
+                .filter(|l| !l.trim().is_empty())
+                .map(|l| one(l.as_bytes()))
+                .collect(),
+            Err(_) => None,
+        },
+    };
+    if out.is_none() {
+        failed.store(true, Ordering::Relaxed);
+    }
+    out
+}
+
+/// One past the `}` that closes the object starting at `start` (braces outside strings
+/// counted); `None` when the bytes end first.
 fn object_end(b: &[u8], start: usize) -> Option<usize> {
-    if b.get(start) != Some(&b'{') {
-        return None;
-    }
     let mut depth = 0usize;
     let mut i = start;
     loop {

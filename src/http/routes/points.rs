@@ -8,8 +8,9 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use crate::api::collections::ExperienceOut;
+use crate::api::ingest::Reader;
 use crate::http::error::ApiError;
-use crate::http::extract::{Body, Path};
+use crate::http::extract::{BodyStream, Path};
 use crate::http::metrics::CollectionLabels;
 use crate::http::openapi::{self, CollectionPath, Error, ExperiencePath};
 use crate::http::{blocking, AppState};
@@ -51,17 +52,21 @@ pub struct Deleted {
 async fn ingest(
     State(st): State<AppState>,
     Path(c): Path<String>,
-    body: Body,
+    body: BodyStream,
 ) -> Result<Json<Accepted>, ApiError> {
-    let svc = st.svc.clone();
-    let name = c.clone();
-    // Parsing a large body is CPU work too: off the async workers with the write.
-    let accepted = blocking(move || {
-        let coll = svc.backend(&name)?;
-        let batch = body.experiences(coll.schema())?;
-        Ok(coll.upsert(batch)?)
-    })
-    .await?;
+    let coll = match st.svc.backend(&c) {
+        Ok(coll) => coll,
+        Err(e) => {
+            // Read anyway, so a body over the limit or too slow answers first, as elsewhere.
+            body.read(|_| {}).await?;
+            return Err(e.into());
+        }
+    };
+    // Rows are read on the pool while the rest of the body arrives.
+    let mut reader = Reader::new(coll.schema().clone(), body.encoding.into(), body.size_hint);
+    body.read(|piece| reader.push(piece)).await?;
+    // The last rows and the durable write block: off the async workers.
+    let accepted = blocking(move || Ok(coll.upsert(reader.finish()?)?)).await?;
     st.metrics
         .ingested
         .get_or_create(&CollectionLabels { collection: c })
