@@ -232,6 +232,8 @@ impl Reader {
             || cutter.rows > MAX_BATCH
             || self.failed.load(Ordering::Relaxed);
         if refused {
+            // The tracked reading decides; the stretches still queued need not be read.
+            self.failed.store(true, Ordering::Relaxed);
             self.cutter = None;
             return;
         }

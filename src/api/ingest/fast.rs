@@ -57,8 +57,19 @@ pub(super) struct Cutter {
     /// How many bytes hold only whole rows (and the punctuation between them).
     cut: usize,
     spans: Vec<Range<usize>>,
+    /// The row being scanned when the bytes ran out, so a long row is scanned once, not again
+    /// from its start with every piece.
+    open: Option<Open>,
     /// Rows found so far in the whole body (JSON).
     pub rows: usize,
+}
+
+/// A row scanned up to [`Cutter::at`].
+#[derive(Clone, Copy)]
+struct Open {
+    start: usize,
+    depth: usize,
+    in_string: bool,
 }
 
 impl Cutter {
@@ -68,6 +79,7 @@ impl Cutter {
             at: 0,
             cut: 0,
             spans: Vec::new(),
+            open: None,
             rows: 0,
         }
     }
@@ -78,14 +90,30 @@ impl Cutter {
             self.cut = if end {
                 buf.len()
             } else {
-                memchr::memrchr(b'\n', &buf[self.cut..]).map_or(self.cut, |i| self.cut + i + 1)
+                memchr::memrchr(b'\n', &buf[self.at..]).map_or(self.cut, |i| self.at + i + 1)
             };
+            self.at = buf.len();
             return Scan::More;
         };
         let b = buf;
         let mut i = self.at;
         // Each pass takes one token or row; `break` when more bytes are needed.
         loop {
+            if let Some(open) = self.open {
+                match row_end(b, &mut i, open) {
+                    Ok(e) => {
+                        self.open = None;
+                        self.spans.push(open.start..e);
+                        self.rows += 1;
+                        self.cut = e;
+                        state = Json::AfterRow;
+                    }
+                    Err(open) => {
+                        self.open = Some(open);
+                        break;
+                    }
+                }
+            }
             i = ws(b, i);
             if i == b.len() && state != Json::Tail {
                 break;
@@ -112,16 +140,13 @@ impl Cutter {
                         i += 1;
                         state = Json::Tail;
                     }
-                    b'{' => match object_end(b, i) {
-                        Some(e) => {
-                            self.spans.push(i..e);
-                            self.rows += 1;
-                            self.cut = e;
-                            i = e;
-                            state = Json::AfterRow;
-                        }
-                        None => break,
-                    },
+                    b'{' => {
+                        self.open = Some(Open {
+                            start: i,
+                            depth: 0,
+                            in_string: false,
+                        })
+                    }
                     _ => return Scan::Refuse,
                 },
                 Json::AfterRow => {
@@ -194,6 +219,9 @@ impl Cutter {
         };
         self.at -= len;
         self.cut -= len;
+        if let Some(open) = &mut self.open {
+            open.start -= len;
+        }
         (len, rows)
     }
 }
@@ -232,35 +260,44 @@ pub(super) fn parse(
     out
 }
 
-/// One past the `}` that closes the object starting at `start` (braces outside strings
-/// counted); `None` when the bytes end first.
-fn object_end(b: &[u8], start: usize) -> Option<usize> {
-    let mut depth = 0usize;
-    let mut i = start;
+/// Scan the row `open` from `*i` on (braces outside strings counted): one past the `}` that
+/// closes it, or where it stands when the bytes end first (`*i` then where to resume).
+fn row_end(b: &[u8], i: &mut usize, mut open: Open) -> Result<usize, Open> {
     loop {
-        i += memchr::memchr3(b'"', b'{', b'}', b.get(i..)?)?;
-        match b[i] {
-            b'{' => depth += 1,
-            b'}' => {
-                depth -= 1;
-                if depth == 0 {
-                    return Some(i + 1);
-                }
+        if open.in_string {
+            let Some(k) = memchr::memchr2(b'"', b'\\', &b[*i..]) else {
+                *i = b.len();
+                return Err(open);
+            };
+            *i += k;
+            if b[*i] == b'"' {
+                open.in_string = false;
+                *i += 1;
+            } else if *i + 1 < b.len() {
+                *i += 2;
+            } else {
+                // The escaped byte has not arrived: resume at the backslash.
+                return Err(open);
             }
-            _ => i = string_end(b, i + 1)?,
+        } else {
+            let Some(k) = memchr::memchr3(b'"', b'{', b'}', &b[*i..]) else {
+                *i = b.len();
+                return Err(open);
+            };
+            *i += k;
+            match b[*i] {
+                b'{' => open.depth += 1,
+                b'}' => {
+                    open.depth -= 1;
+                    if open.depth == 0 {
+                        *i += 1;
+                        return Ok(*i);
+                    }
+                }
+                _ => open.in_string = true,
+            }
+            *i += 1;
         }
-        i += 1;
-    }
-}
-
-/// The index of the quote that closes the string whose first byte is at `i`.
-fn string_end(b: &[u8], mut i: usize) -> Option<usize> {
-    loop {
-        i += memchr::memchr2(b'"', b'\\', b.get(i..)?)?;
-        if b[i] == b'"' {
-            return Some(i);
-        }
-        i += 2;
     }
 }
 
