@@ -1,6 +1,10 @@
+// Ingest allocates and frees thousands of vectors per request on several threads; glibc's
+// allocator made JSON ingest 1.2-1.5x slower at 100k rows (`bench ingest`), and training is as
+// fast as with glibc tuned to keep freed memory mapped.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> std::process::ExitCode {
-    // Before any thread starts: training in-process is 1.4x faster when freed buffers stay mapped.
-    safeauto_embed::keep_freed_memory();
     let cli = safeauto_db::cli::parse();
     match safeauto_db::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
