@@ -1,5 +1,5 @@
 // Ingest allocates and frees thousands of vectors per request on several threads; glibc's
-// allocator made JSON ingest 1.2-1.5x slower at 100k rows (`bench ingest`), and training is as
+// allocator made JSON ingest 1.2-1.6x slower at 100k rows (`bench ingest`), and training is as
 // fast as with glibc tuned to keep freed memory mapped.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
