@@ -100,11 +100,7 @@ async fn count(s: &TestServer) -> u64 {
 async fn a_body_sent_in_pieces_is_the_whole_batch_or_nothing() {
     let dir = tempfile::tempdir().unwrap();
     let s = TestServer::start(dir.path()).await;
-    post(
-        &s.url("/v1/collections"),
-        &json!({"name": "bx", "schema": "bddx"}),
-    )
-    .await;
+    bx_with(&s, &[]).await;
     let addr = s.base.trim_start_matches("http://").to_string();
     let good = rows(60);
     let mut bad = good.clone();
