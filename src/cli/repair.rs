@@ -109,6 +109,11 @@ fn human_salvage(r: &SalvageReport) -> String {
         });
     }
     out.pop();
+    // A compaction in flight left a second log; it was salvaged too.
+    if let Some(next) = &r.next {
+        out.push('\n');
+        out.push_str(&human_salvage(next));
+    }
     out
 }
 
@@ -132,4 +137,47 @@ pub fn repair(
         format!("{}\n{}", human_salvage(&r), human(&after))
     });
     failed(&after)
+}
+
+#[cfg(test)]
+mod tests {
+    use safeauto_storage::repair::{Lost, SetAside};
+    use safeauto_storage::wal::Format;
+
+    use super::*;
+
+    fn report(log: &str, lost_from: u64) -> SalvageReport {
+        SalvageReport {
+            collection: "bx".into(),
+            log: log.into(),
+            changed: true,
+            format_before: Format::V2,
+            records_kept: 3,
+            set_aside: vec![SetAside {
+                offset: 100,
+                bytes: 20,
+                at: 0,
+                reason: "body CRC mismatch".into(),
+                torn: false,
+            }],
+            bytes_set_aside: 20,
+            lost: vec![Lost {
+                after_lsn: lost_from,
+                before_lsn: Some(lost_from + 2),
+                count: Some(1),
+            }],
+            damaged_file: None,
+            next: None,
+        }
+    }
+
+    #[test]
+    fn the_second_log_of_an_interrupted_compaction_is_reported_too() {
+        let mut r = report("bx/wal-1.log", 4);
+        r.next = Some(Box::new(report("bx/wal-2.log", 9)));
+        let text = human_salvage(&r);
+        assert!(text.contains("bx/wal-1.log: kept 3"), "{text}");
+        assert!(text.contains("bx/wal-2.log: kept 3"), "{text}");
+        assert!(text.contains("LSNs 10..11"), "the second log's loss: {text}");
+    }
 }
