@@ -914,6 +914,24 @@ async fn bad_backend_specs_are_400s_naming_the_field() {
         "invalid_value",
         Some("backend.collection"),
     );
+    // Names shaped like another collection's generation (`<alias>_g<n>`).
+    let generation_shaped = json!({"name": "a_g1", "schema": "bddx", "backend": {"kind": "milvus", "url": "http://h:1"}});
+    assert_error(
+        &post(&cc, &generation_shaped).await,
+        400,
+        "invalid_value",
+        Some("name"),
+    );
+    assert_error(
+        &post(
+            &cc,
+            &make(json!({"kind": "milvus", "url": "http://h:1", "collection": "fleet_g2"})),
+        )
+        .await,
+        400,
+        "invalid_value",
+        Some("backend.collection"),
+    );
     assert_eq!(post(&cc, &make(json!({"kind": "cassandra"}))).await.0, 400);
     assert_eq!(
         post(

@@ -132,6 +132,28 @@ impl MilvusSpec {
             .unwrap_or_else(|| format!("safeauto_{}", name.replace('-', "_")))
     }
 
+    /// The alias for a new collection `name`, refused when it has a generation's shape
+    /// (`<alias>_g<n>`): it could be another collection's next generation, which that collection
+    /// would create over it, and drop with its own.
+    pub fn new_alias(&self, name: &str) -> Result<String, FieldError> {
+        let alias = self.alias_for(name);
+        if generation_shaped(&alias) {
+            let field = if self.collection.is_some() {
+                "backend.collection"
+            } else {
+                "name"
+            };
+            return Err(FieldError::new(
+                "invalid_value",
+                field,
+                format!(
+                    "{alias:?} ends like a generation's Milvus name (<alias>_g<n>); choose another"
+                ),
+            ));
+        }
+        Ok(alias)
+    }
+
     pub(crate) fn client_config(&self) -> ClientConfig {
         ClientConfig {
             timeout: Duration::from_millis(self.timeout_ms),
@@ -152,6 +174,19 @@ fn valid_milvus_name(s: &str) -> bool {
         .is_some_and(|c| c.is_ascii_alphabetic() || c == '_')
         && s.len() <= 200
         && chars.all(|c| c.is_ascii_alphanumeric() || c == '_')
+}
+
+/// Whether `name` is generation `<alias>_g<n>` of `alias`.
+pub(crate) fn is_generation_of(name: &str, alias: &str) -> bool {
+    name.strip_prefix(alias)
+        .and_then(|rest| rest.strip_prefix("_g"))
+        .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// Whether `name` is some alias's generation name.
+fn generation_shaped(name: &str) -> bool {
+    name.rsplit_once("_g")
+        .is_some_and(|(alias, _)| !alias.is_empty() && is_generation_of(name, alias))
 }
 
 /// Why a Milvus-backed operation failed.
@@ -238,4 +273,39 @@ pub struct MilvusIndexSummary {
     /// The statistics had drifted, so everything was re-embedded into a new generation.
     pub reembedded: bool,
     pub seconds: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(collection: Option<&str>) -> MilvusSpec {
+        serde_json::from_value(serde_json::json!({
+            "url": "http://127.0.0.1:1",
+            "collection": collection,
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn an_alias_shaped_like_a_generation_is_refused() {
+        let named = |s: &MilvusSpec, name: &str| s.new_alias(name).map_err(|e| e.field);
+        let default = spec(None);
+        assert_eq!(named(&default, "fleet").as_deref(), Ok("safeauto_fleet"));
+        assert_eq!(named(&default, "a_g1"), Err("name".to_string()));
+        assert_eq!(named(&default, "a-g12"), Err("name".to_string()));
+        // safeauto_g1: generation 1 of a collection served as "safeauto".
+        assert_eq!(named(&default, "g1"), Err("name".to_string()));
+        // Not a generation's shape: no digits, or letters after them.
+        for ok in ["a_g", "a_gx", "ag1", "a_g1x"] {
+            assert!(named(&default, ok).is_ok(), "{ok}");
+        }
+        assert_eq!(
+            named(&spec(Some("fleet_g2")), "x"),
+            Err("backend.collection".to_string())
+        );
+        assert!(is_generation_of("safeauto_a_g3", "safeauto_a"));
+        assert!(!is_generation_of("safeauto_a_g3_g1", "safeauto_a"));
+        assert!(!is_generation_of("safeauto_ab_g3", "safeauto_a"));
+    }
 }

@@ -178,6 +178,9 @@ mod tests {
         let text = human_salvage(&r);
         assert!(text.contains("bx/wal-1.log: kept 3"), "{text}");
         assert!(text.contains("bx/wal-2.log: kept 3"), "{text}");
-        assert!(text.contains("LSNs 10..11"), "the second log's loss: {text}");
+        assert!(
+            text.contains("LSNs 10..11"),
+            "the second log's loss: {text}"
+        );
     }
 }

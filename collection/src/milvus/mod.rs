@@ -56,7 +56,7 @@ use safeauto_storage::{
     write_atomic, Collection as Store, Database, FieldError, Schema, StoreError,
 };
 
-use crate::backend_types::BackendSpec;
+use crate::backend_types::{is_generation_of, BackendSpec};
 pub use crate::backend_types::{
     MilvusBackendError, MilvusIndexInfo, MilvusIndexSummary, MilvusInfo, MilvusSpec,
     ReadConsistency,
@@ -168,11 +168,11 @@ impl MilvusCollection {
         if !safeauto_storage::collection::valid_name(name) {
             return Err(StoreError::InvalidName(name.to_string()).into());
         }
+        let alias = spec.new_alias(name)?;
         if db.list()?.iter().any(|n| n == name) {
             return Err(StoreError::Exists(name.to_string()).into());
         }
         let client = client(spec)?;
-        let alias = spec.alias_for(name);
         let (c, a) = (client.clone(), alias.clone());
         if bridge::run(async move { c.exists(&a).await })? {
             return Err(MilvusBackendError::Taken {
@@ -294,12 +294,8 @@ impl MilvusCollection {
             if c.exists(&alias).await? {
                 c.drop_alias(&alias).await?;
             }
-            let prefix = format!("{alias}_g");
             for name in c.list_collections().await? {
-                let generation = name
-                    .strip_prefix(&prefix)
-                    .is_some_and(|n| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()));
-                if generation {
+                if is_generation_of(&name, &alias) {
                     c.drop_collection(&name).await?;
                 }
             }
