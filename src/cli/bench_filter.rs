@@ -226,6 +226,7 @@ pub fn run(a: BenchFilterArgs) -> Result<(), CliError> {
         });
         let plan = g.index.plan(a.k, a.ef, allowed.as_ref());
         let (mut ann_ms, mut exact_ms, mut recall) = (Vec::new(), Vec::new(), Vec::new());
+        let mut recall_by_score = Vec::new();
         let mut wrong = 0usize;
         let mut unindexed = Vec::new();
         for q in &queries {
@@ -254,6 +255,16 @@ pub fn run(a: BenchFilterArgs) -> Result<(), CliError> {
             } else {
                 hit as f64 / want.len() as f64
             });
+            // Ties at the k-th score make id recall understate: a hit scoring as well as the
+            // exact k-th is as good as it (ann-benchmarks counts distance, not ids).
+            recall_by_score.push(match truth.hits.last() {
+                None => 1.0,
+                Some(kth) => {
+                    let bar = kth.score - 1e-5 * kth.score.abs().max(1.0);
+                    let good = got.hits.iter().filter(|h| h.score >= bar).count();
+                    good.min(want.len()) as f64 / want.len() as f64
+                }
+            });
             // Every returned hit must satisfy the filter.
             wrong += got
                 .hits
@@ -275,6 +286,9 @@ pub fn run(a: BenchFilterArgs) -> Result<(), CliError> {
             },
             "recall_at_k": mean(&recall),
             "min_recall": recall.iter().copied().fold(f64::INFINITY, f64::min),
+            "recall_by_score": mean(&recall_by_score),
+            "min_recall_by_score": recall_by_score.iter().copied().fold(f64::INFINITY, f64::min),
+            "queries_below_half_recall": recall.iter().filter(|r| **r < 0.5).count(),
             "hits_violating_filter": wrong,
             "ann_ms_mean": mean(&ann_ms),
             "ann_ms_p50": percentile(&ann_ms, 50.0),
