@@ -5,7 +5,8 @@ from __future__ import annotations
 import io
 import json
 import time
-from typing import Any, Dict, Iterator, List, Mapping, Optional, Sequence, Union
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Union
 
 import httpx
 import numpy as np
@@ -35,6 +36,9 @@ class SafeAutoError(Exception):
         self.field = field
         self.status = status
         self.index = index
+        # For a failed upsert request: its first row in the call (experiences[i] is row
+        # first_row + i).
+        self.first_row = 0
 
 
 def _error_from(resp: httpx.Response) -> SafeAutoError:
@@ -245,6 +249,7 @@ class Client:
         payload: Optional[Payload] = None,
         batch_size: int = 2000,
         progress: bool = False,
+        concurrency: int = 1,
         **modalities: Vectors,
     ) -> int:
         """Insert or replace experiences, ``batch_size`` per request, sent as Arrow IPC.
@@ -253,8 +258,12 @@ class Client:
         with one row per id, or sequences whose ``None`` rows leave the modality out.
         ``payload`` is a list of dicts or a DataFrame whose columns become payload fields. Each
         request is all-or-nothing and answered once durable; a failed request raises
-        :class:`SafeAutoError` naming the row (``experiences[i]`` within that request) and
-        column, with the earlier requests already stored. Returns the experiences accepted.
+        :class:`SafeAutoError` naming the row (``experiences[i]`` within that request; its
+        ``first_row`` is that request's first row in this call) and column, with the earlier
+        requests already stored. ``concurrency`` requests are in flight at once (the next batch
+        is encoded while they are): after a failure no further request is sent and those in
+        flight finish, so with ``concurrency > 1`` some requests after the failed one may be
+        stored too. Returns the experiences accepted.
         """
         n = len(ids)
         vectors = {"video": video, "control": control, **modalities}
@@ -266,44 +275,96 @@ class Client:
                 bar = tqdm(total=n, unit="exp", desc=f"upsert {collection}")
             except ImportError:
                 bar = None
-        accepted = 0
-        try:
-            for a in range(0, n, max(1, batch_size)):
-                b = min(n, a + batch_size)
-                batch = _record_batch(
+        step = max(1, batch_size)
+
+        def batches() -> Iterator[pa.RecordBatch]:
+            for a in range(0, n, step):
+                b = min(n, a + step)
+                yield _record_batch(
                     ids[a:b],
                     {k: _slice(v, a, b) for k, v in vectors.items()},
                     _slice(predicates, a, b),
                     _slice(text, a, b),
                     _slice(payload, a, b),
                 )
-                accepted += self._post_batch(collection, batch)
-                if bar is not None:
-                    bar.update(b - a)
+
+        try:
+            return self._post_batches(
+                collection, batches(), concurrency, bar.update if bar is not None else None
+            )
         finally:
             if bar is not None:
                 bar.close()
-        return accepted
 
     def upsert_arrow(
-        self, collection: str, data: Union[pa.Table, pa.RecordBatch], batch_size: int = 2000
+        self,
+        collection: str,
+        data: Union[pa.Table, pa.RecordBatch],
+        batch_size: int = 2000,
+        concurrency: int = 1,
     ) -> int:
         """Insert or replace experiences given as Arrow data in the ingest columns (``id``, one
         float-list column per modality, ``predicates``, ``text``, ``payload`` or payload
-        columns), e.g. a table from :meth:`export_arrow`. Returns the experiences accepted."""
+        columns), e.g. a table from :meth:`export_arrow`. Requests and failures as in
+        :meth:`upsert`. Returns the experiences accepted."""
         table = pa.Table.from_batches([data]) if isinstance(data, pa.RecordBatch) else data
+        return self._post_batches(
+            collection, iter(table.to_batches(max_chunksize=max(1, batch_size))), concurrency, None
+        )
+
+    def _post_batches(
+        self,
+        collection: str,
+        batches: Iterator[pa.RecordBatch],
+        concurrency: int,
+        done: Optional[Callable[[int], Any]],
+    ) -> int:
+        """Send each batch as one request, ``concurrency`` at a time, in order of the rows."""
+        if concurrency < 1:
+            raise ValueError(f"concurrency must be at least 1, got {concurrency}")
         accepted = 0
-        for batch in table.to_batches(max_chunksize=max(1, batch_size)):
-            accepted += self._post_batch(collection, batch)
+        first = 0
+        with ThreadPoolExecutor(max_workers=concurrency) as pool:
+            in_flight: Dict[Future, int] = {}
+            failed: Optional[SafeAutoError] = None
+
+            def settle(which: Any) -> None:
+                nonlocal accepted, failed
+                for f in which:
+                    rows = in_flight.pop(f)
+                    try:
+                        accepted += f.result()
+                    except SafeAutoError as e:
+                        # The first failure in row order is the one reported.
+                        if failed is None or e.first_row < failed.first_row:
+                            failed = e
+                        continue
+                    if done is not None:
+                        done(rows)
+
+            for batch in batches:
+                if failed is not None:
+                    break
+                in_flight[pool.submit(self._post_batch, collection, batch, first)] = batch.num_rows
+                first += batch.num_rows
+                if len(in_flight) >= concurrency:
+                    settle(wait(in_flight, return_when=FIRST_COMPLETED).done)
+            settle(wait(in_flight).done)
+        if failed is not None:
+            raise failed
         return accepted
 
-    def _post_batch(self, collection: str, batch: pa.RecordBatch) -> int:
-        r = self._send(
-            "POST",
-            f"/v1/collections/{collection}/experiences",
-            content=_ipc(batch),
-            headers={"content-type": ARROW_STREAM},
-        ).json()
+    def _post_batch(self, collection: str, batch: pa.RecordBatch, first_row: int = 0) -> int:
+        try:
+            r = self._send(
+                "POST",
+                f"/v1/collections/{collection}/experiences",
+                content=_ipc(batch),
+                headers={"content-type": ARROW_STREAM},
+            ).json()
+        except SafeAutoError as e:
+            e.first_row = first_row
+            raise
         return int(r["accepted"])
 
     # -- queries -----------------------------------------------------------------------------

@@ -100,6 +100,37 @@ def test_errors_carry_code_message_and_field(client, collection):
     assert e.value.status == 404
 
 
+def test_concurrent_upsert_stores_every_batch_and_names_the_failed_row(client, collection):
+    ids, video, control, predicates, text, payload = synthetic(900, seed=3)
+    n = client.upsert(
+        collection, ids, video=video, control=control, predicates=predicates, text=text,
+        payload=payload, batch_size=100, concurrency=3,
+    )
+    assert n == 900
+    assert client.collection(collection)["experiences"] == 900
+    e = client.get(collection, "s555")
+    np.testing.assert_array_equal(np.asarray(e["video"], dtype=np.float32), video[555])
+    assert e["payload"] == {"clip": "c555", "frame": 555}
+
+    # A bad row in the fifth request: named within its request, the request by its first row.
+    bad = control.copy()
+    bad[437, 5] = np.nan
+    fresh = [f"t{i}" for i in range(900)]
+    with pytest.raises(SafeAutoError) as err:
+        client.upsert(collection, fresh, video=video, control=bad, batch_size=100, concurrency=3)
+    assert (err.value.code, err.value.field, err.value.first_row) == (
+        "non_finite", "experiences[37].control[5]", 400)
+    # Every request before it is stored, none of it; later ones only if they were in flight.
+    stored = client.collection(collection)["experiences"] - 900
+    assert 400 <= stored <= 900 - 100 and stored % 100 == 0
+    assert client.get(collection, "t399")["id"] == "t399"
+    with pytest.raises(SafeAutoError) as err:
+        client.get(collection, "t437")
+    assert err.value.status == 404
+    with pytest.raises(ValueError):
+        client.upsert(collection, ["x"], control=control[:1], concurrency=0)
+
+
 def test_build_index_wait_and_verify(client, collection):
     ids, video, control, predicates, _, _ = synthetic(300, seed=1)
     client.upsert(collection, ids, video=video, control=control, predicates=predicates)
