@@ -598,6 +598,34 @@ fn parquet_import_export_round_trip_and_bad_files() {
     ]);
     let b = read_ipc(&std::fs::read(p("b.arrow")).unwrap());
     assert_eq!(a, b);
+    // With no memory to keep the validated rows, the file is read a second time: the same rows.
+    let r = run_json(&[
+        "import",
+        "parquet",
+        "--data",
+        data,
+        "--collection",
+        "reread",
+        "--keep-mb",
+        "0",
+        "--batch",
+        "16",
+        p("out.parquet").to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(r["imported"], 50, "{r}");
+    run_json(&[
+        "export",
+        "--data",
+        data,
+        "--collection",
+        "reread",
+        "--format",
+        "arrow",
+        "--json",
+        p("reread.arrow").to_str().unwrap(),
+    ]);
+    assert_eq!(read_ipc(&std::fs::read(p("reread.arrow")).unwrap()), a);
 
     // Bad files: a specific error naming row and column, nothing written.
     std::fs::write(p("not.parquet"), b"PAR1 this is not parquet").unwrap();

@@ -74,6 +74,10 @@ pub struct Target {
     /// Rows per record batch (and per durable write).
     #[arg(long, default_value_t = 2048)]
     batch: usize,
+    /// Memory for the validated rows kept between the validating pass and the writes; a file
+    /// whose rows need more is read (and decoded) a second time to write it.
+    #[arg(long, default_value_t = 1024)]
+    keep_mb: usize,
     #[command(flatten)]
     json: JsonFlag,
 }
@@ -155,6 +159,17 @@ fn bad_row(path: &Path, e: &FieldError) -> CliError {
     ))
 }
 
+/// About what an experience holds in memory.
+fn footprint(e: &Experience) -> usize {
+    let floats = e.vectors.values().map(Vec::len).sum::<usize>()
+        + e.text_embedding.as_ref().map_or(0, Vec::len);
+    e.id.len()
+        + 4 * floats
+        + 8 * e.predicates.len()
+        + e.payload.len()
+        + e.text.as_ref().map_or(0, String::len)
+}
+
 /// A source of record batches, readable more than once (one pass validates, one writes).
 trait Source {
     fn rows(&self) -> u64;
@@ -163,7 +178,8 @@ trait Source {
     ) -> Result<Box<dyn Iterator<Item = Result<RecordBatch, CliError>> + '_>, CliError>;
 }
 
-/// Validate every batch, then write them all; returns the rows written.
+/// Validate every batch, then write them all: the rows kept from validating when they fit in
+/// `--keep-mb` (the file is read and decoded once), else read again; returns the rows written.
 fn import(src: &dyn Source, path: &Path, t: &Target) -> Result<usize, CliError> {
     let svc = crate::data::open(&t.data.data)?;
     ensure(&svc, &t.collection, &t.schema)?;
@@ -175,22 +191,41 @@ fn import(src: &dyn Source, path: &Path, t: &Target) -> Result<usize, CliError> 
     };
     let bar = Progress::new(src.rows(), "validate");
     let mut row = 0;
-    for b in src.pass()? {
-        let b = b?;
-        decode(&b, row)?;
-        row += b.num_rows();
-        bar.inc(b.num_rows() as u64);
-    }
-    bar.set(0);
-    bar.message("import".into());
-    let mut row = 0;
-    let mut written = 0;
+    let (mut kept, mut kept_bytes) = (Some(Vec::new()), 0);
     for b in src.pass()? {
         let b = b?;
         let exps = decode(&b, row)?;
         row += b.num_rows();
-        written += coll.upsert(exps)?;
         bar.inc(b.num_rows() as u64);
+        if let Some(k) = &mut kept {
+            kept_bytes += exps.iter().map(footprint).sum::<usize>();
+            if kept_bytes > t.keep_mb.saturating_mul(1 << 20) {
+                kept = None;
+            } else {
+                k.push(exps);
+            }
+        }
+    }
+    bar.set(0);
+    bar.message("import".into());
+    let mut written = 0;
+    let mut write = |exps: Vec<Experience>| -> Result<(), CliError> {
+        let n = exps.len() as u64;
+        written += coll.upsert(exps)?;
+        bar.inc(n);
+        Ok(())
+    };
+    match kept {
+        Some(batches) => batches.into_iter().try_for_each(&mut write)?,
+        None => {
+            let mut row = 0;
+            for b in src.pass()? {
+                let b = b?;
+                let exps = decode(&b, row)?;
+                row += b.num_rows();
+                write(exps)?;
+            }
+        }
     }
     bar.finish();
     Ok(written)
