@@ -38,6 +38,24 @@ fn synth_rows(dir: &std::path::Path, n: usize) -> Vec<Value> {
         .collect()
 }
 
+/// A server over `data` with collection `dl` (schema drivelm) holding `rows`.
+async fn drivelm_server(data: &std::path::Path, rows: &[Value]) -> TestServer {
+    let s = TestServer::start(data).await;
+    let r = post(
+        &s.url("/v1/collections"),
+        &json!({"name": "dl", "schema": "drivelm"}),
+    )
+    .await;
+    assert_eq!(r.0, 201, "{}", r.1);
+    let r = post(
+        &s.url("/v1/collections/dl/experiences"),
+        &json!({"experiences": rows}),
+    )
+    .await;
+    assert_eq!(r.0, 200, "{}", r.1);
+    s
+}
+
 /// A query made from a stored experience that drove fast: the same scene (so it retrieves that
 /// experience first, whose answer is the fast option) but with a red light in view, which the
 /// MLN's hard rule `SolidRedLight => !Fast` forbids.
@@ -133,19 +151,7 @@ async fn drivelm_drive_through_rest_and_cli() {
     assert!(!fast_letters.is_empty());
 
     let data = dir.path().join("rest");
-    let s = TestServer::start(&data).await;
-    let r = post(
-        &s.url("/v1/collections"),
-        &json!({"name": "dl", "schema": "drivelm"}),
-    )
-    .await;
-    assert_eq!(r.0, 201, "{}", r.1);
-    let r = post(
-        &s.url("/v1/collections/dl/experiences"),
-        &json!({"experiences": rows}),
-    )
-    .await;
-    assert_eq!(r.0, 200, "{}", r.1);
+    let s = drivelm_server(&data, &rows).await;
 
     let body = json!({"experience": q, "k": 1});
     let (st, o) = post(&s.url("/v1/collections/dl/drive"), &body).await;
@@ -217,4 +223,199 @@ async fn drivelm_drive_through_rest_and_cli() {
     let results = r["results"].as_array().unwrap();
     assert_eq!(results.len(), 1, "{r}");
     assert_red_light_outcome(&results[0], &q, &fast_letters);
+}
+
+/// `n` DriveLM experiences of another seed and id prefix than the stored ones: held-out queries.
+fn held_out(dir: &std::path::Path, n: usize) -> Vec<Value> {
+    let out = dir.join("held-out.jsonl");
+    let st = Command::new(BIN)
+        .args(["synth", "--schema", "drivelm", "--n", &n.to_string()])
+        .args([
+            "--seed",
+            "6",
+            "--id-prefix",
+            "q",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .expect("run binary");
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn sorted_names(v: &Value) -> Vec<String> {
+    let mut names: Vec<String> = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_str().unwrap().to_string())
+        .collect();
+    names.sort();
+    names
+}
+
+#[tokio::test]
+async fn drivelm_learned_policy_trains_as_a_job_and_chooses_the_options_through_rest_and_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let rows = synth_rows(dir.path(), 300);
+    let queries = held_out(dir.path(), 40);
+    let data = dir.path().join("rest");
+    let s = drivelm_server(&data, &rows).await;
+
+    // No policy yet: asking for the learned back-end is a 409.
+    let drive = s.url("/v1/collections/dl/drive");
+    let q0 = json!({"experience": queries[0], "k": 2, "mllm": "learned"});
+    assert_error(&post(&drive, &q0).await, 409, "no_policy", Some("mllm"));
+
+    let (st, job) = post(
+        &s.url("/v1/collections/dl/train-policy"),
+        &json!({"epochs": 30, "ensemble": 1, "k": 4, "seed": 1}),
+    )
+    .await;
+    assert_eq!(st, 202, "{job}");
+    let done = wait_job_at(&s.url(&format!("/v1/collections/dl/train-policy/{}", job["id"]))).await;
+    assert_eq!(done["state"], "succeeded", "{done}");
+    let id = done["result"]["policy"].as_str().unwrap().to_string();
+    assert!(id.starts_with("drivelm-policy-"), "{done}");
+    assert_eq!(done["result"]["rows"], 300, "{done}");
+    assert!(done["result"]["train"]["cv_accuracy"].is_number(), "{done}");
+    assert_eq!(done["result"]["mln_weights"], json!({}), "{done}");
+
+    // Held-out queries: the policy's chosen option against the generator's true behaviour, and
+    // the retrieval answerer's on the same queries as the peer.
+    let learned = format!("learned:{id}");
+    let (mut right, mut retrieval_right) = (0, 0);
+    for q in &queries {
+        let truth = sorted_names(&q["payload"]["action_predicates"]);
+        let body = json!({"experience": q, "k": 2, "mllm": "learned"});
+        let (st, o) = post(&drive, &body).await;
+        assert_eq!(st, 200, "{o}");
+        assert_eq!(o["trace"]["mllm"].as_str(), Some(learned.as_str()), "{o}");
+        assert_eq!(
+            o["trace"]["retrieved_ids"].as_array().map(Vec::len),
+            Some(4),
+            "the policy's own k: {o}"
+        );
+        right += usize::from(sorted_names(&o["behavior_predicates"]) == truth);
+        let body = json!({"experience": q, "k": 4, "mllm": "retrieval"});
+        let (st, o) = post(&drive, &body).await;
+        assert_eq!(st, 200, "{o}");
+        retrieval_right += usize::from(sorted_names(&o["behavior_predicates"]) == truth);
+    }
+    assert!(
+        right >= 36,
+        "learned {right}/40 right (retrieval {retrieval_right}/40)"
+    );
+
+    // A hard rule still binds it: with a red light in view no chosen option drives fast, and an
+    // answer that did was asked again without the fast options.
+    let (q, fast_letters) = red_light_query(&rows);
+    let body = json!({"experience": q, "k": 4, "mllm": "learned"});
+    let (st, o) = post(&drive, &body).await;
+    assert_eq!(st, 200, "{o}");
+    assert!(
+        !sorted_names(&o["behavior_predicates"]).contains(&"Fast".to_string()),
+        "{o}"
+    );
+    let behavior = o["behavior"].as_str().unwrap().chars().next().unwrap();
+    assert!(!fast_letters.contains(&behavior), "{o}");
+    if sorted_names(&o["trace"]["predicates_before"]).contains(&"Fast".to_string()) {
+        assert_eq!(o["trace"]["reprompted"], true, "{o}");
+    }
+    s.stop().await;
+
+    // The CLI trains its own on the same rows and drives with it.
+    let cli = dir.path().join("cli");
+    let cli = cli.to_str().unwrap();
+    let st = Command::new(BIN)
+        .args(["synth", "--schema", "drivelm", "--n", "300", "--seed", "5"])
+        .args(["--id-prefix", "dl", "--collection", "dl", "--data", cli])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let t = run_json(&[
+        "train-policy",
+        "--data",
+        cli,
+        "--collection",
+        "dl",
+        "--epochs",
+        "30",
+        "--ensemble",
+        "1",
+        "--k",
+        "4",
+        "--seed",
+        "1",
+        "--json",
+    ]);
+    assert!(
+        t["policy"].as_str().unwrap().starts_with("drivelm-policy-"),
+        "{t}"
+    );
+    let body_file = dir.path().join("q.json");
+    let body = json!({"experience": queries[1], "k": 1});
+    std::fs::write(&body_file, serde_json::to_vec(&body).unwrap()).unwrap();
+    let r = run_json(&[
+        "drive",
+        "--data",
+        cli,
+        "--collection",
+        "dl",
+        "--body",
+        body_file.to_str().unwrap(),
+        "--mllm",
+        "learned",
+        "--json",
+    ]);
+    let cli_learned = format!("learned:{}", t["policy"].as_str().unwrap());
+    assert_eq!(r["mllm"].as_str(), Some(cli_learned.as_str()), "{r}");
+    let results = r["results"].as_array().unwrap();
+    assert_eq!(
+        results[0]["trace"]["retrieved_ids"]
+            .as_array()
+            .map(Vec::len),
+        Some(4),
+        "{r}"
+    );
+    assert!(results[0]["behavior"].is_string(), "{r}");
+
+    // `eval drive` scores the held-out rows, with the retrieval answerer on the same rows.
+    let q_file = dir.path().join("held-out.jsonl");
+    let e = run_json(&[
+        "eval",
+        "drive",
+        "--data",
+        cli,
+        "--collection",
+        "dl",
+        "--queries",
+        q_file.to_str().unwrap(),
+        "--mllm",
+        "learned",
+        "--json",
+    ]);
+    assert_eq!(e["n"], 40, "{e}");
+    assert_eq!(e["mllm"].as_str(), Some(cli_learned.as_str()), "{e}");
+    assert_eq!(e["peer"]["mllm"], "retrieval", "{e}");
+    assert!(e["accuracy"].as_f64().unwrap() >= 0.9, "{e}");
+    assert_eq!(e["hard_violations_after"], 0, "{e}");
+    let ratio = e["accuracy"].as_f64().unwrap() / e["peer"]["accuracy"].as_f64().unwrap();
+    assert!(
+        (e["peer"]["accuracy_ratio"].as_f64().unwrap() - ratio).abs() < 1e-12,
+        "{e}"
+    );
 }

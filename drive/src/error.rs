@@ -17,7 +17,7 @@ pub enum DriveServiceError {
         field: &'static str,
         want: &'static str,
     },
-    #[error("collection schema {0:?}: this stage drives bddx collections (and /prompt, /drive also drivelm ones)")]
+    #[error("collection schema {0:?}: this stage drives bddx collections (and /prompt, /drive and train-policy also drivelm ones)")]
     Unsupported(String),
     #[error(transparent)]
     Rules(#[from] RulesError),

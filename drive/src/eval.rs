@@ -3,11 +3,13 @@
 use serde::Serialize;
 
 use safeauto_pipeline::eval::{
-    drive as score_drive, signal_metrics, DriveEvalItem, DriveReport, SignalMetrics,
+    drive as score_drive, drivelm as score_drivelm, signal_metrics, DriveEvalItem, DriveLmEvalItem,
+    DriveLmReport, DriveReport, SignalMetrics,
 };
 use safeauto_pipeline::Mllm;
 
-use crate::drive::{drive, prepare, DriveOptions, DriveRequest};
+use crate::drive::{drive, drive_any, prepare, prepare_any, DriveOptions, DriveRequest};
+use crate::drive::{Outcome, Preparation};
 use crate::error::DriveServiceError;
 use crate::retrieve::{Retriever, Situation};
 
@@ -120,5 +122,103 @@ pub async fn eval_drive(
         unlabelled,
         kinematic: KinematicBaseline::new(&kin, &report),
         report,
+    })
+}
+
+/// A DriveLM situation to drive, with the letter of its question's right answer (`None`: the row
+/// carries no answer; counted, never silently skipped).
+#[derive(Debug, Clone)]
+pub struct LabelledDriveLm {
+    pub situation: Situation,
+    pub answer: Option<char>,
+}
+
+/// The `eval drive` report of a DriveLM collection: the paper's behaviour accuracies (overall,
+/// speed, steering) after the MLN stage, the overall one before it, and the same for a peer
+/// answerer on the same rows.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalDriveLmReport {
+    pub collection: String,
+    pub mllm: String,
+    pub options: DriveOptions,
+    pub unlabelled: usize,
+    #[serde(flatten)]
+    pub report: DriveLmReport,
+    pub peer: Option<DriveLmPeer>,
+}
+
+/// The peer's numbers; the ratio above 1 means the evaluated answerer is more accurate.
+#[derive(Debug, Clone, Serialize)]
+pub struct DriveLmPeer {
+    pub mllm: String,
+    #[serde(flatten)]
+    pub report: DriveLmReport,
+    pub accuracy_ratio: Option<f64>,
+}
+
+/// Drives every DriveLM situation with `mllm` (and `peer`, when given) and scores the chosen
+/// options. Retrieval runs inline (blocking), as in [`eval_drive`].
+pub async fn eval_drivelm(
+    retriever: &dyn Retriever,
+    collection: &str,
+    rows: &[LabelledDriveLm],
+    mllm: &dyn Mllm,
+    peer: Option<&dyn Mllm>,
+    options: &DriveOptions,
+    progress: &mut dyn FnMut(usize),
+) -> Result<EvalDriveLmReport, DriveServiceError> {
+    let answerers: Vec<&dyn Mllm> = std::iter::once(mllm).chain(peer).collect();
+    let mut items: Vec<Vec<DriveLmEvalItem>> =
+        vec![Vec::with_capacity(rows.len()); answerers.len()];
+    let mut unlabelled = 0;
+    for (i, row) in rows.iter().enumerate() {
+        let Some(answer) = row.answer else {
+            unlabelled += 1;
+            continue;
+        };
+        let req = DriveRequest {
+            situation: row.situation.clone(),
+            options: options.clone(),
+        };
+        let prepared = prepare_any(retriever, &req)?;
+        let Preparation::DriveLm(p) = &prepared else {
+            return Err(DriveServiceError::Unsupported(
+                retriever.schema().name.clone(),
+            ));
+        };
+        for (m, out) in answerers.iter().zip(items.iter_mut()) {
+            let outcome = match drive_any(&prepared, *m, options).await? {
+                Ok(Outcome::DriveLm(o)) => Ok(o),
+                Ok(Outcome::Bddx(_)) => {
+                    return Err(DriveServiceError::Unsupported(
+                        retriever.schema().name.clone(),
+                    ))
+                }
+                Err(e) => Err(*e),
+            };
+            out.push(DriveLmEvalItem {
+                outcome,
+                question: p.query.behavior_question.clone(),
+                answer,
+            });
+        }
+        progress(i + 1);
+    }
+    let report = score_drivelm(&items[0]);
+    let peer = peer.zip(items.get(1)).map(|(m, items)| {
+        let r = score_drivelm(items);
+        DriveLmPeer {
+            mllm: m.name(),
+            accuracy_ratio: (r.accuracy > 0.0).then(|| report.accuracy / r.accuracy),
+            report: r,
+        }
+    });
+    Ok(EvalDriveLmReport {
+        collection: collection.to_string(),
+        mllm: mllm.name(),
+        options: options.clone(),
+        unlabelled,
+        report,
+        peer,
     })
 }

@@ -24,10 +24,14 @@ pub use drive::{
     Preparation, Prepared, PreparedDriveLm, PromptResponse,
 };
 pub use error::DriveServiceError;
-pub use eval::{eval_drive, EvalDriveReport, LabelledSituation, Labels};
+pub use eval::{
+    eval_drive, eval_drivelm, DriveLmPeer, EvalDriveLmReport, EvalDriveReport, LabelledDriveLm,
+    LabelledSituation, Labels,
+};
 pub use mllm::{build_mllm, openai_config, MllmChoice};
 pub use policy::{
-    load_policy, train_policy, PolicyTrainError, PolicyTrainProgress, PolicyTrainReport,
+    load_policy, policy_networks, train_policy, PolicyTrainError, PolicyTrainProgress,
+    PolicyTrainReport, PolicyTrainSummary,
 };
 pub use policy_job::{start_policy_job, PolicyCache, PolicyTrainRequest};
 pub use retrieve::{CollectionRetriever, ExperienceReader, Retriever, Situation};

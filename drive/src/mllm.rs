@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use safeauto_pipeline::mllm::VoteMode;
 use safeauto_pipeline::{
-    LearnedPolicy, Mllm, MllmError, OpenAiClient, OpenAiConfig, RetrievalPolicy,
+    Mllm, MllmError, OpenAiClient, OpenAiConfig, RetrievalPolicy, TrainedPolicy,
 };
 
 /// Which MLLM answers.
@@ -16,7 +16,7 @@ pub enum MllmChoice {
     /// An OpenAI-compatible chat-completions endpoint (vLLM, SGLang, llama.cpp...).
     OpenAi(OpenAiConfig),
     /// A policy trained on a collection (`train-policy`), loaded from its models directory.
-    Learned(Arc<LearnedPolicy>),
+    Learned(Arc<TrainedPolicy>),
 }
 
 impl Default for MllmChoice {

@@ -13,8 +13,8 @@ use serde::Serialize;
 use safeauto_collection::conventions::parse_payload;
 use safeauto_collection::{CollectionError, Hit};
 use safeauto_pipeline::policy::{
-    cross_fit, train, PolicyError, PolicyFileError, TrainProgress, TrainReport, FILE_EXTENSION,
-    FOLDS,
+    cross_fit, train, train_drivelm, DriveLmExample, DriveLmTrainReport, PolicyError,
+    PolicyFileError, TrainProgress, TrainReport, TrainedPolicy, FILE_EXTENSION, FOLDS,
 };
 use safeauto_pipeline::verify::{
     choose_mln_weight, CalibrationRow, MlnWeightChoice, ProbabilitiesError, MLN_WEIGHT_GRID,
@@ -23,9 +23,9 @@ use safeauto_pipeline::{
     ActionVerifier, CombineConfig, LearnedPolicy, PolicyConfig, PolicyExample, VerifyError,
 };
 
-use crate::drive::{prepare, DriveOptions, DriveRequest};
+use crate::drive::{drivelm_query, prepare, supported, DriveOptions, DriveRequest};
 use crate::error::DriveServiceError;
-use crate::retrieve::{CollectionRetriever, Situation};
+use crate::retrieve::{CollectionRetriever, Retriever, Situation};
 use crate::rules::{Family, RuleSet};
 use crate::verifier::MlnVerifier;
 
@@ -51,6 +51,13 @@ pub enum PolicyTrainError {
     NoPolicy(String),
     #[error("policy training cancelled")]
     Cancelled,
+    #[error("policy {policy} drives {dataset} experiences; collection {collection:?} holds {family} ones")]
+    WrongDataset {
+        policy: String,
+        dataset: &'static str,
+        collection: String,
+        family: &'static str,
+    },
 }
 
 /// Where training is.
@@ -67,6 +74,24 @@ pub enum PolicyTrainProgress {
     },
 }
 
+/// What training measured, by dataset.
+#[derive(Debug, Clone, Serialize)]
+#[serde(untagged)]
+pub enum PolicyTrainSummary {
+    Bddx(TrainReport),
+    DriveLm(DriveLmTrainReport),
+}
+
+impl PolicyTrainSummary {
+    /// Distinct label sets (BDD-X) or behaviours (DriveLM) the policy answers.
+    pub fn classes(&self) -> usize {
+        match self {
+            PolicyTrainSummary::Bddx(r) => r.classes,
+            PolicyTrainSummary::DriveLm(r) => r.classes,
+        }
+    }
+}
+
 /// What `train-policy` reports.
 #[derive(Debug, Clone, Serialize)]
 pub struct PolicyTrainReport {
@@ -77,19 +102,20 @@ pub struct PolicyTrainReport {
     pub rows: usize,
     pub skipped: usize,
     pub config: PolicyConfig,
-    pub train: TrainReport,
+    pub train: PolicyTrainSummary,
     /// Per rule set: the weight chosen and the out-of-fold accuracy for each weight tried.
     pub mln_weights: BTreeMap<String, MlnWeightChoice>,
 }
 
-/// The training rows of a collection: every stored experience that reads as a labelled example,
-/// with its top-`k` honest neighbours. Returns the rows and how many experiences were skipped.
-pub fn policy_examples(
+/// Every stored experience of the collection, in store order, as a query situation with its
+/// stored hit and its source group; `row` makes it a training row or returns `None` to skip it.
+/// Returns the rows and how many experiences were skipped.
+fn stored_rows<T>(
     retriever: &CollectionRetriever,
-    k: usize,
     progress: &mut dyn FnMut(PolicyTrainProgress),
     cancel: &AtomicBool,
-) -> Result<(Vec<PolicyExample>, usize), PolicyTrainError> {
+    mut row: impl FnMut(Situation, &Hit, Option<String>) -> Result<Option<T>, PolicyTrainError>,
+) -> Result<(Vec<T>, usize), PolicyTrainError> {
     let collection = &retriever.collection;
     let embedded = collection
         .as_embedded()
@@ -103,7 +129,7 @@ pub fn policy_examples(
         state.live().map(|(_, row)| row.to_experience()).collect()
     };
     let total = stored.len();
-    let mut examples = Vec::with_capacity(total);
+    let mut rows = Vec::with_capacity(total);
     let mut skipped = 0;
     for (done, experience) in stored.into_iter().enumerate() {
         if cancel.load(Ordering::Relaxed) {
@@ -121,20 +147,41 @@ pub fn policy_examples(
             payload,
             vectors: Some(experience.vectors.clone()),
         };
+        let situation = Situation {
+            id: Some(experience.id.clone()),
+            experience,
+        };
+        match row(situation, &hit, group)? {
+            Some(r) => rows.push(r),
+            None => skipped += 1,
+        }
+        progress(PolicyTrainProgress::Retrieve {
+            done: done + 1,
+            total,
+        });
+    }
+    Ok((rows, skipped))
+}
+
+/// The training rows of a BDD-X collection: every stored experience that reads as a labelled
+/// example, with its top-`k` honest neighbours. Returns the rows and how many experiences were
+/// skipped.
+pub fn policy_examples(
+    retriever: &CollectionRetriever,
+    k: usize,
+    progress: &mut dyn FnMut(PolicyTrainProgress),
+    cancel: &AtomicBool,
+) -> Result<(Vec<PolicyExample>, usize), PolicyTrainError> {
+    stored_rows(retriever, progress, cancel, |situation, hit, group| {
         // An experience without the recorded answer and next control cannot teach the policy.
-        let Ok(labels) = retriever.reader.view(&hit) else {
-            skipped += 1;
-            continue;
+        let Ok(labels) = retriever.reader.view(hit) else {
+            return Ok(None);
         };
         if labels.action_predicates.is_empty() {
-            skipped += 1;
-            continue;
+            return Ok(None);
         }
         let request = DriveRequest {
-            situation: Situation {
-                id: Some(experience.id.clone()),
-                experience,
-            },
+            situation,
             options: DriveOptions {
                 k,
                 exclude_same_video: true,
@@ -142,20 +189,47 @@ pub fn policy_examples(
             },
         };
         let prepared = prepare(retriever, &request)?;
-        examples.push(PolicyExample {
+        Ok(Some(PolicyExample {
             query: prepared.query,
             retrieved: prepared.retrieved,
             action_predicates: labels.action_predicates,
             next_speed: labels.next_speed,
             next_course: labels.next_course,
             group,
-        });
-        progress(PolicyTrainProgress::Retrieve {
-            done: done + 1,
-            total,
-        });
-    }
-    Ok((examples, skipped))
+        }))
+    })
+}
+
+/// The training rows of a DriveLM collection: every stored experience whose answer names one of
+/// its question's options, with its top-`k` honest neighbours.
+pub fn drivelm_examples(
+    retriever: &CollectionRetriever,
+    k: usize,
+    progress: &mut dyn FnMut(PolicyTrainProgress),
+    cancel: &AtomicBool,
+) -> Result<(Vec<DriveLmExample>, usize), PolicyTrainError> {
+    let schema = retriever.schema();
+    stored_rows(retriever, progress, cancel, |situation, hit, group| {
+        let Some(behaviour) = retriever
+            .reader
+            .drivelm_view(hit)
+            .ok()
+            .and_then(|v| v.chosen_predicates())
+            .filter(|b| !b.is_empty())
+        else {
+            return Ok(None);
+        };
+        let Ok(query) = drivelm_query(schema, &situation) else {
+            return Ok(None);
+        };
+        let retrieved = retriever.retrieve_drivelm(&situation, k, true)?;
+        Ok(Some(DriveLmExample {
+            query,
+            retrieved,
+            behaviour,
+            group,
+        }))
+    })
 }
 
 /// Trains a policy on the collection, chooses its MLN weight for both shipped rule sets and
@@ -167,6 +241,9 @@ pub fn train_policy(
     progress: &mut dyn FnMut(PolicyTrainProgress),
     cancel: &AtomicBool,
 ) -> Result<PolicyTrainReport, PolicyTrainError> {
+    if supported(retriever.schema())? == Family::DriveLm {
+        return train_drivelm_policy(retriever, config, progress, cancel);
+    }
     let stop = || {
         if cancel.load(Ordering::Relaxed) {
             Err(PolicyTrainError::Cancelled)
@@ -208,12 +285,69 @@ pub fn train_policy(
         policy.set_mln_weight(rules.name(), choice.weight);
         mln_weights.insert(rules.name().to_string(), choice);
     }
-    let dir = models_dir(retriever);
-    std::fs::create_dir_all(&dir).map_err(|source| PolicyTrainError::Io {
-        path: dir.clone(),
-        source,
-    })?;
-    let path = policy.save_in(&dir).map_err(PolicyTrainError::File)?;
+    let train = PolicyTrainSummary::Bddx(policy.report().clone());
+    let trained = Trained {
+        rows: examples.len(),
+        skipped,
+        train,
+        mln_weights,
+    };
+    save(retriever, &TrainedPolicy::Bddx(policy), config, trained)
+}
+
+/// The DriveLM policy: its networks and their held-out accuracy on 5 folds of the sources. No
+/// MLN weight: the DriveLM drive removes the options the MLN rules out and asks again.
+fn train_drivelm_policy(
+    retriever: &CollectionRetriever,
+    config: &PolicyConfig,
+    progress: &mut dyn FnMut(PolicyTrainProgress),
+    cancel: &AtomicBool,
+) -> Result<PolicyTrainReport, PolicyTrainError> {
+    let (examples, skipped) = drivelm_examples(retriever, config.k, progress, cancel)?;
+    let policy = train_drivelm(&examples, config, true, &mut |p| {
+        progress(PolicyTrainProgress::Train(p))
+    })
+    .map_err(PolicyTrainError::Train)?;
+    if cancel.load(Ordering::Relaxed) {
+        return Err(PolicyTrainError::Cancelled);
+    }
+    let trained = Trained {
+        rows: examples.len(),
+        skipped,
+        train: PolicyTrainSummary::DriveLm(policy.report().clone()),
+        mln_weights: BTreeMap::new(),
+    };
+    save(retriever, &TrainedPolicy::DriveLm(policy), config, trained)
+}
+
+/// The networks a training run fits, for progress bars: the final policy's and the folds'.
+pub fn policy_networks(family: Family, config: &PolicyConfig) -> usize {
+    let fits = match family {
+        // Action and speed networks, then the folds' action networks.
+        Family::Bddx => 2 + FOLDS,
+        Family::DriveLm => 1 + FOLDS,
+    };
+    (fits * config.ensemble * config.epochs).max(1)
+}
+
+/// What a training run measured, besides the policy itself.
+struct Trained {
+    rows: usize,
+    skipped: usize,
+    train: PolicyTrainSummary,
+    mln_weights: BTreeMap<String, MlnWeightChoice>,
+}
+
+/// Saves the policy in the collection's models directory and reports the run.
+fn save(
+    retriever: &CollectionRetriever,
+    policy: &TrainedPolicy,
+    config: &PolicyConfig,
+    t: Trained,
+) -> Result<PolicyTrainReport, PolicyTrainError> {
+    let path = policy
+        .save_in(&models_dir(retriever))
+        .map_err(PolicyTrainError::File)?;
     tracing::info!(
         collection = retriever.collection.name(),
         policy = policy.id(),
@@ -223,11 +357,11 @@ pub fn train_policy(
         collection: retriever.collection.name().to_string(),
         policy: policy.id().to_string(),
         path,
-        rows: examples.len(),
-        skipped,
+        rows: t.rows,
+        skipped: t.skipped,
         config: config.clone(),
-        train: policy.report().clone(),
-        mln_weights,
+        train: t.train,
+        mln_weights: t.mln_weights,
     })
 }
 
@@ -235,20 +369,43 @@ pub(crate) fn models_dir(retriever: &CollectionRetriever) -> PathBuf {
     retriever.collection.dir().join("models")
 }
 
+/// The file of the collection's policy `id`, or of its most recently trained one.
+pub(crate) fn policy_path(
+    retriever: &CollectionRetriever,
+    id: Option<&str>,
+) -> Result<PathBuf, PolicyTrainError> {
+    let dir = models_dir(retriever);
+    match id {
+        Some(id) => LearnedPolicy::path_in(&dir, id).map_err(PolicyTrainError::File),
+        None => newest_policy(&dir)
+            .ok_or_else(|| PolicyTrainError::NoPolicy(retriever.collection.name().into())),
+    }
+}
+
+/// Loads the policy at `path` for the collection, refusing one trained on the other dataset.
+pub(crate) fn load_policy_file(
+    retriever: &CollectionRetriever,
+    path: &Path,
+) -> Result<TrainedPolicy, PolicyTrainError> {
+    let policy = TrainedPolicy::load(path).map_err(PolicyTrainError::File)?;
+    let family = supported(retriever.schema())?;
+    if family.name() != policy.dataset() {
+        return Err(PolicyTrainError::WrongDataset {
+            policy: policy.id().to_string(),
+            dataset: policy.dataset(),
+            collection: retriever.collection.name().to_string(),
+            family: family.name(),
+        });
+    }
+    Ok(policy)
+}
+
 /// The collection's policy `id`, or its most recently trained one when `id` is `None`.
 pub fn load_policy(
     retriever: &CollectionRetriever,
     id: Option<&str>,
-) -> Result<LearnedPolicy, PolicyTrainError> {
-    let dir = models_dir(retriever);
-    match id {
-        Some(id) => LearnedPolicy::load_by_id(&dir, id).map_err(PolicyTrainError::File),
-        None => {
-            let newest = newest_policy(&dir)
-                .ok_or_else(|| PolicyTrainError::NoPolicy(retriever.collection.name().into()))?;
-            LearnedPolicy::load(&newest).map_err(PolicyTrainError::File)
-        }
-    }
+) -> Result<TrainedPolicy, PolicyTrainError> {
+    load_policy_file(retriever, &policy_path(retriever, id)?)
 }
 
 pub(crate) fn newest_policy(dir: &Path) -> Option<PathBuf> {

@@ -14,13 +14,14 @@ use safeauto_collection::generation::chain;
 use safeauto_collection::train::{MemoryEstimate, TrainError};
 use safeauto_collection::{CollectionError, JobKind, JobOutput, JobStatus, Service};
 use safeauto_pipeline::policy::{TrainProgress, MIN_EXAMPLES};
-use safeauto_pipeline::{LearnedPolicy, PolicyConfig};
+use safeauto_pipeline::{PolicyConfig, TrainedPolicy};
 use safeauto_storage::FieldError;
 
 use crate::drive::{supported, MAX_K};
 use crate::error::DriveServiceError;
 use crate::policy::{
-    models_dir, newest_policy, train_policy, PolicyTrainError, PolicyTrainProgress,
+    load_policy_file, policy_networks, policy_path, train_policy, PolicyTrainError,
+    PolicyTrainProgress,
 };
 use crate::retrieve::CollectionRetriever;
 
@@ -113,7 +114,7 @@ pub fn start_policy_job(
     config: PolicyConfig,
 ) -> Result<JobStatus, DriveServiceError> {
     let collection = &retriever.collection;
-    supported(collection.schema())?;
+    let family = supported(collection.schema())?;
     // Policies train on the embedded store's rows; a Milvus collection says so before any job.
     let embedded = collection.as_embedded().ok_or_else(|| {
         safeauto_collection::CollectionError::NotEmbedded {
@@ -153,8 +154,7 @@ pub fn start_policy_job(
     let name = collection.name().to_string();
     Ok(svc.jobs.spawn(JobKind::TrainPolicy, &name, move |h| {
         let cancel = h.cancel_flag();
-        let networks = ((2 + safeauto_pipeline::policy::FOLDS) * config.ensemble * config.epochs)
-            .max(1) as f64;
+        let networks = policy_networks(family, &config) as f64;
         let mut trained = 0usize;
         // Retrieval is the first tenth of the work, the networks the rest.
         let mut progress = |p: PolicyTrainProgress| match p {
@@ -191,7 +191,7 @@ pub struct PolicyCache {
 }
 
 /// A loaded policy and its file's modification time when it was read.
-type Loaded = (Option<SystemTime>, Arc<LearnedPolicy>);
+type Loaded = (Option<SystemTime>, Arc<TrainedPolicy>);
 
 /// Most policies a server keeps loaded; beyond it the cache starts over.
 const CACHED: usize = 64;
@@ -202,20 +202,15 @@ impl PolicyCache {
         &self,
         retriever: &CollectionRetriever,
         id: Option<&str>,
-    ) -> Result<Arc<LearnedPolicy>, PolicyTrainError> {
-        let dir = models_dir(retriever);
-        let path = match id {
-            Some(id) => LearnedPolicy::path_in(&dir, id).map_err(PolicyTrainError::File)?,
-            None => newest_policy(&dir)
-                .ok_or_else(|| PolicyTrainError::NoPolicy(retriever.collection.name().into()))?,
-        };
+    ) -> Result<Arc<TrainedPolicy>, PolicyTrainError> {
+        let path = policy_path(retriever, id)?;
         let modified = std::fs::metadata(&path).and_then(|m| m.modified()).ok();
         if let Some((when, policy)) = self.loaded.lock().get(&path) {
             if *when == modified {
                 return Ok(Arc::clone(policy));
             }
         }
-        let policy = Arc::new(LearnedPolicy::load(&path).map_err(PolicyTrainError::File)?);
+        let policy = Arc::new(load_policy_file(retriever, &path)?);
         let mut loaded = self.loaded.lock();
         if loaded.len() >= CACHED {
             loaded.clear();

@@ -54,6 +54,14 @@ impl Family {
             _ => None,
         }
     }
+
+    /// The dataset's name, as its built-in schema and prompt format spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Family::Bddx => "bddx",
+            Family::DriveLm => "drivelm",
+        }
+    }
 }
 
 const BDDX_WORLDS: &str = include_str!("../../schemas/bddx.worlds");

@@ -163,6 +163,7 @@ struct Session<'a> {
     retrieved: &'a [(ExperienceView, f32)],
     drivelm_retrieved: &'a [(DriveLmExperienceView, f32)],
     query: Option<&'a QueryView>,
+    drivelm_query: Option<&'a DriveLmQueryView>,
 }
 
 impl Session<'_> {
@@ -191,6 +192,7 @@ impl Session<'_> {
             drivelm_retrieved: self.drivelm_retrieved,
             suggested_actions: suggested,
             query: self.query,
+            drivelm_query: self.drivelm_query,
         };
         let answer = self
             .mllm
@@ -233,6 +235,7 @@ impl Session<'_> {
             drivelm_retrieved: self.drivelm_retrieved,
             suggested_actions: None,
             query: self.query,
+            drivelm_query: self.drivelm_query,
         };
         let Some(probabilities) = self
             .mllm
@@ -292,6 +295,7 @@ pub async fn run(
         retrieved,
         drivelm_retrieved: &[],
         query: Some(query),
+        drivelm_query: None,
     };
 
     let mut action = s.ask(0, Question::Action, Stage::Action, None).await?;
@@ -393,6 +397,7 @@ pub async fn run_drivelm(
         retrieved: &[],
         drivelm_retrieved: retrieved,
         query: None,
+        drivelm_query: Some(query),
     };
     let safe_actions = s
         .ask(0, Question::SafeActions, Stage::SafeActions, None)

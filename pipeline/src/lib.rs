@@ -18,7 +18,9 @@ pub mod view;
 
 pub use drive::{DriveConfig, DriveError, DriveErrorKind, DriveOutcome, Stage, Trace};
 pub use mllm::{Mllm, MllmError, MllmRequest, OpenAiClient, OpenAiConfig, RetrievalPolicy};
-pub use policy::{LearnedPolicy, PolicyConfig, PolicyExample, Prediction};
+pub use policy::{
+    DriveLmPolicy, LearnedPolicy, PolicyConfig, PolicyExample, Prediction, TrainedPolicy,
+};
 pub use prompt::{Conversation, Role, Turn};
 pub use verify::{
     ActionProbabilities, ActionVerifier, CombineConfig, Combined, Verification, VerifyError,

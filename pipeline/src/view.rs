@@ -102,6 +102,18 @@ pub struct DriveLmExperienceView {
     pub future_positions: Vec<(f32, f32)>,
 }
 
+impl DriveLmExperienceView {
+    /// The predicates of the behaviour this experience chose, read through its own question's
+    /// options (its letters need not match a query's); `None` when its answer names no option.
+    pub fn chosen_predicates(&self) -> Option<Vec<String>> {
+        let letter = crate::parser::drivelm_choice(&self.behavior_answer)?;
+        crate::parser::drivelm_options(&self.behavior_question)
+            .into_iter()
+            .find(|o| o.letter == letter)
+            .map(|o| o.predicates)
+    }
+}
+
 /// The current DriveLM situation.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Default)]
 pub struct DriveLmQueryView {

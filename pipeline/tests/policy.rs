@@ -182,7 +182,7 @@ fn file_errors_are_typed() {
         safetensors::serialize(tensors, Some(m)).unwrap()
     };
     match LearnedPolicy::from_bytes(&with("format", "safeauto-projector", true)) {
-        Err(PolicyFileError::NotAPolicy { found }) => {
+        Err(PolicyFileError::NotAPolicy { found, .. }) => {
             assert_eq!(found.as_deref(), Some("safeauto-projector"))
         }
         other => panic!("{other:?}"),

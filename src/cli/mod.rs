@@ -217,7 +217,9 @@ pub enum Cmd {
     )]
     Drive(pipeline::DriveArgs),
     /// Train the learned driving policy on a collection (saved under its models directory; use
-    /// it with `drive --mllm learned` and `eval drive --mllm learned`).
+    /// it with `drive --mllm learned` and `eval drive --mllm learned`). On a `bddx` collection it
+    /// answers action, justification, speed and course; on a `drivelm` one it chooses among the
+    /// behaviour question's options.
     #[command(after_help = "Example: safeauto-db train-policy --data ./db --collection bx --json")]
     TrainPolicy(pipeline::TrainPolicyArgs),
     /// Evaluators: parser, drive, control, retrieval.

@@ -178,6 +178,81 @@ impl MllmArgs {
     }
 }
 
+/// `eval drive` on a DriveLM collection: the query rows are experiences in the ingest format
+/// whose payload carries the behaviour question and its answer letter (what `synth --schema
+/// drivelm` writes); the retrieval answerer drives the same rows as the peer.
+fn eval_drivelm(
+    retriever: &CollectionRetriever,
+    collection: &str,
+    rows: &[Value],
+    mut options: DriveOptions,
+    mllm: &MllmArgs,
+    json: bool,
+) -> Result<(), CliError> {
+    let schema = retriever.collection.schema();
+    let situations = rows
+        .iter()
+        .enumerate()
+        .map(|(i, row)| {
+            let experience = safeauto_storage::experience::parse_experience(
+                row,
+                &format!("queries[{i}]"),
+                schema,
+            )
+            .map_err(|e| CliError::Input(format!("{}: {}", e.field, e.message)))?;
+            let answer = row["payload"]["behavior_answer"]
+                .as_str()
+                .and_then(safeauto_pipeline::parser::drivelm_choice);
+            Ok(safeauto_drive::LabelledDriveLm {
+                situation: Situation {
+                    id: row.get("id").and_then(Value::as_str).map(str::to_string),
+                    experience,
+                },
+                answer,
+            })
+        })
+        .collect::<Result<Vec<_>, CliError>>()?;
+    let (backend, reads) = mllm.backend(retriever)?;
+    options.k = options.k.max(reads.unwrap_or(0)).min(MAX_K);
+    let peer = (mllm.mllm != MllmKind::Retrieval)
+        .then(|| safeauto_pipeline::RetrievalPolicy::new(VoteMode::default()));
+    let bar = Progress::new(situations.len() as u64, "drive");
+    let r = runtime()?.block_on(safeauto_drive::eval_drivelm(
+        retriever,
+        collection,
+        &situations,
+        backend.as_ref(),
+        peer.as_ref().map(|p| p as &dyn Mllm),
+        &options,
+        &mut |i| bar.set(i as u64),
+    ))?;
+    bar.finish();
+    emit(json, &to_json(&r), || {
+        let line = |name: &str, r: &safeauto_pipeline::eval::DriveLmReport| {
+            format!(
+                "{name}: behaviour {:.3} (speed {:.3}, steering {:.3}), before the MLN {:.3}, {} hard-rule violations after, re-asked {:.1}%",
+                r.accuracy,
+                r.speed_accuracy,
+                r.steering_accuracy,
+                r.accuracy_before_mln,
+                r.hard_violations_after,
+                100.0 * r.reprompt_rate
+            )
+        };
+        let mut out = format!(
+            "{} DriveLM rows of {collection:?} ({} unlabelled)\n{}",
+            r.report.n,
+            r.unlabelled,
+            line(&r.mllm, &r.report)
+        );
+        if let Some(p) = &r.peer {
+            out += &format!("\n{}", line(&format!("peer {}", p.mllm), &p.report));
+        }
+        out
+    });
+    Ok(())
+}
+
 /// An error and its causes, one after the other.
 fn chain(e: &dyn std::error::Error) -> String {
     let mut s = e.to_string();
@@ -374,7 +449,10 @@ pub enum EvalCmd {
         #[command(flatten)]
         json: JsonFlag,
     },
-    /// Drive every bddx-real row of a file against a collection and score the outcomes.
+    /// Drive every row of a file against a collection and score the outcomes: bddx-real rows
+    /// on a `bddx` collection; on a `drivelm` one, experiences in the ingest format whose payload
+    /// carries `behavior_question` and `behavior_answer` (as `synth --schema drivelm` writes),
+    /// with the retrieval answerer on the same rows as the peer.
     #[command(
         after_help = "Example: safeauto-db eval drive --data ./db --collection bx --queries ../shared/data/bddx-real/dev.jsonl --limit 50 --json"
     )]
@@ -384,7 +462,7 @@ pub enum EvalCmd {
         /// Collection name.
         #[arg(long)]
         collection: String,
-        /// Query rows in the bddx-real JSONL format (not in the collection).
+        /// Query rows (JSONL, not in the collection).
         #[arg(long)]
         queries: PathBuf,
         /// Only the first N rows.
@@ -717,6 +795,9 @@ pub fn eval(cmd: EvalCmd) -> Result<(), CliError> {
             let svc = crate::data::open(&data.data)?;
             let retriever = retriever(&svc, &collection)?;
             let schema = retriever.collection.schema().clone();
+            if safeauto_drive::Family::of(&schema) == Some(safeauto_drive::Family::DriveLm) {
+                return eval_drivelm(&retriever, &collection, &rows, options, &mllm, json.json);
+            }
             let situations = rows
                 .iter()
                 .enumerate()
@@ -912,7 +993,9 @@ pub fn train_policy(a: TrainPolicyArgs) -> Result<(), CliError> {
     .map_err(|e| CliError::Input(format!("--{}: {}", e.field, e.message)))?;
     let t0 = std::time::Instant::now();
     let bar = Progress::new(0, "neighbours");
-    let networks = (2 + safeauto_pipeline::policy::FOLDS) * config.ensemble * config.epochs;
+    let family = safeauto_drive::Family::of(retriever.collection.schema())
+        .unwrap_or(safeauto_drive::Family::Bddx);
+    let networks = safeauto_drive::policy_networks(family, &config);
     let mut stage = 0;
     // Nothing cancels a command-line run but the process ending.
     let never = std::sync::atomic::AtomicBool::new(false);
@@ -947,19 +1030,31 @@ pub fn train_policy(a: TrainPolicyArgs) -> Result<(), CliError> {
     let mut report = to_json(&r);
     report["seconds"] = json!(seconds);
     emit(a.json.json, &report, || {
-        let weights: Vec<String> = r
-            .mln_weights
-            .iter()
-            .map(|(rules, c)| format!("{rules} {}", c.weight))
-            .collect();
+        let learned = match &r.train {
+            safeauto_drive::PolicyTrainSummary::Bddx(t) => {
+                let weights: Vec<String> = r
+                    .mln_weights
+                    .iter()
+                    .map(|(rules, c)| format!("{rules} {}", c.weight))
+                    .collect();
+                format!(
+                    "{} action sets, MLN weight {}",
+                    t.classes,
+                    weights.join(", ")
+                )
+            }
+            safeauto_drive::PolicyTrainSummary::DriveLm(t) => format!(
+                "{} behaviours, held-out accuracy {}",
+                t.classes,
+                t.cv_accuracy.map_or("-".into(), |a| format!("{a:.3}"))
+            ),
+        };
         format!(
-            "trained {} on {} experiences of {:?} ({} skipped) in {seconds:.1}s: {} action sets, MLN weight {}; saved {}",
+            "trained {} on {} experiences of {:?} ({} skipped) in {seconds:.1}s: {learned}; saved {}",
             r.policy,
             r.rows,
             r.collection,
             r.skipped,
-            r.train.classes,
-            weights.join(", "),
             r.path.display()
         )
     });

@@ -459,6 +459,12 @@ impl From<PolicyTrainError> for ApiError {
                     Some("policy"),
                 )
             }
+            e @ PolicyTrainError::WrongDataset { .. } => ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "invalid_value",
+                e.to_string(),
+                Some("policy"),
+            ),
             PolicyTrainError::Drive(d) => d.into(),
             e => ApiError::internal("policy_error", &e),
         }

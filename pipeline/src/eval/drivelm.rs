@@ -27,6 +27,10 @@ pub struct DriveLmReport {
     pub speed_accuracy: f64,
     pub steering_accuracy: f64,
     pub reprompt_rate: f64,
+    /// Exact-option accuracy of the first answer, before the MLN removed options and re-asked.
+    pub accuracy_before_mln: f64,
+    /// Answers whose final option breaks a hard rule under the query's predicates.
+    pub hard_violations_after: usize,
 }
 
 pub fn drivelm(items: &[DriveLmEvalItem]) -> DriveLmReport {
@@ -34,6 +38,7 @@ pub fn drivelm(items: &[DriveLmEvalItem]) -> DriveLmReport {
     let rate = |k: usize| if n == 0 { 0.0 } else { k as f64 / n as f64 };
     let (mut exact, mut speed, mut steer, mut unanswered, mut failed, mut reprompted) =
         (0, 0, 0, 0, 0, 0);
+    let (mut before, mut violations) = (0, 0);
     for item in items {
         let Ok(out) = &item.outcome else {
             failed += 1;
@@ -53,6 +58,12 @@ pub fn drivelm(items: &[DriveLmEvalItem]) -> DriveLmReport {
                 .unwrap_or_default()
         };
         let (got, want) = (preds(letter), preds(item.answer));
+        let set = |p: &[String]| p.iter().cloned().collect::<std::collections::BTreeSet<_>>();
+        before += usize::from(
+            !out.trace.predicates_before.is_empty()
+                && set(&out.trace.predicates_before) == set(&want),
+        );
+        violations += usize::from(out.trace.verdicts.last().is_some_and(|v| v.hard_violation));
         let part =
             |names: &[&str], p: &[String]| p.iter().find(|x| names.contains(&x.as_str())).cloned();
         exact += usize::from(letter == item.answer);
@@ -70,6 +81,8 @@ pub fn drivelm(items: &[DriveLmEvalItem]) -> DriveLmReport {
         speed_accuracy: rate(speed),
         steering_accuracy: rate(steer),
         reprompt_rate: rate(reprompted),
+        accuracy_before_mln: rate(before),
+        hard_violations_after: violations,
     }
 }
 
@@ -108,5 +121,36 @@ mod tests {
         assert_eq!(r.accuracy, 0.25);
         assert_eq!(r.steering_accuracy, 0.5); // A and B go straight
         assert_eq!(r.speed_accuracy, 0.5); // A and C drive fast
+        assert_eq!((r.accuracy_before_mln, r.hard_violations_after), (0.0, 0));
+    }
+
+    #[test]
+    fn the_first_answer_and_the_final_verdict_are_scored_too() {
+        let q = "options: A. The ego vehicle is going straight. The ego vehicle is driving fast. B. The ego vehicle is going straight. The ego vehicle is not moving.";
+        let verdict = |hard: bool| crate::verify::Verification {
+            consistent: !hard,
+            map_world: vec![],
+            map_probability: 1.0,
+            mllm_world_probability: None,
+            violated_rules: vec![],
+            hard_violation: hard,
+            suggestion: String::new(),
+        };
+        // Right at first (A), moved to B after a hard violation; and wrong at first, kept.
+        let mut fixed = outcome(Some('B')).unwrap();
+        fixed.trace.predicates_before = vec!["Fast".into(), "Straight".into()];
+        fixed.trace.verdicts = vec![verdict(true), verdict(false)];
+        let mut kept = outcome(Some('B')).unwrap();
+        kept.trace.predicates_before = vec!["Straight".into(), "Stop".into()];
+        kept.trace.verdicts = vec![verdict(true)];
+        let item = |o| DriveLmEvalItem {
+            outcome: Ok(o),
+            question: q.into(),
+            answer: 'A',
+        };
+        let r = drivelm(&[item(fixed), item(kept)]);
+        assert_eq!(r.accuracy, 0.0);
+        assert_eq!(r.accuracy_before_mln, 0.5);
+        assert_eq!(r.hard_violations_after, 1);
     }
 }

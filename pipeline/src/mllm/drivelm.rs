@@ -4,7 +4,7 @@
 
 use super::MllmError;
 use crate::format::drivelm_pairs;
-use crate::parser::{drivelm_choice, drivelm_options, DriveLmOption};
+use crate::parser::{drivelm_options, DriveLmOption};
 use crate::prompt::{Role, Turn};
 use crate::view::DriveLmExperienceView;
 
@@ -14,18 +14,8 @@ fn weight(sim: f32) -> f64 {
     f64::from(sim.max(0.0))
 }
 
-/// The predicates of the option an experience chose, read through its own question's options
-/// (its letters need not match the query's).
-fn chosen_predicates(e: &DriveLmExperienceView) -> Option<Vec<String>> {
-    let letter = drivelm_choice(&e.behavior_answer)?;
-    drivelm_options(&e.behavior_question)
-        .into_iter()
-        .find(|o| o.letter == letter)
-        .map(|o| o.predicates)
-}
-
 /// Jaccard overlap of two predicate sets (1 when both are empty: nothing disagrees).
-fn agreement(a: &[String], b: &[String]) -> f64 {
+pub(crate) fn agreement(a: &[String], b: &[String]) -> f64 {
     let union = a.iter().chain(b.iter().filter(|p| !a.contains(p))).count();
     if union == 0 {
         return 1.0;
@@ -43,7 +33,7 @@ fn choose<'o>(
 ) -> Option<&'o DriveLmOption> {
     let chosen: Vec<(Vec<String>, f32)> = retrieved
         .iter()
-        .filter_map(|(e, s)| chosen_predicates(e).map(|p| (p, *s)))
+        .filter_map(|(e, s)| e.chosen_predicates().map(|p| (p, *s)))
         .collect();
     let uniform = chosen.iter().all(|(_, s)| weight(*s) <= 0.0);
     let score = |o: &DriveLmOption| -> f64 {
@@ -65,6 +55,17 @@ fn choose<'o>(
     best.map(|(o, _)| o)
 }
 
+/// The options of the behaviour question being asked: the last human turn (a re-ask lists only
+/// the options left, lettered anew).
+pub(crate) fn asked_options(turns: &[Turn]) -> Vec<DriveLmOption> {
+    let asked = turns
+        .iter()
+        .rev()
+        .find(|t| t.from == Role::Human)
+        .map_or("", |t| t.value.as_str());
+    drivelm_options(asked)
+}
+
 /// Answers a DriveLM question; `turns` ends with the human question being asked (the re-ask's
 /// text lists only the options left, lettered anew, and the answer uses those letters).
 pub fn answer(
@@ -80,12 +81,7 @@ pub fn answer(
     match question {
         Question::SafeActions => Ok(best.safe_actions.clone()),
         Question::Behavior => {
-            let asked = turns
-                .iter()
-                .rev()
-                .find(|t| t.from == Role::Human)
-                .map_or("", |t| t.value.as_str());
-            let options = drivelm_options(asked);
+            let options = asked_options(turns);
             choose(&options, retrieved)
                 .map(|o| o.letter.to_string())
                 .ok_or_else(|| {

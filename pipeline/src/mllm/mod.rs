@@ -5,6 +5,7 @@
 
 mod drivelm;
 mod learned;
+mod learned_drivelm;
 mod openai;
 mod retrieval;
 
@@ -13,12 +14,13 @@ use std::pin::Pin;
 
 use serde::Serialize;
 
+pub(crate) use drivelm::agreement;
 pub use openai::{MediaMode, OpenAiClient, OpenAiConfig};
 pub use retrieval::{RetrievalPolicy, VoteMode};
 
 use crate::prompt::Turn;
 use crate::verify::ActionProbabilities;
-use crate::view::{DriveLmExperienceView, ExperienceView, QueryView};
+use crate::view::{DriveLmExperienceView, DriveLmQueryView, ExperienceView, QueryView};
 
 /// A boxed future, so `&dyn Mllm` works without an async-trait macro.
 pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
@@ -52,6 +54,8 @@ pub struct MllmRequest<'a> {
     pub suggested_actions: Option<&'a [String]>,
     /// The query situation itself, for back-ends that read inputs rather than prompt text.
     pub query: Option<&'a QueryView>,
+    /// DriveLM drives: the query situation itself.
+    pub drivelm_query: Option<&'a DriveLmQueryView>,
 }
 
 /// Why a back-end gave no usable answer.

@@ -40,6 +40,55 @@ pub struct FeatureMap {
     pub std: Vec<f32>,
 }
 
+/// The raw feature rows of `examples` (row-major, `dim` each) as `raw` appends them; a bad view
+/// names its example.
+pub(crate) fn raw_rows<E>(
+    examples: &[E],
+    dim: usize,
+    mut raw: impl FnMut(&E, &mut Vec<f32>) -> Result<(), PolicyError>,
+) -> Result<Vec<f32>, PolicyError> {
+    let mut out = Vec::with_capacity(examples.len() * dim);
+    for (index, e) in examples.iter().enumerate() {
+        raw(e, &mut out).map_err(|err| match err {
+            PolicyError::View(source) => PolicyError::Example { index, source },
+            other => other,
+        })?;
+    }
+    Ok(out)
+}
+
+/// Mean and standard deviation of each column of the row-major `raw` (`dim` columns). Bits too:
+/// a rare predicate at 0/1 would be drowned by the z-scored columns.
+pub(crate) fn column_stats(raw: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
+    let n = (raw.len() / dim.max(1)).max(1) as f64;
+    let (mut mean, mut std) = (vec![0.0f32; dim], vec![1.0f32; dim]);
+    for j in 0..dim {
+        let col = raw.iter().skip(j).step_by(dim).map(|&v| f64::from(v));
+        let m = col.clone().sum::<f64>() / n;
+        let var = col.map(|v| (v - m) * (v - m)).sum::<f64>() / n;
+        mean[j] = m as f32;
+        // A constant feature maps to 0 instead of dividing by ~0.
+        std[j] = if var.sqrt() > 1e-6 {
+            var.sqrt() as f32
+        } else {
+            1.0
+        };
+    }
+    (mean, std)
+}
+
+/// Rows standardised by [`column_stats`] and clipped to +-[`CLIP`].
+pub(crate) fn standardise(raw: &[f32], mean: &[f32], std: &[f32]) -> Vec<f32> {
+    raw.chunks_exact(mean.len().max(1))
+        .flat_map(|row| {
+            row.iter()
+                .zip(mean)
+                .zip(std)
+                .map(|((v, m), s)| ((v - m) / s).clamp(-CLIP, CLIP))
+        })
+        .collect()
+}
+
 /// 28 values + 16 channel summaries + kinematic speed + 6 course summaries.
 const CONTROL_BLOCK: usize = 4 * BDDX_STEPS + 16 + 1 + 6;
 
@@ -93,39 +142,16 @@ impl FeatureMap {
             mean: Vec::new(),
             std: Vec::new(),
         };
-        let dim = map.dim();
         let raw = map.raw_matrix(examples)?;
-        let n = examples.len().max(1) as f64;
-        // Bits too: a rare predicate at 0/1 would be drowned by the z-scored columns.
-        let (mut mean, mut std) = (vec![0.0f32; dim], vec![1.0f32; dim]);
-        for j in 0..dim {
-            let col = raw.iter().skip(j).step_by(dim).map(|&v| f64::from(v));
-            let m = col.clone().sum::<f64>() / n;
-            let var = col.map(|v| (v - m) * (v - m)).sum::<f64>() / n;
-            mean[j] = m as f32;
-            // A constant feature maps to 0 instead of dividing by ~0.
-            std[j] = if var.sqrt() > 1e-6 {
-                var.sqrt() as f32
-            } else {
-                1.0
-            };
-        }
-        map.mean = mean;
-        map.std = std;
+        (map.mean, map.std) = column_stats(&raw, map.dim());
         Ok(map)
     }
 
     /// Raw features of the examples, row-major.
     pub(crate) fn raw_matrix(&self, examples: &[PolicyExample]) -> Result<Vec<f32>, PolicyError> {
-        let mut out = Vec::with_capacity(examples.len() * self.dim());
-        for (index, e) in examples.iter().enumerate() {
-            self.raw(&e.query, &e.retrieved, &mut out)
-                .map_err(|err| match err {
-                    PolicyError::View(source) => PolicyError::Example { index, source },
-                    other => other,
-                })?;
-        }
-        Ok(out)
+        raw_rows(examples, self.dim(), |e, out| {
+            self.raw(&e.query, &e.retrieved, out)
+        })
     }
 
     /// Raw features of one query.
@@ -142,15 +168,7 @@ impl FeatureMap {
     /// The MLP's view of raw rows: standardised and clipped. (The ridge reads raw rows: the
     /// heading glitches it learns from are exactly the outliers clipping would flatten.)
     pub(crate) fn standardised(&self, raw: &[f32]) -> Vec<f32> {
-        let dim = self.dim();
-        raw.chunks_exact(dim)
-            .flat_map(|row| {
-                row.iter()
-                    .zip(&self.mean)
-                    .zip(&self.std)
-                    .map(|((v, m), s)| ((v - m) / s).clamp(-CLIP, CLIP))
-            })
-            .collect()
+        standardise(raw, &self.mean, &self.std)
     }
 
     fn raw(

@@ -33,8 +33,8 @@ pub enum PolicyFileError {
         #[source]
         source: safetensors::SafeTensorError,
     },
-    #[error("not a policy file: metadata `format` is {found:?}, want {FORMAT_NAME:?}")]
-    NotAPolicy { found: Option<String> },
+    #[error("not a policy file of this kind: metadata `format` is {found:?}, want {want:?}")]
+    NotAPolicy { found: Option<String>, want: String },
     #[error(
         "policy file format version {found:?} is not supported (this build reads {FORMAT_VERSION})"
     )]
@@ -76,7 +76,7 @@ struct Header {
     mln_weights: BTreeMap<String, f64>,
 }
 
-struct Owned {
+pub(crate) struct Owned {
     name: String,
     shape: Vec<usize>,
     data: Vec<u8>,
@@ -86,40 +86,181 @@ fn bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-fn tensors(p: &LearnedPolicy) -> Vec<Owned> {
-    let mut out = Vec::new();
-    let mut put = |name: String, shape: Vec<usize>, v: &[f32]| {
-        out.push(Owned {
-            name,
-            shape,
-            data: bytes(v),
+pub(crate) fn put(out: &mut Vec<Owned>, name: String, shape: Vec<usize>, v: &[f32]) {
+    out.push(Owned {
+        name,
+        shape,
+        data: bytes(v),
+    })
+}
+
+/// An MLP's layers as `<kind><m>.hidden<l>` and `<kind><m>.head` weights and biases.
+pub(crate) fn put_mlp(out: &mut Vec<Owned>, kind: &str, m: usize, mlp: &Mlp) {
+    let layers = mlp
+        .hidden
+        .iter()
+        .enumerate()
+        .map(|(l, d)| (format!("{kind}{m}.hidden{l}"), d))
+        .chain([(format!("{kind}{m}.head"), &mlp.head)]);
+    for (name, d) in layers {
+        put(out, format!("{name}.weight"), vec![d.out, d.inp], &d.w);
+        put(out, format!("{name}.bias"), vec![d.out], &d.b);
+    }
+}
+
+/// CRC-32 of a header (serialised without its id) and the tensors.
+pub(crate) fn crc(header: &impl Serialize, tensors: &[Owned]) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    // Serialising a plain struct of strings and numbers cannot fail.
+    h.update(serde_json::to_string(header).unwrap_or_default().as_bytes());
+    for t in tensors {
+        h.update(t.name.as_bytes());
+        h.update(&t.data);
+    }
+    h.finalize()
+}
+
+/// A safetensors file of `tensors` whose metadata names `format`, the version and `header`.
+pub(crate) fn serialize(
+    tensors: &[Owned],
+    format: &str,
+    header: &impl Serialize,
+) -> Result<Vec<u8>, PolicyFileError> {
+    let views = tensors
+        .iter()
+        .map(|t| {
+            safetensors::tensor::TensorView::new(Dtype::F32, t.shape.clone(), &t.data)
+                .map(|v| (t.name.clone(), v))
         })
-    };
-    let dim = p.features.mean.len();
-    put("features.mean".into(), vec![dim], &p.features.mean);
-    put("features.std".into(), vec![dim], &p.features.std);
-    let members = p.action_members.iter().map(|m| ("action", m));
-    let speed = p.speed_members.iter().map(|m| ("speed", m));
-    let mut index = std::collections::BTreeMap::<&str, usize>::new();
-    for (kind, mlp) in members.chain(speed) {
-        let slot = index.entry(kind).or_default();
-        let m = *slot;
-        *slot += 1;
-        let layers = mlp
-            .hidden
-            .iter()
-            .enumerate()
-            .map(|(l, d)| (format!("{kind}{m}.hidden{l}"), d))
-            .chain([(format!("{kind}{m}.head"), &mlp.head)]);
-        for (name, d) in layers {
-            put(format!("{name}.weight"), vec![d.out, d.inp], &d.w);
-            put(format!("{name}.bias"), vec![d.out], &d.b);
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|source| PolicyFileError::Serialize { source })?;
+    let head =
+        serde_json::to_string(header).map_err(|source| PolicyFileError::Header { source })?;
+    let meta = HashMap::from([
+        ("format".to_string(), format.to_string()),
+        ("version".to_string(), FORMAT_VERSION.to_string()),
+        ("header".to_string(), head),
+    ]);
+    safetensors::serialize(views, Some(meta))
+        .map_err(|source| PolicyFileError::Serialize { source })
+}
+
+/// The `format` metadata of a policy file (`None` when it has none).
+pub(crate) fn format_of(buf: &[u8]) -> Result<Option<String>, PolicyFileError> {
+    let (_, meta) = SafeTensors::read_metadata(buf)
+        .map_err(|source| PolicyFileError::NotSafetensors { source })?;
+    Ok(meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("format").cloned()))
+}
+
+/// A policy file opened for reading: its tensors and its header.
+pub(crate) struct Opened<'a> {
+    st: SafeTensors<'a>,
+}
+
+/// Opens a file of `format` (one of [`FORMAT_NAME`]'s family) at this build's version and
+/// parses its header.
+pub(crate) fn open<'a, H: serde::de::DeserializeOwned>(
+    buf: &'a [u8],
+    format: &str,
+) -> Result<(Opened<'a>, H), PolicyFileError> {
+    let st = SafeTensors::deserialize(buf)
+        .map_err(|source| PolicyFileError::NotSafetensors { source })?;
+    let (_, meta) = SafeTensors::read_metadata(buf)
+        .map_err(|source| PolicyFileError::NotSafetensors { source })?;
+    let meta = meta.metadata().clone().unwrap_or_default();
+    match meta.get("format") {
+        Some(f) if f == format => {}
+        found => {
+            return Err(PolicyFileError::NotAPolicy {
+                found: found.cloned(),
+                want: format.to_string(),
+            })
         }
     }
-    put("course.mean".into(), vec![dim], &p.course.mean);
-    put("course.std".into(), vec![dim], &p.course.std);
-    put("course.weight".into(), vec![dim], &p.course.w);
-    put("course.bias".into(), vec![1], &[p.course.b]);
+    match meta.get("version") {
+        Some(v) if v.parse::<u32>() == Ok(FORMAT_VERSION) => {}
+        found => {
+            return Err(PolicyFileError::UnsupportedVersion {
+                found: found.cloned().unwrap_or_else(|| "none".into()),
+            })
+        }
+    }
+    let h: H = serde_json::from_str(meta.get("header").map_or("", String::as_str))
+        .map_err(|source| PolicyFileError::Header { source })?;
+    Ok((Opened { st }, h))
+}
+
+impl Opened<'_> {
+    pub(crate) fn get(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>, PolicyFileError> {
+        let t = self
+            .st
+            .tensor(name)
+            .map_err(|_| PolicyFileError::MissingTensor(name.to_string()))?;
+        if t.dtype() != Dtype::F32 || t.shape() != shape {
+            return Err(PolicyFileError::BadTensor {
+                name: name.to_string(),
+                detail: format!("{:?} {:?}, want F32 {:?}", t.dtype(), t.shape(), shape),
+            });
+        }
+        Ok(t.data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
+    }
+
+    fn dense(&self, name: String, inp: usize, out: usize) -> Result<Dense, PolicyFileError> {
+        Ok(Dense {
+            w: self.get(&format!("{name}.weight"), &[out, inp])?,
+            b: self.get(&format!("{name}.bias"), &[out])?,
+            inp,
+            out,
+        })
+    }
+
+    /// The MLP [`put_mlp`] wrote: `layers` hidden layers of `hidden` over `dim` inputs.
+    pub(crate) fn mlp(
+        &self,
+        kind: &str,
+        m: usize,
+        (dim, hidden, layers): (usize, usize, usize),
+        outputs: usize,
+    ) -> Result<Mlp, PolicyFileError> {
+        let mut out = Vec::with_capacity(layers);
+        let mut width = dim;
+        for l in 0..layers {
+            out.push(self.dense(format!("{kind}{m}.hidden{l}"), width, hidden)?);
+            width = hidden;
+        }
+        Ok(Mlp {
+            hidden: out,
+            head: self.dense(format!("{kind}{m}.head"), width, outputs)?,
+        })
+    }
+}
+
+fn tensors(p: &LearnedPolicy) -> Vec<Owned> {
+    let mut out = Vec::new();
+    let dim = p.features.mean.len();
+    put(
+        &mut out,
+        "features.mean".into(),
+        vec![dim],
+        &p.features.mean,
+    );
+    put(&mut out, "features.std".into(), vec![dim], &p.features.std);
+    for (m, mlp) in p.action_members.iter().enumerate() {
+        put_mlp(&mut out, "action", m, mlp);
+    }
+    for (m, mlp) in p.speed_members.iter().enumerate() {
+        put_mlp(&mut out, "speed", m, mlp);
+    }
+    put(&mut out, "course.mean".into(), vec![dim], &p.course.mean);
+    put(&mut out, "course.std".into(), vec![dim], &p.course.std);
+    put(&mut out, "course.weight".into(), vec![dim], &p.course.w);
+    put(&mut out, "course.bias".into(), vec![1], &[p.course.b]);
     out
 }
 
@@ -143,16 +284,9 @@ fn header(p: &LearnedPolicy, id: &str) -> Header {
 
 /// `policy-` and 8 hex digits of a CRC-32 over the header (without id) and every tensor.
 pub(crate) fn content_id(p: &LearnedPolicy) -> String {
-    let mut h = crc32fast::Hasher::new();
     let mut head = header(p, "");
     head.mln_weights.clear();
-    // Serialising a plain struct of strings and numbers cannot fail.
-    h.update(serde_json::to_string(&head).unwrap_or_default().as_bytes());
-    for t in tensors(p) {
-        h.update(t.name.as_bytes());
-        h.update(&t.data);
-    }
-    format!("policy-{:08x}", h.finalize())
+    format!("policy-{:08x}", crc(&head, &tensors(p)))
 }
 
 fn valid_id(id: &str) -> bool {
@@ -164,65 +298,11 @@ fn valid_id(id: &str) -> bool {
 
 impl LearnedPolicy {
     pub fn to_bytes(&self) -> Result<Vec<u8>, PolicyFileError> {
-        let owned = tensors(self);
-        let views = owned
-            .iter()
-            .map(|t| {
-                safetensors::tensor::TensorView::new(Dtype::F32, t.shape.clone(), &t.data)
-                    .map(|v| (t.name.clone(), v))
-            })
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|source| PolicyFileError::Serialize { source })?;
-        let head = serde_json::to_string(&header(self, &self.id))
-            .map_err(|source| PolicyFileError::Header { source })?;
-        let meta = HashMap::from([
-            ("format".to_string(), FORMAT_NAME.to_string()),
-            ("version".to_string(), FORMAT_VERSION.to_string()),
-            ("header".to_string(), head),
-        ]);
-        safetensors::serialize(views, Some(meta))
-            .map_err(|source| PolicyFileError::Serialize { source })
+        serialize(&tensors(self), FORMAT_NAME, &header(self, &self.id))
     }
 
     pub fn from_bytes(buf: &[u8]) -> Result<LearnedPolicy, PolicyFileError> {
-        let st = SafeTensors::deserialize(buf)
-            .map_err(|source| PolicyFileError::NotSafetensors { source })?;
-        let (_, meta) = SafeTensors::read_metadata(buf)
-            .map_err(|source| PolicyFileError::NotSafetensors { source })?;
-        let meta = meta.metadata().clone().unwrap_or_default();
-        match meta.get("format") {
-            Some(f) if f == FORMAT_NAME => {}
-            found => {
-                return Err(PolicyFileError::NotAPolicy {
-                    found: found.cloned(),
-                })
-            }
-        }
-        match meta.get("version") {
-            Some(v) if v.parse::<u32>() == Ok(FORMAT_VERSION) => {}
-            found => {
-                return Err(PolicyFileError::UnsupportedVersion {
-                    found: found.cloned().unwrap_or_else(|| "none".into()),
-                })
-            }
-        }
-        let h: Header = serde_json::from_str(meta.get("header").map_or("", String::as_str))
-            .map_err(|source| PolicyFileError::Header { source })?;
-        let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>, PolicyFileError> {
-            let t = st
-                .tensor(name)
-                .map_err(|_| PolicyFileError::MissingTensor(name.to_string()))?;
-            if t.dtype() != Dtype::F32 || t.shape() != shape {
-                return Err(PolicyFileError::BadTensor {
-                    name: name.to_string(),
-                    detail: format!("{:?} {:?}, want F32 {:?}", t.dtype(), t.shape(), shape),
-                });
-            }
-            Ok(t.data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect())
-        };
+        let (file, h): (_, Header) = open(buf, FORMAT_NAME)?;
         let mut features = FeatureMap {
             predicates: h.predicates,
             actions: h.actions,
@@ -232,40 +312,20 @@ impl LearnedPolicy {
             std: Vec::new(),
         };
         let dim = features.dim();
-        features.mean = get("features.mean", &[dim])?;
-        features.std = get("features.std", &[dim])?;
-        let dense = |name: String, inp: usize, out: usize| -> Result<Dense, PolicyFileError> {
-            Ok(Dense {
-                w: get(&format!("{name}.weight"), &[out, inp])?,
-                b: get(&format!("{name}.bias"), &[out])?,
-                inp,
-                out,
-            })
-        };
-        let hidden = h.config.hidden;
-        let mlp = |kind: &str, m: usize, outputs: usize| -> Result<Mlp, PolicyFileError> {
-            let mut layers = Vec::with_capacity(h.hidden_layers);
-            let mut width = dim;
-            for l in 0..h.hidden_layers {
-                layers.push(dense(format!("{kind}{m}.hidden{l}"), width, hidden)?);
-                width = hidden;
-            }
-            Ok(Mlp {
-                hidden: layers,
-                head: dense(format!("{kind}{m}.head"), width, outputs)?,
-            })
-        };
+        features.mean = file.get("features.mean", &[dim])?;
+        features.std = file.get("features.std", &[dim])?;
+        let shape = (dim, h.config.hidden, h.hidden_layers);
         let action_members = (0..h.ensemble)
-            .map(|m| mlp("action", m, h.classes.len()))
+            .map(|m| file.mlp("action", m, shape, h.classes.len()))
             .collect::<Result<Vec<_>, _>>()?;
         let speed_members = (0..h.ensemble)
-            .map(|m| mlp("speed", m, 1))
+            .map(|m| file.mlp("speed", m, shape, 1))
             .collect::<Result<Vec<_>, _>>()?;
         let course = Ridge {
-            mean: get("course.mean", &[dim])?,
-            std: get("course.std", &[dim])?,
-            w: get("course.weight", &[dim])?,
-            b: get("course.bias", &[1])?[0],
+            mean: file.get("course.mean", &[dim])?,
+            std: file.get("course.std", &[dim])?,
+            w: file.get("course.weight", &[dim])?,
+            b: file.get("course.bias", &[1])?[0],
         };
         Ok(LearnedPolicy {
             id: h.id,
@@ -283,42 +343,57 @@ impl LearnedPolicy {
     }
 
     pub fn save(&self, path: &Path) -> Result<(), PolicyFileError> {
-        let buf = self.to_bytes()?;
-        std::fs::write(path, buf).map_err(|source| PolicyFileError::Io {
-            path: path.display().to_string(),
-            source,
-        })
+        write(path, &self.to_bytes()?)
     }
 
     pub fn load(path: &Path) -> Result<LearnedPolicy, PolicyFileError> {
-        let buf = std::fs::read(path).map_err(|source| PolicyFileError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
-        LearnedPolicy::from_bytes(&buf)
+        LearnedPolicy::from_bytes(&read(path)?)
     }
 
     /// The file a policy with this id has in `dir`.
     pub fn path_in(dir: &Path, id: &str) -> Result<PathBuf, PolicyFileError> {
-        if !valid_id(id) {
-            return Err(PolicyFileError::BadId(id.to_string()));
-        }
-        Ok(dir.join(format!("{id}.{FILE_EXTENSION}")))
+        path_in(dir, id)
     }
 
     /// Writes `dir/<id>.policy.safetensors` (creating `dir`) and returns its path.
     pub fn save_in(&self, dir: &Path) -> Result<PathBuf, PolicyFileError> {
-        std::fs::create_dir_all(dir).map_err(|source| PolicyFileError::Io {
-            path: dir.display().to_string(),
-            source,
-        })?;
-        let path = LearnedPolicy::path_in(dir, &self.id)?;
-        self.save(&path)?;
-        Ok(path)
+        write_in(dir, &self.id, &self.to_bytes()?)
     }
 
     /// Loads the policy `id` saved in `dir` by [`LearnedPolicy::save_in`].
     pub fn load_by_id(dir: &Path, id: &str) -> Result<LearnedPolicy, PolicyFileError> {
         LearnedPolicy::load(&LearnedPolicy::path_in(dir, id)?)
     }
+}
+
+fn path_in(dir: &Path, id: &str) -> Result<PathBuf, PolicyFileError> {
+    if !valid_id(id) {
+        return Err(PolicyFileError::BadId(id.to_string()));
+    }
+    Ok(dir.join(format!("{id}.{FILE_EXTENSION}")))
+}
+
+fn write(path: &Path, buf: &[u8]) -> Result<(), PolicyFileError> {
+    std::fs::write(path, buf).map_err(|source| PolicyFileError::Io {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+pub(crate) fn read(path: &Path) -> Result<Vec<u8>, PolicyFileError> {
+    std::fs::read(path).map_err(|source| PolicyFileError::Io {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+/// Writes `dir/<id>.policy.safetensors` (creating `dir`) and returns its path.
+pub(crate) fn write_in(dir: &Path, id: &str, buf: &[u8]) -> Result<PathBuf, PolicyFileError> {
+    std::fs::create_dir_all(dir).map_err(|source| PolicyFileError::Io {
+        path: dir.display().to_string(),
+        source,
+    })?;
+    let path = path_in(dir, id)?;
+    write(&path, buf)?;
+    Ok(path)
 }

@@ -18,6 +18,7 @@
 //! learns to trust neighbours that are near-copies of the query. [`LearnedPolicy`] answers as an
 //! [`crate::Mllm`] (see `mllm/learned.rs`) and saves to a versioned file (`file.rs`).
 
+mod drivelm;
 pub mod features;
 mod file;
 mod net;
@@ -30,6 +31,9 @@ use rand::SeedableRng;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 
+pub use drivelm::{
+    train_drivelm, DriveLmExample, DriveLmPolicy, DriveLmTrainReport, DRIVELM_FORMAT_NAME,
+};
 pub use file::{PolicyFileError, FILE_EXTENSION, FORMAT_NAME, FORMAT_VERSION};
 pub use ridge::{ridge_fit, Ridge, RidgeError};
 
@@ -561,5 +565,61 @@ impl LearnedPolicy {
             speed: last_speed + speed_delta,
             course: last_course + course_delta,
         }
+    }
+}
+
+/// A trained policy of either dataset, as a collection's models directory holds it (one file
+/// extension; the file's format name says which).
+#[derive(Debug, Clone, PartialEq)]
+pub enum TrainedPolicy {
+    Bddx(LearnedPolicy),
+    DriveLm(DriveLmPolicy),
+}
+
+impl TrainedPolicy {
+    pub fn id(&self) -> &str {
+        match self {
+            TrainedPolicy::Bddx(p) => p.id(),
+            TrainedPolicy::DriveLm(p) => p.id(),
+        }
+    }
+
+    pub fn config(&self) -> &PolicyConfig {
+        match self {
+            TrainedPolicy::Bddx(p) => p.config(),
+            TrainedPolicy::DriveLm(p) => p.config(),
+        }
+    }
+
+    /// The dataset whose experiences it drives (`bddx` or `drivelm`, the schemas' names).
+    pub fn dataset(&self) -> &'static str {
+        match self {
+            TrainedPolicy::Bddx(_) => "bddx",
+            TrainedPolicy::DriveLm(_) => "drivelm",
+        }
+    }
+
+    pub fn to_bytes(&self) -> Result<Vec<u8>, PolicyFileError> {
+        match self {
+            TrainedPolicy::Bddx(p) => p.to_bytes(),
+            TrainedPolicy::DriveLm(p) => p.to_bytes(),
+        }
+    }
+
+    /// Reads a policy file of either kind.
+    pub fn from_bytes(buf: &[u8]) -> Result<TrainedPolicy, PolicyFileError> {
+        match file::format_of(buf)?.as_deref() {
+            Some(DRIVELM_FORMAT_NAME) => DriveLmPolicy::from_bytes(buf).map(TrainedPolicy::DriveLm),
+            _ => LearnedPolicy::from_bytes(buf).map(TrainedPolicy::Bddx),
+        }
+    }
+
+    pub fn load(path: &std::path::Path) -> Result<TrainedPolicy, PolicyFileError> {
+        TrainedPolicy::from_bytes(&file::read(path)?)
+    }
+
+    /// Writes `dir/<id>.policy.safetensors` (creating `dir`) and returns its path.
+    pub fn save_in(&self, dir: &std::path::Path) -> Result<std::path::PathBuf, PolicyFileError> {
+        file::write_in(dir, self.id(), &self.to_bytes()?)
     }
 }

@@ -9,14 +9,11 @@ use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use std::sync::Arc;
-
 use safeauto_collection::{JobKind, JobStatus};
 use safeauto_drive::CollectionRetriever;
 use safeauto_storage::FieldError;
 
 use crate::api;
-use crate::data::bddx::Bddx;
 use crate::http::error::ApiError;
 use crate::http::extract::{Body, Path};
 use crate::http::openapi::{self, CollectionJobPath, CollectionPath, Error, JobPath, JobStatusDoc};
@@ -127,9 +124,10 @@ async fn start_train_policy(
     let svc = st.svc.clone();
     // The precheck counts the collection's rows: blocking work.
     let job = blocking(move || {
+        let collection = svc.collection(&c)?;
         let retriever = CollectionRetriever {
-            collection: svc.collection(&c)?,
-            reader: Arc::new(Bddx),
+            reader: crate::data::reader_for(collection.schema()),
+            collection,
         };
         Ok(safeauto_drive::start_policy_job(&svc, retriever, config)?)
     })
