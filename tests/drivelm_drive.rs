@@ -38,6 +38,29 @@ fn synth_rows(dir: &std::path::Path, n: usize) -> Vec<Value> {
         .collect()
 }
 
+/// `n` DriveLM experiences of seed 5 (the rows `synth_rows` gives) ingested by `synth
+/// --collection dl` into the data directory `data`.
+fn synth_collection(data: &str, n: usize) {
+    let st = Command::new(BIN)
+        .args([
+            "synth",
+            "--schema",
+            "drivelm",
+            "--n",
+            &n.to_string(),
+            "--seed",
+            "5",
+        ])
+        .args(["--id-prefix", "dl", "--collection", "dl", "--data", data])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+}
+
 /// A server over `data` with collection `dl` (schema drivelm) holding `rows`.
 async fn drivelm_server(data: &std::path::Path, rows: &[Value]) -> TestServer {
     let s = TestServer::start(data).await;
@@ -196,16 +219,7 @@ async fn drivelm_drive_through_rest_and_cli() {
     // The CLI on the same data, ingested by `synth --collection`.
     let cli = dir.path().join("cli");
     let cli = cli.to_str().unwrap();
-    let st = Command::new(BIN)
-        .args(["synth", "--schema", "drivelm", "--n", "120", "--seed", "5"])
-        .args(["--id-prefix", "dl", "--collection", "dl", "--data", cli])
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    synth_collection(cli, 120);
     let body_file = dir.path().join("q.json");
     std::fs::write(&body_file, serde_json::to_vec(&body).unwrap()).unwrap();
     let r = run_json(&[
@@ -336,16 +350,7 @@ async fn drivelm_learned_policy_trains_as_a_job_and_chooses_the_options_through_
     // The CLI trains its own on the same rows and drives with it.
     let cli = dir.path().join("cli");
     let cli = cli.to_str().unwrap();
-    let st = Command::new(BIN)
-        .args(["synth", "--schema", "drivelm", "--n", "300", "--seed", "5"])
-        .args(["--id-prefix", "dl", "--collection", "dl", "--data", cli])
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    synth_collection(cli, 300);
     let t = run_json(&[
         "train-policy",
         "--data",
