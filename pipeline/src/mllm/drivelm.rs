@@ -4,7 +4,7 @@
 
 use super::MllmError;
 use crate::format::drivelm_pairs;
-use crate::parser::{drivelm_options, DriveLmOption};
+use crate::parser::{drivelm_options, predicate_overlap, DriveLmOption};
 use crate::prompt::{Role, Turn};
 use crate::view::DriveLmExperienceView;
 
@@ -12,16 +12,6 @@ use super::Question;
 
 fn weight(sim: f32) -> f64 {
     f64::from(sim.max(0.0))
-}
-
-/// Jaccard overlap of two predicate sets (1 when both are empty: nothing disagrees).
-pub(crate) fn agreement(a: &[String], b: &[String]) -> f64 {
-    let union = a.iter().chain(b.iter().filter(|p| !a.contains(p))).count();
-    if union == 0 {
-        return 1.0;
-    }
-    let shared = a.iter().filter(|p| b.contains(p)).count();
-    shared as f64 / union as f64
 }
 
 /// The option of `options` whose predicates best agree with the neighbours' chosen behaviours,
@@ -41,7 +31,7 @@ fn choose<'o>(
             .iter()
             .map(|(p, s)| {
                 let w = if uniform { 1.0 } else { weight(*s) };
-                w * agreement(&o.predicates, p)
+                w * predicate_overlap(&o.predicates, p)
             })
             .sum()
     };

@@ -14,7 +14,6 @@ use std::pin::Pin;
 
 use serde::Serialize;
 
-pub(crate) use drivelm::agreement;
 pub use openai::{MediaMode, OpenAiClient, OpenAiConfig};
 pub use retrieval::{RetrievalPolicy, VoteMode};
 

@@ -473,6 +473,16 @@ pub fn drivelm_options(question: &str) -> Vec<DriveLmOption> {
     out
 }
 
+/// Jaccard overlap of two predicate sets (1 when both are empty: nothing disagrees).
+pub fn predicate_overlap(a: &[String], b: &[String]) -> f64 {
+    let union = a.iter().chain(b.iter().filter(|p| !a.contains(p))).count();
+    if union == 0 {
+        return 1.0;
+    }
+    let shared = a.iter().filter(|p| b.contains(p)).count();
+    shared as f64 / union as f64
+}
+
 /// Rebuilds a behaviour question keeping only `keep` (letters re-assigned A, B, ...).
 pub fn drivelm_question_with(question: &str, keep: &[DriveLmOption]) -> String {
     let head = match question.find("options:") {

@@ -21,7 +21,7 @@ use super::features::{column_stats, raw_rows, standardise};
 use super::file::{self, PolicyFileError};
 use super::net::{self, Mlp};
 use super::{check_config, group_folds, sorted, PolicyConfig, PolicyError, TrainProgress};
-use crate::parser::{DriveLmOption, DRIVELM_ACTIONS};
+use crate::parser::{predicate_overlap, DriveLmOption, DRIVELM_ACTIONS};
 use crate::view::{drivelm_channels, DriveLmExperienceView, DriveLmQueryView};
 
 /// The file format name of a DriveLM policy (same extension and version as the BDD-X one).
@@ -385,7 +385,7 @@ impl DriveLmPolicy {
                 .sum();
             let overlap: f64 = posterior
                 .iter()
-                .map(|(b, p)| p * crate::mllm::agreement(&set, b))
+                .map(|(b, p)| p * predicate_overlap(&set, b))
                 .sum();
             (exact, overlap)
         };
