@@ -306,6 +306,41 @@ async fn drivelm_learned_policy_trains_as_a_job_and_chooses_the_options_through_
 
     // Held-out queries: the policy's chosen option against the generator's true behaviour, and
     // the retrieval answerer's on the same queries as the peer.
+    // The file is a DriveLM policy's: a bddx collection asked to drive with it refuses, naming
+    // the field, before any retrieval.
+    let path = std::path::PathBuf::from(done["result"]["path"].as_str().unwrap());
+    let r = post(
+        &s.url("/v1/collections"),
+        &json!({"name": "bx", "schema": "bddx"}),
+    )
+    .await;
+    assert_eq!(r.0, 201, "{}", r.1);
+    let bx_models = path.ancestors().nth(3).unwrap().join("bx").join("models");
+    std::fs::create_dir_all(&bx_models).unwrap();
+    std::fs::copy(&path, bx_models.join(path.file_name().unwrap())).unwrap();
+    let row: Value = serde_json::from_str(
+        std::fs::read_to_string(repo().join("examples/data/bddx-real-excerpt-dev.jsonl"))
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
+    let r = post(
+        &s.url("/v1/collections/bx/drive"),
+        &json!({"bddx_real": row, "policy": id}),
+    )
+    .await;
+    assert_error(&r, 400, "invalid_value", Some("policy"));
+    assert!(
+        r.1["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("drivelm"),
+        "{}",
+        r.1
+    );
+
     let learned = format!("learned:{id}");
     let (mut right, mut retrieval_right) = (0, 0);
     for q in &queries {
