@@ -10,20 +10,13 @@ use std::process::Command;
 use common::*;
 use serde_json::{json, Value};
 
-/// `n` DriveLM experiences from the binary's seeded generator.
-fn synth_rows(dir: &std::path::Path, n: usize) -> Vec<Value> {
-    let out = dir.join("dl.jsonl");
+/// Runs the binary's seeded DriveLM generator: `n` experiences of `seed`, ids `prefix-N`, then
+/// `to` (`--out FILE` or `--collection C --data DIR`).
+fn synth(n: usize, seed: u64, prefix: &str, to: &[&str]) {
     let st = Command::new(BIN)
-        .args([
-            "synth",
-            "--schema",
-            "drivelm",
-            "--n",
-            &n.to_string(),
-            "--seed",
-            "5",
-        ])
-        .args(["--id-prefix", "dl", "--out", out.to_str().unwrap()])
+        .args(["synth", "--schema", "drivelm", "--n", &n.to_string()])
+        .args(["--seed", &seed.to_string(), "--id-prefix", prefix])
+        .args(to)
         .output()
         .expect("run binary");
     assert!(
@@ -31,34 +24,34 @@ fn synth_rows(dir: &std::path::Path, n: usize) -> Vec<Value> {
         "{}",
         String::from_utf8_lossy(&st.stderr)
     );
-    std::fs::read_to_string(&out)
+}
+
+fn read_jsonl(path: &std::path::Path) -> Vec<Value> {
+    std::fs::read_to_string(path)
         .unwrap()
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect()
 }
 
-/// `n` DriveLM experiences of seed 5 (the rows `synth_rows` gives) ingested by `synth
-/// --collection dl` into the data directory `data`.
+/// `n` DriveLM experiences of seed 5 (the stored ones).
+fn synth_rows(dir: &std::path::Path, n: usize) -> Vec<Value> {
+    let out = dir.join("dl.jsonl");
+    synth(n, 5, "dl", &["--out", out.to_str().unwrap()]);
+    read_jsonl(&out)
+}
+
+/// The rows `synth_rows` gives, ingested by `synth --collection dl` into the data directory
+/// `data`.
 fn synth_collection(data: &str, n: usize) {
-    let st = Command::new(BIN)
-        .args([
-            "synth",
-            "--schema",
-            "drivelm",
-            "--n",
-            &n.to_string(),
-            "--seed",
-            "5",
-        ])
-        .args(["--id-prefix", "dl", "--collection", "dl", "--data", data])
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    synth(n, 5, "dl", &["--collection", "dl", "--data", data]);
+}
+
+/// `n` DriveLM experiences of another seed and id prefix than the stored ones: held-out queries.
+fn held_out(dir: &std::path::Path, n: usize) -> Vec<Value> {
+    let out = dir.join("held-out.jsonl");
+    synth(n, 6, "q", &["--out", out.to_str().unwrap()]);
+    read_jsonl(&out)
 }
 
 /// A server over `data` with collection `dl` (schema drivelm) holding `rows`.
@@ -237,33 +230,6 @@ async fn drivelm_drive_through_rest_and_cli() {
     let results = r["results"].as_array().unwrap();
     assert_eq!(results.len(), 1, "{r}");
     assert_red_light_outcome(&results[0], &q, &fast_letters);
-}
-
-/// `n` DriveLM experiences of another seed and id prefix than the stored ones: held-out queries.
-fn held_out(dir: &std::path::Path, n: usize) -> Vec<Value> {
-    let out = dir.join("held-out.jsonl");
-    let st = Command::new(BIN)
-        .args(["synth", "--schema", "drivelm", "--n", &n.to_string()])
-        .args([
-            "--seed",
-            "6",
-            "--id-prefix",
-            "q",
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .output()
-        .expect("run binary");
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
-    std::fs::read_to_string(&out)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
 }
 
 fn sorted_names(v: &Value) -> Vec<String> {
