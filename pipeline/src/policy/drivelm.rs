@@ -22,7 +22,7 @@ use super::file::{self, PolicyFileError};
 use super::net::{self, Mlp};
 use super::{check_config, group_folds, sorted, PolicyConfig, PolicyError, TrainProgress};
 use crate::parser::{predicate_overlap, DriveLmOption, DRIVELM_ACTIONS};
-use crate::view::{drivelm_channels, DriveLmExperienceView, DriveLmQueryView};
+use crate::view::{drivelm_channels, DriveLmExperienceView, DriveLmQueryView, ViewError};
 
 /// The file format name of a DriveLM policy (same extension and version as the BDD-X one).
 pub const DRIVELM_FORMAT_NAME: &str = "safeauto-drivelm-policy";
@@ -95,11 +95,16 @@ impl DriveLmFeatures {
     ) -> Result<(), PolicyError> {
         let id = query.id.as_deref().unwrap_or("query");
         if query.control.len() != self.control_len {
-            return Err(PolicyError::Config(format!(
-                "query {id}: control has {} values, the policy was trained on {}",
-                query.control.len(),
-                self.control_len
-            )));
+            return Err(ViewError::ControlLength {
+                id: id.to_string(),
+                format: "drivelm",
+                got: query.control.len(),
+                want: format!(
+                    "{} (the policy's training rows had that many)",
+                    self.control_len
+                ),
+            }
+            .into());
         }
         let [positions, speeds, orientations] = drivelm_channels(id, &query.control)?;
         out.extend_from_slice(&query.control);
@@ -158,7 +163,7 @@ impl DriveLmFeatures {
         Ok(())
     }
 
-    fn raw_matrix(&self, examples: &[DriveLmExample]) -> Result<Vec<f32>, PolicyError> {
+    fn raw_matrix(&self, examples: &[&DriveLmExample]) -> Result<Vec<f32>, PolicyError> {
         raw_rows(examples, self.dim(), |e, out| {
             self.raw(&e.query, &e.retrieved, out)
         })
@@ -244,17 +249,16 @@ fn fit(
         std: Vec::new(),
     };
     let dim = features.dim();
-    let owned: Vec<DriveLmExample> = labelled.iter().map(|e| (*e).clone()).collect();
-    let raw = features.raw_matrix(&owned)?;
+    let raw = features.raw_matrix(&labelled)?;
     (features.mean, features.std) = column_stats(&raw, dim);
     let x = standardise(&raw, &features.mean, &features.std);
-    let classes: Vec<Vec<String>> = owned
+    let classes: Vec<Vec<String>> = labelled
         .iter()
         .map(|e| sorted(&e.behaviour))
         .collect::<BTreeSet<_>>()
         .into_iter()
         .collect();
-    let y: Vec<Option<u32>> = owned
+    let y: Vec<Option<u32>> = labelled
         .iter()
         .map(|e| {
             classes
@@ -293,7 +297,7 @@ fn fit(
         config: config.clone(),
         features,
         report: DriveLmTrainReport {
-            rows: owned.len(),
+            rows: labelled.len(),
             classes: classes.len(),
             feature_dim: dim,
             train_accuracy: 0.0,
@@ -315,7 +319,7 @@ fn fit(
             best == **y
         })
         .count();
-    policy.report.train_accuracy = hits as f64 / owned.len() as f64;
+    policy.report.train_accuracy = hits as f64 / labelled.len() as f64;
     Ok(policy)
 }
 
