@@ -54,12 +54,14 @@ async fn ingest(
     Path(c): Path<String>,
     body: BodyStream,
 ) -> Result<Json<Accepted>, ApiError> {
-    let coll = match st.svc.backend(&c) {
+    let (svc, name) = (st.svc.clone(), c.clone());
+    // A collection not open yet is opened here, replaying its log: off the async workers.
+    let coll = match blocking(move || Ok(svc.backend(&name)?)).await {
         Ok(coll) => coll,
         Err(e) => {
             // Read anyway, so a body over the limit or too slow answers first, as elsewhere.
             body.read(|_| {}).await?;
-            return Err(e.into());
+            return Err(e);
         }
     };
     // Rows are read on the pool while the rest of the body arrives.
