@@ -54,6 +54,26 @@ fn held_out(dir: &std::path::Path, n: usize) -> Vec<Value> {
     read_jsonl(&out)
 }
 
+/// The CLI `drive` of collection `dl` in `data` with a `/drive` request body (written under
+/// `dir`) and `extra` flags; its JSON report.
+fn cli_drive(dir: &std::path::Path, data: &str, body: &Value, extra: &[&str]) -> Value {
+    let body_file = dir.join("q.json");
+    std::fs::write(&body_file, serde_json::to_vec(body).unwrap()).unwrap();
+    let path = body_file.to_str().unwrap();
+    let mut args = vec![
+        "drive",
+        "--data",
+        data,
+        "--collection",
+        "dl",
+        "--body",
+        path,
+    ];
+    args.extend_from_slice(extra);
+    args.push("--json");
+    run_json(&args)
+}
+
 /// A server over `data` with collection `dl` (schema drivelm) holding `rows`.
 async fn drivelm_server(data: &std::path::Path, rows: &[Value]) -> TestServer {
     let s = TestServer::start(data).await;
@@ -213,20 +233,7 @@ async fn drivelm_drive_through_rest_and_cli() {
     let cli = dir.path().join("cli");
     let cli = cli.to_str().unwrap();
     synth_collection(cli, 120);
-    let body_file = dir.path().join("q.json");
-    std::fs::write(&body_file, serde_json::to_vec(&body).unwrap()).unwrap();
-    let r = run_json(&[
-        "drive",
-        "--data",
-        cli,
-        "--collection",
-        "dl",
-        "--body",
-        body_file.to_str().unwrap(),
-        "--k",
-        "1",
-        "--json",
-    ]);
+    let r = cli_drive(dir.path(), cli, &body, &["--k", "1"]);
     let results = r["results"].as_array().unwrap();
     assert_eq!(results.len(), 1, "{r}");
     assert_red_light_outcome(&results[0], &q, &fast_letters);
@@ -372,21 +379,8 @@ async fn drivelm_learned_policy_trains_as_a_job_and_chooses_the_options_through_
         t["policy"].as_str().unwrap().starts_with("drivelm-policy-"),
         "{t}"
     );
-    let body_file = dir.path().join("q.json");
     let body = json!({"experience": queries[1], "k": 1});
-    std::fs::write(&body_file, serde_json::to_vec(&body).unwrap()).unwrap();
-    let r = run_json(&[
-        "drive",
-        "--data",
-        cli,
-        "--collection",
-        "dl",
-        "--body",
-        body_file.to_str().unwrap(),
-        "--mllm",
-        "learned",
-        "--json",
-    ]);
+    let r = cli_drive(dir.path(), cli, &body, &["--mllm", "learned"]);
     let cli_learned = format!("learned:{}", t["policy"].as_str().unwrap());
     assert_eq!(r["mllm"].as_str(), Some(cli_learned.as_str()), "{r}");
     let results = r["results"].as_array().unwrap();
