@@ -97,8 +97,15 @@ async fn verify_route(
     body: Body,
 ) -> Result<Json<VerifyResponse>, ApiError> {
     let req = api::drive::parse_verify(body.json()?)?;
-    let coll = st.svc.backend(&c)?;
-    Ok(Json(safeauto_drive::verifier::verify(coll.schema(), &req)?))
+    let svc = st.svc.clone();
+    // Opening a collection not open yet replays its log, and inference is CPU work: both off
+    // the async workers.
+    let answer = blocking(move || {
+        let coll = svc.backend(&c)?;
+        Ok(safeauto_drive::verifier::verify(coll.schema(), &req)?)
+    })
+    .await?;
+    Ok(Json(answer))
 }
 
 /// Parse a drive body against the collection, choose its back-end (`drives`: `/prompt` asks no
