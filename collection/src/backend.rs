@@ -8,12 +8,13 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use safeauto_index::{BuildProgress, IndexParams};
-use safeauto_storage::{Experience, Schema};
+use safeauto_storage::{CollectionStats, Experience, Schema};
 
 pub use crate::backend_types::{BackendInfo, BackendSpec, IndexOutcome};
 use crate::collection::{Collection, CollectionInfo};
 use crate::conventions::PayloadConventions;
 use crate::error::CollectionError;
+use crate::reads::Reads;
 use crate::search::{Query, QueryResult};
 use crate::train::{TrainOutcome, TrainRequest};
 
@@ -67,8 +68,21 @@ pub trait Backend: Send + Sync {
     /// The collection's local directory (schema, models); a Milvus-backed one keeps no
     /// experiences there.
     fn dir(&self) -> &Path;
-    /// The embedded collection, for the operations only the embedded store offers.
-    fn as_embedded(&self) -> Option<&Collection> {
+    /// Reads by many ids and by filter, deletes by filter, export and payload indexes, where
+    /// the backend serves them; `None` where it does not (see [`Backend::require_reads`]).
+    fn reads(&self) -> Option<&dyn Reads> {
+        None
+    }
+    /// [`Backend::reads`], or the error a caller answers when the backend does not serve them.
+    fn require_reads(&self) -> Result<&dyn Reads, CollectionError> {
+        self.reads().ok_or_else(|| CollectionError::NotEmbedded {
+            collection: self.name().to_string(),
+            what: "this operation",
+        })
+    }
+    /// The local store's counters (experiences, segments, log bytes), for a backend that keeps
+    /// its experiences in this process; `None` for one that keeps them elsewhere.
+    fn store_stats(&self) -> Option<CollectionStats> {
         None
     }
 }
@@ -138,7 +152,10 @@ impl Backend for Collection {
     fn dir(&self) -> &Path {
         self.store().dir()
     }
-    fn as_embedded(&self) -> Option<&Collection> {
+    fn reads(&self) -> Option<&dyn Reads> {
         Some(self)
+    }
+    fn store_stats(&self) -> Option<CollectionStats> {
+        Some(self.store().stats())
     }
 }

@@ -117,17 +117,14 @@ fn stored_rows<T>(
     mut row: impl FnMut(Situation, &Hit, Option<String>) -> Result<Option<T>, PolicyTrainError>,
 ) -> Result<(Vec<T>, usize), PolicyTrainError> {
     let collection = &retriever.collection;
-    let embedded = collection
-        .as_embedded()
+    let reads = collection
+        .reads()
         .ok_or_else(|| CollectionError::NotEmbedded {
             collection: collection.name().to_string(),
             what: "policy training",
         })
         .map_err(DriveServiceError::from)?;
-    let stored: Vec<_> = {
-        let state = embedded.store().read();
-        state.live().map(|(_, row)| row.to_experience()).collect()
-    };
+    let stored = reads.live_experiences();
     let total = stored.len();
     let mut rows = Vec::with_capacity(total);
     let mut skipped = 0;

@@ -115,14 +115,16 @@ pub fn start_policy_job(
 ) -> Result<JobStatus, DriveServiceError> {
     let collection = &retriever.collection;
     let family = supported(collection.schema())?;
-    // Policies train on the embedded store's rows; a Milvus collection says so before any job.
-    let embedded = collection.as_embedded().ok_or_else(|| {
-        safeauto_collection::CollectionError::NotEmbedded {
-            collection: collection.name().to_string(),
-            what: "policy training",
-        }
-    })?;
-    let rows = embedded.store().read().live().count();
+    // Policies train on the rows read in place; a backend without those reads says so before
+    // any job.
+    let reads =
+        collection
+            .reads()
+            .ok_or_else(|| safeauto_collection::CollectionError::NotEmbedded {
+                collection: collection.name().to_string(),
+                what: "policy training",
+            })?;
+    let rows = reads.live_count();
     if rows < MIN_EXAMPLES {
         return Err(FieldError::new(
             "invalid_training_data",

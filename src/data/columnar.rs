@@ -30,7 +30,7 @@ use arrow_schema::{ArrowError, DataType, Field, Schema as ArrowSchema, SchemaRef
 use serde_json::{Map, Number, Value};
 
 use safeauto_collection::embedder::{row_vectors, EmbedError, EmbedInput, Embedder};
-use safeauto_collection::Collection;
+use safeauto_collection::{Backend, CollectionError};
 use safeauto_storage::experience::{payload_text_error, predicate_names, ExperienceDraft};
 use safeauto_storage::{FieldError, RowRef, Schema};
 
@@ -532,22 +532,28 @@ pub enum ExportError {
     Arrow(#[source] ArrowError),
     #[error("writing the export")]
     Write(#[source] ArrowError),
+    /// The collection's backend does not serve the reads an export walks.
+    #[error("the collection's backend does not export")]
+    Unsupported(#[source] CollectionError),
 }
 
 /// An export in progress: the ids are listed once, then each batch reads its rows under a short
 /// read lock, so a slow reader never holds up writers. A row deleted meanwhile is left out; a
 /// row overwritten meanwhile comes out as it is then.
 pub struct Export {
-    coll: Arc<Collection>,
+    coll: Arc<dyn Backend>,
     ids: Vec<String>,
     embedder: Option<Arc<dyn Embedder>>,
     batch_rows: usize,
 }
 
 impl Export {
-    pub fn new(coll: Arc<Collection>, opts: &ExportOptions) -> Result<Export, ExportError> {
+    /// List the rows `opts` selects of a collection whose backend serves [`Reads`] (one that
+    /// does not is [`ExportError::Unsupported`]).
+    pub fn new(coll: Arc<dyn Backend>, opts: &ExportOptions) -> Result<Export, ExportError> {
+        let reads = coll.require_reads().map_err(ExportError::Unsupported)?;
         let embedder = if opts.with_embedding {
-            coll.embedder().map_err(ExportError::Embed)?
+            reads.embedder().map_err(ExportError::Embed)?
         } else {
             None
         };
@@ -558,15 +564,9 @@ impl Export {
                     .all(|(i, w)| bits.get(i).copied().unwrap_or(0) & w == *w)
             })
         };
-        let ids = coll
-            .store()
-            .read()
-            .live()
-            .filter(|(_, r)| {
-                has(r.predicates()) && opts.filter.as_ref().is_none_or(|f| f.matches(r))
-            })
-            .map(|(_, r)| r.id().to_string())
-            .collect();
+        let ids = reads.select_ids(&mut |r| {
+            has(r.predicates()) && opts.filter.as_ref().is_none_or(|f| f.matches(r))
+        });
         Ok(Export {
             coll,
             ids,
@@ -591,27 +591,44 @@ impl Export {
     /// The record batches, in the collection's row order.
     pub fn batches(&self) -> impl Iterator<Item = Result<RecordBatch, ExportError>> + '_ {
         self.ids.chunks(self.batch_rows).map(|ids| {
+            let reads = self
+                .coll
+                .require_reads()
+                .map_err(ExportError::Unsupported)?;
             let schema = self.coll.schema();
-            let state = self.coll.store().read();
-            let rows: Vec<RowRef<'_>> = ids.iter().filter_map(|id| state.get(id)).collect();
-            let mut emb = Vec::new();
-            if let Some(e) = &self.embedder {
-                let vectors: Vec<Vec<Option<&[f32]>>> =
-                    rows.iter().map(|r| row_vectors(schema, r)).collect();
-                let inputs: Vec<EmbedInput<'_>> = vectors
-                    .iter()
-                    .zip(&rows)
-                    .map(|(v, r)| EmbedInput {
-                        vectors: v,
-                        predicates: Some(r.predicates()),
-                    })
-                    .collect();
-                e.embed_into(&inputs, &mut emb)
-                    .map_err(ExportError::Embed)?;
-            }
             let dim = self.embedder.as_ref().map(|e| e.dim());
-            batch(&rows, schema, dim.map(|d| (emb.as_slice(), d))).map_err(ExportError::Arrow)
+            let mut out = None;
+            reads.with_rows(ids, &mut |rows| {
+                out = Some(self.batch_of(rows, schema, dim));
+            });
+            // `with_rows` hands the rows over once; without them the batch is empty.
+            out.unwrap_or_else(|| self.batch_of(&[], schema, dim))
         })
+    }
+
+    /// One record batch of `rows`, with their embeddings when the export has them.
+    fn batch_of(
+        &self,
+        rows: &[RowRef<'_>],
+        schema: &Schema,
+        dim: Option<usize>,
+    ) -> Result<RecordBatch, ExportError> {
+        let mut emb = Vec::new();
+        if let Some(e) = &self.embedder {
+            let vectors: Vec<Vec<Option<&[f32]>>> =
+                rows.iter().map(|r| row_vectors(schema, r)).collect();
+            let inputs: Vec<EmbedInput<'_>> = vectors
+                .iter()
+                .zip(rows)
+                .map(|(v, r)| EmbedInput {
+                    vectors: v,
+                    predicates: Some(r.predicates()),
+                })
+                .collect();
+            e.embed_into(&inputs, &mut emb)
+                .map_err(ExportError::Embed)?;
+        }
+        batch(rows, schema, dim.map(|d| (emb.as_slice(), d))).map_err(ExportError::Arrow)
     }
 
     /// Write the export as an Arrow IPC stream, flushing `w` after every batch (and telling

@@ -105,8 +105,8 @@ impl Metrics {
     /// The Prometheus text exposition, with collection gauges refreshed from `svc`.
     pub fn render(&self, svc: &Service) -> String {
         for name in svc.names() {
-            if let Ok(c) = svc.collection(&name) {
-                let st = c.store().stats();
+            // Only a backend that keeps its experiences in this process has these counters.
+            if let Some(st) = svc.backend(&name).ok().and_then(|c| c.store_stats()) {
                 let l = CollectionLabels { collection: name };
                 self.experiences
                     .get_or_create(&l)

@@ -77,7 +77,8 @@ async fn export(
 ) -> Result<Response, ApiError> {
     let svc = st.svc.clone();
     let export = blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
+        coll.require_reads()?;
         let opts = q.options(coll.schema())?;
         Export::new(coll, &opts).map_err(|e| failed(&e))
     })

@@ -124,7 +124,10 @@ async fn start_train_policy(
     let svc = st.svc.clone();
     // The precheck counts the collection's rows: blocking work.
     let job = blocking(move || {
-        let collection = svc.collection(&c)?;
+        let collection = svc.backend(&c)?;
+        // A backend without these reads is answered before the request is looked at, as every
+        // route that needs them is.
+        collection.require_reads()?;
         let retriever = CollectionRetriever {
             reader: crate::data::reader_for(collection.schema()),
             collection,

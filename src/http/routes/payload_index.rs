@@ -6,7 +6,7 @@ use axum::Json;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use safeauto_collection::Collection;
+use safeauto_collection::Reads;
 
 use crate::api;
 use crate::api::payload_index::{PayloadIndexBody, PayloadIndexResponse};
@@ -39,10 +39,11 @@ async fn create(
     let spec = api::payload_index::parse(body.json()?)?;
     let svc = st.svc.clone();
     let r = blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
+        let indexes = coll.require_reads()?;
         let field = spec.field.clone();
-        let changed = coll.create_payload_index(spec)?;
-        Ok(answer(&coll, field, changed))
+        let changed = indexes.create_payload_index(spec)?;
+        Ok(answer(indexes, field, changed))
     })
     .await?;
     Ok(Json(r))
@@ -63,15 +64,16 @@ async fn drop_index(
     let field = api::payload_index::check_field(&field, "field")?;
     let svc = st.svc.clone();
     let r = blocking(move || {
-        let coll = svc.collection(&c)?;
-        let changed = coll.drop_payload_index(&field)?;
-        Ok(answer(&coll, field, changed))
+        let coll = svc.backend(&c)?;
+        let indexes = coll.require_reads()?;
+        let changed = indexes.drop_payload_index(&field)?;
+        Ok(answer(indexes, field, changed))
     })
     .await?;
     Ok(Json(r))
 }
 
-fn answer(coll: &Collection, field: String, changed: bool) -> PayloadIndexResponse {
+fn answer(coll: &dyn Reads, field: String, changed: bool) -> PayloadIndexResponse {
     PayloadIndexResponse {
         field,
         changed,

@@ -110,9 +110,10 @@ async fn get_many(
     body.json()?;
     let svc = st.svc.clone();
     let r = blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
+        let rows = coll.require_reads()?;
         let (ids, p) = reads::parse_get(&body.bytes)?;
-        Ok(GetResponse::new(coll.get_many(&ids, p), coll.schema(), p))
+        Ok(GetResponse::new(rows.get_many(&ids, p), coll.schema(), p))
     })
     .await?;
     Ok(Json(r))
@@ -135,10 +136,11 @@ async fn scroll(
     body.json()?;
     let svc = st.svc.clone();
     let r = blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
+        let rows = coll.require_reads()?;
         let req = reads::parse_scroll(&body.bytes, coll.schema())?;
         Ok(ScrollResponse::new(
-            coll.scroll(&req),
+            rows.scroll(&req),
             coll.schema(),
             req.projection,
         ))
@@ -164,9 +166,10 @@ async fn count(
     body.json()?;
     let svc = st.svc.clone();
     let count = blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
+        let rows = coll.require_reads()?;
         let f = reads::parse_count(&body.bytes, coll.schema())?;
-        Ok(coll.count_matching(&f))
+        Ok(rows.count_matching(&f))
     })
     .await?;
     Ok(Json(CountResponse { count }))
@@ -189,9 +192,10 @@ async fn delete(
     body.json()?;
     let svc = st.svc.clone();
     let deleted = blocking(move || {
-        let coll = svc.collection(&c)?;
+        let coll = svc.backend(&c)?;
+        let rows = coll.require_reads()?;
         let sel = reads::parse_delete(&body.bytes, coll.schema())?;
-        Ok(coll.delete_selected(&sel)?)
+        Ok(rows.delete_selected(&sel)?)
     })
     .await?;
     Ok(Json(DeleteResponse { deleted }))
