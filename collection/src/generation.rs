@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use parking_lot::Mutex;
 use safeauto_index::{Index, IndexDir, IndexError, IndexParams, RowFilter};
-use safeauto_storage::{write_atomic, Collection as Store, State, StoreError};
+use safeauto_storage::{write_atomic, State, Store, StoreError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 

@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 
 use safeauto_embed::Projector;
-use safeauto_storage::{collection::valid_name, write_atomic, Collection as Store, StoreError};
+use safeauto_storage::{collection::valid_name, write_atomic, Store, StoreError};
 
 use crate::embedder::ProjectorEmbedder;
 

@@ -7,7 +7,7 @@ use std::sync::atomic::AtomicBool;
 use safeauto_embed::{
     ControlFeatures, ControlNorm, ProjectorConfig, TextEncoder, TfIdf, TrainConfig, TrainTargets,
 };
-use safeauto_storage::{Collection as Store, FieldError, RowRef, Schema};
+use safeauto_storage::{FieldError, RowRef, Schema, Store};
 use serde::{Deserialize, Serialize};
 
 use crate::conventions::{parse_payload, PayloadConventions};

@@ -1,4 +1,4 @@
-//! Collection aliases: other names for collections, kept in `<data>/aliases.json` and replaced
+//! Store aliases: other names for collections, kept in `<data>/aliases.json` and replaced
 //! atomically, so moving an alias from one collection to another is one step for every reader.
 
 use std::collections::BTreeMap;

@@ -18,7 +18,7 @@
 //! twice the row threshold (or the logs at twice the byte threshold) waits for it.
 //!
 //! So between a seal and its commit a collection has **two logs**: the manifest names `wal-N`
-//! and `wal-(N+1)` continues it. Recovery ([`Collection::open`]) accepts exactly that:
+//! and `wal-(N+1)` continues it. Recovery ([`Store::open`]) accepts exactly that:
 //! - `wal-N` is replayed (records with LSN <= `flushed_lsn` skipped), then `wal-(N+1)` if it
 //!   exists, whose first record must carry an LSN after the last one before it (the last of
 //!   `wal-N`, or `flushed_lsn`; written by this store it is the next one); the cut is taken again
@@ -32,7 +32,7 @@
 //!   leftover, as before.
 //!
 //! A failed compaction (a full disk) removes the segment it wrote and logs the error; writes go on
-//! into the logs, and a later write (or [`Collection::compact`]) retries the same cut. If nothing
+//! into the logs, and a later write (or [`Store::compact`]) retries the same cut. If nothing
 //! was written to `wal-(N+1)` yet, the seal is undone instead (the empty log is removed).
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -361,7 +361,7 @@ pub struct CollectionStats {
     pub last_lsn: u64,
 }
 
-pub struct Collection {
+pub struct Store {
     pub name: String,
     pub schema: Arc<Schema>,
     shared: Arc<Shared>,
@@ -530,9 +530,9 @@ pub fn valid_name(name: &str) -> bool {
             .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
 }
 
-impl Collection {
+impl Store {
     /// Create a new collection directory.
-    pub fn create(dir: &Path, name: &str, schema: Schema) -> Result<Collection, StoreError> {
+    pub fn create(dir: &Path, name: &str, schema: Schema) -> Result<Store, StoreError> {
         if dir.exists() {
             return Err(StoreError::Exists(name.to_string()));
         }
@@ -548,7 +548,7 @@ impl Collection {
         if let Some(p) = dir.parent() {
             fsync_dir(p)?;
         }
-        Collection::open(dir)
+        Store::open(dir)
     }
 
     fn create_in(tmp: &Path, dir: &Path, name: &str, schema: Schema) -> Result<(), StoreError> {
@@ -582,7 +582,7 @@ impl Collection {
     /// Open a collection: map its segments and replay its log. Leftovers of interrupted work
     /// (temporary files, uncommitted segments, old logs) are removed first; a torn log tail is
     /// cut; a corrupt log, segment or manifest is refused with an error naming the file.
-    pub fn open(dir: &Path) -> Result<Collection, StoreError> {
+    pub fn open(dir: &Path) -> Result<Store, StoreError> {
         let lock = lock(dir)?;
         let cfile = read_collection_file(dir)?;
         let manifest = read_manifest(dir)?;
@@ -682,7 +682,7 @@ impl Collection {
                 Shared::spawn_locked(&shared, &mut w);
             }
         }
-        Ok(Collection {
+        Ok(Store {
             name: cfile.name,
             schema,
             shared,
@@ -867,7 +867,7 @@ impl Collection {
     }
 }
 
-impl Drop for Collection {
+impl Drop for Store {
     /// A compaction in flight is waited for: it holds the directory's files until it ends, and a
     /// second open of the directory must not race it. A cut waiting for a retry is left; the next
     /// open replays its sealed log and compacts it.

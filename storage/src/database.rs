@@ -23,7 +23,7 @@ use std::sync::Arc;
 use parking_lot::RwLock;
 
 use crate::aliases::{AliasError, Aliases};
-use crate::collection::{self, Collection};
+use crate::collection::{self, Store};
 use crate::durable::fsync_dir;
 use crate::error::StoreError;
 use crate::schema::Schema;
@@ -53,7 +53,7 @@ impl Default for CompactionPolicy {
 /// A database directory: a set of collections opened on demand and kept open.
 pub struct Database {
     root: PathBuf,
-    open: RwLock<BTreeMap<String, Arc<Collection>>>,
+    open: RwLock<BTreeMap<String, Arc<Store>>>,
     aliases: Aliases,
     compaction: CompactionPolicy,
     // Held for the database's lifetime: one process serves a data directory (each collection
@@ -107,7 +107,7 @@ impl Database {
 
     /// A collection opened from (or created in) its directory, with this database's compaction
     /// policy.
-    fn hold(&self, mut c: Collection) -> Arc<Collection> {
+    fn hold(&self, mut c: Store) -> Arc<Store> {
         c.set_compaction(self.compaction.rows, self.compaction.wal_bytes);
         Arc::new(c)
     }
@@ -125,7 +125,7 @@ impl Database {
         self.root.join("collections").join(name)
     }
 
-    pub fn create(&self, name: &str, schema: Schema) -> Result<Arc<Collection>, StoreError> {
+    pub fn create(&self, name: &str, schema: Schema) -> Result<Arc<Store>, StoreError> {
         if !collection::valid_name(name) {
             return Err(StoreError::InvalidName(name.to_string()));
         }
@@ -133,13 +133,13 @@ impl Database {
         if self.aliases.resolve(name).is_some() {
             return Err(StoreError::Exists(name.to_string()));
         }
-        let c = self.hold(Collection::create(&self.dir_of(name), name, schema)?);
+        let c = self.hold(Store::create(&self.dir_of(name), name, schema)?);
         open.insert(name.to_string(), c.clone());
         Ok(c)
     }
 
     /// The named collection, opening it if it is on disk but not yet open.
-    pub fn get(&self, name: &str) -> Result<Arc<Collection>, StoreError> {
+    pub fn get(&self, name: &str) -> Result<Arc<Store>, StoreError> {
         if let Some(c) = self.open.read().get(name) {
             return Ok(c.clone());
         }
@@ -154,13 +154,13 @@ impl Database {
         if let Some(c) = open.get(name) {
             return Ok(c.clone());
         }
-        let c = self.hold(Collection::open(&dir)?);
+        let c = self.hold(Store::open(&dir)?);
         open.insert(name.to_string(), c.clone());
         Ok(c)
     }
 
     /// Close a collection this database holds open (its directory stays); returns it.
-    pub fn forget(&self, name: &str) -> Option<Arc<Collection>> {
+    pub fn forget(&self, name: &str) -> Option<Arc<Store>> {
         self.open.write().remove(name)
     }
 
@@ -241,7 +241,7 @@ impl Database {
         name: &str,
         reader: impl std::io::Read,
         limits: RestoreLimits,
-    ) -> Result<(Arc<Collection>, SnapshotManifest), SnapshotError> {
+    ) -> Result<(Arc<Store>, SnapshotManifest), SnapshotError> {
         if !collection::valid_name(name) {
             return Err(StoreError::InvalidName(name.to_string()).into());
         }
@@ -256,7 +256,7 @@ impl Database {
             )));
         }
         let manifest = snapshot::extract_verified(reader, &tmp, limits)?;
-        let place = || -> Result<Arc<Collection>, SnapshotError> {
+        let place = || -> Result<Arc<Store>, SnapshotError> {
             snapshot::rename_collection(&tmp, name)?;
             let mut open = self.open.write();
             if dir.exists() || self.aliases.resolve(name).is_some() {
@@ -264,7 +264,7 @@ impl Database {
             }
             fs::rename(&tmp, &dir).map_err(|e| StoreError::io(&dir, e))?;
             fsync_dir(&self.root.join("collections"))?;
-            let c = self.hold(Collection::open(&dir)?);
+            let c = self.hold(Store::open(&dir)?);
             open.insert(name.to_string(), c.clone());
             Ok(c)
         };
@@ -294,7 +294,7 @@ impl Database {
     }
 
     /// Open every collection on disk (the server does this at start so replay happens up front).
-    pub fn open_all(&self) -> Result<Vec<Arc<Collection>>, StoreError> {
+    pub fn open_all(&self) -> Result<Vec<Arc<Store>>, StoreError> {
         self.list()?.iter().map(|n| self.get(n)).collect()
     }
 }
@@ -372,7 +372,7 @@ mod tests {
         let db = Database::open(dir.path()).unwrap();
         db.create("bx", Schema::builtin("bddx").unwrap()).unwrap();
         drop(db);
-        let mut c = Collection::open(&dir.path().join("collections/bx")).unwrap();
+        let mut c = Store::open(&dir.path().join("collections/bx")).unwrap();
         c.set_compaction(3, u64::MAX);
         for i in 0..10 {
             c.upsert(vec![exp(&format!("e{i}"), i as f64, &[])])
@@ -383,7 +383,7 @@ mod tests {
         assert!(c.stats().segments >= 3);
         assert_eq!(c.read().len(), 10);
         drop(c);
-        let c = Collection::open(&dir.path().join("collections/bx")).unwrap();
+        let c = Store::open(&dir.path().join("collections/bx")).unwrap();
         assert_eq!(c.read().len(), 10);
         assert_eq!(c.get("e7").unwrap().vectors["control"][0], 7.0);
     }
@@ -394,7 +394,7 @@ mod tests {
         let db = Database::open(dir.path()).unwrap();
         db.create("bx", Schema::builtin("bddx").unwrap()).unwrap();
         assert!(matches!(
-            Collection::open(&dir.path().join("collections/bx")),
+            Store::open(&dir.path().join("collections/bx")),
             Err(StoreError::Locked(_))
         ));
         assert!(matches!(

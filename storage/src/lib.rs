@@ -26,7 +26,7 @@ pub mod segment;
 pub mod snapshot;
 pub mod wal;
 
-pub use collection::{Collection, CollectionStats, Loc, RowRef, State};
+pub use collection::{CollectionStats, Loc, RowRef, State, Store};
 pub use database::{CompactionPolicy, Database, DropError};
 pub use durable::{fsync_dir, write_atomic};
 pub use error::{client_path, is_storage_full, StoreError};

@@ -22,7 +22,7 @@ use std::path::{Component, Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::collection::{self as coll, Collection};
+use crate::collection::{self as coll, Store};
 use crate::durable::{fsync_dir, write_atomic};
 use crate::error::StoreError;
 
@@ -177,7 +177,7 @@ fn walk(
 
 /// What the writer pause does: list the collection's durable files and open them.
 fn capture(
-    c: &Collection,
+    c: &Store,
     exclude: &dyn Fn(&Path) -> bool,
     logs: &[(PathBuf, u64)],
     lsn: u64,
@@ -295,7 +295,7 @@ fn info_path(dir: &Path, name: &str) -> PathBuf {
 /// Writes are paused only while the files are listed and opened; `exclude` leaves out paths
 /// a layer above knows are not part of the collection's state (an index build in progress).
 pub fn create(
-    c: &Collection,
+    c: &Store,
     dir: &Path,
     name: &str,
     exclude: &dyn Fn(&Path) -> bool,

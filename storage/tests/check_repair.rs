@@ -9,7 +9,7 @@ use std::fs;
 use common::{batch, expected, log_path, make, rows};
 use safeauto_storage::check::{check_dir, Status};
 use safeauto_storage::repair::{salvage, Lost};
-use safeauto_storage::{wal, Collection, Database, StoreError};
+use safeauto_storage::{wal, Database, Store, StoreError};
 
 #[test]
 fn check_finds_a_damaged_record_and_salvage_keeps_both_sides() {
@@ -54,12 +54,12 @@ fn check_finds_a_damaged_record_and_salvage_keeps_both_sides() {
         fs::read(&aside).unwrap(),
         &bytes[bad.offset as usize..bad.end() as usize]
     );
-    let c = Collection::open(&coll).unwrap();
+    let c = Store::open(&coll).unwrap();
     assert_eq!(rows(&c), expected(10, 5, &[4]));
     c.upsert(batch(20, 1)).unwrap();
     drop(c);
     assert_eq!(check_dir(dir.path(), None).unwrap().status, Status::Ok);
-    assert_eq!(Collection::open(&coll).unwrap().read().len(), 9 * 5 + 1);
+    assert_eq!(Store::open(&coll).unwrap().read().len(), 9 * 5 + 1);
 }
 
 #[test]
@@ -85,10 +85,7 @@ fn salvage_of_damage_at_the_end_and_of_an_intact_log() {
         }]
     );
     assert_eq!(r.records_lost_at_least(), 1);
-    assert_eq!(
-        rows(&Collection::open(&coll).unwrap()),
-        expected(4, 2, &[3])
-    );
+    assert_eq!(rows(&Store::open(&coll).unwrap()), expected(4, 2, &[3]));
 }
 
 #[test]
@@ -112,7 +109,7 @@ fn check_names_damaged_segments_manifests_and_leftovers() {
     let dir = tempfile::tempdir().unwrap();
     let coll = make(dir.path(), 2, 3);
     {
-        let c = Collection::open(&coll).unwrap();
+        let c = Store::open(&coll).unwrap();
         assert!(c.compact().unwrap());
     }
     let col = coll.join("segments/seg-000001/control.f32");

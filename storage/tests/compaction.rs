@@ -19,7 +19,7 @@ use common::{exp, make, rows};
 use safeauto_storage::check::{check_dir, Status};
 use safeauto_storage::repair::salvage;
 use safeauto_storage::snapshot;
-use safeauto_storage::{wal, Collection, Database, Experience, StoreError};
+use safeauto_storage::{wal, Database, Experience, Store, StoreError};
 
 /// Holds a compaction at a fault point until released.
 struct Gate {
@@ -59,13 +59,13 @@ impl Gate {
 struct Model(BTreeMap<String, Experience>);
 
 impl Model {
-    fn upsert(&mut self, c: &Collection, exps: Vec<Experience>) {
+    fn upsert(&mut self, c: &Store, exps: Vec<Experience>) {
         c.upsert(exps.clone()).unwrap();
         for e in exps {
             self.0.insert(e.id.clone(), e);
         }
     }
-    fn delete(&mut self, c: &Collection, ids: &[&str]) {
+    fn delete(&mut self, c: &Store, ids: &[&str]) {
         let ids: Vec<String> = ids.iter().map(|s| s.to_string()).collect();
         let gone = c.delete(&ids).unwrap();
         for id in &ids {
@@ -77,14 +77,14 @@ impl Model {
         }
     }
     /// Close `c`, open its directory again and check what recovery gives back.
-    fn check_reopened(&self, c: Collection, dir: &std::path::Path, when: &str) -> Collection {
+    fn check_reopened(&self, c: Store, dir: &std::path::Path, when: &str) -> Store {
         drop(c);
-        let c = Collection::open(dir).unwrap();
+        let c = Store::open(dir).unwrap();
         self.check(&c, when);
         c
     }
 
-    fn check(&self, c: &Collection, when: &str) {
+    fn check(&self, c: &Store, when: &str) {
         let want: Vec<Experience> = self.0.values().cloned().collect();
         let got = rows(c);
         let ids = |v: &[Experience]| v.iter().map(|e| e.id.clone()).collect::<Vec<_>>();
@@ -135,9 +135,9 @@ fn crash_copy(coll: &Path, root: &Path) -> PathBuf {
 }
 
 /// A collection with an older segment (`o0..o3`) and thresholds of `rows` tail rows.
-fn setup(root: &Path, rows: usize, model: &mut Model) -> (PathBuf, Collection) {
+fn setup(root: &Path, rows: usize, model: &mut Model) -> (PathBuf, Store) {
     let coll = make(root, 0, 0);
-    let mut c = Collection::open(&coll).unwrap();
+    let mut c = Store::open(&coll).unwrap();
     model.upsert(&c, ids("o", 4, 1));
     assert!(c.compact().unwrap());
     assert_eq!(c.stats().segments, 1);
@@ -147,7 +147,7 @@ fn setup(root: &Path, rows: usize, model: &mut Model) -> (PathBuf, Collection) {
 
 /// Fill the tail to the threshold (8 rows, touching the older segment too): the last write
 /// seals the log and its compaction starts in the background.
-fn fill_and_seal(c: &Collection, model: &mut Model) {
+fn fill_and_seal(c: &Store, model: &mut Model) {
     model.upsert(c, ids("k", 6, 2));
     // An older segment's row overwritten and one deleted inside the cut.
     model.upsert(c, vec![exp("o0", 2)]);
@@ -157,7 +157,7 @@ fn fill_and_seal(c: &Collection, model: &mut Model) {
 }
 
 /// Writes after the seal that touch rows of the cut in every way.
-fn after_seal(c: &Collection, model: &mut Model) {
+fn after_seal(c: &Store, model: &mut Model) {
     model.upsert(c, vec![exp("k0", 3), exp("n0", 3)]); // overwrite a cut row; a new row
     model.delete(c, &["k1", "o2"]); // delete a cut row; an older segment's row
     model.delete(c, &["k2"]);
@@ -169,7 +169,7 @@ fn after_seal(c: &Collection, model: &mut Model) {
 
 /// A collection whose compaction is held after the seal, with the writes of `after_seal` done
 /// meanwhile.
-fn held(root: &Path) -> (PathBuf, Collection, Model, Gate) {
+fn held(root: &Path) -> (PathBuf, Store, Model, Gate) {
     let mut model = Model::default();
     let (coll, c) = setup(root, 8, &mut model);
     let gate = Gate::arm("compaction.segment");
@@ -235,7 +235,7 @@ fn a_crash_at_each_step_of_a_compaction_reopens_to_exactly_the_acknowledged_writ
         c.wait_for_compaction();
         model.check(&c, &format!("{point}: the collection that went on"));
         drop(c);
-        let c = Collection::open(&copy).unwrap();
+        let c = Store::open(&copy).unwrap();
         model.check(&c, &format!("{point}: reopened after the crash"));
         c.wait_for_compaction();
         model.check(&c, &format!("{point}: the resumed compaction committed"));
@@ -243,7 +243,7 @@ fn a_crash_at_each_step_of_a_compaction_reopens_to_exactly_the_acknowledged_writ
         assert_eq!(c.stats().segments, 2, "{point}");
         model.upsert(&c, vec![exp("z0", 9)]);
         drop(c);
-        let c = Collection::open(&copy).unwrap();
+        let c = Store::open(&copy).unwrap();
         model.check(&c, &format!("{point}: reopened once more"));
         drop(c);
     }
@@ -278,7 +278,7 @@ fn refused(copy: &Path, file: &str) {
         checked_logs(root)
     );
     let before = logs(copy);
-    match Collection::open(copy) {
+    match Store::open(copy) {
         Err(e @ StoreError::Corrupt { .. }) => {
             let shown = e.client_message();
             assert!(
@@ -332,7 +332,7 @@ fn a_log_that_does_not_continue_is_refused_naming_it() {
             ("collections/bx/wal-000002.log".to_string(), Status::Warning),
         ]
     );
-    drop(Collection::open(&copy).unwrap());
+    drop(Store::open(&copy).unwrap());
     scenario.teardown();
 }
 
@@ -458,7 +458,7 @@ fn salvage_repairs_the_log_after_a_sealed_one() {
     let mut damaged = bytes.clone();
     damaged[first.offset as usize + wal::HEADER + 4] ^= 0x40;
     fs::write(&next, &damaged).unwrap();
-    match Collection::open(&copy) {
+    match Store::open(&copy) {
         Err(StoreError::WalCorrupt { path, .. }) => assert_eq!(path, next),
         Err(e) => panic!("expected the damaged log refused, got {e}"),
         Ok(_) => panic!("a damaged log was opened"),
@@ -471,7 +471,7 @@ fn salvage_repairs_the_log_after_a_sealed_one() {
     assert_eq!(n.records_kept, scan.records.len() - 1);
     assert_eq!(r.records_lost_at_least(), 1);
     // Every record but the damaged one is replayed, the cut's compaction included.
-    let c = Collection::open(&copy).unwrap();
+    let c = Store::open(&copy).unwrap();
     c.wait_for_compaction();
     assert_eq!(c.stats().segments, 2);
     assert_eq!(c.read().last_lsn, scan.records.last().unwrap().lsn);

@@ -12,7 +12,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use common::{batch, expected, make, rows, schema, video_batch};
-use safeauto_storage::{Collection, Database, StoreError};
+use safeauto_storage::{Database, Store, StoreError};
 
 /// Every path under `dir`, recursively.
 fn walk(dir: &Path) -> Vec<PathBuf> {
@@ -52,7 +52,7 @@ fn a_failed_append_leaves_no_partial_record_and_the_next_write_succeeds() {
     let scenario = fail::FailScenario::setup();
     let dir = tempfile::tempdir().unwrap();
     let coll = make(dir.path(), 2, 3);
-    let c = Collection::open(&coll).unwrap();
+    let c = Store::open(&coll).unwrap();
     let log = common::log_path(&coll);
     let before = fs::read(&log).unwrap();
     fail::cfg("wal.append", "return(partial)").unwrap();
@@ -67,7 +67,7 @@ fn a_failed_append_leaves_no_partial_record_and_the_next_write_succeeds() {
     fail::remove("wal.append");
     c.upsert(batch(8, 3)).unwrap();
     drop(c);
-    let c = Collection::open(&coll).unwrap();
+    let c = Store::open(&coll).unwrap();
     let mut want = expected(2, 3, &[]);
     want.extend(batch(8, 3));
     want.sort_by(|a, b| a.id.cmp(&b.id));
@@ -81,7 +81,7 @@ fn a_compaction_that_fails_at_any_step_removes_what_it_wrote_and_retries() {
     for point in ["segment.write", "atomic.write", "atomic.rename"] {
         let dir = tempfile::tempdir().unwrap();
         let coll = make(dir.path(), 3, 4);
-        let c = Collection::open(&coll).unwrap();
+        let c = Store::open(&coll).unwrap();
         let files_before = walk(&coll);
         fail::cfg(point, "return").unwrap();
         full(c.compact());
@@ -97,7 +97,7 @@ fn a_compaction_that_fails_at_any_step_removes_what_it_wrote_and_retries() {
         assert!(c.compact().unwrap(), "{point}");
         assert_eq!(c.stats().segments, 1, "{point}");
         drop(c);
-        let c = Collection::open(&coll).unwrap();
+        let c = Store::open(&coll).unwrap();
         assert_eq!(rows(&c), expected(4, 4, &[]), "{point}");
         assert!(temporaries(dir.path()).is_empty(), "{point}");
     }
@@ -139,7 +139,7 @@ fn leftovers_of_interrupted_work_are_removed_at_open() {
     fs::create_dir_all(&junk[1]).unwrap();
     fs::write(&junk[2], b"{").unwrap();
     fs::write(&junk[3], b"").unwrap();
-    let c = Collection::open(&coll).unwrap();
+    let c = Store::open(&coll).unwrap();
     for j in &junk {
         assert!(!j.exists(), "{} is still there", j.display());
     }

@@ -9,7 +9,7 @@ use std::fs;
 
 use common::{expected, log_path, make, rows};
 use safeauto_storage::wal::{self, Format, HEADER, MAGIC};
-use safeauto_storage::{Collection, StoreError};
+use safeauto_storage::{Store, StoreError};
 
 const BATCHES: usize = 10;
 const PER: usize = 5;
@@ -40,7 +40,7 @@ fn damage_in_every_field_of_the_first_a_middle_and_the_last_record_is_refused() 
             let mut bytes = pristine.clone();
             bytes[rec.offset as usize + at] ^= 0x10;
             fs::write(&log, &bytes).unwrap();
-            match Collection::open(&coll) {
+            match Store::open(&coll) {
                 Err(StoreError::WalCorrupt {
                     path,
                     offset,
@@ -67,7 +67,7 @@ fn damage_in_every_field_of_the_first_a_middle_and_the_last_record_is_refused() 
         }
     }
     fs::write(&log, &pristine).unwrap();
-    let c = Collection::open(&coll).unwrap();
+    let c = Store::open(&coll).unwrap();
     assert_eq!(rows(&c), expected(BATCHES, PER, &[]));
 }
 
@@ -81,7 +81,7 @@ fn a_length_that_points_past_the_end_cannot_swallow_the_records_behind_it() {
     bytes[rec.offset as usize + 4..rec.offset as usize + 8]
         .copy_from_slice(&(1u32 << 29).to_le_bytes());
     fs::write(&log, &bytes).unwrap();
-    match Collection::open(&coll) {
+    match Store::open(&coll) {
         Err(StoreError::WalCorrupt { intact_after, .. }) => assert_eq!(intact_after, 6),
         other => panic!("expected corruption, got {:?}", other.err()),
     }
@@ -99,7 +99,7 @@ fn torn_tails_are_cut_and_the_log_goes_on() {
     // Every byte of the header, then a stride through the body (each open fsyncs).
     for cut in (1..last.len).filter(|c| *c <= HEADER as u64 + 8 || c % 29 == 0) {
         fs::write(&log, &pristine[..(last.offset + cut) as usize]).unwrap();
-        let c = Collection::open(&coll).unwrap_or_else(|e| panic!("cut at {cut}: {e}"));
+        let c = Store::open(&coll).unwrap_or_else(|e| panic!("cut at {cut}: {e}"));
         assert_eq!(c.read().len(), (BATCHES - 1) * PER, "cut at {cut}");
         drop(c);
         assert_eq!(
@@ -112,12 +112,12 @@ fn torn_tails_are_cut_and_the_log_goes_on() {
     let mut zeros = pristine.clone();
     zeros.extend(std::iter::repeat_n(0u8, 4096));
     fs::write(&log, &zeros).unwrap();
-    let c = Collection::open(&coll).unwrap();
+    let c = Store::open(&coll).unwrap();
     assert_eq!(rows(&c), expected(BATCHES, PER, &[]));
     // Writes after a cut tail follow the last intact record and survive a reopen.
     c.upsert(common::batch(99, 2)).unwrap();
     drop(c);
-    let c = Collection::open(&coll).unwrap();
+    let c = Store::open(&coll).unwrap();
     assert_eq!(c.read().len(), BATCHES * PER + 2);
     assert!(wal::scan(&fs::read(&log).unwrap(), 0).torn.is_none());
 }
@@ -133,7 +133,7 @@ fn bytes_after_the_last_record_that_no_append_writes_are_refused() {
         let mut bytes = pristine.clone();
         bytes.extend_from_slice(tail);
         fs::write(&log, &bytes).unwrap();
-        match Collection::open(&coll) {
+        match Store::open(&coll) {
             Err(StoreError::WalCorrupt {
                 offset,
                 intact_before,
@@ -150,7 +150,7 @@ fn bytes_after_the_last_record_that_no_append_writes_are_refused() {
     let mut bytes = pristine.clone();
     bytes.extend_from_slice(&MAGIC[..3]);
     fs::write(&log, &bytes).unwrap();
-    assert_eq!(Collection::open(&coll).unwrap().read().len(), 3 * PER);
+    assert_eq!(Store::open(&coll).unwrap().read().len(), 3 * PER);
 }
 
 /// A log as the store wrote it before record format 2, from the records of a version-2 log.
@@ -174,7 +174,7 @@ fn a_version_1_log_opens_and_is_rewritten_as_version_2() {
     let mut torn = v1.clone();
     torn.extend_from_slice(&wal::frame_v1(11, b"partial body")[..20]);
     fs::write(&log, &torn).unwrap();
-    let c = Collection::open(&coll).unwrap();
+    let c = Store::open(&coll).unwrap();
     assert_eq!(rows(&c), expected(BATCHES, PER, &[]));
     c.upsert(common::batch(50, 1)).unwrap();
     drop(c);
@@ -182,10 +182,7 @@ fn a_version_1_log_opens_and_is_rewritten_as_version_2() {
     assert_eq!(now[..4], MAGIC);
     let s = wal::scan(&now, 0);
     assert_eq!((s.format, s.records.len()), (Format::V2, BATCHES + 1));
-    assert_eq!(
-        Collection::open(&coll).unwrap().read().len(),
-        BATCHES * PER + 1
-    );
+    assert_eq!(Store::open(&coll).unwrap().read().len(), BATCHES * PER + 1);
 }
 
 #[test]
@@ -206,7 +203,7 @@ fn damage_in_a_version_1_log_is_refused_too() {
             bytes[o + at] ^= 0x01;
         }
         fs::write(&log, &bytes).unwrap();
-        match Collection::open(&coll) {
+        match Store::open(&coll) {
             Err(StoreError::WalCorrupt {
                 offset,
                 intact_after,
@@ -230,7 +227,7 @@ fn a_flipped_byte_mid_log_never_silently_drops_acknowledged_writes() {
     let len = bytes.len();
     bytes[len * 4 / 10] ^= 0x04;
     fs::write(&log, &bytes).unwrap();
-    if let Ok(c) = Collection::open(&coll) {
+    if let Ok(c) = Store::open(&coll) {
         assert_eq!(c.read().len(), BATCHES * 50, "acknowledged rows lost");
     }
     assert_eq!(fs::read(&log).unwrap().len(), len, "the log was cut");

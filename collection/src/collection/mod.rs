@@ -22,7 +22,7 @@ use arc_swap::ArcSwapOption;
 use parking_lot::{RwLock, RwLockReadGuard, RwLockWriteGuard};
 
 use safeauto_index::IndexDir;
-use safeauto_storage::{Collection as Store, Schema, State};
+use safeauto_storage::{Schema, State, Store};
 
 use crate::conventions::PayloadConventions;
 use crate::embedder::{Baseline, EmbedError, Embedder};

@@ -52,9 +52,7 @@ use parking_lot::{Mutex, ReentrantMutex, RwLock};
 use serde::{Deserialize, Serialize};
 
 use safeauto_milvus::{CollectionSpec, MilvusClient, MilvusError};
-use safeauto_storage::{
-    write_atomic, Collection as Store, Database, FieldError, Schema, StoreError,
-};
+use safeauto_storage::{write_atomic, Database, FieldError, Schema, Store, StoreError};
 
 use crate::backend_types::{is_generation_of, BackendSpec};
 pub use crate::backend_types::{

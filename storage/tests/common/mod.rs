@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use safeauto_storage::experience::parse_experience;
-use safeauto_storage::{Collection, Database, Experience, Schema};
+use safeauto_storage::{Database, Experience, Schema, Store};
 use serde_json::json;
 
 pub fn schema() -> Schema {
@@ -60,7 +60,7 @@ pub fn log_path(coll: &Path) -> PathBuf {
 }
 
 /// Every live row, sorted by id.
-pub fn rows(c: &Collection) -> Vec<Experience> {
+pub fn rows(c: &Store) -> Vec<Experience> {
     let mut v: Vec<Experience> = c.read().live().map(|(_, r)| r.to_experience()).collect();
     v.sort_by(|a, b| a.id.cmp(&b.id));
     v
