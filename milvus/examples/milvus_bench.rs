@@ -16,8 +16,8 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use safeauto_milvus::{
-    ClientConfig, Collection, CollectionSpec, Consistency, Expr, Field, Fields, MilvusClient,
-    MilvusError, Row, Scalar, ScalarKind, SearchParams,
+    ClientConfig, CollectionSpec, Consistency, Expr, Field, Fields, MilvusClient, MilvusError,
+    RemoteCollection, Row, Scalar, ScalarKind, SearchParams,
 };
 use serde::Serialize;
 use serde_json::json;
@@ -129,7 +129,7 @@ fn ms(d: Duration) -> f64 {
 }
 
 async fn search_cell(
-    col: &Collection,
+    col: &RemoteCollection,
     queries: Arc<Vec<Vec<f32>>>,
     concurrency: usize,
     params: &SearchParams,

@@ -11,7 +11,7 @@ use prost::Message as _;
 use tonic::transport::Endpoint;
 use tracing::debug;
 
-use crate::collection::Collection;
+use crate::collection::RemoteCollection;
 use crate::error::{Call, MilvusError};
 use crate::schema::{index_params, parse_index_params, CollectionSpec, HnswParams, EMBEDDING};
 use crate::transport::{
@@ -86,14 +86,14 @@ impl MilvusClient {
     }
 
     /// A handle on a collection (or alias) whose spec the caller knows; no call is made.
-    pub fn collection(&self, name: &str, spec: CollectionSpec) -> Collection {
-        Collection::new(self.clone(), name, spec)
+    pub fn collection(&self, name: &str, spec: CollectionSpec) -> RemoteCollection {
+        RemoteCollection::new(self.clone(), name, spec)
     }
 
     /// A handle on an existing collection (or alias), with the spec read from the server.
-    pub async fn open(&self, name: &str) -> Result<Collection, MilvusError> {
+    pub async fn open(&self, name: &str) -> Result<RemoteCollection, MilvusError> {
         let info = self.describe(name).await?;
-        Ok(Collection::new(self.clone(), name, info.spec))
+        Ok(RemoteCollection::new(self.clone(), name, info.spec))
     }
 
     /// Whether a collection or alias of that name exists.
@@ -208,7 +208,7 @@ impl MilvusClient {
         &self,
         name: &str,
         spec: &CollectionSpec,
-    ) -> Result<Collection, MilvusError> {
+    ) -> Result<RemoteCollection, MilvusError> {
         spec.validate()?;
         if self.exists(name).await? {
             return Err(MilvusError::Spec(format!(
@@ -224,7 +224,7 @@ impl MilvusClient {
         &self,
         name: &str,
         spec: &CollectionSpec,
-    ) -> Result<Collection, MilvusError> {
+    ) -> Result<RemoteCollection, MilvusError> {
         spec.validate()?;
         let inner = &*self.inner;
         match self.describe(name).await {
@@ -276,7 +276,7 @@ impl MilvusClient {
             self.create_index(name, &spec.index).await?;
         }
         self.load(name).await?;
-        Ok(Collection::new(self.clone(), name, spec.clone()))
+        Ok(RemoteCollection::new(self.clone(), name, spec.clone()))
     }
 
     pub(crate) async fn create_index(&self, name: &str, p: &HnswParams) -> Result<(), MilvusError> {

@@ -69,15 +69,15 @@ pub struct Page {
 }
 
 #[derive(Clone)]
-pub struct Collection {
+pub struct RemoteCollection {
     client: MilvusClient,
     name: String,
     spec: CollectionSpec,
 }
 
-impl Collection {
-    pub(crate) fn new(client: MilvusClient, name: &str, spec: CollectionSpec) -> Collection {
-        Collection {
+impl RemoteCollection {
+    pub(crate) fn new(client: MilvusClient, name: &str, spec: CollectionSpec) -> RemoteCollection {
+        RemoteCollection {
             client,
             name: name.to_string(),
             spec,
@@ -152,7 +152,7 @@ impl Collection {
     }
 
     /// Delete rows by id; returns the ids that existed, in the order given. All or nothing, as
-    /// [`Collection::upsert`].
+    /// [`RemoteCollection::upsert`].
     pub async fn delete(&self, ids: &[String]) -> Result<Vec<String>, MilvusError> {
         let refs: Vec<&str> = ids.iter().map(String::as_str).collect();
         let before = self.before_image(&refs).await?;

@@ -3,7 +3,7 @@
 //!
 //! - [`MilvusClient`]: connection, deadlines, bounded retries, collection admin (create with
 //!   index and load, drop, describe, aliases for blue/green switches).
-//! - [`Collection`]: rows: all-or-nothing upsert and delete batches, get, query, scroll, count,
+//! - [`RemoteCollection`]: rows: all-or-nothing upsert and delete batches, get, query, scroll, count,
 //!   search, flush, index builds.
 //! - [`CollectionSpec`] and [`Row`]: the schema (see `milvus/README.md`) and its typed rows.
 //! - [`Expr`]: filters, rendered to Milvus expressions with one escaping rule ([`quote`]).
@@ -19,7 +19,7 @@ mod row;
 mod schema;
 mod transport;
 
-pub use collection::{Collection, Hit, Page, SearchParams, WriteOutcome, MAX_WINDOW};
+pub use collection::{Hit, Page, RemoteCollection, SearchParams, WriteOutcome, MAX_WINDOW};
 pub use error::{ErrorKind, MilvusError};
 pub use filter::{quote, CmpOp, Expr, Field, FilterError, Literal, PathSeg};
 pub use row::{Fields, Row, Scalar};

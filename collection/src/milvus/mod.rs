@@ -90,7 +90,7 @@ struct BackendFile {
 /// One Milvus collection holding every experience, and the embedder that made its vectors.
 pub(crate) struct Generation {
     number: u64,
-    coll: safeauto_milvus::Collection,
+    coll: safeauto_milvus::RemoteCollection,
     embedder: Arc<dyn Embedder>,
     fitted_rows: usize,
     auto_refit: bool,

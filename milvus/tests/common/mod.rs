@@ -7,7 +7,8 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use safeauto_milvus::{
-    ClientConfig, Collection, CollectionSpec, Consistency, MilvusClient, Row, Scalar, ScalarKind,
+    ClientConfig, CollectionSpec, Consistency, MilvusClient, RemoteCollection, Row, Scalar,
+    ScalarKind,
 };
 use serde_json::json;
 
@@ -50,7 +51,7 @@ pub fn spec() -> CollectionSpec {
 }
 
 /// A collection name unique to this test run, dropped first if a previous run left it.
-pub async fn fresh(client: &MilvusClient, tag: &str, spec: &CollectionSpec) -> Collection {
+pub async fn fresh(client: &MilvusClient, tag: &str, spec: &CollectionSpec) -> RemoteCollection {
     let name = format!("t_{tag}_{}", std::process::id());
     client.drop_collection(&name).await.expect("drop leftover");
     client
