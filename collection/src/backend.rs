@@ -11,8 +11,8 @@ use safeauto_index::{BuildProgress, IndexParams};
 use safeauto_storage::{CollectionStats, Experience, Schema};
 
 pub use crate::backend_types::{BackendInfo, BackendSpec, IndexOutcome};
-use crate::collection::{Collection, CollectionInfo};
 use crate::conventions::PayloadConventions;
+use crate::embedded::{Collection, CollectionInfo};
 use crate::error::CollectionError;
 use crate::reads::Reads;
 use crate::search::{Query, QueryResult};

@@ -15,8 +15,8 @@ use safeauto_embed::retrieval::{
 use safeauto_embed::{LabelOracle, QualityReport};
 use safeauto_storage::{Experience, FieldError, Schema};
 
-use crate::collection::Collection;
 use crate::conventions::{parse_payload, PayloadConventions};
+use crate::embedded::Collection;
 use crate::embedder::{to_inputs, Baseline, EmbedError, EmbedInput, Embedder};
 use crate::train::{row_labels, row_text, text_encoder, TextSource, TrainRequest};
 

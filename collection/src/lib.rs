@@ -16,8 +16,8 @@
 pub mod backend;
 pub mod backend_types;
 pub mod check;
-pub mod collection;
 pub mod conventions;
+pub mod embedded;
 pub mod embedder;
 pub mod error;
 pub mod eval;
@@ -32,8 +32,8 @@ pub mod status;
 pub mod train;
 
 pub use backend::{Backend, BackendInfo, BackendSpec, IndexOutcome};
-pub use collection::{Collection, CollectionInfo, IndexInfo};
 pub use conventions::{Payload, PayloadConventions};
+pub use embedded::{Collection, CollectionInfo, IndexInfo};
 pub use error::CollectionError;
 pub use jobs::{JobKind, JobOutput, JobState, JobStatus, Jobs};
 pub use milvus::{MilvusCollection, MilvusSpec};

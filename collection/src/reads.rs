@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use safeauto_storage::{Experience, RowRef};
 
-use crate::collection::{
+use crate::embedded::{
     Collection, DeleteSelector, GetMany, PayloadIndexInfo, Projection, ScrollPage, ScrollRequest,
 };
 use crate::embedder::{EmbedError, Embedder};

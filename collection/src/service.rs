@@ -14,8 +14,8 @@ use safeauto_index::{IndexError, IndexParams};
 use safeauto_storage::{CompactionPolicy, Database, Schema, StoreError};
 
 use crate::backend::{Backend, BackendSpec};
-use crate::collection::Collection;
 use crate::conventions::{Opaque, PayloadConventions};
+use crate::embedded::Collection;
 use crate::error::CollectionError;
 use crate::generation::{chain, GenerationError};
 use crate::jobs::{JobKind, JobOutput, JobStatus, Jobs};

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use safeauto_collection::collection::PayloadIndexInfo;
+use safeauto_collection::embedded::PayloadIndexInfo;
 use safeauto_collection::search::payload_index::{PayloadIndexKind, PayloadIndexSpec};
 use safeauto_storage::FieldError;
 

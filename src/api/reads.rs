@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use safeauto_collection::collection::{
+use safeauto_collection::embedded::{
     DeleteSelector, GetMany, Projection, ScrollPage, ScrollRequest,
 };
 use safeauto_collection::Filter;

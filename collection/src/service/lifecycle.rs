@@ -13,7 +13,7 @@ use safeauto_storage::snapshot::{
 use safeauto_storage::{DropError, StoreError};
 
 use super::Service;
-use crate::collection::Collection;
+use crate::embedded::Collection;
 use crate::error::CollectionError;
 use crate::milvus::MilvusCollection;
 
