@@ -52,9 +52,7 @@ use parking_lot::{Mutex, ReentrantMutex, RwLock};
 use serde::{Deserialize, Serialize};
 
 use safeauto_milvus::{CollectionSpec, MilvusClient, MilvusError};
-use safeauto_storage::{
-    write_atomic, Collection as Store, Database, FieldError, Schema, StoreError,
-};
+use safeauto_storage::{write_atomic, Database, FieldError, Schema, Store, StoreError};
 
 use crate::backend_types::{is_generation_of, BackendSpec};
 pub use crate::backend_types::{
@@ -92,7 +90,7 @@ struct BackendFile {
 /// One Milvus collection holding every experience, and the embedder that made its vectors.
 pub(crate) struct Generation {
     number: u64,
-    coll: safeauto_milvus::Collection,
+    coll: safeauto_milvus::RemoteCollection,
     embedder: Arc<dyn Embedder>,
     fitted_rows: usize,
     auto_refit: bool,
