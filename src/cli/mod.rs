@@ -11,11 +11,14 @@ mod data;
 mod demo;
 mod demo_ml;
 mod disk_ceiling;
+mod drive;
+mod eval;
 mod files;
 mod index;
 mod lifecycle;
 mod logging;
-mod pipeline;
+mod mln;
+mod policy;
 mod progress;
 mod reads;
 mod repair;
@@ -209,26 +212,26 @@ pub enum Cmd {
     #[command(after_help = "Example: safeauto-db mln check schemas/bddx.mln")]
     Mln {
         #[command(subcommand)]
-        cmd: pipeline::MlnCmd,
+        cmd: mln::MlnCmd,
     },
     /// Drive situations through retrieval, the MLLM and MLN verification; print outcome + trace.
     #[command(
         after_help = "Example: safeauto-db drive --data ./db --collection bx --bddx-real dev.jsonl --limit 5"
     )]
-    Drive(pipeline::DriveArgs),
+    Drive(drive::DriveArgs),
     /// Train the learned driving policy on a collection (saved under its models directory; use
     /// it with `drive --mllm learned` and `eval drive --mllm learned`). On a `bddx` collection it
     /// answers action, justification, speed and course; on a `drivelm` one it chooses among the
     /// behaviour question's options.
     #[command(after_help = "Example: safeauto-db train-policy --data ./db --collection bx --json")]
-    TrainPolicy(pipeline::TrainPolicyArgs),
+    TrainPolicy(policy::TrainPolicyArgs),
     /// Evaluators: parser, drive, control, retrieval.
     #[command(
         after_help = "Example: safeauto-db eval retrieval --data ./db --collection bx --queries dev.jsonl"
     )]
     Eval {
         #[command(subcommand)]
-        what: pipeline::EvalCmd,
+        what: eval::EvalCmd,
     },
     /// Train the SafeAuto ranking projector on a collection (unified embedding mirroring text similarity).
     #[command(
@@ -358,6 +361,11 @@ pub fn emit(json: bool, value: &serde_json::Value, human: impl FnOnce() -> Strin
     let _ = writeln!(std::io::stdout().lock(), "{text}");
 }
 
+/// A report as JSON for [`emit`].
+fn to_json<T: serde::Serialize>(v: &T) -> serde_json::Value {
+    serde_json::to_value(v).unwrap_or(serde_json::Value::Null)
+}
+
 pub fn run(cli: Cli) -> Result<(), CliError> {
     let default_level = match cli.cmd {
         Cmd::Serve(_) => "info",
@@ -426,10 +434,10 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             index,
             json,
         } => index::build_index(&data, &collection, &index, &json),
-        Cmd::Mln { cmd } => pipeline::mln(cmd),
-        Cmd::Drive(a) => pipeline::drive_cmd(a),
-        Cmd::TrainPolicy(a) => pipeline::train_policy(a),
-        Cmd::Eval { what } => pipeline::eval(what),
+        Cmd::Mln { cmd } => mln::mln(cmd),
+        Cmd::Drive(a) => drive::drive_cmd(a),
+        Cmd::TrainPolicy(a) => policy::train_policy(a),
+        Cmd::Eval { what } => eval::eval(what),
         Cmd::Train {
             data,
             collection,

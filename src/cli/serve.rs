@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use clap::Args;
 
-use super::{pipeline, CliError, DataDir};
+use super::{drive, CliError, DataDir};
 use crate::http::{ApiKey, ApiKeys};
 
 /// Timeouts, caps and the Host allow-list of `serve`.
@@ -111,7 +111,7 @@ pub struct ServeArgs {
     pub limits: ServeLimits,
     /// The MLLM `/drive` uses.
     #[command(flatten)]
-    pub mllm: pipeline::MllmArgs,
+    pub mllm: drive::MllmArgs,
     /// The merged settings, filled in by [`super::parse`] for `--print-config`.
     #[arg(skip)]
     pub resolved: Option<serde_json::Value>,
