@@ -1,5 +1,5 @@
 //! The learned policy's dev table on bddx-real, offline: database = train.jsonl, queries =
-//! dev.jsonl, retrieval through the service's own drive path (`safeauto_drive::prepare` over a
+//! dev.jsonl, retrieval through the service's own drive path (`safeauto_drive::prepare_as` over a
 //! collection read with the BDD-X conventions: baseline embedder, exact scan, never the query
 //! itself or a clip of its source video).
 //!
@@ -27,8 +27,8 @@ use serde_json::{json, Value};
 use safeauto_db::data::bddx::{bddx_real_experience, bddx_real_row, Bddx};
 use safeauto_drive::rules::engine;
 use safeauto_drive::{
-    prepare, CollectionRetriever, DriveOptions, DriveRequest, Family, MlnVerifier, Prepared,
-    RuleSet, Situation,
+    prepare_as, CollectionRetriever, DriveOptions, DriveRequest, Family, MlnVerifier, RuleSet,
+    Situation,
 };
 use safeauto_mln::MlnError;
 use safeauto_pipeline::dataset::{load_bddx, BddxRow};
@@ -90,6 +90,8 @@ struct Args {
 }
 
 type Error = Box<dyn std::error::Error>;
+/// A dev or train row's situation with its neighbours, as the BDD-X drive retrieves them.
+type Prepared = safeauto_drive::Prepared<safeauto_drive::Bddx>;
 
 fn read_values(path: &Path) -> Result<Vec<Value>, Error> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -142,7 +144,7 @@ fn retrieve(
                 },
             };
             b.inc(1);
-            Ok(prepare(retriever, &req)?)
+            Ok(prepare_as(retriever, &req)?)
         })
         .collect::<Result<Vec<_>, Error>>();
     b.finish_and_clear();

@@ -8,9 +8,9 @@ use safeauto_pipeline::eval::{
 };
 use safeauto_pipeline::Mllm;
 
-use crate::drive::{drive, drive_any, prepare, prepare_any, DriveOptions, DriveRequest};
-use crate::drive::{Outcome, Preparation};
+use crate::drive::{DriveOptions, DriveRequest};
 use crate::error::DriveServiceError;
+use crate::family::{prepare_as, Bddx, DriveLm};
 use crate::retrieve::{Retriever, Situation};
 
 /// The recorded outcome of a labelled situation, for scoring a drive.
@@ -101,9 +101,9 @@ pub async fn eval_drive(
             situation: row.situation.clone(),
             options: options.clone(),
         };
-        let prepared = prepare(retriever, &req)?;
+        let prepared = prepare_as::<Bddx>(retriever, &req)?;
         kin.push((prepared.query.control.clone(), labels.speed, labels.course));
-        let outcome = drive(&prepared, mllm, options).await?.map_err(|e| *e);
+        let outcome = prepared.drive(mllm, options).await?.map_err(|e| *e);
         items.push(DriveEvalItem {
             outcome,
             gt_action_predicates: labels.action_predicates.clone(),
@@ -180,22 +180,9 @@ pub async fn eval_drivelm(
             situation: row.situation.clone(),
             options: options.clone(),
         };
-        let prepared = prepare_any(retriever, &req)?;
-        let Preparation::DriveLm(p) = &prepared else {
-            return Err(DriveServiceError::Unsupported(
-                retriever.schema().name.clone(),
-            ));
-        };
+        let p = prepare_as::<DriveLm>(retriever, &req)?;
         for (m, out) in answerers.iter().zip(items.iter_mut()) {
-            let outcome = match drive_any(&prepared, *m, options).await? {
-                Ok(Outcome::DriveLm(o)) => Ok(o),
-                Ok(Outcome::Bddx(_)) => {
-                    return Err(DriveServiceError::Unsupported(
-                        retriever.schema().name.clone(),
-                    ))
-                }
-                Err(e) => Err(*e),
-            };
+            let outcome = p.drive(*m, options).await?.map_err(|e| *e);
             out.push(DriveLmEvalItem {
                 outcome,
                 question: p.query.behavior_question.clone(),

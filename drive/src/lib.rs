@@ -3,7 +3,9 @@
 //! - [`rules`]: the shipped MLN rule sets (compiled once per process) and `/verify`'s types;
 //! - [`verifier`]: the MLN as the pipeline's `ActionVerifier`, and `/verify` (with the combined view);
 //! - [`retrieve`]: the [`Retriever`] seam between the pipeline and a collection;
-//! - [`drive`]: prepare (retrieve), prompt and drive one situation;
+//! - [`drive`]: a drive's request, options and `/prompt` answer;
+//! - [`family`]: the datasets (BDD-X, DriveLM) behind one trait, and the one dispatch on a
+//!   collection's family: prepare (retrieve), prompt and drive one situation;
 //! - [`eval`]: drive labelled situations and score them;
 //! - [`mllm`]: which MLLM answers;
 //! - [`policy`]: training the learned policy on a collection, and loading it;
@@ -12,6 +14,7 @@
 pub mod drive;
 pub mod error;
 pub mod eval;
+pub mod family;
 pub mod mllm;
 pub mod policy;
 pub mod policy_job;
@@ -19,14 +22,15 @@ pub mod retrieve;
 pub mod rules;
 pub mod verifier;
 
-pub use drive::{
-    drive_any, prepare, prepare_any, prompt, prompt_any, DriveOptions, DriveRequest, Outcome,
-    Preparation, Prepared, PreparedDriveLm, PromptResponse,
-};
+pub use drive::{DriveOptions, DriveRequest, PromptResponse};
 pub use error::DriveServiceError;
 pub use eval::{
     eval_drive, eval_drivelm, DriveLmPeer, EvalDriveLmReport, EvalDriveReport, LabelledDriveLm,
     LabelledSituation, Labels,
+};
+pub use family::{
+    prepare, prepare_as, with_family, Bddx, DatasetFamily, DriveLm, FamilyVisitor, Outcome,
+    Preparation, Prepared,
 };
 pub use mllm::{build_mllm, openai_config, MllmChoice};
 pub use policy::{

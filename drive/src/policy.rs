@@ -13,21 +13,17 @@ use serde::Serialize;
 use safeauto_collection::conventions::parse_payload;
 use safeauto_collection::{CollectionError, Hit};
 use safeauto_pipeline::policy::{
-    cross_fit, train, train_drivelm, DriveLmExample, DriveLmTrainReport, PolicyError,
-    PolicyFileError, TrainProgress, TrainReport, TrainedPolicy, FILE_EXTENSION, FOLDS,
+    DriveLmTrainReport, PolicyError, PolicyFileError, TrainProgress, TrainReport, TrainedPolicy,
+    FILE_EXTENSION,
 };
-use safeauto_pipeline::verify::{
-    choose_mln_weight, CalibrationRow, MlnWeightChoice, ProbabilitiesError, MLN_WEIGHT_GRID,
-};
-use safeauto_pipeline::{
-    ActionVerifier, CombineConfig, LearnedPolicy, PolicyConfig, PolicyExample, VerifyError,
-};
+use safeauto_pipeline::verify::{MlnWeightChoice, ProbabilitiesError, VerifyError};
+use safeauto_pipeline::{LearnedPolicy, PolicyConfig};
 
-use crate::drive::{drivelm_query, prepare, supported, DriveOptions, DriveRequest};
+use crate::drive::supported;
 use crate::error::DriveServiceError;
+use crate::family::{visit_family, with_family, DatasetFamily, FamilyVisitor};
 use crate::retrieve::{CollectionRetriever, Retriever, Situation};
-use crate::rules::{Family, RuleSet};
-use crate::verifier::MlnVerifier;
+use crate::rules::Family;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyTrainError {
@@ -110,7 +106,7 @@ pub struct PolicyTrainReport {
 /// Every stored experience of the collection, in store order, as a query situation with its
 /// stored hit and its source group; `row` makes it a training row or returns `None` to skip it.
 /// Returns the rows and how many experiences were skipped.
-fn stored_rows<T>(
+pub(crate) fn stored_rows<T>(
     retriever: &CollectionRetriever,
     progress: &mut dyn FnMut(PolicyTrainProgress),
     cancel: &AtomicBool,
@@ -163,75 +159,6 @@ fn stored_rows<T>(
     Ok((rows, skipped))
 }
 
-/// The training rows of a BDD-X collection: every stored experience that reads as a labelled
-/// example, with its top-`k` honest neighbours. Returns the rows and how many experiences were
-/// skipped.
-pub fn policy_examples(
-    retriever: &CollectionRetriever,
-    k: usize,
-    progress: &mut dyn FnMut(PolicyTrainProgress),
-    cancel: &AtomicBool,
-) -> Result<(Vec<PolicyExample>, usize), PolicyTrainError> {
-    stored_rows(retriever, progress, cancel, |situation, hit, group| {
-        // An experience without the recorded answer and next control cannot teach the policy.
-        let Ok(labels) = retriever.reader.view(hit) else {
-            return Ok(None);
-        };
-        if labels.action_predicates.is_empty() {
-            return Ok(None);
-        }
-        let request = DriveRequest {
-            situation,
-            options: DriveOptions {
-                k,
-                exclude_same_video: true,
-                ..DriveOptions::default()
-            },
-        };
-        let prepared = prepare(retriever, &request)?;
-        Ok(Some(PolicyExample {
-            query: prepared.query,
-            retrieved: prepared.retrieved,
-            action_predicates: labels.action_predicates,
-            next_speed: labels.next_speed,
-            next_course: labels.next_course,
-            group,
-        }))
-    })
-}
-
-/// The training rows of a DriveLM collection: every stored experience whose answer names one of
-/// its question's options, with its top-`k` honest neighbours.
-pub fn drivelm_examples(
-    retriever: &CollectionRetriever,
-    k: usize,
-    progress: &mut dyn FnMut(PolicyTrainProgress),
-    cancel: &AtomicBool,
-) -> Result<(Vec<DriveLmExample>, usize), PolicyTrainError> {
-    let schema = retriever.schema();
-    stored_rows(retriever, progress, cancel, |situation, hit, group| {
-        let Some(behaviour) = retriever
-            .reader
-            .drivelm_view(hit)
-            .ok()
-            .and_then(|v| v.chosen_predicates())
-            .filter(|b| !b.is_empty())
-        else {
-            return Ok(None);
-        };
-        let Ok(query) = drivelm_query(schema, &situation) else {
-            return Ok(None);
-        };
-        let retrieved = retriever.retrieve_drivelm(&situation, k, true)?;
-        Ok(Some(DriveLmExample {
-            query,
-            retrieved,
-            behaviour,
-            group,
-        }))
-    })
-}
-
 /// Trains a policy on the collection, chooses its MLN weight for both shipped rule sets and
 /// saves it in the collection's models directory. `cancel` is looked at between experiences
 /// while retrieving and between the networks' training stages.
@@ -241,101 +168,47 @@ pub fn train_policy(
     progress: &mut dyn FnMut(PolicyTrainProgress),
     cancel: &AtomicBool,
 ) -> Result<PolicyTrainReport, PolicyTrainError> {
-    if supported(retriever.schema())? == Family::DriveLm {
-        return train_drivelm_policy(retriever, config, progress, cancel);
+    struct Train<'a> {
+        retriever: &'a CollectionRetriever,
+        config: &'a PolicyConfig,
+        progress: &'a mut dyn FnMut(PolicyTrainProgress),
+        cancel: &'a AtomicBool,
     }
-    let stop = || {
-        if cancel.load(Ordering::Relaxed) {
-            Err(PolicyTrainError::Cancelled)
-        } else {
-            Ok(())
+    impl FamilyVisitor for Train<'_> {
+        type Output = Result<PolicyTrainReport, PolicyTrainError>;
+        fn visit<F: DatasetFamily>(self) -> Self::Output {
+            let (policy, trained) =
+                F::train_policy(self.retriever, self.config, self.progress, self.cancel)?;
+            save(self.retriever, &F::saved(policy), self.config, trained)
         }
-    };
-    let (examples, skipped) = policy_examples(retriever, config.k, progress, cancel)?;
-    let mut policy = train(&examples, config, &mut |p| {
-        progress(PolicyTrainProgress::Train(p))
-    })
-    .map_err(PolicyTrainError::Train)?;
-    stop()?;
-    let out_of_fold = cross_fit(&examples, config, FOLDS, &mut |fold, p| {
-        progress(PolicyTrainProgress::CrossFit { fold, progress: p })
-    })
-    .map_err(PolicyTrainError::Train)?;
-    stop()?;
-    let mut mln_weights = BTreeMap::new();
-    for rules in [RuleSet::Paper, RuleSet::Improved] {
-        let verifier = MlnVerifier::new(Family::Bddx, rules).map_err(DriveServiceError::from)?;
-        let rows = examples
-            .iter()
-            .zip(&out_of_fold)
-            .map(|(e, p)| {
-                let worlds = verifier
-                    .world_probabilities(&e.query.predicates)
-                    .map_err(PolicyTrainError::Verify)?
-                    .unwrap_or_default();
-                Ok(CalibrationRow {
-                    answer: p.probabilities(),
-                    worlds,
-                    label: e.action_predicates.clone(),
-                })
-            })
-            .collect::<Result<Vec<_>, PolicyTrainError>>()?;
-        let choice = choose_mln_weight(&rows, &MLN_WEIGHT_GRID, &CombineConfig::default())
-            .map_err(PolicyTrainError::Probabilities)?;
-        policy.set_mln_weight(rules.name(), choice.weight);
-        mln_weights.insert(rules.name().to_string(), choice);
     }
-    let train = PolicyTrainSummary::Bddx(policy.report().clone());
-    let trained = Trained {
-        rows: examples.len(),
-        skipped,
-        train,
-        mln_weights,
+    let train = Train {
+        retriever,
+        config,
+        progress,
+        cancel,
     };
-    save(retriever, &TrainedPolicy::Bddx(policy), config, trained)
-}
-
-/// The DriveLM policy: its networks and their held-out accuracy on 5 folds of the sources. No
-/// MLN weight: the DriveLM drive removes the options the MLN rules out and asks again.
-fn train_drivelm_policy(
-    retriever: &CollectionRetriever,
-    config: &PolicyConfig,
-    progress: &mut dyn FnMut(PolicyTrainProgress),
-    cancel: &AtomicBool,
-) -> Result<PolicyTrainReport, PolicyTrainError> {
-    let (examples, skipped) = drivelm_examples(retriever, config.k, progress, cancel)?;
-    let policy = train_drivelm(&examples, config, true, &mut |p| {
-        progress(PolicyTrainProgress::Train(p))
-    })
-    .map_err(PolicyTrainError::Train)?;
-    if cancel.load(Ordering::Relaxed) {
-        return Err(PolicyTrainError::Cancelled);
-    }
-    let trained = Trained {
-        rows: examples.len(),
-        skipped,
-        train: PolicyTrainSummary::DriveLm(policy.report().clone()),
-        mln_weights: BTreeMap::new(),
-    };
-    save(retriever, &TrainedPolicy::DriveLm(policy), config, trained)
+    with_family(retriever.schema(), train)?
 }
 
 /// The networks a training run fits, for progress bars: the final policy's and the folds'.
 pub fn policy_networks(family: Family, config: &PolicyConfig) -> usize {
-    let fits = match family {
-        // Action and speed networks, then the folds' action networks.
-        Family::Bddx => 2 + FOLDS,
-        Family::DriveLm => 1 + FOLDS,
-    };
-    (fits * config.ensemble * config.epochs).max(1)
+    struct Fits;
+    impl FamilyVisitor for Fits {
+        type Output = usize;
+        fn visit<F: DatasetFamily>(self) -> usize {
+            F::POLICY_FITS
+        }
+    }
+    (visit_family(family, Fits) * config.ensemble * config.epochs).max(1)
 }
 
 /// What a training run measured, besides the policy itself.
-struct Trained {
-    rows: usize,
-    skipped: usize,
-    train: PolicyTrainSummary,
-    mln_weights: BTreeMap<String, MlnWeightChoice>,
+pub struct Trained {
+    pub(crate) rows: usize,
+    pub(crate) skipped: usize,
+    pub(crate) train: PolicyTrainSummary,
+    pub(crate) mln_weights: BTreeMap<String, MlnWeightChoice>,
 }
 
 /// Saves the policy in the collection's models directory and reports the run.

@@ -42,25 +42,18 @@ pub trait ExperienceReader: Send + Sync {
 /// Where the drive pipeline gets its experiences.
 pub trait Retriever: Send + Sync {
     fn schema(&self) -> &Schema;
-    /// The top `k` experiences for the situation, best first, with their similarity.
-    fn retrieve(
+    /// The top `k` hits (with vectors) for the situation, best first; a family reads them
+    /// through [`Retriever::reader`] (see [`crate::family::retrieve`]).
+    fn hits(
         &self,
         situation: &Situation,
         k: usize,
         exclude_same_video: bool,
-    ) -> Result<Vec<(ExperienceView, f32)>, DriveServiceError>;
+    ) -> Result<Vec<Hit>, DriveServiceError>;
+    /// How the collection's stored experiences read.
+    fn reader(&self) -> &dyn ExperienceReader;
     /// The situation's media reference (its payload's, read like a stored experience's).
     fn media_ref(&self, situation: &Situation) -> Option<String>;
-    /// The top `k` DriveLM experiences for the situation, best first, with their similarity.
-    fn retrieve_drivelm(
-        &self,
-        situation: &Situation,
-        k: usize,
-        exclude_same_video: bool,
-    ) -> Result<Vec<(DriveLmExperienceView, f32)>, DriveServiceError> {
-        let _ = (situation, k, exclude_same_video);
-        Err(DriveServiceError::Unsupported(self.schema().name.clone()))
-    }
 }
 
 /// Retrieval from a collection of the database, whatever stores it.
@@ -69,8 +62,11 @@ pub struct CollectionRetriever {
     pub reader: Arc<dyn ExperienceReader>,
 }
 
-impl CollectionRetriever {
-    /// The top `k` hits (with vectors) for the situation, best first.
+impl Retriever for CollectionRetriever {
+    fn schema(&self) -> &Schema {
+        self.collection.schema()
+    }
+
     fn hits(
         &self,
         situation: &Situation,
@@ -98,35 +94,9 @@ impl CollectionRetriever {
         };
         Ok(self.collection.query(&q)?.hits)
     }
-}
 
-impl Retriever for CollectionRetriever {
-    fn schema(&self) -> &Schema {
-        self.collection.schema()
-    }
-
-    fn retrieve(
-        &self,
-        situation: &Situation,
-        k: usize,
-        exclude_same_video: bool,
-    ) -> Result<Vec<(ExperienceView, f32)>, DriveServiceError> {
-        self.hits(situation, k, exclude_same_video)?
-            .iter()
-            .map(|h| Ok((self.reader.view(h)?, h.score)))
-            .collect()
-    }
-
-    fn retrieve_drivelm(
-        &self,
-        situation: &Situation,
-        k: usize,
-        exclude_same_video: bool,
-    ) -> Result<Vec<(DriveLmExperienceView, f32)>, DriveServiceError> {
-        self.hits(situation, k, exclude_same_video)?
-            .iter()
-            .map(|h| Ok((self.reader.drivelm_view(h)?, h.score)))
-            .collect()
+    fn reader(&self) -> &dyn ExperienceReader {
+        self.reader.as_ref()
     }
 
     fn media_ref(&self, situation: &Situation) -> Option<String> {

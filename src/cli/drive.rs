@@ -305,12 +305,8 @@ pub fn drive_cmd(a: DriveArgs) -> Result<(), CliError> {
         req.options.k = req.options.k.max(reads);
     }
     for req in &bodies {
-        let p = safeauto_drive::prepare_any(&retriever, req)?;
-        match rt.block_on(safeauto_drive::drive_any(
-            &p,
-            backend.as_ref(),
-            &req.options,
-        ))? {
+        let p = safeauto_drive::prepare(&retriever, req)?;
+        match rt.block_on(p.drive(backend.as_ref(), &req.options))? {
             Ok(o) => out.push(json!(o)),
             Err(e) => {
                 failures += 1;

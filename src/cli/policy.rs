@@ -50,8 +50,7 @@ pub fn train_policy(a: TrainPolicyArgs) -> Result<(), CliError> {
     .map_err(|e| CliError::Input(format!("--{}: {}", e.field, e.message)))?;
     let t0 = std::time::Instant::now();
     let bar = Progress::new(0, "neighbours");
-    let family = safeauto_drive::Family::of(retriever.collection.schema())
-        .unwrap_or(safeauto_drive::Family::Bddx);
+    let family = safeauto_drive::drive::supported(retriever.collection.schema())?;
     let networks = safeauto_drive::policy_networks(family, &config);
     let mut stage = 0;
     // Nothing cancels a command-line run but the process ending.

@@ -14,8 +14,8 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use safeauto_drive::{
-    build_mllm, prepare_any, prompt_any, CollectionRetriever, DriveRequest, MllmChoice,
-    PolicyCache, Preparation, PromptResponse, VerifyResponse,
+    build_mllm, prepare, CollectionRetriever, DriveRequest, MllmChoice, PolicyCache, Preparation,
+    PromptResponse, VerifyResponse,
 };
 use safeauto_pipeline::Mllm;
 
@@ -133,7 +133,7 @@ async fn prepared(
         } else {
             Arc::clone(&pipeline.mllm)
         };
-        let p = prepare_any(&retriever, &req)?;
+        let p = prepare(&retriever, &req)?;
         Ok((req, p, mllm))
     })
     .await
@@ -175,7 +175,7 @@ async fn prompt_route(
     body: Body,
 ) -> Result<Json<PromptResponse>, ApiError> {
     let (_, p, _) = prepared(&st, c, body, false).await?;
-    Ok(Json(prompt_any(&p)?))
+    Ok(Json(p.prompt()?))
 }
 
 #[utoipa::path(post, path = "/v1/collections/{c}/drive", operation_id = "drive",
@@ -198,7 +198,7 @@ async fn drive_route(
     body: Body,
 ) -> Result<Response, ApiError> {
     let (req, p, mllm) = prepared(&st, c, body, true).await?;
-    match safeauto_drive::drive_any(&p, mllm.as_ref(), &req.options).await? {
+    match p.drive(mllm.as_ref(), &req.options).await? {
         Ok(outcome) => Ok(Json(outcome).into_response()),
         Err(e) => {
             let (status, code) = drive_failure(e.kind());
