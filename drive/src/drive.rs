@@ -1,5 +1,5 @@
-//! A drive's request, options and `/prompt` answer, whatever the dataset: the families
-//! ([`crate::family`]) prepare, prompt and drive them.
+//! A drive's request, options and `/prompt` answer, whatever the dataset: each dataset family
+//! prepares, prompts and drives them its own way.
 
 use safeauto_pipeline::prompt::Conversation;
 use safeauto_pipeline::ViewError;

@@ -8,7 +8,7 @@
 //!   collection's family: prepare (retrieve), prompt and drive one situation;
 //! - [`eval`]: drive labelled situations and score them;
 //! - [`mllm`]: which MLLM answers;
-//! - [`policy`]: training the learned policy on a collection, and loading it;
+//! - [`policy`]: what training the learned policy on a collection reports, saving and loading it;
 //! - [`policy_job`]: that training as a service job, and the policies a server keeps loaded.
 
 pub mod drive;
@@ -29,13 +29,12 @@ pub use eval::{
     LabelledSituation, Labels,
 };
 pub use family::{
-    prepare, prepare_as, with_family, Bddx, DatasetFamily, DriveLm, FamilyVisitor, Outcome,
-    Preparation, Prepared,
+    policy_networks, prepare, prepare_as, train_policy, with_family, Bddx, DatasetFamily, DriveLm,
+    FamilyVisitor, Outcome, Preparation, Prepared,
 };
 pub use mllm::{build_mllm, openai_config, MllmChoice};
 pub use policy::{
-    load_policy, policy_networks, train_policy, PolicyTrainError, PolicyTrainProgress,
-    PolicyTrainReport, PolicyTrainSummary,
+    load_policy, PolicyTrainError, PolicyTrainProgress, PolicyTrainReport, PolicyTrainSummary,
 };
 pub use policy_job::{start_policy_job, PolicyCache, PolicyTrainRequest};
 pub use retrieve::{CollectionRetriever, ExperienceReader, Retriever, Situation};

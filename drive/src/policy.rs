@@ -21,9 +21,7 @@ use safeauto_pipeline::{LearnedPolicy, PolicyConfig};
 
 use crate::drive::supported;
 use crate::error::DriveServiceError;
-use crate::family::{visit_family, with_family, DatasetFamily, FamilyVisitor};
 use crate::retrieve::{CollectionRetriever, Retriever, Situation};
-use crate::rules::Family;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyTrainError {
@@ -159,50 +157,6 @@ pub(crate) fn stored_rows<T>(
     Ok((rows, skipped))
 }
 
-/// Trains a policy on the collection, chooses its MLN weight for both shipped rule sets and
-/// saves it in the collection's models directory. `cancel` is looked at between experiences
-/// while retrieving and between the networks' training stages.
-pub fn train_policy(
-    retriever: &CollectionRetriever,
-    config: &PolicyConfig,
-    progress: &mut dyn FnMut(PolicyTrainProgress),
-    cancel: &AtomicBool,
-) -> Result<PolicyTrainReport, PolicyTrainError> {
-    struct Train<'a> {
-        retriever: &'a CollectionRetriever,
-        config: &'a PolicyConfig,
-        progress: &'a mut dyn FnMut(PolicyTrainProgress),
-        cancel: &'a AtomicBool,
-    }
-    impl FamilyVisitor for Train<'_> {
-        type Output = Result<PolicyTrainReport, PolicyTrainError>;
-        fn visit<F: DatasetFamily>(self) -> Self::Output {
-            let (policy, trained) =
-                F::train_policy(self.retriever, self.config, self.progress, self.cancel)?;
-            save(self.retriever, &F::saved(policy), self.config, trained)
-        }
-    }
-    let train = Train {
-        retriever,
-        config,
-        progress,
-        cancel,
-    };
-    with_family(retriever.schema(), train)?
-}
-
-/// The networks a training run fits, for progress bars: the final policy's and the folds'.
-pub fn policy_networks(family: Family, config: &PolicyConfig) -> usize {
-    struct Fits;
-    impl FamilyVisitor for Fits {
-        type Output = usize;
-        fn visit<F: DatasetFamily>(self) -> usize {
-            F::POLICY_FITS
-        }
-    }
-    (visit_family(family, Fits) * config.ensemble * config.epochs).max(1)
-}
-
 /// What a training run measured, besides the policy itself.
 pub struct Trained {
     pub(crate) rows: usize,
@@ -212,7 +166,7 @@ pub struct Trained {
 }
 
 /// Saves the policy in the collection's models directory and reports the run.
-fn save(
+pub(crate) fn save(
     retriever: &CollectionRetriever,
     policy: &TrainedPolicy,
     config: &PolicyConfig,

@@ -19,10 +19,8 @@ use safeauto_storage::FieldError;
 
 use crate::drive::{supported, MAX_K};
 use crate::error::DriveServiceError;
-use crate::policy::{
-    load_policy_file, policy_networks, policy_path, train_policy, PolicyTrainError,
-    PolicyTrainProgress,
-};
+use crate::family::{policy_networks, train_policy};
+use crate::policy::{load_policy_file, policy_path, PolicyTrainError, PolicyTrainProgress};
 use crate::retrieve::CollectionRetriever;
 
 /// Ranges of the request parameters (inclusive).

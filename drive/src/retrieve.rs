@@ -42,8 +42,8 @@ pub trait ExperienceReader: Send + Sync {
 /// Where the drive pipeline gets its experiences.
 pub trait Retriever: Send + Sync {
     fn schema(&self) -> &Schema;
-    /// The top `k` hits (with vectors) for the situation, best first; a family reads them
-    /// through [`Retriever::reader`] (see [`crate::family::retrieve`]).
+    /// The top `k` hits (with vectors) for the situation, best first; a dataset family reads
+    /// them through [`Retriever::reader`].
     fn hits(
         &self,
         situation: &Situation,

@@ -9,7 +9,7 @@ use safeauto_pipeline::policy::TrainedPolicy;
 use safeauto_pipeline::{Conversation, DriveError, Mllm, PolicyConfig, ViewError};
 use serde::Serialize;
 
-use super::dispatch::Outcome;
+use super::outcome::Outcome;
 use crate::drive::{prompt_response, supported, DriveOptions, DriveRequest, PromptResponse};
 use crate::error::DriveServiceError;
 use crate::policy::{PolicyTrainError, PolicyTrainProgress, Trained};

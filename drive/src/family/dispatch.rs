@@ -2,17 +2,19 @@
 
 use std::future::Future;
 use std::pin::Pin;
+use std::sync::atomic::AtomicBool;
 
-use safeauto_pipeline::drive::DriveLmOutcome;
-use safeauto_pipeline::{DriveError, DriveOutcome, Mllm};
+use safeauto_pipeline::{DriveError, Mllm, PolicyConfig};
 use safeauto_storage::Schema;
-use serde::Serialize;
 
+use super::bddx::Bddx;
 use super::dataset::{prepare_as, DatasetFamily, Prepared};
-use super::{Bddx, DriveLm};
+use super::drivelm::DriveLm;
+use super::outcome::Outcome;
 use crate::drive::{supported, DriveOptions, DriveRequest, PromptResponse};
 use crate::error::DriveServiceError;
-use crate::retrieve::Retriever;
+use crate::policy::{save, PolicyTrainError, PolicyTrainProgress, PolicyTrainReport};
+use crate::retrieve::{CollectionRetriever, Retriever};
 use crate::rules::Family;
 
 /// Work written once for any family, run for the family a schema names.
@@ -35,26 +37,6 @@ pub fn with_family<V: FamilyVisitor>(
     visitor: V,
 ) -> Result<V::Output, DriveServiceError> {
     Ok(visit_family(supported(schema)?, visitor))
-}
-
-/// The answer of a drive of any family, serialised as the family's own.
-#[derive(Debug, Clone, Serialize)]
-#[serde(untagged)]
-pub enum Outcome {
-    Bddx(DriveOutcome),
-    DriveLm(DriveLmOutcome),
-}
-
-impl From<DriveOutcome> for Outcome {
-    fn from(o: DriveOutcome) -> Self {
-        Outcome::Bddx(o)
-    }
-}
-
-impl From<DriveLmOutcome> for Outcome {
-    fn from(o: DriveLmOutcome) -> Self {
-        Outcome::DriveLm(o)
-    }
 }
 
 type DriveResult = Result<Result<Outcome, Box<DriveError>>, DriveServiceError>;
@@ -113,4 +95,48 @@ pub fn prepare(
         }
     }
     with_family(retriever.schema(), Prepare(retriever, req))?
+}
+
+/// Trains the family's policy on the collection (BDD-X's also chooses its MLN weight for both
+/// shipped rule sets) and saves it in the collection's models directory. `cancel` is looked at between experiences
+/// while retrieving and between the networks' training stages.
+pub fn train_policy(
+    retriever: &CollectionRetriever,
+    config: &PolicyConfig,
+    progress: &mut dyn FnMut(PolicyTrainProgress),
+    cancel: &AtomicBool,
+) -> Result<PolicyTrainReport, PolicyTrainError> {
+    struct Train<'a> {
+        retriever: &'a CollectionRetriever,
+        config: &'a PolicyConfig,
+        progress: &'a mut dyn FnMut(PolicyTrainProgress),
+        cancel: &'a AtomicBool,
+    }
+    impl FamilyVisitor for Train<'_> {
+        type Output = Result<PolicyTrainReport, PolicyTrainError>;
+        fn visit<F: DatasetFamily>(self) -> Self::Output {
+            let (policy, trained) =
+                F::train_policy(self.retriever, self.config, self.progress, self.cancel)?;
+            save(self.retriever, &F::saved(policy), self.config, trained)
+        }
+    }
+    let train = Train {
+        retriever,
+        config,
+        progress,
+        cancel,
+    };
+    with_family(retriever.schema(), train)?
+}
+
+/// The networks a training run fits, for progress bars: the final policy's and the folds'.
+pub fn policy_networks(family: Family, config: &PolicyConfig) -> usize {
+    struct Fits;
+    impl FamilyVisitor for Fits {
+        type Output = usize;
+        fn visit<F: DatasetFamily>(self) -> usize {
+            F::POLICY_FITS
+        }
+    }
+    (visit_family(family, Fits) * config.ensemble * config.epochs).max(1)
 }
