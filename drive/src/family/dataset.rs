@@ -6,7 +6,7 @@ use std::sync::atomic::AtomicBool;
 
 use safeauto_collection::Hit;
 use safeauto_pipeline::policy::TrainedPolicy;
-use safeauto_pipeline::{Conversation, DriveError, Mllm, PolicyConfig, ViewError};
+use safeauto_pipeline::{Conversation, DriveConfig, DriveError, Mllm, PolicyConfig, ViewError};
 use serde::Serialize;
 
 use super::outcome::Outcome;
@@ -15,6 +15,7 @@ use crate::error::DriveServiceError;
 use crate::policy::{PolicyTrainError, PolicyTrainProgress, Trained};
 use crate::retrieve::{CollectionRetriever, ExperienceReader, Retriever, Situation};
 use crate::rules::Family;
+use crate::verifier::MlnVerifier;
 
 /// A dataset the drive pipeline serves: how a query situation and a retrieved experience read,
 /// how the MLLM is asked and verified, and which policy learns from its collections.
@@ -46,13 +47,22 @@ pub trait DatasetFamily: Debug + Clone + Send + Sync + 'static {
         query: &Self::Query,
         retrieved: &[Self::View],
     ) -> Result<Conversation, ViewError>;
-    /// Asks the MLLM and verifies its answer with the family's MLN. The outer error is the
-    /// service's (rules that do not compile); the inner one the drive's failure at a stage.
+    /// The drive's settings: the options' re-prompts, and whatever else the family takes from
+    /// the options or the answerer.
+    fn drive_config(mllm: &dyn Mllm, options: &DriveOptions) -> DriveConfig {
+        let _ = mllm;
+        DriveConfig {
+            reprompts: options.reprompts,
+            ..DriveConfig::default()
+        }
+    }
+    /// Asks the MLLM and verifies its answer with the family's MLN (and re-asks).
     fn answer(
         prepared: &Prepared<Self>,
         mllm: &dyn Mllm,
-        options: &DriveOptions,
-    ) -> impl Future<Output = Result<Result<Self::Answer, Box<DriveError>>, DriveServiceError>> + Send;
+        verifier: &MlnVerifier,
+        config: &DriveConfig,
+    ) -> impl Future<Output = Result<Self::Answer, DriveError>> + Send;
     /// Trains the family's policy on every labelled experience of the collection.
     fn train_policy(
         retriever: &CollectionRetriever,
@@ -112,12 +122,17 @@ impl<F: DatasetFamily> Prepared<F> {
         )
     }
 
-    /// Drives the prepared situation (see [`DatasetFamily::answer`]).
+    /// Drives the prepared situation (see [`DatasetFamily::answer`]). The outer error is the
+    /// service's (rules that do not compile); the inner one the drive's failure at a stage.
     pub async fn drive(
         &self,
         mllm: &dyn Mllm,
         options: &DriveOptions,
     ) -> Result<Result<F::Answer, Box<DriveError>>, DriveServiceError> {
-        F::answer(self, mllm, options).await
+        let verifier = MlnVerifier::new(F::FAMILY, options.rules)?;
+        let config = F::drive_config(mllm, options);
+        Ok(F::answer(self, mllm, &verifier, &config)
+            .await
+            .map_err(Box::new))
     }
 }

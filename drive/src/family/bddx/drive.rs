@@ -62,13 +62,8 @@ impl DatasetFamily for Bddx {
         bddx_conversation(query, retrieved)
     }
 
-    /// Action, MLN verification (and re-prompt), justification, control.
-    async fn answer(
-        p: &Prepared<Self>,
-        mllm: &dyn Mllm,
-        options: &DriveOptions,
-    ) -> Result<Result<DriveOutcome, Box<DriveError>>, DriveServiceError> {
-        let verifier = MlnVerifier::new(Family::Bddx, options.rules)?;
+    /// The answerer's own MLN weight for the rule set, when it has one.
+    fn drive_config(mllm: &dyn Mllm, options: &DriveOptions) -> DriveConfig {
         let mut cfg = DriveConfig {
             reprompts: options.reprompts,
             ..DriveConfig::default()
@@ -76,11 +71,17 @@ impl DatasetFamily for Bddx {
         if let Some(w) = mllm.mln_weight(options.rules.name()) {
             cfg.combine.mln_weight = w;
         }
-        Ok(
-            safeauto_pipeline::drive::run(&p.query, &p.retrieved, mllm, &verifier, &cfg)
-                .await
-                .map_err(Box::new),
-        )
+        cfg
+    }
+
+    /// Action, MLN verification (and re-prompt), justification, control.
+    async fn answer(
+        p: &Prepared<Self>,
+        mllm: &dyn Mllm,
+        verifier: &MlnVerifier,
+        config: &DriveConfig,
+    ) -> Result<DriveOutcome, DriveError> {
+        safeauto_pipeline::drive::run(&p.query, &p.retrieved, mllm, verifier, config).await
     }
 
     fn train_policy(

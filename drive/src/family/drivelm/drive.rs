@@ -14,7 +14,6 @@ use safeauto_pipeline::{
 use safeauto_storage::experience::predicate_names;
 use safeauto_storage::FieldError;
 
-use crate::drive::DriveOptions;
 use crate::error::DriveServiceError;
 use crate::family::dataset::{DatasetFamily, Prepared};
 use crate::policy::{PolicyTrainError, PolicyTrainProgress, Trained};
@@ -114,18 +113,10 @@ impl DatasetFamily for DriveLm {
     async fn answer(
         p: &Prepared<Self>,
         mllm: &dyn Mllm,
-        options: &DriveOptions,
-    ) -> Result<Result<DriveLmOutcome, Box<DriveError>>, DriveServiceError> {
-        let verifier = MlnVerifier::new(Family::DriveLm, options.rules)?;
-        let cfg = DriveConfig {
-            reprompts: options.reprompts,
-            ..DriveConfig::default()
-        };
-        Ok(
-            safeauto_pipeline::drive::run_drivelm(&p.query, &p.retrieved, mllm, &verifier, &cfg)
-                .await
-                .map_err(Box::new),
-        )
+        verifier: &MlnVerifier,
+        config: &DriveConfig,
+    ) -> Result<DriveLmOutcome, DriveError> {
+        safeauto_pipeline::drive::run_drivelm(&p.query, &p.retrieved, mllm, verifier, config).await
     }
 
     fn train_policy(
