@@ -5,7 +5,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use faer::{Accum, MatMut, MatRef, Par};
-use safeauto_index::synth::LowRank;
+use safeauto_datagen::vectors::LowRank;
 use safeauto_index::{flat, kernel};
 use std::hint::black_box;
 

@@ -2,7 +2,7 @@
 //! `cargo bench -p safeauto-index --bench index_search`.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use safeauto_index::synth::LowRank;
+use safeauto_datagen::vectors::LowRank;
 use safeauto_index::{build, Index, IndexParams, RowFilter};
 use std::hint::black_box;
 

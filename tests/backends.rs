@@ -482,7 +482,7 @@ async fn scenario_build_index_keeps_the_answers(b: &Backend) {
 }
 
 fn synth(n: usize, seed: u64, prefix: &str) -> Vec<Value> {
-    safeauto_db::data::synth::Synth::new(safeauto_db::data::synth::SynthConfig {
+    safeauto_datagen::experiences::Synth::new(safeauto_datagen::experiences::SynthConfig {
         n,
         seed,
         video: false,

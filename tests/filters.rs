@@ -10,7 +10,7 @@ use std::collections::BTreeSet;
 use common::*;
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
-use safeauto_db::data::synth::{Synth, SynthConfig};
+use safeauto_datagen::experiences::{Synth, SynthConfig};
 use serde_json::{json, Value};
 
 const PREDS: [&str; 4] = ["SolidRedLight", "StopSign", "HCSStop", "HCSRight"];

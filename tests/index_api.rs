@@ -6,7 +6,7 @@ mod common;
 use std::sync::Arc;
 
 use common::*;
-use safeauto_db::data::synth::{Synth, SynthConfig};
+use safeauto_datagen::experiences::{Synth, SynthConfig};
 use safeauto_storage::experience::parse_experience;
 use serde_json::{json, Value};
 

@@ -4,7 +4,7 @@
 mod common;
 
 use common::*;
-use safeauto_db::data::synth::{Synth, SynthConfig};
+use safeauto_datagen::experiences::{Synth, SynthConfig};
 use serde_json::{json, Value};
 
 fn synth(n: usize, seed: u64) -> Vec<Value> {

@@ -47,15 +47,12 @@ pub enum IndexError {
         section: &'static str,
         detail: String,
     },
-    /// Caller input to `build` (or a bench function) is inconsistent.
+    /// Caller input to `build` is inconsistent.
     #[error("invalid input: {field}: {detail}")]
     InvalidInput { field: &'static str, detail: String },
     /// The generation manifest of an index directory is unreadable.
     #[error("{path}: bad manifest: {detail}")]
     Manifest { path: PathBuf, detail: String },
-    /// A bench helper (peer script, plot) failed.
-    #[error("bench: {detail}")]
-    Bench { detail: String },
 }
 
 impl IndexError {

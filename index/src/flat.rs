@@ -161,7 +161,7 @@ mod tests {
         let dim = 24;
         let n = 3000;
         use rand::Rng;
-        let mut rng = crate::synth::rng(42);
+        let mut rng = safeauto_datagen::vectors::rng(42);
         let mut normal = || rng.sample::<f32, _>(rand_distr::StandardNormal);
         let m: Vec<f32> = (0..n * dim).map(|_| normal()).collect();
         let qs: Vec<f32> = (0..3 * dim).map(|_| normal()).collect();

@@ -331,7 +331,7 @@ impl Index {
     /// Beam width of a filtered graph walk asked for `ef`: the walk only keeps allowed rows, so a
     /// filter keeping a fraction `s` of the rows sees about `s * ef` allowed rows among the `ef`
     /// best it would otherwise hold; widening by `1 / sqrt(s)` (capped at `n`) keeps recall up
-    /// without the `1 / s` cost of a full widening (measured by `bench::filter`).
+    /// without the `1 / s` cost of a full widening (measured by safeauto-bench's `ann::filter`).
     pub fn filtered_ef(&self, k: usize, ef: usize, filter: Option<&RowFilter>) -> usize {
         let n = self.meta.count.max(1);
         let ef = ef.max(k).max(1);

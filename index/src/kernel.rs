@@ -848,7 +848,7 @@ mod tests {
 
     fn matrix(rows: usize, dim: usize, seed: u64) -> Vec<f32> {
         use rand::Rng;
-        let mut r = crate::synth::rng(seed);
+        let mut r = safeauto_datagen::vectors::rng(seed);
         (0..rows * dim)
             .map(|_| r.random_range(-1.0f32..1.0))
             .collect()
@@ -889,7 +889,7 @@ mod tests {
     #[test]
     fn quantised_scans_match_their_references() {
         use rand::Rng;
-        let mut r = crate::synth::rng(3);
+        let mut r = safeauto_datagen::vectors::rng(3);
         for dim in [1usize, 15, 64, 65, 128, 200, 1072] {
             let rows = 23;
             let codes: Vec<i8> = (0..rows * dim)

@@ -5,16 +5,15 @@
 //! graph in a flat layout (fixed-stride level-0 blocks, CSR upper levels) that is searched
 //! straight from the mmap: opening is O(1) in the number of points. The crate knows vectors, rows, ids and graphs, nothing about driving.
 //!
-//! Entry points: [`build()`], [`Index`], [`flat`], [`kernel`], [`RowFilter`], [`IndexDir`],
-//! [`synth`]; with the `bench` feature, `bench` (recall sweeps against peers, plots).
+//! Entry points: [`build()`], [`Index`], [`flat`], [`kernel`], [`RowFilter`],
+//! [`IndexDir`]. The recall sweeps against peer libraries live in the safeauto-bench crate; the
+//! seeded vector sets of the tests and benches in safeauto-datagen.
 //!
 //! Why our own HNSW construction instead of hnsw_rs: measured on this machine hnsw_rs took 134 s
 //! for 100k x 256 (2 threads) and has an open upstream bug orphaning points (jean-pierreBoth/hnswlib-rs issue 37 on GitHub); its graph also cannot
 //! be mmap'ed. Our builder writes straight into the layout we serve, repairs orphans, and its
-//! build time is reported by `examples/recall.rs` next to hnswlib's in the same run.
+//! build time is reported by safeauto-bench's `examples/recall.rs` next to hnswlib's in the same run.
 
-#[cfg(feature = "bench")]
-pub mod bench;
 mod build;
 pub mod dir;
 mod error;
@@ -26,7 +25,6 @@ mod index;
 pub mod kernel;
 mod params;
 mod quant;
-pub mod synth;
 mod topk;
 
 pub use build::{build, BuildProgress, BuildReport, Phase, SectionSize};

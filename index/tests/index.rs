@@ -344,7 +344,7 @@ fn parallel_build_self_queries_nearly_all_succeed() {
 /// A seeded random filter keeping `keep` of `n` rows.
 fn random_allow(n: usize, keep: usize, seed: u64) -> RowFilter {
     let mut f = RowFilter::none(n);
-    let mut rng = safeauto_index::synth::rng(seed);
+    let mut rng = safeauto_datagen::vectors::rng(seed);
     for r in rand::seq::index::sample(&mut rng, n, keep) {
         f.allow(r as u32);
     }

@@ -379,7 +379,7 @@ mod tests {
     use serde_json::{json, Value};
 
     use super::*;
-    use crate::data::synth::{Synth, SynthConfig};
+    use safeauto_datagen::experiences::{Synth, SynthConfig};
 
     fn schema() -> Schema {
         Schema::builtin("bddx").unwrap()

@@ -17,7 +17,7 @@ use safeauto_storage::{Experience, Schema, StoreError};
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
 use crate::api;
 use crate::data::bddx::{bddx_real_experience, bddx_real_row, Bddx};
-use crate::data::synth::{DriveLmSynth, Synth, SynthConfig, SynthRow};
+use safeauto_datagen::experiences::{DriveLmSynth, Synth, SynthConfig, SynthRow};
 
 /// A built-in schema name or a schema file.
 pub fn load_schema(spec: &str) -> Result<Schema, CliError> {

@@ -12,9 +12,10 @@ use safeauto_collection::{CollectionError, Payload, PayloadConventions, Query, S
 use safeauto_drive::{CollectionRetriever, LabelledSituation, Situation};
 use safeauto_storage::Schema;
 
+use super::demo_ml::DemoQuery;
 use super::{emit, CliError, JsonFlag, Progress};
 use crate::data::bddx::{self, bddx_real_experience, Bddx};
-use crate::data::synth::{Synth, SynthConfig};
+use safeauto_datagen::experiences::{Synth, SynthConfig};
 
 const EXCERPT_TRAIN: &str = include_str!("../../examples/data/bddx-real-excerpt-train.jsonl");
 const EXCERPT_DEV: &str = include_str!("../../examples/data/bddx-real-excerpt-dev.jsonl");
@@ -43,12 +44,6 @@ fn labels(payload: &Payload) -> BTreeSet<String> {
 
 fn text(payload: &Payload) -> String {
     Bddx.scenario_text(payload).unwrap_or_default()
-}
-
-/// A held-out query and the ground truth it is judged against.
-pub struct DemoQuery {
-    pub query: Query,
-    pub truth: Payload,
 }
 
 struct Section {

@@ -7,10 +7,15 @@ use std::sync::atomic::AtomicBool;
 
 use serde_json::{json, Value};
 
-use safeauto_collection::{CollectionError, Query, QueryResult, Service, TrainRequest};
+use safeauto_collection::{CollectionError, Payload, Query, QueryResult, Service, TrainRequest};
 
-use super::demo::DemoQuery;
 use super::{CliError, Progress};
+
+/// A held-out query and the ground truth it is judged against.
+pub struct DemoQuery {
+    pub query: Query,
+    pub truth: Payload,
+}
 
 fn ids(r: &QueryResult) -> Vec<String> {
     r.hits.iter().map(|h| h.id.clone()).collect()

@@ -2,21 +2,15 @@
 //! crates: parse flags, call, print a human report or (`--json`) the machine-readable one.
 
 mod bench;
-mod bench_filter;
-mod bench_milvus;
-mod bench_snapshot;
 mod config;
-mod crash;
 mod data;
 mod demo;
 mod demo_ml;
-mod disk_ceiling;
 mod files;
 mod index;
 mod lifecycle;
 mod logging;
 mod pipeline;
-mod progress;
 mod reads;
 mod repair;
 mod serve;
@@ -28,7 +22,8 @@ use clap::{Args, Parser, Subcommand};
 
 pub use config::{parse, parse_from, ConfigError, ParseError};
 pub use logging::LogFormat;
-pub use progress::Progress;
+/// Printing is shared with the benches (which the binary dispatches to).
+pub use safeauto_bench::output::{emit, Progress};
 pub use serve::{ServeArgs, ServeLimits};
 
 #[derive(Debug, thiserror::Error)]
@@ -50,6 +45,8 @@ pub enum CliError {
     /// `check` (or `repair`) found damaged files; the report was printed.
     #[error("{0}")]
     Damaged(String),
+    #[error(transparent)]
+    Bench(#[from] safeauto_bench::BenchError),
 }
 
 impl CliError {
@@ -344,18 +341,6 @@ pub enum ImportFormat {
         #[command(flatten)]
         json: JsonFlag,
     },
-}
-
-/// Print a report: JSON when asked, else its human rendering.
-pub fn emit(json: bool, value: &serde_json::Value, human: impl FnOnce() -> String) {
-    use std::io::Write;
-    let text = if json {
-        serde_json::to_string_pretty(value).unwrap_or_else(|_| value.to_string())
-    } else {
-        human()
-    };
-    // A closed pipe (`| head`) is the reader's choice, not an error worth a panic.
-    let _ = writeln!(std::io::stdout().lock(), "{text}");
 }
 
 pub fn run(cli: Cli) -> Result<(), CliError> {

@@ -125,10 +125,7 @@ pub fn labels(row: &Value) -> Option<Labels> {
 
 pub const CONTROL_CHANNELS: [&str; 4] = ["speed", "curvature", "acceleration", "course"];
 
-/// The scenario text SafeAuto's ranking loss uses: action + " " + lower-cased justification.
-pub fn scenario_text(action: &str, justification: &str) -> String {
-    format!("{} {}", action.trim(), justification.trim().to_lowercase())
-}
+pub use safeauto_storage::schema::scenario_text;
 
 /// Map one bddx-real row to an experience object of the ingest API. `line` is 1-based.
 pub fn bddx_real_row(v: &Value, line: usize) -> Result<Value, FieldError> {

@@ -1,10 +1,9 @@
 //! Data formats: the BDD-X dataset's conventions and row format, DriveLM's payload fields, experiences as Arrow record
-//! batches, and the synthetic generator.
+//! batches. The synthetic generator is safeauto-datagen's `experiences`.
 
 pub mod bddx;
 pub mod columnar;
 pub mod drivelm;
-pub mod synth;
 
 use std::path::Path;
 use std::sync::Arc;

@@ -228,6 +228,12 @@ impl Schema {
     }
 }
 
+/// The scenario text SafeAuto's ranking loss uses: action + " " + lower-cased justification
+/// (the `text` of a BDD-X experience, as the payload conventions and the generators write it).
+pub fn scenario_text(action: &str, justification: &str) -> String {
+    format!("{} {}", action.trim(), justification.trim().to_lowercase())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

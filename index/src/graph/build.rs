@@ -31,8 +31,8 @@ pub(crate) struct BuildCfg {
 /// Levels of `n` nodes, drawn in node order from one generator seeded by `seed`:
 /// floor(-ln(U) / ln(m)), U uniform in (0, 1].
 fn levels(n: usize, seed: u64, m: usize) -> Vec<usize> {
-    use rand::Rng;
-    let mut rng = crate::synth::rng(seed);
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
     let ln_m = (m as f64).ln();
     (0..n)
         .map(|_| {
@@ -457,7 +457,7 @@ mod tests {
     use crate::graph::layout::{flatten, FlatGraph, NONE};
 
     fn unit_rows(n: usize, dim: usize) -> Vec<f32> {
-        crate::synth::LowRank::new(dim, 4, 0.5, 3).sample(n, 5)
+        safeauto_datagen::vectors::LowRank::new(dim, 4, 0.5, 3).sample(n, 5)
     }
 
     fn built(data: &[f32], dim: usize) -> Graph {

@@ -541,7 +541,7 @@ mod tests {
         use crate::graph::build::{build, BuildCfg};
         use crate::graph::layout::{flatten, FlatGraph};
         let (n, dim) = (2000, 24);
-        let data = crate::synth::LowRank::new(dim, 6, 0.5, 4).sample(n, 8);
+        let data = safeauto_datagen::vectors::LowRank::new(dim, 6, 0.5, 4).sample(n, 8);
         let cfg = BuildCfg {
             m: 8,
             ef_construction: 64,
@@ -568,7 +568,7 @@ mod tests {
             dim,
             n,
         };
-        let queries = crate::synth::LowRank::new(dim, 6, 0.5, 4).sample(20, 9);
+        let queries = safeauto_datagen::vectors::LowRank::new(dim, 6, 0.5, 4).sample(20, 9);
         let (codes, scales) = crate::quant::encode_i8(&data, dim);
         let mut vis = Visited::default();
         for q in queries.chunks_exact(dim) {

@@ -1,4 +1,4 @@
-use safeauto_index::synth::LowRank;
+use safeauto_datagen::vectors::LowRank;
 use safeauto_index::{build, BuildReport, IndexParams};
 use std::path::Path;
 

@@ -10,8 +10,11 @@ use serde_json::json;
 
 use safeauto_storage::Schema;
 
-use super::{emit, CliError, Progress};
-use crate::data::synth::{Synth, SynthConfig};
+use safeauto_datagen::experiences::{Synth, SynthConfig};
+
+use crate::error::BenchError;
+use crate::harness::Harness;
+use crate::output::{emit, Progress};
 
 #[derive(Args, Debug)]
 #[command(after_help = "Example: safeauto-db bench snapshot --n 100000 --json")]
@@ -33,8 +36,8 @@ pub struct BenchSnapshotArgs {
     pub json: bool,
 }
 
-fn other(what: &str) -> impl FnOnce(std::io::Error) -> CliError + '_ {
-    move |e| CliError::Other(format!("{what}: {e}"))
+fn other(what: &str) -> impl FnOnce(std::io::Error) -> BenchError + '_ {
+    move |e| BenchError::Other(format!("{what}: {e}"))
 }
 
 /// Seconds a shell command takes; `None` when the tool is missing or fails.
@@ -45,19 +48,19 @@ fn time_cmd(cmd: &mut Command) -> Option<f64> {
 }
 
 /// Bytes of every file under `dir`, and the time to read them all once.
-fn read_all(dir: &Path) -> Result<(u64, f64), CliError> {
+fn read_all(dir: &Path) -> Result<(u64, f64), BenchError> {
     let t0 = Instant::now();
     let mut bytes = 0u64;
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).map_err(|e| CliError::io(&d, e))? {
-            let p = e.map_err(|e| CliError::io(&d, e))?.path();
+        for e in std::fs::read_dir(&d).map_err(|e| BenchError::io(&d, e))? {
+            let p = e.map_err(|e| BenchError::io(&d, e))?.path();
             if p.is_dir() {
                 stack.push(p);
             } else {
-                let mut f = std::fs::File::open(&p).map_err(|e| CliError::io(&p, e))?;
-                bytes +=
-                    std::io::copy(&mut f, &mut std::io::sink()).map_err(|e| CliError::io(&p, e))?;
+                let mut f = std::fs::File::open(&p).map_err(|e| BenchError::io(&p, e))?;
+                bytes += std::io::copy(&mut f, &mut std::io::sink())
+                    .map_err(|e| BenchError::io(&p, e))?;
             }
         }
     }
@@ -74,14 +77,14 @@ fn ratio(a: f64, b: Option<f64>) -> Option<f64> {
     b.filter(|b| *b > 0.0).map(|b| a / b)
 }
 
-pub fn run(a: BenchSnapshotArgs) -> Result<(), CliError> {
+pub fn run(h: &dyn Harness, a: BenchSnapshotArgs) -> Result<(), BenchError> {
     let tmp = match &a.dir {
         Some(d) => tempfile::tempdir_in(d),
         None => tempfile::tempdir(),
     }
     .map_err(other("temporary directory"))?;
     let data = tmp.path().join("data");
-    let svc = crate::data::open(&data)?;
+    let svc = h.open(&data)?;
     let coll = svc.create("bench", Schema::builtin("bddx")?)?;
     let video = !a.no_video;
     let bar = Progress::new(a.n as u64, "ingest");
@@ -125,17 +128,13 @@ pub fn run(a: BenchSnapshotArgs) -> Result<(), CliError> {
 
     bar.message("snapshot".into());
     let t0 = Instant::now();
-    let info = svc
-        .create_snapshot("bench")
-        .map_err(super::lifecycle::lifecycle)?;
+    let info = svc.create_snapshot("bench")?;
     let create_s = t0.elapsed().as_secs_f64();
     bar.inc(1);
-    let file = svc
-        .snapshot_file("bench", &info.name)
-        .map_err(super::lifecycle::lifecycle)?;
+    let file = svc.snapshot_file("bench", &info.name)?;
 
     let tar_x_dst = tmp.path().join("peer-extract");
-    std::fs::create_dir_all(&tar_x_dst).map_err(|e| CliError::io(&tar_x_dst, e))?;
+    std::fs::create_dir_all(&tar_x_dst).map_err(|e| BenchError::io(&tar_x_dst, e))?;
     let tar_x_s = time_cmd(
         Command::new("tar")
             .arg("-xf")
@@ -147,12 +146,18 @@ pub fn run(a: BenchSnapshotArgs) -> Result<(), CliError> {
 
     bar.message("restore".into());
     let t0 = Instant::now();
-    let (restored, _) = super::lifecycle::restore_file(&svc, &file, "restored")?;
+    let tar = std::fs::File::open(&file).map_err(|e| BenchError::io(&file, e))?;
+    let (restored, _) = svc.restore_snapshot(
+        "restored",
+        std::io::BufReader::with_capacity(1 << 20, tar),
+        h.restore_limits(),
+    )?;
+    let restored = restored.store().read().len();
     let restore_s = t0.elapsed().as_secs_f64();
     bar.inc(1);
     bar.finish();
     if restored != stats.experiences {
-        return Err(CliError::Other(format!(
+        return Err(BenchError::Other(format!(
             "restored {restored} experiences of {}",
             stats.experiences
         )));

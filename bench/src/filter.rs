@@ -19,9 +19,12 @@ use safeauto_collection::{CollectionError, Filter, Query};
 use safeauto_index::{Plan, RowFilter};
 use safeauto_storage::Schema;
 
-use super::bench::percentile;
-use super::{emit, CliError, Progress};
-use crate::data::synth::{Synth, SynthConfig};
+use safeauto_datagen::experiences::{Synth, SynthConfig};
+
+use crate::common::percentile;
+use crate::error::BenchError;
+use crate::harness::Harness;
+use crate::output::{emit, Progress};
 
 /// Buckets of the `bucket` payload field; a filter `bucket < t` keeps about t/BUCKETS.
 const BUCKETS: u32 = 1000;
@@ -75,13 +78,13 @@ fn scan_rows(
     coll: &safeauto_collection::Collection,
     queries: &[Query],
     indexed: bool,
-) -> Result<Vec<Value>, CliError> {
+) -> Result<Vec<Value>, BenchError> {
     let spec = PayloadIndexSpec {
         field: "bucket".into(),
         kind: PayloadIndexKind::Integer,
     };
     let bar = Progress::new((CASES.len() * queries.len() * 2) as u64, "scan");
-    let run = |filter: &Filter| -> Result<(Vec<f64>, Vec<Vec<String>>), CliError> {
+    let run = |filter: &Filter| -> Result<(Vec<f64>, Vec<Vec<String>>), BenchError> {
         let (mut ms, mut hits) = (Vec::new(), Vec::new());
         for q in queries {
             let mut q = q.clone();
@@ -143,10 +146,10 @@ fn bucket_filter(threshold: u32) -> Filter {
     }
 }
 
-pub fn run(a: BenchFilterArgs) -> Result<(), CliError> {
+pub fn run(h: &dyn Harness, a: BenchFilterArgs) -> Result<(), BenchError> {
     let dir =
-        tempfile::tempdir().map_err(|e| CliError::Other(format!("temporary directory: {e}")))?;
-    let svc = crate::data::open(dir.path())?;
+        tempfile::tempdir().map_err(|e| BenchError::Other(format!("temporary directory: {e}")))?;
+    let svc = h.open(dir.path())?;
     let coll = svc.create("bench", Schema::builtin("bddx")?)?;
     let schema = coll.schema().clone();
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(a.seed);
@@ -183,7 +186,7 @@ pub fn run(a: BenchFilterArgs) -> Result<(), CliError> {
         id_prefix: "q".into(),
     })
     .map(|r| Ok(Query::like(&r.to_experience(&schema)?, &schema, a.k)))
-    .collect::<Result<_, CliError>>()?;
+    .collect::<Result<_, BenchError>>()?;
 
     let scan = scan_rows(
         &coll,
@@ -206,7 +209,7 @@ pub fn run(a: BenchFilterArgs) -> Result<(), CliError> {
     let build_s = t_build.elapsed().as_secs_f64();
     let g = coll
         .generation()
-        .ok_or_else(|| CliError::Other("the index build installed no generation".into()))?;
+        .ok_or_else(|| BenchError::Other("the index build installed no generation".into()))?;
 
     let cases = CASES;
     let bar = Progress::new((cases.len() * queries.len()) as u64, "query");

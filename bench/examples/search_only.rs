@@ -1,11 +1,11 @@
 //! Search-only timing on an index that `examples/recall.rs` already built (no rebuild), for quick
 //! A/B runs of the search loop:
-//! `cargo run --release -p safeauto-index --features bench --example search_only -- DIR [ef,ef,..] [passes] [INDEX]`
+//! `cargo run --release -p safeauto-bench --example search_only -- DIR [ef,ef,..] [passes] [INDEX]`
 //! DIR holds `bench.sai`, `queries.f32` and `gt.u32` (k = 10) as the recall harness writes them
 //! with peers; INDEX (default `DIR/bench.sai`) may be another build over the same vectors, e.g.
 //! one with an i8 copy. Prints wall and CPU-time QPS.
 
-use safeauto_index::bench::thread_cpu_seconds as thread_cpu;
+use safeauto_bench::ann::thread_cpu_seconds as thread_cpu;
 use safeauto_index::Index;
 use std::path::PathBuf;
 use std::time::Instant;

@@ -1,4 +1,4 @@
-//! `cargo run --release -p safeauto-index --features bench --example recall -- --n 100000 --dim 128 --json`
+//! `cargo run --release -p safeauto-bench --example recall -- --n 100000 --dim 128 --json`
 //!
 //! Seeded synthetic unit vectors (`--source lowrank`: 32-d latent + noise; `clusters`: 1,000
 //! overlapping anisotropic clusters), then `bench::recall`: recall@k / QPS / p50 / p99 for an ef
@@ -9,8 +9,8 @@
 //! --quantization --load-threads --load-ef --skip-peers faiss --latent --noise --seed --work DIR
 //! --python PY --plot FILE.svg --json
 
-use safeauto_index::bench::{self, RecallOptions};
-use safeauto_index::synth::{Clusters, ClustersConfig, LowRank};
+use safeauto_bench::ann::{self as bench, RecallOptions};
+use safeauto_datagen::vectors::{Clusters, ClustersConfig, LowRank};
 use safeauto_index::{IndexParams, Quantization};
 use std::path::PathBuf;
 

@@ -3,8 +3,8 @@
 //! an index generation while it keeps answering queries on the current one, and it lets the
 //! bench compare how much a build slows down under the same load for us and for the peers.
 
-use crate::error::IndexError;
-use crate::index::Index;
+use super::AnnError;
+use safeauto_index::Index;
 use serde::Serialize;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -35,7 +35,7 @@ pub fn with_query_load<T>(
     ef: usize,
     threads: usize,
     work: impl FnOnce() -> T,
-) -> Result<(T, LoadStats), IndexError> {
+) -> Result<(T, LoadStats), AnnError> {
     let nq = queries.len() / dim.max(1);
     if threads == 0 || nq == 0 {
         let out = work();
@@ -60,7 +60,7 @@ pub fn with_query_load<T>(
         let workers: Vec<_> = (0..threads)
             .map(|t| {
                 let (idx, stop, served, cpu_ns) = (&idx, &stop, &served, &cpu_ns);
-                s.spawn(move || -> Result<(), IndexError> {
+                s.spawn(move || -> Result<(), AnnError> {
                     let c0 = super::thread_cpu_seconds();
                     let mut i = t * nq / threads;
                     let mut local = 0u64;
@@ -84,7 +84,7 @@ pub fn with_query_load<T>(
         let failed = workers.into_iter().map(|w| w.join()).find_map(|r| match r {
             Ok(Ok(())) => None,
             Ok(Err(e)) => Some(e),
-            Err(_) => Some(IndexError::Bench {
+            Err(_) => Some(AnnError::Bench {
                 detail: "a load thread panicked".into(),
             }),
         });

@@ -1,6 +1,7 @@
 //! The bench harness on a tiny set: sweep shape, ratios against a stand-in peer script, plot.
 
-use safeauto_index::bench::{self, synth::LowRank, RecallOptions};
+use safeauto_bench::ann::{self as bench, RecallOptions};
+use safeauto_datagen::vectors::LowRank;
 use safeauto_index::IndexParams;
 use std::path::PathBuf;
 

@@ -1,4 +1,5 @@
-//! Progress bars for long CLI work (hidden when stderr is not a terminal, so logs stay clean).
+//! What a command prints: progress bars for long work (hidden when stderr is not a terminal, so
+//! logs stay clean) and the report ([`emit`]). The benches and the CLI share them.
 
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -41,4 +42,16 @@ impl Progress {
     pub fn finish(&self) {
         self.0.finish_and_clear();
     }
+}
+
+/// Print a report: JSON when asked, else its human rendering.
+pub fn emit(json: bool, value: &serde_json::Value, human: impl FnOnce() -> String) {
+    use std::io::Write;
+    let text = if json {
+        serde_json::to_string_pretty(value).unwrap_or_else(|_| value.to_string())
+    } else {
+        human()
+    };
+    // A closed pipe (`| head`) is the reader's choice, not an error worth a panic.
+    let _ = writeln!(std::io::stdout().lock(), "{text}");
 }

@@ -1,18 +1,18 @@
 //! Recall-vs-QPS plot (SVG via plotters; SVG text needs no font files).
 
+use super::AnnError;
 use super::RecallReport;
-use crate::error::IndexError;
 use plotters::prelude::*;
 use std::path::Path;
 
-fn err(e: impl std::fmt::Display) -> IndexError {
-    IndexError::Bench {
+fn err(e: impl std::fmt::Display) -> AnnError {
+    AnnError::Bench {
         detail: format!("plot: {e}"),
     }
 }
 
 /// Writes QPS (log scale) against recall@k for our sweep and every peer to `path_svg`.
-pub fn plot_recall_qps(report: &RecallReport, path_svg: &Path) -> Result<(), IndexError> {
+pub fn plot_recall_qps(report: &RecallReport, path_svg: &Path) -> Result<(), AnnError> {
     let mut series: Vec<(String, Vec<(f64, f64)>)> = vec![(
         "safeauto-index".into(),
         report.sweep.iter().map(|p| (p.recall, p.qps)).collect(),

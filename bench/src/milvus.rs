@@ -7,49 +7,18 @@ use std::collections::HashSet;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use clap::Args;
 use serde_json::{json, Value};
 
-use safeauto_collection::{Backend, BackendSpec, MilvusSpec, Query, Service};
+use safeauto_collection::{Backend, BackendSpec, Query, Service};
 use safeauto_index::IndexParams;
 use safeauto_storage::Schema;
 
-use super::bench::percentile;
-use super::{emit, CliError, Progress};
-use crate::data::synth::{Synth, SynthConfig};
-use crate::http::ServerConfig;
+use safeauto_datagen::experiences::{Synth, SynthConfig};
 
-/// Where the Milvus half of a comparison runs.
-#[derive(Args, Debug, Clone)]
-pub struct MilvusArgs {
-    /// `embedded` (the default benches) or `milvus`: the same data in an embedded and a
-    /// Milvus-backed collection, measured in one run.
-    #[arg(long, default_value = "embedded", value_parser = ["embedded", "milvus"])]
-    pub backend: String,
-    /// The Milvus proxy for --backend milvus.
-    #[arg(long, env = "SAFEAUTO_MILVUS_URL")]
-    pub milvus_url: Option<String>,
-    /// Shards of the Milvus collection.
-    #[arg(long, default_value_t = 1)]
-    pub milvus_shards: u32,
-}
-
-impl MilvusArgs {
-    pub fn wanted(&self) -> bool {
-        self.backend == "milvus"
-    }
-
-    fn spec(&self, tag: &str) -> Result<BackendSpec, CliError> {
-        let url = self.milvus_url.clone().ok_or_else(|| {
-            CliError::Input("--backend milvus needs --milvus-url (or $SAFEAUTO_MILVUS_URL)".into())
-        })?;
-        Ok(BackendSpec::Milvus(MilvusSpec {
-            shards: self.milvus_shards,
-            collection: Some(format!("bench_{tag}_{}", std::process::id())),
-            ..MilvusSpec::new(url)
-        }))
-    }
-}
+use crate::common::{level, percentile, post, query_bodies, MilvusArgs};
+use crate::error::BenchError;
+use crate::harness::Harness;
+use crate::output::{emit, Progress};
 
 fn load_average() -> Value {
     std::fs::read_to_string("/proc/loadavg")
@@ -73,7 +42,7 @@ struct Pair {
     load: Value,
 }
 
-fn timed<T>(f: impl FnOnce() -> Result<T, CliError>) -> Result<(T, f64), CliError> {
+fn timed<T>(f: impl FnOnce() -> Result<T, BenchError>) -> Result<(T, f64), BenchError> {
     let t = Instant::now();
     let v = f()?;
     Ok((v, t.elapsed().as_secs_f64()))
@@ -81,16 +50,17 @@ fn timed<T>(f: impl FnOnce() -> Result<T, CliError>) -> Result<(T, f64), CliErro
 
 impl Pair {
     fn build(
+        h: &dyn Harness,
         args: &MilvusArgs,
         n: usize,
         video: bool,
         seed: u64,
         index: &IndexParams,
         tag: &str,
-    ) -> Result<Pair, CliError> {
+    ) -> Result<Pair, BenchError> {
         let dir = tempfile::tempdir()
-            .map_err(|e| CliError::Other(format!("temporary directory: {e}")))?;
-        let svc = Arc::new(crate::data::open(dir.path())?);
+            .map_err(|e| BenchError::Other(format!("temporary directory: {e}")))?;
+        let svc = Arc::new(h.open(dir.path())?);
         let schema = Schema::builtin("bddx")?;
         let emb = svc.create_with("emb", schema.clone(), &BackendSpec::Embedded)?;
         let mil = svc.create_with("mil", schema.clone(), &args.spec(tag)?)?;
@@ -132,12 +102,12 @@ impl Pair {
         })
     }
 
-    fn get(&self, name: &str) -> Result<Arc<dyn Backend>, CliError> {
+    fn get(&self, name: &str) -> Result<Arc<dyn Backend>, BenchError> {
         Ok(self.svc.backend(name)?)
     }
 }
 
-fn queries(n: usize, seed: u64, video: bool, k: usize) -> Result<Vec<Query>, CliError> {
+fn queries(n: usize, seed: u64, video: bool, k: usize) -> Result<Vec<Query>, BenchError> {
     let schema = Schema::builtin("bddx")?;
     Synth::new(SynthConfig {
         n,
@@ -149,7 +119,7 @@ fn queries(n: usize, seed: u64, video: bool, k: usize) -> Result<Vec<Query>, Cli
     .collect()
 }
 
-fn top_ids(c: &dyn Backend, qs: &[Query]) -> Result<(Vec<Vec<String>>, Vec<f64>), CliError> {
+fn top_ids(c: &dyn Backend, qs: &[Query]) -> Result<(Vec<Vec<String>>, Vec<f64>), BenchError> {
     let mut ids = Vec::with_capacity(qs.len());
     let mut ms = Vec::with_capacity(qs.len());
     for q in qs {
@@ -194,9 +164,9 @@ pub struct RecallPlan<'a> {
     pub report: Option<&'a std::path::Path>,
 }
 
-pub fn recall(args: &MilvusArgs, p: RecallPlan<'_>) -> Result<(), CliError> {
+pub fn recall(h: &dyn Harness, args: &MilvusArgs, p: RecallPlan<'_>) -> Result<(), BenchError> {
     let load_before = load_average();
-    let pair = Pair::build(args, p.n, p.video, p.seed, &p.index, "recall")?;
+    let pair = Pair::build(h, args, p.n, p.video, p.seed, &p.index, "recall")?;
     let (emb, mil) = (pair.get("emb")?, pair.get("mil")?);
     let qs = queries(p.queries, p.seed + 1, p.video, p.k)?;
     let exact: Vec<Query> = qs
@@ -279,18 +249,18 @@ fn finish(
     path: Option<&std::path::Path>,
     report: &Value,
     human: impl FnOnce() -> String,
-) -> Result<(), CliError> {
+) -> Result<(), BenchError> {
     if let Some(p) = path {
         let bytes =
-            serde_json::to_vec_pretty(report).map_err(|e| CliError::Other(e.to_string()))?;
-        std::fs::write(p, bytes).map_err(|e| CliError::io(p, e))?;
+            serde_json::to_vec_pretty(report).map_err(|e| BenchError::Other(e.to_string()))?;
+        std::fs::write(p, bytes).map_err(|e| BenchError::io(p, e))?;
     }
     emit(json, report, human);
     Ok(())
 }
 
 /// Remove the bench's Milvus collections (the alias and its generations).
-fn drop_milvus(pair: &Pair) -> Result<(), CliError> {
+fn drop_milvus(pair: &Pair) -> Result<(), BenchError> {
     let info = pair.get("mil")?.info()?;
     let (url, alias) = match &info.backend {
         safeauto_collection::BackendInfo::Milvus(m) => (m.url.clone(), m.collection.clone()),
@@ -299,7 +269,7 @@ fn drop_milvus(pair: &Pair) -> Result<(), CliError> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
-        .map_err(|e| CliError::Other(e.to_string()))?;
+        .map_err(|e| BenchError::Other(e.to_string()))?;
     rt.block_on(async move {
         let c = safeauto_milvus::MilvusClient::connect(&url, Default::default()).await?;
         c.drop_alias(&alias).await?;
@@ -310,13 +280,14 @@ fn drop_milvus(pair: &Pair) -> Result<(), CliError> {
         }
         Ok::<(), safeauto_milvus::MilvusError>(())
     })
-    .map_err(|e| CliError::Other(format!("dropping the bench collections: {e}")))
+    .map_err(|e| BenchError::Other(format!("dropping the bench collections: {e}")))
 }
 
 /// `bench http --backend milvus`: REST top-k QPS and latency on both collections at each
 /// concurrency.
 #[allow(clippy::too_many_arguments)]
 pub async fn http(
+    h: Arc<dyn Harness>,
     args: &MilvusArgs,
     n: usize,
     levels: &[usize],
@@ -326,37 +297,30 @@ pub async fn http(
     exact: bool,
     seed: u64,
     json: bool,
-) -> Result<(), CliError> {
+) -> Result<(), BenchError> {
     let load_before = load_average();
     let a = args.clone();
+    let h2 = h.clone();
     let pair = tokio::task::spawn_blocking(move || {
-        Pair::build(&a, n, video, seed, &IndexParams::default(), "http")
+        Pair::build(&*h2, &a, n, video, seed, &IndexParams::default(), "http")
     })
     .await
-    .map_err(|e| CliError::Other(e.to_string()))??;
-    let running = crate::http::start(
-        pair.svc.clone(),
-        "127.0.0.1:0"
-            .parse()
-            .map_err(|e| CliError::Other(format!("{e}")))?,
-        ServerConfig {
-            max_body: 256 << 20,
-            ..ServerConfig::default()
-        },
-    )
-    .await
-    .map_err(|e| CliError::Other(format!("bind: {e}")))?;
-    let bodies = super::bench::query_bodies(seed, video, k, exact);
+    .map_err(|e| BenchError::Other(e.to_string()))??;
+    let running = h
+        .serve(pair.svc.clone(), 256 << 20)
+        .await
+        .map_err(|e| BenchError::Other(format!("bind: {e}")))?;
+    let bodies = query_bodies(seed, video, k, exact);
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(64)
         .timeout(Duration::from_secs(60))
         .build()
-        .map_err(|e| CliError::Other(e.to_string()))?;
+        .map_err(|e| BenchError::Other(e.to_string()))?;
     let mut out = serde_json::Map::new();
     for (name, coll) in [("embedded", "emb"), ("milvus", "mil")] {
         let url = format!("{}/v1/collections/{coll}/query", running.base_url());
         // Warm-up: the first query of a collection loads what it needs.
-        super::bench::post(
+        post(
             &client,
             &url,
             bodies[0].clone().into_bytes(),
@@ -365,7 +329,7 @@ pub async fn http(
         .await?;
         let mut results = Vec::new();
         for &c in levels {
-            results.push(super::bench::level(&client, &url, &bodies, requests, c).await?);
+            results.push(level(&client, &url, &bodies, requests, c).await?);
         }
         out.insert(name.into(), json!(results));
     }
@@ -392,5 +356,5 @@ pub async fn http(
     emit(json, &report, human);
     tokio::task::spawn_blocking(move || drop_milvus(&pair))
         .await
-        .map_err(|e| CliError::Other(e.to_string()))?
+        .map_err(|e| BenchError::Other(e.to_string()))?
 }

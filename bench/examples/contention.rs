@@ -1,4 +1,4 @@
-//! `cargo run --release -p safeauto-index --features bench --example contention -- --n 100000 --rounds 3 --python PY --json`
+//! `cargo run --release -p safeauto-bench --example contention -- --n 100000 --rounds 3 --python PY --json`
 //!
 //! `bench::contention`: our build and hnswlib's, each quiet and while `--load-threads` threads
 //! query a first build, in alternating (ABBA) rounds so that the drift of a shared machine's
@@ -6,8 +6,8 @@
 //! Flags: --source lowrank|clusters --n --dim --queries --rounds --load-threads --load-ef --m
 //! --ef-construction --threads --quantization none|i8|f16 --seed --work DIR --python PY --json
 
-use safeauto_index::bench::{self, ContentionOptions};
-use safeauto_index::synth::{Clusters, ClustersConfig, LowRank};
+use safeauto_bench::ann::{self as bench, ContentionOptions};
+use safeauto_datagen::vectors::{Clusters, ClustersConfig, LowRank};
 use safeauto_index::{IndexParams, Quantization};
 use std::path::PathBuf;
 

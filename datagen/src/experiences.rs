@@ -28,7 +28,7 @@ use serde_json::{json, Value};
 use safeauto_storage::experience::{validate, ExperienceDraft};
 use safeauto_storage::{Experience, FieldError, Schema};
 
-use crate::data::bddx::scenario_text;
+use safeauto_storage::schema::scenario_text;
 
 /// The generator's seeded random stream: `rand`'s Xoshiro256++ (a fixed algorithm, so a seed
 /// gives the same data on every platform and `rand` version), with the draws the generator uses.

@@ -1,10 +1,9 @@
 //! Runs `benches/peers/ann_peers.py` (hnswlib and FAISS HNSW, when the given Python has them) on
 //! the same vectors, queries and ground truth, and reads back its JSON.
 
-use crate::error::IndexError;
-use crate::format::bytes_of;
-use crate::params::IndexParams;
-use crate::topk::Hit;
+use super::AnnError;
+use safeauto_index::Hit;
+use safeauto_index::IndexParams;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -63,8 +62,8 @@ impl PeerResults {
     }
 }
 
-fn write(path: &Path, bytes: &[u8]) -> Result<(), IndexError> {
-    std::fs::write(path, bytes).map_err(|e| IndexError::io(path, e))
+fn write(path: &Path, bytes: &[u8]) -> Result<(), AnnError> {
+    std::fs::write(path, bytes).map_err(|e| AnnError::io(path, e))
 }
 
 /// What the peers run on, and how.
@@ -91,7 +90,7 @@ pub fn run(
     script: &Path,
     work_dir: &Path,
     input: &PeerInput,
-) -> Result<PeerResults, IndexError> {
+) -> Result<PeerResults, AnnError> {
     let PeerInput {
         vectors,
         queries,
@@ -104,19 +103,19 @@ pub fn run(
         load_ef,
         skip,
     } = *input;
-    write(&work_dir.join("base.f32"), bytes_of(vectors))?;
-    write(&work_dir.join("queries.f32"), bytes_of(queries))?;
+    write(&work_dir.join("base.f32"), bytemuck::cast_slice(vectors))?;
+    write(&work_dir.join("queries.f32"), bytemuck::cast_slice(queries))?;
     let gt: Vec<u32> = truth
         .iter()
         .flat_map(|t| t.iter().take(k).map(|h| h.row))
         .collect();
     if gt.len() != truth.len() * k {
-        return Err(IndexError::invalid(
+        return Err(AnnError::invalid(
             "truth",
             "fewer than k ground-truth hits per query",
         ));
     }
-    write(&work_dir.join("gt.u32"), bytes_of(&gt))?;
+    write(&work_dir.join("gt.u32"), bytemuck::cast_slice(&gt))?;
     let out_path = work_dir.join("peers.json");
     let ef: Vec<String> = ef_sweep.iter().map(|e| e.to_string()).collect();
     let status = std::process::Command::new(python)
@@ -133,11 +132,11 @@ pub fn run(
         .arg("--out")
         .arg(&out_path)
         .status()
-        .map_err(|e| IndexError::Bench {
+        .map_err(|e| AnnError::Bench {
             detail: format!("cannot run {}: {e}", python.display()),
         })?;
     if !status.success() {
-        return Err(IndexError::Bench {
+        return Err(AnnError::Bench {
             detail: format!(
                 "{} {} exited with {status}",
                 python.display(),
@@ -145,8 +144,8 @@ pub fn run(
             ),
         });
     }
-    let bytes = std::fs::read(&out_path).map_err(|e| IndexError::io(&out_path, e))?;
-    serde_json::from_slice(&bytes).map_err(|e| IndexError::Bench {
+    let bytes = std::fs::read(&out_path).map_err(|e| AnnError::io(&out_path, e))?;
+    serde_json::from_slice(&bytes).map_err(|e| AnnError::Bench {
         detail: format!("{}: {e}", out_path.display()),
     })
 }

@@ -29,8 +29,10 @@ use safeauto_collection::{Query, Service};
 use safeauto_storage::experience::parse_experience;
 use safeauto_storage::{Experience, Schema};
 
-use super::bench::percentile;
-use super::{emit, CliError, Progress};
+use crate::common::percentile;
+use crate::error::BenchError;
+use crate::harness::Harness;
+use crate::output::{emit, Progress};
 
 const COLLECTION: &str = "crash";
 
@@ -131,7 +133,7 @@ struct Workload {
 
 impl Workload {
     /// One experience as sent (JSON) and as the store must keep it.
-    fn experience(&mut self, id: String) -> Result<(Value, Experience), CliError> {
+    fn experience(&mut self, id: String) -> Result<(Value, Experience), BenchError> {
         self.version += 1;
         let speed: f32 = self.rng.random_range(0.0..30.0);
         let control: Vec<f32> = (0..28)
@@ -156,7 +158,7 @@ impl Workload {
         Ok((v, e))
     }
 
-    fn new_batch(&mut self, max: usize) -> Result<Vec<(Value, Experience)>, CliError> {
+    fn new_batch(&mut self, max: usize) -> Result<Vec<(Value, Experience)>, BenchError> {
         let n = self.rng.random_range(1..=max);
         (0..n)
             .map(|_| {
@@ -167,7 +169,7 @@ impl Workload {
             .collect()
     }
 
-    fn overwrite_batch(&mut self, max: usize) -> Result<Vec<(Value, Experience)>, CliError> {
+    fn overwrite_batch(&mut self, max: usize) -> Result<Vec<(Value, Experience)>, BenchError> {
         let ids: Vec<String> = self.model.keys().cloned().collect();
         let n = self.rng.random_range(1..=max).min(ids.len());
         let pick: Vec<String> = ids.choose_multiple(&mut self.rng, n).cloned().collect();
@@ -197,7 +199,7 @@ fn spawn(
     exe: &Path,
     data: &Path,
     compact_rows: usize,
-) -> Result<(Child, String, Duration), CliError> {
+) -> Result<(Child, String, Duration), BenchError> {
     let t0 = Instant::now();
     let mut child = Command::new(exe)
         .arg("serve")
@@ -209,11 +211,11 @@ fn spawn(
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
-        .map_err(|e| CliError::io(exe, e))?;
+        .map_err(|e| BenchError::io(exe, e))?;
     let stdout = child
         .stdout
         .take()
-        .ok_or_else(|| CliError::Other("child has no stdout".into()))?;
+        .ok_or_else(|| BenchError::Other("child has no stdout".into()))?;
     let (tx, rx) = mpsc::channel();
     std::thread::spawn(move || {
         for line in BufReader::new(stdout).lines().map_while(Result::ok) {
@@ -227,7 +229,7 @@ fn spawn(
         Err(_) => {
             let _ = child.kill();
             let status = child.wait().ok();
-            Err(CliError::Other(format!(
+            Err(BenchError::Other(format!(
                 "serve did not start listening (exit status {status:?})"
             )))
         }
@@ -241,11 +243,11 @@ fn drive(
     base: &str,
     phase: Phase,
     killed: &AtomicBool,
-) -> Result<Option<Pending>, CliError> {
+) -> Result<Option<Pending>, BenchError> {
     let http = reqwest::blocking::Client::builder()
         .timeout(Duration::from_secs(120))
         .build()
-        .map_err(|e| CliError::Other(format!("http client: {e}")))?;
+        .map_err(|e| BenchError::Other(format!("http client: {e}")))?;
     let coll = format!("{base}/v1/collections/{COLLECTION}");
     let mut step = 0u64;
     loop {
@@ -354,13 +356,14 @@ fn logs_on_disk(dir: &Path) -> usize {
 /// takes what is on disk (so a fault is counted once). False when the collection did not open
 /// (the campaign cannot go on).
 fn verify(
+    h: &dyn Harness,
     data: &Path,
     w: &mut Workload,
     t: &mut Totals,
     pending: Option<Pending>,
-) -> Result<bool, CliError> {
+) -> Result<bool, BenchError> {
     let t0 = Instant::now();
-    let svc = crate::data::open(data)?;
+    let svc = h.open(data)?;
     t.reopen_ms.push(t0.elapsed().as_secs_f64() * 1e3);
     let c = match svc.collection(COLLECTION) {
         Ok(c) => c,
@@ -435,12 +438,12 @@ fn stats(v: &[f64]) -> Value {
     json!({"mean": mean, "p50": percentile(&s, 50.0), "max": s.last().copied().unwrap_or(f64::NAN)})
 }
 
-pub fn run(a: CrashArgs) -> Result<(), CliError> {
-    let exe = std::env::current_exe().map_err(|e| CliError::Other(format!("own binary: {e}")))?;
-    let tmp = tempfile::tempdir().map_err(|e| CliError::Other(format!("temp dir: {e}")))?;
+pub fn run(h: &dyn Harness, a: CrashArgs) -> Result<(), BenchError> {
+    let exe = std::env::current_exe().map_err(|e| BenchError::Other(format!("own binary: {e}")))?;
+    let tmp = tempfile::tempdir().map_err(|e| BenchError::Other(format!("temp dir: {e}")))?;
     let data = a.data.clone().unwrap_or_else(|| tmp.path().join("data"));
     {
-        let svc: Service = crate::data::open(&data)?;
+        let svc: Service = h.open(&data)?;
         svc.create(COLLECTION, Schema::builtin("bddx")?)?;
     }
     let mut w = Workload {
@@ -474,7 +477,7 @@ pub fn run(a: CrashArgs) -> Result<(), CliError> {
         if logs_on_disk(&data.join("collections").join(COLLECTION)) >= 2 {
             t.kills_mid_compaction += 1;
         }
-        let opened = verify(&data, &mut w, &mut t, pending?)?;
+        let opened = verify(h, &data, &mut w, &mut t, pending?)?;
         bar.inc(1);
         if !opened {
             break;
@@ -536,7 +539,7 @@ pub fn run(a: CrashArgs) -> Result<(), CliError> {
         )
     });
     if t.lost + t.corrupted + t.half_visible + t.unopenable + t.index_errors > 0 {
-        return Err(CliError::Damaged(
+        return Err(BenchError::Damaged(
             "the crash campaign found lost, corrupted or half-visible writes".into(),
         ));
     }

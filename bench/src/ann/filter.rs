@@ -3,10 +3,11 @@
 //! [`Index::search`] (the plan it picks), by the filtered graph walk forced, and by the exact scan
 //! of the allowed rows (the ground truth and the fallback the plan must not be slower than).
 
-use crate::error::IndexError;
-use crate::filter::RowFilter;
-use crate::index::{Index, Plan};
-use crate::topk::Hit;
+use super::AnnError;
+use safeauto_index::Hit;
+use safeauto_index::IndexError;
+use safeauto_index::RowFilter;
+use safeauto_index::{Index, Plan};
 use serde::Serialize;
 use std::time::Instant;
 
@@ -80,7 +81,7 @@ pub struct FilterReport {
 pub fn random_filter(n: usize, selectivity: f64, seed: u64) -> RowFilter {
     let keep = ((selectivity * n as f64).round() as usize).clamp(1.min(n), n);
     let mut f = RowFilter::none(n);
-    let mut rng = crate::synth::rng(seed);
+    let mut rng = safeauto_datagen::vectors::rng(seed);
     for r in rand::seq::index::sample(&mut rng, n, keep) {
         f.allow(r as u32);
     }
@@ -103,7 +104,7 @@ fn run_path(
     truth: &[Vec<Hit>],
     f: &RowFilter,
     mut answer: impl FnMut(&[f32]) -> Result<Vec<Hit>, IndexError>,
-) -> Result<(PathStats, bool), IndexError> {
+) -> Result<(PathStats, bool), AnnError> {
     let mut lat = Vec::with_capacity(truth.len());
     let mut got = Vec::with_capacity(truth.len());
     for q in queries.chunks_exact(dim) {
@@ -139,10 +140,10 @@ pub fn filter(
     idx: &Index,
     queries: &[f32],
     opts: &FilterOptions,
-) -> Result<FilterReport, IndexError> {
+) -> Result<FilterReport, AnnError> {
     let (n, dim, k) = (idx.len(), idx.dim(), opts.k);
     if queries.is_empty() || !queries.len().is_multiple_of(dim) {
-        return Err(IndexError::invalid(
+        return Err(AnnError::invalid(
             "queries",
             "empty or not a multiple of dim",
         ));
@@ -151,7 +152,7 @@ pub fn filter(
     let mut points = Vec::new();
     for (i, &s) in opts.selectivities.iter().enumerate() {
         if !(s > 0.0 && s <= 1.0) {
-            return Err(IndexError::invalid(
+            return Err(AnnError::invalid(
                 "selectivities",
                 format!("{s} is not in (0, 1]"),
             ));

@@ -9,10 +9,9 @@
 //! voluntary switches and in wall time growing faster than CPU time.
 
 use super::load;
+use super::AnnError;
 use super::{process_cpu_seconds, Switches};
-use crate::error::IndexError;
-use crate::format::bytes_of;
-use crate::params::IndexParams;
+use safeauto_index::IndexParams;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -109,7 +108,7 @@ fn ours(
     opts: &ContentionOptions,
     round: usize,
     loaded: bool,
-) -> Result<BuildSample, IndexError> {
+) -> Result<BuildSample, AnnError> {
     let Input {
         vectors,
         queries,
@@ -129,7 +128,7 @@ fn ours(
         opts.k,
         opts.load_ef,
         threads,
-        || crate::build(path, vectors, dim, &ids, params, &mut |_| {}),
+        || safeauto_index::build(path, vectors, dim, &ids, params, &mut |_| {}),
     )?;
     let built = built?;
     let sw = Switches::now().since(sw0);
@@ -151,7 +150,7 @@ fn peer(
     dim: usize,
     params: &IndexParams,
     round: usize,
-) -> Result<Vec<BuildSample>, IndexError> {
+) -> Result<Vec<BuildSample>, AnnError> {
     let out = opts.work_dir.join(format!("peer-builds-{round}.json"));
     let status = std::process::Command::new(python)
         .arg(&opts.peer_script)
@@ -166,16 +165,16 @@ fn peer(
         .arg("--out")
         .arg(&out)
         .status()
-        .map_err(|e| IndexError::Bench {
+        .map_err(|e| AnnError::Bench {
             detail: format!("cannot run {}: {e}", python.display()),
         })?;
     if !status.success() {
-        return Err(IndexError::Bench {
+        return Err(AnnError::Bench {
             detail: format!("peer script (--build-only) exited with {status}"),
         });
     }
-    let bytes = std::fs::read(&out).map_err(|e| IndexError::io(&out, e))?;
-    let mut b: PeerBuilds = serde_json::from_slice(&bytes).map_err(|e| IndexError::Bench {
+    let bytes = std::fs::read(&out).map_err(|e| AnnError::io(&out, e))?;
+    let mut b: PeerBuilds = serde_json::from_slice(&bytes).map_err(|e| AnnError::Bench {
         detail: format!("{}: {e}", out.display()),
     })?;
     for s in &mut b.builds {
@@ -227,26 +226,26 @@ pub fn contention(
     dim: usize,
     params: &IndexParams,
     opts: &ContentionOptions,
-) -> Result<ContentionReport, IndexError> {
+) -> Result<ContentionReport, AnnError> {
     if dim == 0 || vectors.is_empty() || queries.is_empty() || !queries.len().is_multiple_of(dim) {
-        return Err(IndexError::invalid(
+        return Err(AnnError::invalid(
             "queries",
             "empty or not a multiple of dim",
         ));
     }
-    std::fs::create_dir_all(&opts.work_dir).map_err(|e| IndexError::io(&opts.work_dir, e))?;
+    std::fs::create_dir_all(&opts.work_dir).map_err(|e| AnnError::io(&opts.work_dir, e))?;
     let n = vectors.len() / dim;
     // The load's index, and the peer script's inputs.
     let served = opts.work_dir.join("contention-served.sai");
     let ids: Vec<String> = (0..n).map(|i| i.to_string()).collect();
-    crate::build(&served, vectors, dim, &ids, params, &mut |_| {})?;
+    safeauto_index::build(&served, vectors, dim, &ids, params, &mut |_| {})?;
     drop(ids);
     for (name, bytes) in [
-        ("base.f32", bytes_of(vectors)),
-        ("queries.f32", bytes_of(queries)),
+        ("base.f32", bytemuck::cast_slice(vectors)),
+        ("queries.f32", bytemuck::cast_slice(queries)),
     ] {
         let p = opts.work_dir.join(name);
-        std::fs::write(&p, bytes).map_err(|e| IndexError::io(&p, e))?;
+        std::fs::write(&p, bytes).map_err(|e| AnnError::io(&p, e))?;
     }
     let rebuilt = opts.work_dir.join("contention-rebuilt.sai");
     let inp = Input {

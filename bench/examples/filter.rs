@@ -1,4 +1,4 @@
-//! `cargo run --release -p safeauto-index --features bench --example filter -- --n 100000 --json`
+//! `cargo run --release -p safeauto-bench --example filter -- --n 100000 --json`
 //!
 //! Builds an index over seeded synthetic unit vectors (`--source lowrank|clusters`), then
 //! `bench::filter`: for filters keeping 50%, 10%, 1% and 0.1% of the rows (seeded random
@@ -7,8 +7,8 @@
 //! Flags: --source --n --dim --queries --k --ef --m --ef-construction --threads
 //! --selectivities 0.5,0.1,0.01,0.001 --seed --work DIR --json
 
-use safeauto_index::bench::{self, FilterOptions};
-use safeauto_index::synth::{Clusters, ClustersConfig, LowRank};
+use safeauto_bench::ann::{self as bench, FilterOptions};
+use safeauto_datagen::vectors::{Clusters, ClustersConfig, LowRank};
 use safeauto_index::{build, Index, IndexParams};
 use std::path::PathBuf;
 

@@ -1,5 +1,5 @@
-//! Benchmark harness: library functions returning serialisable reports, so the CLI
-//! (`safeauto-db bench recall`) and `examples/recall.rs` print the same numbers.
+//! The ANN harness over the index crate: library functions returning serialisable reports, so
+//! the CLI (`safeauto-db bench recall`) and `examples/recall.rs` print the same numbers.
 //!
 //! [`recall()`] builds an index in a work directory, measures recall@k against exact ground truth
 //! for an `ef` sweep (QPS, p50/p99, one search thread), open/verify time, cold vs warm first-query
@@ -16,20 +16,52 @@ pub mod filter;
 pub mod load;
 pub mod peers;
 pub mod plot;
-/// The data generators, here too so bench callers find everything under one path.
-pub use crate::synth;
 
 pub use contention::{contention, ContentionOptions, ContentionReport};
 pub use filter::{filter, FilterOptions, FilterPoint, FilterReport};
 
-use crate::error::IndexError;
-use crate::index::Index;
-use crate::kernel::Isa;
-use crate::params::{IndexParams, Quantization};
-use crate::topk::Hit;
+use safeauto_index::kernel::Isa;
+use safeauto_index::{Hit, Index, IndexError, IndexParams, Quantization};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+/// What the harness fails with: the index's own errors, its files, its inputs, and the helpers
+/// it runs (peer script, plot).
+#[derive(Debug, thiserror::Error)]
+pub enum AnnError {
+    #[error(transparent)]
+    Index(#[from] IndexError),
+    /// An operating-system I/O call failed.
+    #[error("I/O error on {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Caller input to a bench function is inconsistent.
+    #[error("invalid input: {field}: {detail}")]
+    InvalidInput { field: &'static str, detail: String },
+    /// A bench helper (peer script, plot) failed.
+    #[error("bench: {detail}")]
+    Bench { detail: String },
+}
+
+impl AnnError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        AnnError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    pub(crate) fn invalid(field: &'static str, detail: impl Into<String>) -> Self {
+        AnnError::InvalidInput {
+            field,
+            detail: detail.into(),
+        }
+    }
+}
 
 /// One point of the ef sweep.
 #[derive(Debug, Clone, Serialize)]
@@ -144,7 +176,7 @@ pub struct RecallReport {
     pub k: usize,
     /// Instruction set of the distance kernels on this machine.
     pub kernel: Isa,
-    pub build: crate::BuildReport,
+    pub build: safeauto_index::BuildReport,
     /// CPU seconds of the build (all its threads).
     pub build_cpu_seconds: f64,
     /// Context switches during the build (voluntary ones include one per 100 ms of the
@@ -333,10 +365,10 @@ pub fn recall(
     dim: usize,
     params: &IndexParams,
     opts: &RecallOptions,
-    progress: &mut dyn FnMut(crate::BuildProgress),
-) -> Result<RecallReport, IndexError> {
+    progress: &mut dyn FnMut(safeauto_index::BuildProgress),
+) -> Result<RecallReport, AnnError> {
     if dim == 0 || !queries.len().is_multiple_of(dim) || queries.is_empty() {
-        return Err(IndexError::invalid(
+        return Err(AnnError::invalid(
             "queries",
             "empty or not a multiple of dim",
         ));
@@ -344,11 +376,11 @@ pub fn recall(
     let n = vectors.len() / dim;
     let nq = queries.len() / dim;
     let k = opts.k;
-    std::fs::create_dir_all(&opts.work_dir).map_err(|e| IndexError::io(&opts.work_dir, e))?;
+    std::fs::create_dir_all(&opts.work_dir).map_err(|e| AnnError::io(&opts.work_dir, e))?;
     let path = opts.work_dir.join("bench.sai");
     let ids: Vec<String> = (0..n).map(|i| i.to_string()).collect();
     let (cpu0, sw0) = (process_cpu_seconds(), Switches::now());
-    let build = crate::build(&path, vectors, dim, &ids, params, progress)?;
+    let build = safeauto_index::build(&path, vectors, dim, &ids, params, progress)?;
     let build_cpu_seconds = process_cpu_seconds() - cpu0;
     let build_switches = Switches::now().since(sw0);
     drop(ids);
@@ -451,7 +483,7 @@ pub fn recall(
             k,
             opts.load_ef,
             opts.load_threads,
-            || crate::build(&again, vectors, dim, &ids, params, &mut |_| {}),
+            || safeauto_index::build(&again, vectors, dim, &ids, params, &mut |_| {}),
         )?;
         let rebuilt = rebuilt?;
         let build_cpu_seconds = process_cpu_seconds() - cpu0 - load.cpu_seconds;
@@ -503,7 +535,7 @@ pub fn recall(
         dim,
         queries: nq,
         k,
-        kernel: crate::kernel::isa(),
+        kernel: safeauto_index::kernel::isa(),
         build,
         build_cpu_seconds,
         build_switches,
@@ -540,7 +572,7 @@ fn quant_scan(
     k: usize,
     truth: &[Vec<Hit>],
     quantization: Quantization,
-) -> Result<QuantScan, IndexError> {
+) -> Result<QuantScan, AnnError> {
     let (mut f, mut q) = (Vec::new(), Vec::new());
     for qv in queries.chunks_exact(dim).take(20) {
         let t = Instant::now();
@@ -568,7 +600,7 @@ fn quant_scan(
 }
 
 fn build_ratios(
-    ours: &crate::BuildReport,
+    ours: &safeauto_index::BuildReport,
     ours_cpu: f64,
     loaded: Option<&LoadedBuild>,
     peers: &peers::PeerResults,
