@@ -4,8 +4,10 @@ use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {
+    /// The service refused or failed an operation (create, upsert, query, index build...).
     #[error(transparent)]
     Collection(#[from] safeauto_collection::CollectionError),
+    /// A file or directory the run reads or writes.
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,
@@ -15,11 +17,12 @@ pub enum BenchError {
     /// A flag or input file the run cannot use.
     #[error("{0}")]
     Input(String),
-    #[error("{0}")]
-    Other(String),
     /// The crash campaign found a lost or altered write; the report was printed.
     #[error("{0}")]
     Damaged(String),
+    /// Anything else a run can fail with: a helper process, the runtime, the server, the peer.
+    #[error("{0}")]
+    Other(String),
 }
 
 impl BenchError {

@@ -17,6 +17,7 @@ pub mod harness;
 pub mod http;
 pub mod milvus;
 pub mod output;
+pub mod pdce;
 pub mod recall;
 pub mod snapshot;
 

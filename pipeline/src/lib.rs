@@ -10,7 +10,6 @@ pub mod format;
 pub mod mllm;
 pub mod parser;
 pub mod pdce;
-pub mod pdce_experiment;
 pub mod policy;
 pub mod prompt;
 pub mod verify;

@@ -15,8 +15,8 @@ use rand_distr::StandardNormal;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::{signal_metrics, SignalMetrics};
-use crate::pdce::{loss_batch, sigma_at, DigitVocab};
+use safeauto_pipeline::eval::{signal_metrics, SignalMetrics};
+use safeauto_pipeline::pdce::{loss_batch, sigma_at, DigitVocab};
 
 const DOT: u32 = 10;
 const VOCAB: usize = 11;
@@ -32,13 +32,13 @@ const DIGITS: DigitVocab = DigitVocab {
 #[derive(Debug, thiserror::Error)]
 pub enum ExperimentError {
     #[error(transparent)]
-    Dataset(#[from] crate::dataset::DatasetError),
+    Dataset(#[from] safeauto_pipeline::dataset::DatasetError),
     #[error("{0}")]
     Empty(String),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
-    Pdce(#[from] crate::pdce::PdceError),
+    Pdce(#[from] safeauto_pipeline::pdce::PdceError),
     #[error("plot {file}: {detail}")]
     Plot { file: String, detail: String },
 }
@@ -54,7 +54,7 @@ pub struct Row {
 
 /// Reads a bddx-real JSONL file into experiment rows.
 pub fn load_rows(path: &Path) -> Result<Vec<Row>, ExperimentError> {
-    Ok(crate::dataset::load_bddx(path)?
+    Ok(safeauto_pipeline::dataset::load_bddx(path)?
         .into_iter()
         .map(|r| {
             let mut control = [0f32; INPUT];
@@ -144,7 +144,7 @@ pub struct ExperimentReport {
 }
 
 fn tokens(speed: f32) -> [u32; STEPS] {
-    let s = crate::format::number(f64::from(speed.clamp(0.0, 99.999)), 2, 3);
+    let s = safeauto_pipeline::format::number(f64::from(speed.clamp(0.0, 99.999)), 2, 3);
     let mut t = [0u32; STEPS];
     for (k, c) in s.bytes().take(STEPS).enumerate() {
         t[k] = if c == b'.' { DOT } else { u32::from(c - b'0') };

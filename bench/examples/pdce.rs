@@ -1,11 +1,11 @@
 //! PDCE vs CE on bddx-real, next to the kinematic baseline.
 //!
-//! `cargo run --release -p safeauto-pipeline --example pdce -- [--json] [--plot out.svg]
+//! `cargo run --release -p safeauto-bench --example pdce -- [--json] [--plot out.svg]
 //!  [--epochs N] [--seed S] [--paper-weights] [--data DIR]`
 
 use std::path::PathBuf;
 
-use safeauto_pipeline::pdce_experiment::{load_rows, plot_distribution, run, ExperimentConfig};
+use safeauto_bench::pdce::{load_rows, plot_distribution, run, ExperimentConfig};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
