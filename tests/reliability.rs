@@ -8,6 +8,7 @@ use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Command, Stdio};
 
+use safeauto_testing::Tmpfs;
 use serde_json::{json, Value};
 
 fn bin() -> Command {
@@ -122,38 +123,16 @@ fn a_second_serve_on_the_same_data_directory_is_refused() {
     assert!(stderr.contains("in use by another process"), "{stderr}");
 }
 
-/// A tmpfs mounted for the test's lifetime (needs root).
-struct Tmpfs(tempfile::TempDir);
-
-impl Drop for Tmpfs {
-    fn drop(&mut self) {
-        let _ = Command::new("umount").arg(self.0.path()).status();
-    }
-}
-
-fn tmpfs(bytes: u64) -> Result<Tmpfs, String> {
-    let dir = tempfile::tempdir().map_err(|e| e.to_string())?;
-    let out = Command::new("mount")
-        .args(["-t", "tmpfs", "-o", &format!("size={bytes}"), "tmpfs"])
-        .arg(dir.path())
-        .output()
-        .map_err(|e| format!("cannot run mount: {e}"))?;
-    if !out.status.success() {
-        return Err(String::from_utf8_lossy(&out.stderr).trim().to_string());
-    }
-    Ok(Tmpfs(dir))
-}
-
 #[tokio::test]
 async fn a_full_disk_answers_507_without_server_paths_and_recovers() {
-    let fs_ = match tmpfs(3 << 20) {
+    let fs_ = match Tmpfs::mount(3 << 20) {
         Ok(t) => t,
         Err(why) => {
             println!("skipped: cannot mount a tmpfs to fill ({why})");
             return;
         }
     };
-    let root = fs_.0.path().to_path_buf();
+    let root = fs_.path().to_path_buf();
     let s = common::TestServer::start(&root).await;
     let (st, _) = common::post(
         &s.url("/v1/collections"),

@@ -12,16 +12,7 @@ fn schemas() -> PathBuf {
 }
 
 fn shared() -> Option<PathBuf> {
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/bddx-real");
-    if p.join("train_predicates.csv").exists() && p.join("dev.jsonl").exists() {
-        Some(p)
-    } else {
-        println!(
-            "skipping: {} is absent (a user's clone has no shared data)",
-            p.display()
-        );
-        None
-    }
+    safeauto_testing::shared_data("bddx-real", &["train_predicates.csv", "dev.jsonl"])
 }
 
 fn load(rules: &str, worlds: &str, weights: Option<&str>) -> Engine {

@@ -8,13 +8,7 @@ use safeauto_pipeline::parser::classifier::{train, TrainConfig};
 use safeauto_pipeline::parser::{ActionClassifier, ActionParser};
 
 fn data_dir() -> Option<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/bddx-real");
-    if dir.join("train.jsonl").exists() && dir.join("dev.jsonl").exists() {
-        Some(dir)
-    } else {
-        println!("skipped: {} not found", dir.display());
-        None
-    }
+    safeauto_testing::shared_data("bddx-real", &["train.jsonl", "dev.jsonl"])
 }
 
 fn rows(dir: &Path, file: &str) -> Vec<ParserRow> {

@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 
 use common::{batch, expected, make, rows, schema, video_batch};
 use safeauto_storage::{Collection, Database, StoreError};
+use safeauto_testing::Tmpfs;
 
 /// Every path under `dir`, recursively.
 fn walk(dir: &Path) -> Vec<PathBuf> {
@@ -145,38 +146,6 @@ fn leftovers_of_interrupted_work_are_removed_at_open() {
     }
     assert_eq!(rows(&c), expected(2, 2, &[]));
     scenario.teardown();
-}
-
-/// A tmpfs mounted for the test's lifetime.
-struct Tmpfs(tempfile::TempDir);
-
-impl Tmpfs {
-    fn mount(bytes: u64) -> Result<Tmpfs, String> {
-        let dir = tempfile::tempdir().map_err(|e| e.to_string())?;
-        let out = std::process::Command::new("mount")
-            .args(["-t", "tmpfs", "-o", &format!("size={bytes}"), "tmpfs"])
-            .arg(dir.path())
-            .output()
-            .map_err(|e| format!("cannot run mount: {e}"))?;
-        if !out.status.success() {
-            return Err(format!(
-                "mount -t tmpfs failed: {}",
-                String::from_utf8_lossy(&out.stderr).trim()
-            ));
-        }
-        Ok(Tmpfs(dir))
-    }
-    fn path(&self) -> &Path {
-        self.0.path()
-    }
-}
-
-impl Drop for Tmpfs {
-    fn drop(&mut self) {
-        let _ = std::process::Command::new("umount")
-            .arg(self.0.path())
-            .status();
-    }
 }
 
 #[test]

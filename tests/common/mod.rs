@@ -1,13 +1,22 @@
-//! Shared helpers for the end-to-end tests: an in-process server on a loopback port.
+//! Helpers of the end-to-end tests that need this package: an in-process server on a loopback
+//! port, the binary under test, bddx rows. The generic ones come from `safeauto-testing`.
 
 #![allow(dead_code)]
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use safeauto_collection::Service;
 use safeauto_db::http::{RunningServer, ServerConfig};
 use serde_json::{json, Value};
+
+// Each test file uses some of these.
+#[allow(unused_imports)]
+pub use safeauto_testing::workspace_root as repo;
+#[allow(unused_imports)]
+pub use safeauto_testing::{
+    assert_error, bddx_files, delete, get, post, post_raw, put, wait_job_at,
+};
 
 pub struct TestServer {
     pub base: String,
@@ -52,28 +61,6 @@ impl TestServer {
     }
 }
 
-pub async fn post(url: &str, body: &Value) -> (u16, Value) {
-    let r = reqwest::Client::new()
-        .post(url)
-        .json(body)
-        .send()
-        .await
-        .expect("send");
-    let status = r.status().as_u16();
-    (status, r.json().await.unwrap_or(Value::Null))
-}
-
-pub async fn put(url: &str, body: &Value) -> (u16, Value) {
-    let r = reqwest::Client::new()
-        .put(url)
-        .json(body)
-        .send()
-        .await
-        .expect("send");
-    let status = r.status().as_u16();
-    (status, r.json().await.unwrap_or(Value::Null))
-}
-
 /// Creates collection `bx` (schema bddx) and ingests `data`, which must be accepted.
 pub async fn bx_with(s: &TestServer, data: &[Value]) {
     post(
@@ -89,34 +76,6 @@ pub async fn bx_with(s: &TestServer, data: &[Value]) {
     assert_eq!(st, 200, "{r}");
 }
 
-pub async fn post_raw(url: &str, body: Vec<u8>, content_type: &str) -> (u16, Value) {
-    let r = reqwest::Client::new()
-        .post(url)
-        .header("content-type", content_type)
-        .body(body)
-        .send()
-        .await
-        .expect("send");
-    let status = r.status().as_u16();
-    (status, r.json().await.unwrap_or(Value::Null))
-}
-
-pub async fn get(url: &str) -> (u16, Value) {
-    let r = reqwest::get(url).await.expect("send");
-    let status = r.status().as_u16();
-    (status, r.json().await.unwrap_or(Value::Null))
-}
-
-pub async fn delete(url: &str) -> (u16, Value) {
-    let r = reqwest::Client::new()
-        .delete(url)
-        .send()
-        .await
-        .expect("send");
-    let status = r.status().as_u16();
-    (status, r.json().await.unwrap_or(Value::Null))
-}
-
 /// A valid bddx experience: control ramps from `speed`, payload carries a video id.
 pub fn exp(id: &str, speed: f64, preds: &[&str], video_id: &str) -> Value {
     let control: Vec<f64> = (0..28).map(|i| speed + 0.1 * i as f64).collect();
@@ -124,71 +83,12 @@ pub fn exp(id: &str, speed: f64, preds: &[&str], video_id: &str) -> Value {
            "payload": {"video_id": video_id, "action": format!("action {id}")}})
 }
 
-/// Assert an error envelope with this status, code and field.
-pub fn assert_error(resp: &(u16, Value), status: u16, code: &str, field: Option<&str>) {
-    assert_eq!(resp.0, status, "status of {}", resp.1);
-    assert_eq!(resp.1["error"]["code"], code, "code of {}", resp.1);
-    if let Some(f) = field {
-        assert_eq!(resp.1["error"]["field"], f, "field of {}", resp.1);
-    }
-    assert!(resp.1["error"]["message"]
-        .as_str()
-        .is_some_and(|m| !m.is_empty()));
-}
-
-/// Poll a job URL until the job leaves `running`.
-pub async fn wait_job_at(url: &str) -> Value {
-    for _ in 0..1200 {
-        let (st, j) = get(url).await;
-        assert_eq!(st, 200, "{j}");
-        if j["state"] != "running" {
-            return j;
-        }
-        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-    }
-    panic!("job at {url} did not finish");
-}
-
 /// The binary under test.
 pub const BIN: &str = env!("CARGO_BIN_EXE_safeauto-db");
 
-pub fn repo() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
-/// The full bddx-real data if this checkout sits next to `shared/`, else the committed excerpt.
-pub fn bddx_files() -> (PathBuf, PathBuf, bool) {
-    let full = repo().join("../shared/data/bddx-real");
-    if full.join("train.jsonl").exists() {
-        (full.join("train.jsonl"), full.join("dev.jsonl"), true)
-    } else {
-        eprintln!("note: ../shared/data/bddx-real is absent; using the committed excerpt instead");
-        let ex = repo().join("examples/data");
-        (
-            ex.join("bddx-real-excerpt-train.jsonl"),
-            ex.join("bddx-real-excerpt-dev.jsonl"),
-            false,
-        )
-    }
-}
-
 /// Run the binary with `args`, assert success, and parse its stdout as JSON.
 pub fn run_json(args: &[&str]) -> Value {
-    let out = std::process::Command::new(BIN)
-        .args(args)
-        .output()
-        .expect("run binary");
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!(
-            "{args:?}: not JSON ({e}): {}",
-            String::from_utf8_lossy(&out.stdout)
-        )
-    })
+    safeauto_testing::run_json(BIN, args)
 }
 
 /// `safeauto-db import bddx-real FILE --collection bx` into the data directory `data`; the report.
@@ -208,28 +108,7 @@ pub fn import_bddx(data: &str, file: &Path) -> Value {
 /// Spawn the binary's `serve` on a loopback port of its choosing with `extra` flags, and return
 /// the child and the base URL (`http://127.0.0.1:PORT`) from the line it prints once listening.
 pub fn spawn_serve(data: &Path, extra: &[&str]) -> (std::process::Child, String) {
-    use std::io::{BufRead, BufReader};
-    use std::process::{Command, Stdio};
-    let mut child = Command::new(BIN)
-        .args(["serve", "--addr", "127.0.0.1:0"])
-        .args(extra)
-        .arg("--data")
-        .arg(data)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn server");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut line = String::new();
-    BufReader::new(stdout)
-        .read_line(&mut line)
-        .expect("read listening line");
-    let base = line
-        .trim()
-        .strip_prefix("listening on ")
-        .expect("listening line")
-        .to_string();
-    (child, base)
+    safeauto_testing::spawn_serve(BIN, data, extra)
 }
 
 /// One filter of each condition kind (match, match.any, range, predicate, has_id, array fields,

@@ -16,16 +16,11 @@ pub const PREDICATES: usize = 20;
 
 /// The server given by `SAFEAUTO_MILVUS_URL`, or `None` (after saying why) when unset.
 pub fn server_url(test: &str) -> Option<String> {
-    match std::env::var("SAFEAUTO_MILVUS_URL") {
-        Ok(u) if !u.is_empty() => Some(u),
-        _ => {
-            eprintln!(
-                "skipping {test}: SAFEAUTO_MILVUS_URL is not set \
-                 (start a server with milvus/scripts/milvus-server.sh run -- cargo test ...)"
-            );
-            None
-        }
-    }
+    safeauto_testing::env_or_skip(
+        "SAFEAUTO_MILVUS_URL",
+        test,
+        "start a server with milvus/scripts/milvus-server.sh run -- cargo test ...",
+    )
 }
 
 /// A client reading at `Session` consistency: it sees its own writes without waiting a server
