@@ -200,9 +200,10 @@ fn has_f16c() -> bool {
 mod simd {
     use std::arch::x86_64::*;
 
+    /// Safe to call from the AVX2 kernels below: they enable the same features.
     #[target_feature(enable = "avx2,fma")]
     #[inline]
-    unsafe fn hsum256(v: __m256) -> f32 {
+    fn hsum256(v: __m256) -> f32 {
         let x = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
         let x = _mm_add_ps(x, _mm_movehl_ps(x, x));
         let x = _mm_add_ss(x, _mm_shuffle_ps::<1>(x, x));
@@ -217,7 +218,7 @@ mod simd {
         let (pa, pb) = (a.as_ptr(), b.as_ptr());
         let mut s = [_mm256_setzero_ps(); 4];
         let mut i = 0;
-        // SAFETY (all pointer reads below): every index read is < n <= both lengths.
+        // SAFETY: all pointer reads below: every index read is < n <= both lengths.
         unsafe {
             while i + 32 <= n {
                 for (j, acc) in s.iter_mut().enumerate() {
@@ -255,7 +256,7 @@ mod simd {
         let (pa, pb) = (a.as_ptr(), b.as_ptr());
         let mut s = [_mm512_setzero_ps(); 4];
         let mut i = 0;
-        // SAFETY (all pointer reads below): every index read is < n <= both lengths; the masked
+        // SAFETY: all pointer reads below: every index read is < n <= both lengths; the masked
         // load reads only lanes below n.
         unsafe {
             while i + 64 <= n {
@@ -298,7 +299,7 @@ mod simd {
         let mut a = [_mm512_setzero_ps(); 4];
         let mut b = [_mm512_setzero_ps(); 4];
         let mut i = 0;
-        // SAFETY (all pointer reads below): every index read is < n <= every length; the masked
+        // SAFETY: all pointer reads below: every index read is < n <= every length; the masked
         // loads read only lanes below n.
         unsafe {
             while i + 32 <= n {
@@ -339,7 +340,7 @@ mod simd {
         let flip = _mm512_set1_epi8(i8::MIN);
         let mut s = [_mm512_setzero_si512(); 2];
         let mut i = 0;
-        // SAFETY (all pointer reads below): every index read is < n <= both lengths; the masked
+        // SAFETY: all pointer reads below: every index read is < n <= both lengths; the masked
         // loads read only lanes below n (masked-off b lanes are 0, so they add nothing).
         unsafe {
             while i + 128 <= n {
@@ -372,7 +373,7 @@ mod simd {
         let (pa, pb) = (a.as_ptr(), b.as_ptr());
         let mut s = [_mm256_setzero_si256(); 2];
         let mut i = 0;
-        // SAFETY (all pointer reads below): every index read is < n <= both lengths.
+        // SAFETY: all pointer reads below: every index read is < n <= both lengths.
         unsafe {
             while i + 32 <= n {
                 for (j, acc) in s.iter_mut().enumerate() {
@@ -405,7 +406,7 @@ mod simd {
         let (pa, pb) = (a.as_ptr(), b.as_ptr());
         let mut s = [_mm512_setzero_ps(); 2];
         let mut i = 0;
-        // SAFETY (all pointer reads below): every index read is < n <= both lengths.
+        // SAFETY: all pointer reads below: every index read is < n <= both lengths.
         unsafe {
             while i + 32 <= n {
                 for (j, acc) in s.iter_mut().enumerate() {
@@ -438,7 +439,7 @@ mod simd {
         let (pa, pb) = (a.as_ptr(), b.as_ptr());
         let mut s = [_mm256_setzero_ps(); 2];
         let mut i = 0;
-        // SAFETY (all pointer reads below): every index read is < n <= both lengths.
+        // SAFETY: all pointer reads below: every index read is < n <= both lengths.
         unsafe {
             while i + 16 <= n {
                 for (j, acc) in s.iter_mut().enumerate() {
