@@ -50,6 +50,8 @@ pub enum CliError {
     Damaged(String),
     #[error(transparent)]
     Bench(#[from] safeauto_bench::BenchError),
+    #[error(transparent)]
+    File(#[from] crate::data::files::FileError),
 }
 
 impl CliError {

@@ -4,6 +4,7 @@
 pub mod bddx;
 pub mod columnar;
 pub mod drivelm;
+pub mod files;
 
 use std::path::Path;
 use std::sync::Arc;
