@@ -58,7 +58,7 @@ struct Args {
     /// Neighbours the policy reads (and is trained with).
     #[arg(long)]
     k: Option<usize>,
-    /// Neighbours of the retrieval policy (the README's `eval drive` runs use 2).
+    /// Neighbours of the retrieval policy (the `eval drive` runs in docs/results.md use 2).
     #[arg(long, default_value_t = 2)]
     retrieval_k: usize,
     #[arg(long)]
@@ -714,7 +714,7 @@ mod tests {
     /// chosen on cross-fitted train predictions: the combined re-prompt removes every hard-rule
     /// violation and keeps more right answers than adopting the MAP world. (It does not always
     /// keep all of them: a right answer whose label breaks a hard rule must be overruled, and
-    /// the improved rules' soft part moves some; the README's dev table counts both.)
+    /// the improved rules' soft part moves some; docs/results.md's dev table counts both.)
     #[tokio::test]
     async fn combined_reprompt_removes_violations_and_beats_the_map_world_on_the_excerpt() {
         let args = Args::parse_from(["policy_bddx", "--excerpt", "--json", "--ensemble", "1"]);

@@ -35,7 +35,7 @@
 //! half-way in Milvus is rolled back from its before image, or reported in doubt (503) with the
 //! ids it touched when the rollback cannot be trusted; re-sending it is idempotent (upsert by id).
 //!
-//! See README.md's scale-out section for running against a cluster and sizing it.
+//! See docs/scale-out.md for running against a cluster and sizing it.
 
 mod bridge;
 mod generations;
