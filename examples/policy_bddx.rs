@@ -44,7 +44,7 @@ use safeauto_pipeline::{
     ActionVerifier, CombineConfig, DriveConfig, Mllm, PolicyConfig, PolicyExample, RetrievalPolicy,
 };
 use safeauto_storage::experience::parse_experience;
-use safeauto_storage::{Experience, Schema};
+use safeauto_storage::{Experience, Schema, ValidBatch};
 
 #[derive(Parser, Debug)]
 #[command(about = "Learned policy vs baselines on bddx-real dev, before/after the MLN")]
@@ -405,7 +405,7 @@ async fn dev_table(args: &Args) -> Result<Table, Error> {
             parse_experience(&item, &format!("train line {}", i + 1), collection.schema())
         })
         .collect::<Result<Vec<Experience>, _>>()?;
-    collection.upsert(experiences)?;
+    collection.upsert(ValidBatch::check(collection.schema(), experiences)?)?;
     let retriever = CollectionRetriever {
         collection,
         reader: std::sync::Arc::new(Bddx),

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use common::*;
 use safeauto_datagen::experiences::{Synth, SynthConfig};
 use safeauto_storage::experience::parse_experience;
+use safeauto_storage::ValidBatch;
 use serde_json::{json, Value};
 
 fn synth(n: usize, seed: u64, prefix: &str) -> Vec<Value> {
@@ -191,7 +192,8 @@ fn rebuilding_under_concurrent_queries_never_fails_a_query() {
         .unwrap();
     let schema = coll.schema().clone();
     let parse = |v: &Value| parse_experience(v, "", &schema).unwrap();
-    coll.upsert(synth(800, 5, "e").iter().map(parse).collect())
+    let rows = synth(800, 5, "e").iter().map(parse).collect();
+    coll.upsert(ValidBatch::check(&schema, rows).unwrap())
         .unwrap();
     let params = safeauto_index::IndexParams {
         m: 8,

@@ -17,7 +17,7 @@ use safeauto_collection::search::filter::{Bounds, Cond, Group, PayloadKey};
 use safeauto_collection::search::payload_index::{PayloadIndexKind, PayloadIndexSpec};
 use safeauto_collection::{CollectionError, Filter, Query};
 use safeauto_index::{Plan, RowFilter};
-use safeauto_storage::Schema;
+use safeauto_storage::{Schema, ValidBatch};
 
 use safeauto_datagen::experiences::{Synth, SynthConfig};
 
@@ -168,13 +168,16 @@ pub fn run(h: &dyn Harness, a: BenchFilterArgs) -> Result<(), BenchError> {
             p.insert("bucket".into(), json!(b));
         }
         buckets.insert(row.id.clone(), b);
-        batch.push(row.to_experience(&schema)?);
+        batch.push(row.to_draft());
         if batch.len() == 2000 {
             bar.inc(batch.len() as u64);
-            coll.upsert(std::mem::take(&mut batch))?;
+            coll.upsert(ValidBatch::from_drafts(
+                std::mem::take(&mut batch),
+                &schema,
+            )?)?;
         }
     }
-    coll.upsert(batch)?;
+    coll.upsert(ValidBatch::from_drafts(batch, &schema)?)?;
     bar.finish();
     let load_s = t_load.elapsed().as_secs_f64();
     // The scan below times queries, not a compaction finishing beside them.

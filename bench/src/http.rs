@@ -9,7 +9,7 @@ use serde_json::{json, Value};
 
 use safeauto_collection::Service;
 use safeauto_datagen::experiences::{Synth, SynthConfig};
-use safeauto_storage::Schema;
+use safeauto_storage::{Schema, ValidBatch};
 
 use crate::common::{level, percentile, post, query_bodies};
 use crate::error::BenchError;
@@ -59,13 +59,16 @@ impl Server {
             video,
             id_prefix: "b".into(),
         }) {
-            batch.push(row.to_experience(coll.schema())?);
+            batch.push(row.to_draft());
             if batch.len() == 2000 {
                 bar.inc(batch.len() as u64);
-                coll.upsert(std::mem::take(&mut batch))?;
+                coll.upsert(ValidBatch::from_drafts(
+                    std::mem::take(&mut batch),
+                    coll.schema(),
+                )?)?;
             }
         }
-        coll.upsert(batch)?;
+        coll.upsert(ValidBatch::from_drafts(batch, coll.schema())?)?;
         bar.finish();
         Ok(())
     }

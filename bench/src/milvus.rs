@@ -11,7 +11,7 @@ use serde_json::{json, Value};
 
 use safeauto_collection::{Backend, BackendSpec, Query, Service};
 use safeauto_index::IndexParams;
-use safeauto_storage::Schema;
+use safeauto_storage::{Schema, ValidBatch};
 
 use safeauto_datagen::experiences::{Synth, SynthConfig};
 
@@ -75,13 +75,16 @@ impl Pair {
                     video,
                     id_prefix: "b".into(),
                 }) {
-                    batch.push(row.to_experience(&schema)?);
+                    batch.push(row.to_draft());
                     if batch.len() == 2000 {
                         bar.inc(batch.len() as u64);
-                        c.upsert(std::mem::take(&mut batch))?;
+                        c.upsert(ValidBatch::from_drafts(
+                            std::mem::take(&mut batch),
+                            &schema,
+                        )?)?;
                     }
                 }
-                c.upsert(batch)?;
+                c.upsert(ValidBatch::from_drafts(batch, &schema)?)?;
                 Ok(())
             })?;
             bar.finish();

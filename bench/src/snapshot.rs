@@ -8,7 +8,7 @@ use std::time::Instant;
 use clap::Args;
 use serde_json::json;
 
-use safeauto_storage::Schema;
+use safeauto_storage::{Schema, ValidBatch};
 
 use safeauto_datagen::experiences::{Synth, SynthConfig};
 
@@ -95,14 +95,17 @@ pub fn run(h: &dyn Harness, a: BenchSnapshotArgs) -> Result<(), BenchError> {
         video,
         id_prefix: "s".into(),
     }) {
-        batch.push(row.to_experience(coll.schema())?);
+        batch.push(row.to_draft());
         if batch.len() == 2000 {
             bar.inc(batch.len() as u64);
-            coll.upsert(std::mem::take(&mut batch))?;
+            coll.upsert(ValidBatch::from_drafts(
+                std::mem::take(&mut batch),
+                coll.schema(),
+            )?)?;
         }
     }
     bar.inc(batch.len() as u64);
-    coll.upsert(batch)?;
+    coll.upsert(ValidBatch::from_drafts(batch, coll.schema())?)?;
     bar.finish();
     let stats = coll.store().stats();
     let src = coll.store().dir().to_path_buf();

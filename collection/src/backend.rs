@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use safeauto_index::{BuildProgress, IndexParams};
-use safeauto_storage::{CollectionStats, Experience, Schema};
+use safeauto_storage::{CollectionStats, Experience, Schema, ValidBatch};
 
 pub use crate::backend_types::{BackendInfo, BackendSpec, IndexOutcome};
 use crate::conventions::PayloadConventions;
@@ -25,7 +25,7 @@ pub trait Backend: Send + Sync {
     fn schema(&self) -> &Arc<Schema>;
     fn conventions(&self) -> &dyn PayloadConventions;
     /// Store a validated batch, all or nothing; returns how many were written.
-    fn upsert(&self, batch: Vec<Experience>) -> Result<usize, CollectionError>;
+    fn upsert(&self, batch: ValidBatch) -> Result<usize, CollectionError>;
     fn get(&self, id: &str) -> Result<Experience, CollectionError>;
     /// Delete one experience; an id that is not there is an error.
     fn delete(&self, id: &str) -> Result<(), CollectionError>;
@@ -97,7 +97,7 @@ impl Backend for Collection {
     fn conventions(&self) -> &dyn PayloadConventions {
         Collection::conventions(self)
     }
-    fn upsert(&self, batch: Vec<Experience>) -> Result<usize, CollectionError> {
+    fn upsert(&self, batch: ValidBatch) -> Result<usize, CollectionError> {
         Collection::upsert(self, batch)
     }
     fn get(&self, id: &str) -> Result<Experience, CollectionError> {

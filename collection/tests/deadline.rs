@@ -4,8 +4,12 @@ use std::time::{Duration, Instant};
 
 use safeauto_collection::{Query, SearchError, Service};
 use safeauto_storage::experience::parse_experience;
-use safeauto_storage::{Experience, Schema};
+use safeauto_storage::{Experience, Schema, ValidBatch};
 use serde_json::json;
+
+fn valid(rows: Vec<Experience>) -> ValidBatch {
+    ValidBatch::check(&Schema::builtin("bddx").unwrap(), rows).unwrap()
+}
 
 fn exp(id: &str, speed: f64, schema: &Schema) -> Experience {
     let control: Vec<f64> = (0..28).map(|i| speed + (i as f64 * 0.3).sin()).collect();
@@ -23,11 +27,11 @@ fn a_batch_past_its_deadline_stops_between_queries() {
     let schema = Schema::builtin("bddx").unwrap();
     let svc = Service::open(dir.path()).unwrap();
     let c = svc.create("bx", schema.clone()).unwrap();
-    c.upsert(
+    c.upsert(valid(
         (0..50)
             .map(|i| exp(&format!("r{i}"), i as f64, &schema))
             .collect(),
-    )
+    ))
     .unwrap();
     let q = Query::like(&exp("q", 3.0, &schema), &schema, 3);
     let qs = vec![q; 20];

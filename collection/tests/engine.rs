@@ -5,11 +5,15 @@ use std::sync::atomic::AtomicBool;
 
 use safeauto_collection::{Answered, Filter, Query, Service, TrainRequest};
 use safeauto_storage::experience::{validate, ExperienceDraft};
-use safeauto_storage::{Experience, Schema};
+use safeauto_storage::{Experience, Schema, ValidBatch};
 use serde_json::json;
 
 fn schema() -> Schema {
     Schema::builtin("bddx").unwrap()
+}
+
+fn valid(rows: Vec<Experience>) -> ValidBatch {
+    ValidBatch::check(&schema(), rows).unwrap()
 }
 
 /// A bddx experience whose control history wiggles around `speed` (close speeds, close
@@ -46,12 +50,12 @@ fn filters_apply_to_the_scan() {
     let dir = tempfile::tempdir().unwrap();
     let svc = Service::open(dir.path()).unwrap();
     let c = svc.create("bx", schema()).unwrap();
-    c.upsert(vec![
+    c.upsert(valid(vec![
         exp("a", 1.0, &["SolidRedLight", "HCSStop"], "v1"),
         exp("b", 1.1, &["HCSStop"], "v1"),
         exp("c", 9.0, &["HCSKeep"], "v2"),
         exp("d", 1.05, &["SolidRedLight", "HCSStop"], "v3"),
-    ])
+    ]))
     .unwrap();
     let probe = exp("q", 1.0, &["SolidRedLight", "HCSStop"], "none");
     let all = c.query(&query_like(&probe, 4)).unwrap();
@@ -98,14 +102,14 @@ fn the_unindexed_tail_merges_with_the_generation_and_deletes_are_tombstones() {
     let rows: Vec<Experience> = (0..300)
         .map(|i| exp(&format!("e{i}"), i as f32 * 0.05, &["HCSKeep"], "v"))
         .collect();
-    c.upsert(rows.clone()).unwrap();
+    c.upsert(valid(rows.clone())).unwrap();
     let summary = c
         .build_index(&safeauto_index::IndexParams::default(), &mut |_| {})
         .unwrap();
     assert_eq!(summary.rows, 300);
     // A row written after the build is found at once, by the scan of the tail.
     let fresh = exp("fresh", 100.0, &["HCSStop"], "w");
-    c.upsert(vec![fresh.clone()]).unwrap();
+    c.upsert(valid(vec![fresh.clone()])).unwrap();
     let r = c.query(&query_like(&fresh, 3)).unwrap();
     assert_eq!(r.answered, Answered::Index);
     assert_eq!(r.generation, Some(summary.generation));
@@ -113,7 +117,7 @@ fn the_unindexed_tail_merges_with_the_generation_and_deletes_are_tombstones() {
     assert_eq!(r.scanned, 1, "only the tail is scanned");
     // An indexed row that is deleted or overwritten never comes back from the graph.
     c.delete("e42").unwrap();
-    c.upsert(vec![exp("e43", 500.0, &["HCSStop"], "w")])
+    c.upsert(valid(vec![exp("e43", 500.0, &["HCSStop"], "w")]))
         .unwrap();
     let r = c.query(&query_like(&rows[42], 5)).unwrap();
     assert!(!ids(&r).contains(&"e42"));
@@ -145,7 +149,7 @@ fn switching_the_embedder_sets_the_generation_aside_until_the_next_build() {
             exp(&format!("e{i}"), (i % 20) as f32, preds, "v")
         })
         .collect();
-    c.upsert(rows.clone()).unwrap();
+    c.upsert(valid(rows.clone())).unwrap();
     c.build_index(&safeauto_index::IndexParams::default(), &mut |_| {})
         .unwrap();
     let req = TrainRequest {

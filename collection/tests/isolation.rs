@@ -10,11 +10,15 @@ use safeauto_collection::check::check;
 use safeauto_collection::{CollectionError, CollectionState, Query, Service};
 use safeauto_storage::check::Status;
 use safeauto_storage::experience::parse_experience;
-use safeauto_storage::{Experience, Schema};
+use safeauto_storage::{Experience, Schema, ValidBatch};
 use serde_json::json;
 
 fn schema() -> Schema {
     Schema::builtin("bddx").unwrap()
+}
+
+fn valid(rows: Vec<Experience>) -> ValidBatch {
+    ValidBatch::check(&schema(), rows).unwrap()
 }
 
 fn exp(id: &str, speed: f64) -> Experience {
@@ -38,9 +42,9 @@ fn two_collections(root: &Path) {
     let svc = Service::open(root).unwrap();
     for name in ["bad", "good"] {
         let c = svc.create(name, schema()).unwrap();
-        c.upsert(rows("a", 20)).unwrap();
+        c.upsert(valid(rows("a", 20))).unwrap();
         c.compact().unwrap();
-        c.upsert(rows("b", 5)).unwrap();
+        c.upsert(valid(rows("b", 5))).unwrap();
     }
 }
 
@@ -54,7 +58,7 @@ fn assert_isolated(root: &Path, file: &str) -> Service {
     let svc = Service::open(root).unwrap();
     let good = svc.collection("good").unwrap();
     assert_eq!(good.store().read().len(), 25);
-    good.upsert(vec![exp("a0", 1.5)]).unwrap();
+    good.upsert(valid(vec![exp("a0", 1.5)])).unwrap();
     let hits = good
         .query(&Query::like(&exp("q", 3.0), &schema(), 3))
         .unwrap();
@@ -144,7 +148,7 @@ fn check_reports_index_generations_and_models() {
     {
         let svc = Service::open(dir.path()).unwrap();
         let c = svc.create("bx", schema()).unwrap();
-        c.upsert(rows("a", 200)).unwrap();
+        c.upsert(valid(rows("a", 200))).unwrap();
         c.build_index(&safeauto_index::IndexParams::default(), &mut |_| {})
             .unwrap();
     }

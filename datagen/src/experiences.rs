@@ -385,11 +385,16 @@ impl SynthRow {
 
     /// The experience, validated against `schema` like any client's.
     pub fn to_experience(&self, schema: &Schema) -> Result<Experience, FieldError> {
+        validate(self.to_draft(), "", schema)
+    }
+
+    /// The experience as a client would send it, not validated yet.
+    pub fn to_draft(&self) -> ExperienceDraft {
         let mut vectors = vec![("control".to_string(), Some(self.control.clone()))];
         if let Some(video) = &self.video {
             vectors.push(("video".to_string(), Some(video.clone())));
         }
-        let draft = ExperienceDraft {
+        ExperienceDraft {
             id: Some(self.id.clone()),
             vectors,
             predicates: Some(self.predicates.iter().map(|p| p.to_string()).collect()),
@@ -398,8 +403,7 @@ impl SynthRow {
             payload: self.payload.as_object().cloned(),
             payload_text: None,
             unknown: vec![],
-        };
-        validate(draft, "", schema)
+        }
     }
 }
 

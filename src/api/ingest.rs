@@ -15,10 +15,8 @@ use bytes::{Bytes, BytesMut};
 use serde::de::{DeserializeSeed, IgnoredAny, MapAccess, SeqAccess, Visitor};
 use serde::Deserializer;
 
-use safeauto_storage::experience::{
-    draft_tracked, validate, DecodeError, DraftSeed, ExperienceDraft,
-};
-use safeauto_storage::{Experience, FieldError, Schema};
+use safeauto_storage::experience::{draft_tracked, DecodeError, DraftSeed, ExperienceDraft};
+use safeauto_storage::{FieldError, Schema, ValidBatch};
 
 use super::decode;
 use crate::data::columnar;
@@ -96,7 +94,7 @@ impl<'de> Visitor<'de> for ItemsSeed<'_> {
 pub fn validate_batch(
     drafts: Vec<ExperienceDraft>,
     schema: &Schema,
-) -> Result<Vec<Experience>, FieldError> {
+) -> Result<ValidBatch, FieldError> {
     validate_batch_at(drafts, schema, 0)
 }
 
@@ -106,37 +104,11 @@ pub fn validate_batch_at(
     drafts: Vec<ExperienceDraft>,
     schema: &Schema,
     first: usize,
-) -> Result<Vec<Experience>, FieldError> {
+) -> Result<ValidBatch, FieldError> {
     if drafts.len() > MAX_BATCH {
         return Err(too_large(drafts.len()));
     }
-    let batch: Vec<Experience> = drafts
-        .into_iter()
-        .enumerate()
-        .map(|(i, d)| validate(d, &format!("experiences[{}]", first + i), schema))
-        .collect::<Result<_, _>>()?;
-    reject_duplicate_ids(&batch, first)?;
-    Ok(batch)
-}
-
-/// One id twice in a batch is refused: with last-wins, a batch of 2 would store 1 and the
-/// client would never learn which of its two experiences it lost.
-fn reject_duplicate_ids(batch: &[Experience], first: usize) -> Result<(), FieldError> {
-    let mut seen = std::collections::HashMap::with_capacity(batch.len());
-    for (i, e) in batch.iter().enumerate() {
-        let i = first + i;
-        if let Some(first) = seen.insert(e.id.as_str(), i) {
-            return Err(FieldError::new(
-                "duplicate_id",
-                format!("experiences[{i}].id"),
-                format!(
-                    "id {:?} is at experiences[{first}] and experiences[{i}]; an id may appear once per batch",
-                    e.id
-                ),
-            ));
-        }
-    }
-    Ok(())
+    ValidBatch::from_drafts_at(drafts, schema, first)
 }
 
 /// How an ingest body is encoded.
@@ -166,7 +138,7 @@ pub struct Reader {
     cutter: Option<fast::Cutter>,
     /// Every stretch cut so far, in order, for a tracked reading.
     cut: Vec<Bytes>,
-    parsed: Vec<mpsc::Receiver<Option<Vec<Experience>>>>,
+    parsed: Vec<mpsc::Receiver<Option<ValidBatch>>>,
     failed: Arc<AtomicBool>,
     stretch_bytes: usize,
 }
@@ -200,7 +172,7 @@ impl Reader {
     }
 
     /// The body has ended: the validated batch, all or nothing.
-    pub fn finish(mut self) -> Result<Vec<Experience>, FieldError> {
+    pub fn finish(mut self) -> Result<ValidBatch, FieldError> {
         if self.format == BodyFormat::Arrow {
             return from_arrow(&self.buf, &self.schema);
         }
@@ -256,39 +228,36 @@ impl Reader {
     }
 
     /// The rows of every stretch, once all are read; `None` unless every row is valid. A
-    /// duplicate id is refused here as in the tracked path (it needs every row valid).
-    fn gather(&mut self) -> Option<Result<Vec<Experience>, FieldError>> {
-        let mut batch = Vec::new();
+    /// duplicate id across stretches is refused here as in the tracked path (it needs every row
+    /// valid); one within a stretch leaves it to the tracked reading, which refuses it the same.
+    fn gather(&mut self) -> Option<Result<ValidBatch, FieldError>> {
+        let mut parts = Vec::with_capacity(self.parsed.len());
         let mut whole = true;
         // Every stretch is waited for, so no read is still running when the tracked one starts.
         for rx in self.parsed.drain(..) {
             match rx.recv().ok().flatten() {
-                Some(rows) if whole => batch.extend(rows),
+                Some(rows) if whole => parts.push(rows),
                 _ => whole = false,
             }
         }
-        if !whole || batch.len() > MAX_BATCH {
+        if !whole || parts.iter().map(ValidBatch::len).sum::<usize>() > MAX_BATCH {
             return None;
         }
-        Some(reject_duplicate_ids(&batch, 0).map(|()| batch))
+        Some(ValidBatch::concat(parts))
     }
 }
 
 /// A whole JSON ingest body, read as the server reads one that arrives in a single piece.
-pub fn from_json(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, FieldError> {
+pub fn from_json(bytes: &[u8], schema: &Schema) -> Result<ValidBatch, FieldError> {
     read_whole(bytes, BodyFormat::Json, schema)
 }
 
 /// A whole NDJSON ingest body, read as the server reads one that arrives in a single piece.
-pub fn from_ndjson(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, FieldError> {
+pub fn from_ndjson(bytes: &[u8], schema: &Schema) -> Result<ValidBatch, FieldError> {
     read_whole(bytes, BodyFormat::Ndjson, schema)
 }
 
-fn read_whole(
-    bytes: &[u8],
-    format: BodyFormat,
-    schema: &Schema,
-) -> Result<Vec<Experience>, FieldError> {
+fn read_whole(bytes: &[u8], format: BodyFormat, schema: &Schema) -> Result<ValidBatch, FieldError> {
     let mut r = Reader::new(Arc::new(schema.clone()), format, bytes.len());
     r.push(bytes);
     r.finish()
@@ -304,7 +273,7 @@ impl Drop for Reader {
 
 /// A JSON ingest body read with the path tracked: the reference for what is accepted, and what
 /// names the field of an error.
-fn from_json_tracked(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, FieldError> {
+fn from_json_tracked(bytes: &[u8], schema: &Schema) -> Result<ValidBatch, FieldError> {
     let body = decode::object_seed(IngestSeed(schema), bytes)?;
     if let Some(k) = body.unknown.first() {
         return Err(FieldError::new("unknown_field", k.clone(), "unknown field"));
@@ -316,7 +285,7 @@ fn from_json_tracked(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, F
 }
 
 /// An NDJSON body read line by line with the path tracked.
-fn from_ndjson_tracked(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, FieldError> {
+fn from_ndjson_tracked(bytes: &[u8], schema: &Schema) -> Result<ValidBatch, FieldError> {
     let text = std::str::from_utf8(bytes)
         .map_err(|e| FieldError::new("malformed_json", "$", format!("body is not UTF-8: {e}")))?;
     let mut drafts = Vec::new();
@@ -350,7 +319,7 @@ fn too_large(n: usize) -> FieldError {
 
 /// An Arrow IPC stream ingest body: every record batch of the stream, decoded into drafts
 /// (rows numbered across batches), then validated as one batch.
-pub fn from_arrow(bytes: &[u8], schema: &Schema) -> Result<Vec<Experience>, FieldError> {
+pub fn from_arrow(bytes: &[u8], schema: &Schema) -> Result<ValidBatch, FieldError> {
     let malformed = |e: arrow_schema::ArrowError| {
         FieldError::new(
             "malformed_arrow",
@@ -415,7 +384,7 @@ mod tests {
         rng: &mut Xoshiro256PlusPlus,
         max_piece: usize,
         stretch: usize,
-    ) -> Result<Vec<Experience>, FieldError> {
+    ) -> Result<ValidBatch, FieldError> {
         let mut r = Reader::new(Arc::new(schema()), format, 0);
         r.stretch_bytes = stretch;
         let mut rest = body;
@@ -427,22 +396,19 @@ mod tests {
         r.finish()
     }
 
-    fn json_in_pieces(
-        body: &[u8],
-        rng: &mut Xoshiro256PlusPlus,
-    ) -> Result<Vec<Experience>, FieldError> {
+    fn json_in_pieces(body: &[u8], rng: &mut Xoshiro256PlusPlus) -> Result<ValidBatch, FieldError> {
         read(body, BodyFormat::Json, rng, 4096, 2048)
     }
 
     fn ndjson_in_pieces(
         body: &[u8],
         rng: &mut Xoshiro256PlusPlus,
-    ) -> Result<Vec<Experience>, FieldError> {
+    ) -> Result<ValidBatch, FieldError> {
         read(body, BodyFormat::Ndjson, rng, 4096, 2048)
     }
 
     /// Both bodies of `rows` give what the tracked path gives, bit for bit.
-    fn same_as_tracked(rows: &[Value]) -> Result<Vec<Experience>, FieldError> {
+    fn same_as_tracked(rows: &[Value]) -> Result<ValidBatch, FieldError> {
         let s = schema();
         let rng = &mut Xoshiro256PlusPlus::seed_from_u64(rows.len() as u64);
         let (j, nd) = (json_body(rows), ndjson_body(rows));
@@ -451,7 +417,7 @@ mod tests {
         assert_eq!(from_json(&j, &s), got, "in one piece as in many");
         assert_eq!(ndjson_in_pieces(&nd, rng), from_ndjson_tracked(&nd, &s));
         // The two formats agree but for where a message says the error is (line and column).
-        let named = |r: Result<Vec<Experience>, FieldError>| r.map_err(|e| (e.code, e.field));
+        let named = |r: Result<ValidBatch, FieldError>| r.map_err(|e| (e.code, e.field));
         assert_eq!(named(ndjson_in_pieces(&nd, rng)), named(got.clone()));
         got
     }

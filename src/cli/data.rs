@@ -12,7 +12,7 @@ use safeauto_collection::milvus::ReadConsistency;
 use safeauto_collection::{
     BackendSpec, CollectionError, Filter, MilvusSpec, PayloadConventions, Query, Service,
 };
-use safeauto_storage::{Experience, Schema, StoreError};
+use safeauto_storage::{Schema, StoreError, ValidBatch};
 
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
 use crate::api;
@@ -139,19 +139,14 @@ fn ingest_values(
 ) -> Result<usize, CliError> {
     let coll = svc.backend(collection)?;
     let schema = coll.schema();
-    let exps: Vec<Experience> = items
-        .iter()
-        .enumerate()
-        .map(|(i, v)| {
-            safeauto_storage::experience::parse_experience(v, &format!("experiences[{i}]"), schema)
-        })
-        .collect::<Result<_, _>>()
+    let drafts = items.iter().enumerate().map(|(i, v)| {
+        safeauto_storage::experience::draft_value(v, &format!("experiences[{i}]"), schema)
+    });
+    let exps = ValidBatch::from_read_drafts(drafts, schema, 0)
         .map_err(|e| CliError::Input(format!("nothing written: {e}")))?;
     let bar = Progress::new(exps.len() as u64, label);
     let mut n = 0;
-    let mut it = exps.into_iter().peekable();
-    while it.peek().is_some() {
-        let chunk: Vec<Experience> = it.by_ref().take(batch.max(1)).collect();
+    for chunk in exps.into_chunks(batch) {
         let len = chunk.len() as u64;
         n += coll.upsert(chunk)?;
         bar.inc(len);
@@ -387,13 +382,16 @@ pub fn synth(a: SynthArgs) -> Result<(), CliError> {
     let mut batch = Vec::with_capacity(2000);
     let mut n = 0;
     for row in rows() {
-        batch.push(row.to_experience(c.schema())?);
+        batch.push(row.to_draft());
         if batch.len() == 2000 {
             bar.inc(batch.len() as u64);
-            n += c.upsert(std::mem::take(&mut batch))?;
+            n += c.upsert(ValidBatch::from_drafts(
+                std::mem::take(&mut batch),
+                c.schema(),
+            )?)?;
         }
     }
-    n += c.upsert(batch)?;
+    n += c.upsert(ValidBatch::from_drafts(batch, c.schema())?)?;
     bar.finish();
     let report = serde_json::json!({"ingested": n, "collection": coll});
     emit(a.json.json, &report, || {

@@ -10,7 +10,7 @@ use serde_json::{json, Value};
 
 use safeauto_collection::{CollectionError, Payload, PayloadConventions, Query, Service};
 use safeauto_drive::{CollectionRetriever, LabelledSituation, Situation};
-use safeauto_storage::Schema;
+use safeauto_storage::{Schema, ValidBatch};
 
 use super::demo_ml::DemoQuery;
 use super::{emit, CliError, JsonFlag, Progress};
@@ -121,17 +121,18 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
     // 1. Synthetic experiences with video.
     let synth_coll = svc.create("synth", schema.clone())?;
     let bar = Progress::new(a.n as u64, "ingest synth");
-    let rows = Synth::new(SynthConfig {
+    let drafts = Synth::new(SynthConfig {
         n: a.n,
         seed: a.seed,
         video: true,
         id_prefix: "synth".into(),
     })
-    .map(|r| r.to_experience(&schema))
-    .collect::<Result<Vec<_>, _>>()?;
-    for chunk in rows.chunks(1000) {
-        synth_coll.upsert(chunk.to_vec())?;
-        bar.inc(chunk.len() as u64);
+    .map(|r| r.to_draft())
+    .collect();
+    for chunk in ValidBatch::from_drafts(drafts, &schema)?.into_chunks(1000) {
+        let len = chunk.len() as u64;
+        synth_coll.upsert(chunk)?;
+        bar.inc(len);
     }
     bar.finish();
     let synth_queries: Vec<DemoQuery> = Synth::new(SynthConfig {
@@ -162,7 +163,7 @@ pub fn run(a: DemoArgs) -> Result<(), CliError> {
         .enumerate()
         .map(|(i, v)| bddx_real_experience(v, &format!("excerpt line {}", i + 1), &schema))
         .collect::<Result<Vec<_>, _>>()?;
-    real_coll.upsert(train)?;
+    real_coll.upsert(ValidBatch::check(&schema, train)?)?;
     let real_queries: Vec<DemoQuery> = excerpt_rows(EXCERPT_DEV)?
         .iter()
         .enumerate()

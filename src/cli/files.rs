@@ -17,7 +17,7 @@ use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchR
 use parquet::arrow::ArrowWriter;
 use serde_json::json;
 
-use safeauto_storage::{Experience, FieldError, Schema};
+use safeauto_storage::{Experience, FieldError, Schema, ValidBatch};
 
 use super::data::ensure;
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
@@ -185,7 +185,7 @@ fn import(src: &dyn Source, path: &Path, t: &Target) -> Result<usize, CliError> 
     ensure(&svc, &t.collection, &t.schema)?;
     let coll = svc.collection(&t.collection)?;
     let schema: &Schema = coll.schema();
-    let decode = |b: &RecordBatch, first: usize| -> Result<Vec<Experience>, CliError> {
+    let decode = |b: &RecordBatch, first: usize| -> Result<ValidBatch, CliError> {
         let drafts = columnar::drafts(b, schema, first).map_err(|e| bad_row(path, &e))?;
         validate_batch_at(drafts, schema, first).map_err(|e| bad_row(path, &e))
     };
@@ -209,7 +209,7 @@ fn import(src: &dyn Source, path: &Path, t: &Target) -> Result<usize, CliError> 
     bar.set(0);
     bar.message("import".into());
     let mut written = 0;
-    let mut write = |exps: Vec<Experience>| -> Result<(), CliError> {
+    let mut write = |exps: ValidBatch| -> Result<(), CliError> {
         let n = exps.len() as u64;
         written += coll.upsert(exps)?;
         bar.inc(n);

@@ -440,14 +440,22 @@ pub fn parse_experience(
     prefix: &str,
     schema: &Schema,
 ) -> Result<Experience, FieldError> {
-    let draft = deserialize_tracked(DraftSeed { schema }, v).map_err(|e| {
+    validate(draft_value(v, prefix, schema)?, prefix, schema)
+}
+
+/// Deserialise one experience given as a JSON value, not validated yet.
+pub fn draft_value(
+    v: &Value,
+    prefix: &str,
+    schema: &Schema,
+) -> Result<ExperienceDraft, FieldError> {
+    deserialize_tracked(DraftSeed { schema }, v).map_err(|e| {
         match DecodeError::from_serde(e, prefix) {
             DecodeError::Shape(f) => f,
             // A value is already parsed JSON; kept total rather than unreachable.
             DecodeError::Syntax(s) => FieldError::new("malformed_json", "$", s.to_string()),
         }
-    })?;
-    validate(draft, prefix, schema)
+    })
 }
 
 #[cfg(test)]

@@ -3,6 +3,7 @@
 //! - [`schema`]: dataset schemas (modalities, dimensions, predicate and action vocabularies);
 //! - [`experience`]: the validated [`Experience`] and its validation against a schema, with errors
 //!   that name the field;
+//! - [`batch`]: [`ValidBatch`], what a collection's write takes, made by validation alone;
 //! - [`wal`], [`segment`], [`collection`], [`database`]: the write-ahead log, immutable
 //!   memory-mapped segments, a collection (log + segments + in-memory tail) and a directory of
 //!   collections;
@@ -13,6 +14,7 @@
 //! run without candle, faer or axum.
 
 pub mod aliases;
+pub mod batch;
 pub mod check;
 pub mod collection;
 pub mod database;
@@ -26,6 +28,7 @@ pub mod segment;
 pub mod snapshot;
 pub mod wal;
 
+pub use batch::ValidBatch;
 pub use collection::{CollectionStats, Loc, RowRef, State, Store};
 pub use database::{CompactionPolicy, Database, DropError};
 pub use durable::{fsync_dir, write_atomic};

@@ -1,15 +1,15 @@
 //! Writes and reads by id.
 
-use safeauto_storage::Experience;
+use safeauto_storage::{Experience, ValidBatch};
 
 use super::Collection;
 use crate::error::CollectionError;
 
 impl Collection {
     /// Durably store a validated batch (all or nothing); returns how many were written.
-    pub fn upsert(&self, batch: Vec<Experience>) -> Result<usize, CollectionError> {
+    pub fn upsert(&self, batch: ValidBatch) -> Result<usize, CollectionError> {
         let n = batch.len();
-        self.store.upsert(batch)?;
+        self.store.upsert(batch.into_inner())?;
         Ok(n)
     }
 

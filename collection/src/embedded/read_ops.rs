@@ -217,6 +217,7 @@ mod tests {
     use std::collections::BTreeSet;
 
     use safeauto_storage::experience::{predicate_bits, validate, ExperienceDraft};
+    use safeauto_storage::ValidBatch;
     use serde_json::json;
 
     use super::*;
@@ -224,6 +225,10 @@ mod tests {
 
     fn schema() -> Schema {
         Schema::builtin("bddx").unwrap()
+    }
+
+    fn valid(rows: Vec<Experience>) -> ValidBatch {
+        ValidBatch::check(&schema(), rows).unwrap()
     }
 
     fn exp(id: &str, speed: f32, preds: &[&str], video: &str) -> Experience {
@@ -273,13 +278,13 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let svc = Service::open(dir.path()).unwrap();
         let c = svc.create("bx", schema()).unwrap();
-        c.upsert(vec![
+        c.upsert(valid(vec![
             exp("a", 1.0, &[], "v1"),
             exp("b", 2.0, &["HCSStop"], "v2"),
-        ])
+        ]))
         .unwrap();
         c.compact().unwrap();
-        c.upsert(vec![exp("c", 3.0, &[], "v3")]).unwrap();
+        c.upsert(valid(vec![exp("c", 3.0, &[], "v3")])).unwrap();
         let asked: Vec<String> = ["c", "zz", "a", "b"].map(String::from).to_vec();
         let r = c.get_many(&asked, ALL);
         let got: Vec<&str> = r.experiences.iter().map(|e| e.id.as_str()).collect();
@@ -309,7 +314,7 @@ mod tests {
                 exp(&format!("e{i:02}"), i as f32, preds, &format!("v{}", i % 5))
             })
             .collect();
-        c.upsert(batch).unwrap();
+        c.upsert(valid(batch)).unwrap();
         let mut seen = Vec::new();
         let mut offset = None;
         loop {
@@ -352,8 +357,10 @@ mod tests {
         let svc = Service::open(dir.path()).unwrap();
         let c = svc.create("bx", schema()).unwrap();
         let id = |i: usize| format!("s{:04}", i * 10);
-        c.upsert((0..200).map(|i| exp(&id(i), 1.0, &[], "v")).collect())
-            .unwrap();
+        c.upsert(valid(
+            (0..200).map(|i| exp(&id(i), 1.0, &[], "v")).collect(),
+        ))
+        .unwrap();
         c.compact().unwrap();
         // Ids 150.. are deleted along the way; the rest stay live throughout.
         let stable: BTreeSet<String> = (0..150).map(id).collect();
@@ -370,12 +377,13 @@ mod tests {
             round += 1;
             let back = (round * 7) % 150;
             let ahead = (round * 13 + 60) % 150;
-            c.upsert(vec![
-                exp(&id(back), 2.0, &[], "w"),
-                exp(&id(ahead), 2.0, &[], "w"),
-                exp(&format!("s{:04}x", round * 37 % 2000), 3.0, &[], "new"),
-            ])
-            .unwrap();
+            let mut rows = vec![exp(&id(back), 2.0, &[], "w")];
+            // The same row twice in a batch is refused; once writes the same.
+            if ahead != back {
+                rows.push(exp(&id(ahead), 2.0, &[], "w"));
+            }
+            rows.push(exp(&format!("s{:04}x", round * 37 % 2000), 3.0, &[], "new"));
+            c.upsert(valid(rows)).unwrap();
             c.delete(&id(150 + round % 50)).unwrap();
             if round.is_multiple_of(2) {
                 c.compact().unwrap();
@@ -395,12 +403,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let svc = Service::open(dir.path()).unwrap();
         let c = svc.create("bx", schema()).unwrap();
-        c.upsert(vec![
+        c.upsert(valid(vec![
             exp("a", 1.0, &["SolidRedLight"], "v1"),
             exp("b", 1.0, &[], "v1"),
             exp("c", 1.0, &["SolidRedLight"], "v2"),
             exp("d", 1.0, &[], "v2"),
-        ])
+        ]))
         .unwrap();
         c.compact().unwrap();
         let n = c

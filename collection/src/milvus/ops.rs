@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use safeauto_index::{BuildProgress, IndexParams};
 use safeauto_milvus::{Expr, Fields, SearchParams};
-use safeauto_storage::{CollectionStats, Experience, FieldError, Schema};
+use safeauto_storage::{CollectionStats, Experience, FieldError, Schema, ValidBatch};
 
 use super::bridge::run;
 use super::generations::SAMPLE_ROWS;
@@ -219,18 +219,19 @@ impl Backend for MilvusCollection {
         self.conventions.as_ref()
     }
 
-    fn upsert(&self, batch: Vec<Experience>) -> Result<usize, CollectionError> {
+    fn upsert(&self, batch: ValidBatch) -> Result<usize, CollectionError> {
         if batch.is_empty() {
             return Ok(0);
         }
+        let batch = batch.as_slice();
         let _w = self.writes.lock();
         let g = match self.current() {
             Some(g) => g,
-            None => self.first_generation(&batch)?,
+            None => self.first_generation(batch)?,
         };
         let lsns: Vec<u64> = batch.iter().map(|_| rows::next_lsn(&self.lsn)).collect();
         let rows = rows::to_rows(
-            &batch,
+            batch,
             g.embedder.as_ref(),
             self.schema(),
             g.coll.spec(),
@@ -238,7 +239,7 @@ impl Backend for MilvusCollection {
         )?;
         let c = g.coll.clone();
         run(async move { c.upsert(&rows, |_, _| {}).await })?;
-        self.also_pending(&batch, &lsns);
+        self.also_pending(batch, &lsns);
         self.refit_if_small_and_drifted();
         Ok(batch.len())
     }

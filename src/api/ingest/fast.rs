@@ -10,8 +10,8 @@
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use safeauto_storage::experience::{draft_fast, validate};
-use safeauto_storage::{Experience, Schema};
+use safeauto_storage::experience::{draft_fast, ExperienceDraft};
+use safeauto_storage::{Schema, ValidBatch};
 
 /// Where a cut stretch of the body has its rows.
 pub(super) enum Rows {
@@ -227,22 +227,21 @@ impl Cutter {
 }
 
 /// Read and validate the rows of one cut stretch; `None` unless every row is a valid
-/// experience. Gives up early once `failed` is set by another stretch, and sets it when it fails.
+/// experience (and no id is in two of them). Gives up early once `failed` is set by another
+/// stretch, and sets it when it fails.
 pub(super) fn parse(
     stretch: &[u8],
     rows: &Rows,
     schema: &Schema,
     failed: &AtomicBool,
-) -> Option<Vec<Experience>> {
-    let one = |bytes: &[u8]| -> Option<Experience> {
+) -> Option<ValidBatch> {
+    let one = |bytes: &[u8]| -> Option<ExperienceDraft> {
         if failed.load(Ordering::Relaxed) {
             return None;
         }
-        let text = std::str::from_utf8(bytes).ok()?;
-        // Errors are not kept, so the row's name in one does not matter.
-        validate(draft_fast(text, schema)?, "experiences", schema).ok()
+        draft_fast(std::str::from_utf8(bytes).ok()?, schema)
     };
-    let out = match rows {
+    let drafts: Option<Vec<ExperienceDraft>> = match rows {
         Rows::Spans(spans) => spans.iter().map(|r| one(&stretch[r.clone()])).collect(),
         // Cut after a newline (or at the end), so the stretch's lines are the body's.
         Rows::Lines => match std::str::from_utf8(stretch) {
@@ -254,6 +253,8 @@ pub(super) fn parse(
             Err(_) => None,
         },
     };
+    // Errors are not kept, so the rows' names in one do not matter.
+    let out = drafts.and_then(|d| ValidBatch::from_drafts(d, schema).ok());
     if out.is_none() {
         failed.store(true, Ordering::Relaxed);
     }
