@@ -12,7 +12,7 @@ use clap::{Args, ValueEnum};
 use parquet::arrow::ArrowWriter;
 use serde_json::json;
 
-use safeauto_storage::{Experience, FieldError, Schema, ValidBatch};
+use safeauto_storage::{FieldError, Schema, ValidBatch};
 
 use super::data::ensure;
 use super::{emit, CliError, DataDir, JsonFlag, Progress};
