@@ -11,7 +11,6 @@ mod eval;
 mod files;
 mod index;
 mod lifecycle;
-mod logging;
 mod mln;
 mod policy;
 mod reads;
@@ -23,8 +22,8 @@ use std::path::PathBuf;
 
 use clap::{Args, Parser, Subcommand};
 
+pub use crate::logging::LogFormat;
 pub use config::{parse, parse_from, ConfigError, ParseError};
-pub use logging::LogFormat;
 /// Printing is shared with the benches (which the binary dispatches to).
 pub use safeauto_bench::output::{emit, Progress};
 pub use serve::{ServeArgs, ServeLimits};
@@ -358,10 +357,12 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Cmd::Serve(_) => "info",
         _ => "warn",
     };
-    logging::init(
-        &logging::filter_text(cli.log.as_deref(), default_level),
+    // The cause is already in the message: one line, as for every other bad flag.
+    crate::logging::init(
+        &crate::logging::filter_text(cli.log.as_deref(), default_level),
         cli.log_format,
-    )?;
+    )
+    .map_err(|e| CliError::Input(e.to_string()))?;
     match cli.cmd {
         Cmd::Serve(a) => serve::serve(a),
         Cmd::Create {
